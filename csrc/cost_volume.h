@@ -1,0 +1,54 @@
+// cost_volume: plane-sweep L1 matching cost of target features against source
+// features warped over a set of depth hypotheses.
+//
+// Op schema (registered in register.cpp, CPU kernels in cost_volume.cpp):
+//
+//   mfdgeo::cost_volume_forward(target, sources, projection, depth_bins, border)
+//       -> (cost, count)
+//   mfdgeo::cost_volume_backward(grad_cost, target, sources, projection,
+//                                depth_bins, count, border)
+//       -> (grad_target, grad_sources)
+//
+// Arguments (the Python wrapper mfdgeo.ops.cost_volume builds the last three):
+//   target      [B, C, H, W]     float32 or float64, any strides
+//   sources     [B, S, C, H, W]  same dtype as target
+//   projection  [B, S, 4, 4]     float64, see geometry.h (K, K_source, T folded)
+//   depth_bins  [B, D]           float64, positive
+//   border      int >= 0
+//   grad_cost   [B, D, H, W]     same dtype as target
+//   count       [B, D, H, W]     int32, the forward's count
+//
+// For bin i, source s and target pixel (u, v), the pixel is projected at depth
+// depth_bins[b, i] to (x, y). The match is valid when the point is in front of
+// the source camera, border <= x <= W-1-border, border <= y <= H-1-border, and
+// border <= u <= W-1-border, border <= v <= H-1-border. Then
+//   e_s   = mean_c |target[b, c, v, u] - bilinear(sources[b, s, c], x, y)|
+//   count = sum_s valid_s                      (int32)
+//   cost  = sum_s valid_s * e_s / max(count, 1)
+// d|x|/dx is taken as sign(x), 0 at 0, as autograd does.
+//
+// Memory: the warped features are never stored. Forward keeps channels-last
+// copies of the inputs and the [B, D, H, W] outputs; backward recomputes the
+// samples and adds one source-sized scatter buffer per extra partition.
+// Backward is deterministic for a given number of threads: the scatter into
+// grad_sources goes to per-partition buffers that are summed in a fixed order.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <tuple>
+
+namespace mfdgeo {
+
+std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& target,
+                                                           const at::Tensor& sources,
+                                                           const at::Tensor& projection,
+                                                           const at::Tensor& depth_bins,
+                                                           int64_t border);
+
+std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
+    const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
+    const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
+    int64_t border);
+
+}  // namespace mfdgeo

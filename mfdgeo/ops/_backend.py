@@ -1,0 +1,32 @@
+"""Backend selection shared by every op."""
+
+from __future__ import annotations
+
+import torch
+
+from . import _loader
+from ._checks import KERNEL_DTYPES
+
+BACKENDS = ("auto", "cpp", "reference")
+
+
+def cpp_unsupported_reason(tensor: torch.Tensor) -> str | None:
+    if not _loader.HAVE_EXTENSION:
+        return _loader.INFO.reason
+    if tensor.device.type != "cpu":
+        return f"the C++ kernels run on CPU tensors, got device {tensor.device}"
+    if tensor.dtype not in KERNEL_DTYPES:
+        return f"the C++ kernels take float32 or float64, got {tensor.dtype}"
+    return None
+
+
+def choose_backend(op: str, backend: str, features: torch.Tensor) -> str:
+    """ "cpp" or "reference" for inputs like `features` (the op's main tensor)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"{op}: argument 'backend' must be one of {BACKENDS}, got {backend!r}")
+    reason = cpp_unsupported_reason(features)
+    if backend == "auto":
+        return "reference" if reason else "cpp"
+    if backend == "cpp" and reason:
+        raise ValueError(f"{op}: backend='cpp' is not available: {reason}")
+    return backend

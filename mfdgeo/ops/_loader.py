@@ -1,0 +1,93 @@
+"""Finds the C++ kernels: the built ``mfdgeo._C``, else a JIT build of
+``csrc/`` (source checkouts), else none, and then the reference is used.
+
+Set ``MFDGEO_NO_EXTENSION=1`` to force the reference backend (for tests of
+the fallback), ``MFDGEO_NO_JIT=1`` to skip the JIT build.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import warnings
+from dataclasses import dataclass
+
+from ._build_flags import CSRC, compile_flags, header_files, link_flags, source_files
+
+
+@dataclass(frozen=True)
+class BackendInfo:
+    """Which implementation ``backend="auto"`` uses, and why."""
+
+    backend: str  # "cpp" or "reference"
+    source: str  # "built" (mfdgeo._C), "jit" (compiled from csrc/ at import), "none"
+    reason: str
+    build_info: str = ""  # compile-time facts reported by the extension
+
+    def __str__(self) -> str:
+        extra = f" [{self.build_info}]" if self.build_info else ""
+        return f"mfdgeo ops backend: {self.backend} ({self.source}): {self.reason}{extra}"
+
+
+def _flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes", "on")
+
+
+def _jit_build():
+    import hashlib
+
+    from torch.utils import cpp_extension
+
+    # torch's cache hashes the .cpp files only; naming the build after every
+    # source and header (and the flags) rebuilds it when any of them changes.
+    digest = hashlib.sha256(" ".join(compile_flags()).encode())
+    for path in source_files() + header_files():
+        with open(path, "rb") as handle:
+            digest.update(handle.read())
+    return cpp_extension.load(
+        name=f"mfdgeo_C_{digest.hexdigest()[:16]}",
+        sources=source_files(),
+        extra_include_paths=[str(CSRC)],
+        extra_cflags=compile_flags(),
+        extra_ldflags=link_flags(),
+        verbose=_flag("MFDGEO_VERBOSE_BUILD"),
+    )
+
+
+def _load() -> tuple[object | None, BackendInfo]:
+    if _flag("MFDGEO_NO_EXTENSION"):
+        return None, BackendInfo("reference", "none", "MFDGEO_NO_EXTENSION is set")
+    import torch  # noqa: F401  (loads libtorch, which the extension links against)
+
+    try:
+        from mfdgeo import _C as module
+
+        return module, BackendInfo("cpp", "built", "mfdgeo._C is installed", module.build_info())
+    except ImportError as error:
+        built_error = error
+    if not CSRC.is_dir() or not source_files():
+        reason = f"mfdgeo._C could not be imported ({built_error}) and no csrc/ to build from"
+        return None, BackendInfo("reference", "none", reason)
+    if _flag("MFDGEO_NO_JIT"):
+        reason = f"mfdgeo._C could not be imported ({built_error}); MFDGEO_NO_JIT is set"
+        return None, BackendInfo("reference", "none", reason)
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        reason = f"mfdgeo._C is not built and no C++ compiler ({compiler!r}) was found"
+        return None, BackendInfo("reference", "none", reason)
+    try:
+        module = _jit_build()
+    except Exception as error:  # a failed build must not break `import mfdgeo.ops`
+        reason = f"mfdgeo._C is not built and the JIT build of csrc/ failed: {error}"
+        return None, BackendInfo("reference", "none", reason)
+    return module, BackendInfo(
+        "cpp", "jit", "compiled csrc/ with torch.utils.cpp_extension.load", module.build_info()
+    )
+
+
+_module, INFO = _load()
+HAVE_EXTENSION = _module is not None
+if not HAVE_EXTENSION:
+    warnings.warn(f"{INFO}; ops run the pure-torch reference", RuntimeWarning, stacklevel=2)
+
+__all__ = ["BackendInfo", "HAVE_EXTENSION", "INFO"]
