@@ -33,7 +33,7 @@ test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
 
 demo: $(BUILD_STAMP)
-	$(PY) -m mfdgeo.demo
+	$(PY) -m train.demo
 
 bench: $(BUILD_STAMP)
 	$(PY) benchmarks/costvolume.py

@@ -24,14 +24,15 @@ struct Dims {
 
 Dims check_inputs(const at::Tensor& target, const at::Tensor& sources,
                   const at::Tensor& projection, const at::Tensor& depth_bins, int64_t border) {
-  TORCH_CHECK_VALUE(target.dim() == 4, kOp, ": argument 'target' must have shape [B, C, H, W], got ",
+  TORCH_CHECK_VALUE(target.dim() == 4, kOp,
+                    ": argument 'target' must have shape [B, H, W, C] (channels-last), got ",
                     shape_string(target.sizes()));
-  const int64_t B = target.size(0), C = target.size(1), H = target.size(2), W = target.size(3);
+  const int64_t B = target.size(0), H = target.size(1), W = target.size(2), C = target.size(3);
   TORCH_CHECK_VALUE(sources.dim() == 5, kOp,
-                    ": argument 'sources' must have shape [B, S, C, H, W], got ",
+                    ": argument 'sources' must have shape [B, S, H, W, C] (channels-last), got ",
                     shape_string(sources.sizes()));
   const int64_t S = sources.size(1);
-  check_shape(kOp, "sources", sources, {B, S, C, H, W});
+  check_shape(kOp, "sources", sources, {B, S, H, W, C});
   check_shape(kOp, "projection", projection, {B, S, 4, 4});
   TORCH_CHECK_VALUE(depth_bins.dim() == 2, kOp,
                     ": argument 'depth_bins' must have shape [B, D], got ",
@@ -245,13 +246,10 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
   at::Tensor cost = at::zeros({n.B, n.D, n.H, n.W}, target.options());
   at::Tensor count = at::zeros({n.B, n.D, n.H, n.W}, target.options().dtype(at::kInt));
   if (cost.numel() == 0) return {cost, count};
-  // Channels-last copies: the bilinear gather of C channels reads contiguous memory.
-  const at::Tensor target_hwc = target.permute({0, 2, 3, 1}).contiguous();
-  const at::Tensor sources_hwc = sources.permute({0, 1, 3, 4, 2}).contiguous();
-  const at::Tensor proj = projection.contiguous();
-  const at::Tensor bins = depth_bins.contiguous();
+  const at::Tensor target_c = target.contiguous(), sources_c = sources.contiguous();
+  const at::Tensor proj = projection.contiguous(), bins = depth_bins.contiguous();
   AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "cost_volume_forward", [&] {
-    forward_kernel<scalar_t>(n, target_hwc.data_ptr<scalar_t>(), sources_hwc.data_ptr<scalar_t>(),
+    forward_kernel<scalar_t>(n, target_c.data_ptr<scalar_t>(), sources_c.data_ptr<scalar_t>(),
                              proj.data_ptr<double>(), bins.data_ptr<double>(),
                              cost.data_ptr<scalar_t>(), count.data_ptr<int32_t>());
   });
@@ -267,25 +265,19 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
   check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
   check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});
   check_cpu_dtype(kOp, "count", count, at::kInt);
-  at::Tensor grad_target_hwc = at::zeros({n.B, n.H, n.W, n.C}, target.options());
-  at::Tensor grad_sources_hwc = at::zeros({n.B, n.S, n.H, n.W, n.C}, target.options());
-  if (grad_cost.numel() != 0 && grad_sources_hwc.numel() != 0) {
-    const at::Tensor target_hwc = target.permute({0, 2, 3, 1}).contiguous();
-    const at::Tensor sources_hwc = sources.permute({0, 1, 3, 4, 2}).contiguous();
-    const at::Tensor grad = grad_cost.contiguous();
-    const at::Tensor counts = count.contiguous();
-    const at::Tensor proj = projection.contiguous();
-    const at::Tensor bins = depth_bins.contiguous();
-    AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "cost_volume_backward", [&] {
-      backward_kernel<scalar_t>(n, grad.data_ptr<scalar_t>(), target_hwc.data_ptr<scalar_t>(),
-                                sources_hwc.data_ptr<scalar_t>(), proj.data_ptr<double>(),
-                                bins.data_ptr<double>(), counts.data_ptr<int32_t>(),
-                                grad_target_hwc.data_ptr<scalar_t>(),
-                                grad_sources_hwc.data_ptr<scalar_t>());
-    });
-  }
-  return {grad_target_hwc.permute({0, 3, 1, 2}).contiguous(),
-          grad_sources_hwc.permute({0, 1, 4, 2, 3}).contiguous()};
+  at::Tensor grad_target = at::zeros({n.B, n.H, n.W, n.C}, target.options());
+  at::Tensor grad_sources = at::zeros({n.B, n.S, n.H, n.W, n.C}, target.options());
+  if (grad_cost.numel() == 0 || grad_sources.numel() == 0) return {grad_target, grad_sources};
+  const at::Tensor target_c = target.contiguous(), sources_c = sources.contiguous();
+  const at::Tensor grad = grad_cost.contiguous(), counts = count.contiguous();
+  const at::Tensor proj = projection.contiguous(), bins = depth_bins.contiguous();
+  AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "cost_volume_backward", [&] {
+    backward_kernel<scalar_t>(n, grad.data_ptr<scalar_t>(), target_c.data_ptr<scalar_t>(),
+                              sources_c.data_ptr<scalar_t>(), proj.data_ptr<double>(),
+                              bins.data_ptr<double>(), counts.data_ptr<int32_t>(),
+                              grad_target.data_ptr<scalar_t>(), grad_sources.data_ptr<scalar_t>());
+  });
+  return {grad_target, grad_sources};
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {

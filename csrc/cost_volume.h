@@ -9,9 +9,12 @@
 //                                depth_bins, count, border)
 //       -> (grad_target, grad_sources)
 //
-// Arguments (the Python wrapper mfdgeo.ops.cost_volume builds the last three):
-//   target      [B, C, H, W]     float32 or float64, any strides
-//   sources     [B, S, C, H, W]  same dtype as target
+// Arguments (the Python wrapper mfdgeo.ops.cost_volume builds them from the
+// public [B, C, H, W] / [B, S, C, H, W] features, K, K_source and T):
+//   target      [B, H, W, C]     float32 or float64, channels-last, so that the
+//                                bilinear gather of C channels reads contiguous
+//                                memory (the backward reuses the saved copy)
+//   sources     [B, S, H, W, C]  same dtype as target, channels-last
 //   projection  [B, S, 4, 4]     float64, see geometry.h (K, K_source, T folded)
 //   depth_bins  [B, D]           float64, positive
 //   border      int >= 0
@@ -22,14 +25,17 @@
 // depth_bins[b, i] to (x, y). The match is valid when the point is in front of
 // the source camera, border <= x <= W-1-border, border <= y <= H-1-border, and
 // border <= u <= W-1-border, border <= v <= H-1-border. Then
-//   e_s   = mean_c |target[b, c, v, u] - bilinear(sources[b, s, c], x, y)|
+//   e_s   = mean_c |target[b, v, u, c] - bilinear(sources[b, s, :, :, c], x, y)|
 //   count = sum_s valid_s                      (int32)
 //   cost  = sum_s valid_s * e_s / max(count, 1)
 // d|x|/dx is taken as sign(x), 0 at 0, as autograd does.
 //
-// Memory: the warped features are never stored. Forward keeps channels-last
-// copies of the inputs and the [B, D, H, W] outputs; backward recomputes the
-// samples and adds one source-sized scatter buffer per extra partition.
+// grad_target [B, H, W, C] and grad_sources [B, S, H, W, C] come back
+// channels-last too.
+//
+// Memory: the warped features are never stored: forward writes only the
+// [B, D, H, W] outputs; backward recomputes the samples and adds one
+// source-sized scatter buffer per extra partition.
 // Backward is deterministic for a given number of threads: the scatter into
 // grad_sources goes to per-partition buffers that are summed in a fixed order.
 #pragma once

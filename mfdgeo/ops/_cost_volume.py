@@ -21,15 +21,12 @@ def normalize_args(target, sources, K, T, depth_bins, K_source, border):
     B, C, H, W = target.shape
     if C < 1:
         _checks.fail_shape(OP, "target", "[B, C, H, W] with C >= 1", target)
-    sources = _checks.require_tensor(OP, "sources", sources)
-    if sources.dim() == 4:
-        sources = sources[:, None]
-        unstacked = True
-    else:
-        unstacked = False
+    given = _checks.require_tensor(OP, "sources", sources)
+    unstacked = given.dim() == 4
+    sources = given[:, None] if unstacked else given
     if sources.dim() != 5 or sources.shape[0] != B or tuple(sources.shape[2:]) != (C, H, W):
         expected = f"[{B}, S, {C}, {H}, {W}] (or [{B}, {C}, {H}, {W}] for S = 1)"
-        _checks.fail_shape(OP, "sources", expected, sources)
+        _checks.fail_shape(OP, "sources", expected, given)
     _checks.require_like(OP, "sources", sources, "target", target)
     S = sources.shape[1]
     if S < 1:
@@ -37,12 +34,11 @@ def normalize_args(target, sources, K, T, depth_bins, K_source, border):
     K = _checks.intrinsics(OP, "K", K, B, target)
     K_source = _checks.source_intrinsics(OP, K_source, K, S, target)
     T = _checks.poses(OP, "T", T, B, S, target, allow_unstacked=unstacked or S == 1)
-    depth_bins = _checks.require_tensor(OP, "depth_bins", depth_bins)
-    _checks.require_device(OP, "depth_bins", depth_bins, "target", target)
-    if depth_bins.dim() == 1:
-        depth_bins = depth_bins.expand(B, -1)
+    given = _checks.require_tensor(OP, "depth_bins", depth_bins)
+    _checks.require_device(OP, "depth_bins", given, "target", target)
+    depth_bins = given.expand(B, -1) if given.dim() == 1 else given
     if depth_bins.dim() != 2 or depth_bins.shape[0] != B or depth_bins.shape[1] < 1:
-        _checks.fail_shape(OP, "depth_bins", f"[D] or [{B}, D] with D >= 1", depth_bins)
+        _checks.fail_shape(OP, "depth_bins", f"[D] or [{B}, D] with D >= 1", given)
     _checks.require_positive(OP, "depth_bins", depth_bins)
     if isinstance(border, bool) or not isinstance(border, int) or border < 0:
         raise ValueError(f"{OP}: argument 'border' must be an int >= 0, got {border!r}")
@@ -50,10 +46,11 @@ def normalize_args(target, sources, K, T, depth_bins, K_source, border):
 
 
 if _loader.HAVE_EXTENSION:
-
+    # The op takes channels-last features: target [B, H, W, C], sources
+    # [B, S, H, W, C] (csrc/cost_volume.h).
     @torch.library.register_fake("mfdgeo::cost_volume_forward")
     def _forward_fake(target, sources, projection, depth_bins, border):
-        B, _, H, W = target.shape
+        B, H, W, _ = target.shape
         shape = (B, depth_bins.shape[1], H, W)
         cost = torch.empty(shape, dtype=target.dtype, device=target.device)
         return cost, torch.empty(shape, dtype=torch.int32, device=target.device)
@@ -125,7 +122,11 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, b
         )
     projection = projection_matrices(OP, K.detach(), K_source.detach(), T.detach())
     bins = depth_bins.detach().to(torch.float64)
-    return torch.ops.mfdgeo.cost_volume_forward(target, sources, projection, bins, border)
+    # Channels-last copies (free for channels_last inputs); autograd saves them
+    # for the backward and permutes the channels-last gradients back.
+    target_hwc = target.permute(0, 2, 3, 1).contiguous()
+    sources_hwc = sources.permute(0, 1, 3, 4, 2).contiguous()
+    return torch.ops.mfdgeo.cost_volume_forward(target_hwc, sources_hwc, projection, bins, border)
 
 
 def postprocess_cost_volume(cost, count, depth_bins):

@@ -1,8 +1,11 @@
 """Finds the C++ kernels: the built ``mfdgeo._C``, else a JIT build of
 ``csrc/`` (source checkouts), else none, and then the reference is used.
 
-Set ``MFDGEO_NO_EXTENSION=1`` to force the reference backend (for tests of
-the fallback), ``MFDGEO_NO_JIT=1`` to skip the JIT build.
+Environment switches: ``MFDGEO_NO_EXTENSION=1`` forces the reference
+backend, ``MFDGEO_IGNORE_BUILT=1`` skips ``mfdgeo._C`` (to test the JIT
+build), ``MFDGEO_NO_JIT=1`` skips the JIT build, ``MFDGEO_VERBOSE_BUILD=1``
+shows the JIT compiler's output. The JIT build is cached by torch in
+``TORCH_EXTENSIONS_DIR`` (default ``~/.cache/torch_extensions``).
 """
 
 from __future__ import annotations
@@ -60,6 +63,8 @@ def _load() -> tuple[object | None, BackendInfo]:
     import torch  # noqa: F401  (loads libtorch, which the extension links against)
 
     try:
+        if _flag("MFDGEO_IGNORE_BUILT"):
+            raise ImportError("MFDGEO_IGNORE_BUILT is set")
         from mfdgeo import _C as module
 
         return module, BackendInfo("cpp", "built", "mfdgeo._C is installed", module.build_info())

@@ -33,7 +33,11 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
     )
     B, S, C, H, W = sources.shape
     D = depth_bins.shape[1]
-    dtype, device = target.dtype, target.device
+    # Half-precision features are matched in float32: coordinates of a few
+    # hundred pixels need more than 8 or 11 bits of mantissa.
+    out_dtype, device = target.dtype, target.device
+    dtype = torch.promote_types(out_dtype, torch.float32)
+    target, sources = target.to(dtype), sources.to(dtype)
     K, K_source, T, depth_bins = (x.detach().to(dtype) for x in (K, K_source, T, depth_bins))
 
     pixels = pixel_grid(H, W, dtype, device)
@@ -70,4 +74,4 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
         valid = valid.reshape(B, D, H, W)
         cost_sum = cost_sum + torch.where(valid, error, torch.zeros_like(error))
         count = count + valid.to(torch.int32)
-    return cost_sum / count.clamp(min=1).to(dtype), count
+    return (cost_sum / count.clamp(min=1).to(dtype)).to(out_dtype), count

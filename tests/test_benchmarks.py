@@ -1,0 +1,50 @@
+"""The benchmark scripts run and report what the README quotes (no timing
+is asserted: speed is measured in benchmarks/, never in unit tests)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import mfdgeo.ops as ops
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+def test_costvolume_benchmark_reports_every_backend_and_thread_count():
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "costvolume.py"),
+        "-B", "1", "-C", "4", "-H", "8", "-W", "12", "-D", "5", "-S", "2",
+        "--threads", "1,2", "--repeats", "2", "--json",
+    ]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["op"] == "cost_volume"
+    assert "B=1 C=4 H=8 W=12 D=5 S=2" in report["setting"]
+    seen = {(row["backend"], row["threads"]) for row in report["rows"]}
+    assert seen == {("reference", 1), ("cpp", 1), ("reference", 2), ("cpp", 2)}
+    for row in report["rows"]:
+        assert row["forward_ms"] > 0 and row["backward_ms"] > 0
+        assert row["total_ms"] == pytest.approx(row["forward_ms"] + row["backward_ms"])
+        assert row["peak_mb"] is None or row["peak_mb"] >= 0
+    assert {"speedup_forward_2t", "speedup_total_2t", "cpp_scaling_2t_over_1t"} <= set(
+        report["ratios"]
+    )
+
+
+def test_costvolume_benchmark_prints_a_table():
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "costvolume.py"),
+        "-B", "1", "-C", "2", "-H", "6", "-W", "8", "-D", "3",
+        "--threads", "1", "--repeats", "1", "--backends", "reference", "--no-memory",
+    ]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("cost_volume: B=1 C=2 H=6 W=8 D=3 S=1 float32")
+    header = next(i for i, line in enumerate(lines) if line.startswith("backend"))
+    assert lines[header + 1].split()[:2] == ["reference", "1"]
