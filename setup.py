@@ -9,7 +9,7 @@ import os
 import sys
 from pathlib import Path
 
-from setuptools import find_packages, setup
+from setuptools import setup
 
 sys.path.insert(0, str(Path(__file__).resolve().parent / "mfdgeo" / "ops"))
 from _build_flags import compile_flags, link_flags, source_files  # noqa: E402
@@ -18,7 +18,6 @@ from torch.utils.cpp_extension import BuildExtension, CppExtension  # noqa: E402
 root = Path(__file__).resolve().parent
 
 setup(
-    packages=find_packages(include=["mfdgeo", "mfdgeo.*"]),
     ext_modules=[
         CppExtension(
             name="mfdgeo._C",

@@ -1,6 +1,6 @@
 // Shared geometry and sampling helpers of every mfdgeo kernel.
 //
-// Conventions (DESIGN.md): u is the column, v the row, pixel centres at integer
+// Conventions (README.md, API): u is the column, v the row, pixel centres at integer
 // coordinates (grid_sample's align_corners=True).
 //
 // A *projection* is a 4x4 row-major double matrix P built in Python
@@ -39,9 +39,11 @@ struct RowProjection {
 // The samples of one target row that land inside a window of the source image,
 // computed for the whole row in one vectorisable pass (the per-sample scalar
 // work otherwise costs as much as the channel loop). Window bounds must lie in
-// [0, W-1] x [0, H-1]; each valid sample then has its cell clamped as in
-// bilinear_taps_inside, so its taps are corner, corner + step_x,
-// corner + step_y and corner + step_x + step_y.
+// [0, W-1] x [0, H-1]. The cell's corner is clamped to (W-2, H-2), so all four
+// taps lie inside the image and need no bounds check (x = W-1 reads tap x1
+// with weight 1); a one-pixel-wide or -tall image has step 0 on that axis.
+// The taps are corner, corner + step_x, corner + step_y and
+// corner + step_x + step_y.
 struct WindowSamples {
   std::vector<int64_t> corner;  // y0 * W + x0
   std::vector<double> fx, fy;   // x - x0, y - y0: the weights of taps x1 and y1

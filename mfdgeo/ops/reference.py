@@ -1,5 +1,5 @@
 """Pure-torch references of every op: written for clarity, differentiable by
-autograd, same signatures and semantics as the C++ kernels (DESIGN.md).
+autograd, same signatures and semantics as the C++ kernels (csrc/<op>.h).
 They also serve every device and dtype the kernels do not."""
 
 from __future__ import annotations
