@@ -318,7 +318,8 @@ def test_opcheck_backward():
     )
 
 
-def test_torch_compile_fullgraph():
+@pytest.mark.parametrize("compiler", ["aot_eager", "inductor"])
+def test_torch_compile_fullgraph(compiler):
     target, sources, K, T, bins, kwargs = make_case(S=2, C=4, H=8, W=10, D=5)
 
     def loss(t, s):
@@ -326,7 +327,7 @@ def test_torch_compile_fullgraph():
         filled, confidence, depth = ops.postprocess_cost_volume(cost, count, bins)
         return (filled * confidence).sum() + depth.sum(), cost
 
-    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")
+    compiled = torch.compile(loss, fullgraph=True, backend=compiler)
     results = []
     for fn in (loss, compiled):
         t = target.clone().requires_grad_()
