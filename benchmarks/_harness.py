@@ -156,7 +156,9 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
 
 
-def main(case: Case, parser: argparse.ArgumentParser, argv: list[str] | None = None) -> dict:
+def main(
+    case: Case, parser: argparse.ArgumentParser, argv: list[str] | None = None, quiet: bool = False
+) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)
     threads = sorted({int(t) for t in args.threads.split(",") if t.strip()})
@@ -179,6 +181,8 @@ def main(case: Case, parser: argparse.ArgumentParser, argv: list[str] | None = N
         "rows": rows,
         "ratios": _ratios(rows, memory, threads),
     }
+    if quiet:
+        return report
     if args.json:
         print(json.dumps(report, indent=2))
     else:

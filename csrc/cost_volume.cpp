@@ -143,8 +143,8 @@ void forward_kernel(const Dims& n, const scalar_t* target, const scalar_t* sourc
       const scalar_t* target_row = target + (b * n.H + v) * n.W * n.C;
       for (int64_t s = 0; s < n.S; ++s) {
         const scalar_t* image = sources + (b * n.S + s) * n.image_numel();
-        match_row(RowProjection(projection + (b * n.S + s) * 16, static_cast<double>(v), depth),
-                  n, &samples);
+        const RowRays rays(projection + (b * n.S + s) * 16, static_cast<double>(v));
+        match_row(RowProjection(rays, depth), n, &samples);
         for (int64_t u = u_begin; u < u_end; ++u) {
           if (!samples.valid[u]) continue;
           row_sum[u] += bilinear_l1(target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C),
@@ -200,7 +200,7 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
     // Rows of the target are partitioned; grad_target rows belong to exactly
     // one partition, the scatter into the sources goes through buffers.
     parallel_scatter_rows(n.H, grad_sources + b * batch_numel, batch_numel,
-                          [&](int64_t v_begin, int64_t v_end, scalar_t* grad_images) {
+                          [&](int64_t, int64_t v_begin, int64_t v_end, scalar_t* grad_images) {
       std::vector<scalar_t> signed_grad(n.C);
       WindowSamples samples;
       samples.resize(n.W);
@@ -216,9 +216,8 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
           for (int64_t s = 0; s < n.S; ++s) {
             const scalar_t* image = sources + (b * n.S + s) * n.image_numel();
             scalar_t* grad_image = grad_images + s * n.image_numel();
-            match_row(
-                RowProjection(projection + (b * n.S + s) * 16, static_cast<double>(v), depth), n,
-                &samples);
+            const RowRays rays(projection + (b * n.S + s) * 16, static_cast<double>(v));
+            match_row(RowProjection(rays, depth), n, &samples);
             for (int64_t u = u_begin; u < u_end; ++u) {
               if (!samples.valid[u] || grad_row[u] == scalar_t(0)) continue;
               // cost = sum_s e_s / count and e_s = mean_c |.|

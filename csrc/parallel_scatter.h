@@ -21,8 +21,10 @@ inline int64_t scatter_partitions(int64_t rows) {
   return std::max<int64_t>(1, std::min<int64_t>(rows, at::get_num_threads()));
 }
 
-// body(row_begin, row_end, buffer) handles rows [row_begin, row_end) and adds
-// into `buffer`, which has `out_numel` elements laid out like `out`.
+// body(partition, row_begin, row_end, buffer) handles rows [row_begin, row_end)
+// and adds into `buffer`, which has `out_numel` elements laid out like `out`.
+// `partition` (0 .. scatter_partitions(rows) - 1) lets the body keep other
+// per-partition sums that the caller reduces in partition order.
 // `out` must be zero-initialised (or hold values to accumulate onto).
 template <typename scalar_t, typename Body>
 void parallel_scatter_rows(int64_t rows, scalar_t* out, int64_t out_numel, const Body& body) {
@@ -31,7 +33,7 @@ void parallel_scatter_rows(int64_t rows, scalar_t* out, int64_t out_numel, const
   at::parallel_for(0, parts, 1, [&](int64_t part_begin, int64_t part_end) {
     for (int64_t p = part_begin; p < part_end; ++p) {
       scalar_t* buffer = p == 0 ? out : scratch.data() + (p - 1) * out_numel;
-      body(rows * p / parts, rows * (p + 1) / parts, buffer);
+      body(p, rows * p / parts, rows * (p + 1) / parts, buffer);
     }
   });
   if (parts == 1) return;

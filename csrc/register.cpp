@@ -11,6 +11,18 @@ TORCH_LIBRARY(mfdgeo, m) {
   m.def(
       "cost_volume_backward(Tensor grad_cost, Tensor target, Tensor sources, "
       "Tensor projection, Tensor depth_bins, Tensor count, int border) -> (Tensor, Tensor)");
+  m.def(
+      "backproject_warp_forward(Tensor source, Tensor depth, Tensor projection, str padding) "
+      "-> (Tensor, Tensor)");
+  m.def(
+      "backproject_warp_backward(Tensor grad_warped, Tensor source, Tensor depth, "
+      "Tensor projection, str padding) -> (Tensor, Tensor, Tensor)");
+  m.def("ssim_forward(Tensor x, Tensor y) -> Tensor");
+  m.def("ssim_backward(Tensor grad_loss, Tensor x, Tensor y) -> (Tensor, Tensor)");
+  m.def("photometric_error_forward(Tensor target, Tensor reconstructed, float alpha) -> Tensor");
+  m.def(
+      "photometric_error_backward(Tensor grad_error, Tensor target, Tensor reconstructed, "
+      "float alpha) -> (Tensor, Tensor)");
 }
 
 namespace {

@@ -7,8 +7,10 @@ float32/float64 inputs when the extension is available.
 """
 
 from . import _loader
+from ._backproject_warp import backproject_warp
 from ._cost_volume import cost_volume, postprocess_cost_volume
 from ._loader import BackendInfo
+from ._ssim import photometric_error, ssim
 
 
 def backend_info() -> BackendInfo:
@@ -18,4 +20,13 @@ def backend_info() -> BackendInfo:
 
 from . import reference  # noqa: E402  (imports the op modules above)
 
-__all__ = ["BackendInfo", "backend_info", "cost_volume", "postprocess_cost_volume", "reference"]
+__all__ = [
+    "BackendInfo",
+    "backend_info",
+    "backproject_warp",
+    "cost_volume",
+    "photometric_error",
+    "postprocess_cost_volume",
+    "reference",
+    "ssim",
+]

@@ -25,7 +25,7 @@ def _flag(name):
 
 def compile_flags():
     # -fopenmp at compile time, or at::parallel_for silently runs on one thread.
-    flags = ["-fopenmp", "-std=c++17", "-fno-trapping-math"]
+    flags = ["-fopenmp", "-fno-trapping-math"]
     if _flag("DEBUG"):
         flags += ["-O0", "-g"]
     else:

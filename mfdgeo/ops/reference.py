@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from . import _cost_volume
+from . import _backproject_warp, _cost_volume, _ssim
 from ._geometry import inverse_intrinsics
 
 
@@ -75,3 +75,97 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
         cost_sum = cost_sum + torch.where(valid, error, torch.zeros_like(error))
         count = count + valid.to(torch.int32)
     return (cost_sum / count.clamp(min=1).to(dtype)).to(out_dtype), count
+
+
+def _clamp_like_grid_sample(x: torch.Tensor, low: float, high: float) -> torch.Tensor:
+    """Clamp into [low, high]; like grid_sample, the bounds themselves count as
+    clamped and get no gradient."""
+    inside = (x > low) & (x < high)
+    return torch.where(inside, x, x.detach().clamp(low, high))
+
+
+def bilinear_sample(image: torch.Tensor, x: torch.Tensor, y: torch.Tensor, padding: str):
+    """Samples image [B, C, H, W] at pixel coordinates x, y [B, N] -> [B, C, N].
+
+    ``padding="zeros"``: taps outside the image read 0; ``"border"``: x, y are
+    clamped into the image first (grid_sample's rules, align_corners=True).
+    NaN coordinates read 0.
+    """
+    B, C, H, W = image.shape
+    undefined = torch.isnan(x) | torch.isnan(y)
+    x = torch.where(undefined, torch.full_like(x, -2.0), x)
+    y = torch.where(undefined, torch.full_like(y, -2.0), y)
+    if padding == "border":
+        x = _clamp_like_grid_sample(x, 0.0, W - 1.0)
+        y = _clamp_like_grid_sample(y, 0.0, H - 1.0)
+    else:  # far-off points read 0 anyway; bounding them keeps the index conversion exact
+        x = _clamp_like_grid_sample(x, -2.0, W + 1.0)
+        y = _clamp_like_grid_sample(y, -2.0, H + 1.0)
+    x0, y0 = x.detach().floor(), y.detach().floor()
+    wx1, wy1 = x - x0, y - y0
+    flat = image.reshape(B, C, H * W)
+    out = 0
+    for dx, wx in ((0, 1 - wx1), (1, wx1)):
+        for dy, wy in ((0, 1 - wy1), (1, wy1)):
+            xi, yi = (x0 + dx).long(), (y0 + dy).long()
+            inside = (xi >= 0) & (xi < W) & (yi >= 0) & (yi < H)
+            index = (yi * W + xi).clamp(0, H * W - 1)
+            tap = torch.gather(flat, 2, index[:, None].expand(B, C, -1))
+            out = (
+                out + torch.where(inside[:, None], tap, torch.zeros_like(tap)) * (wx * wy)[:, None]
+            )
+    return torch.where(undefined[:, None], torch.zeros_like(out), out)
+
+
+def backproject_warp(source, depth, K, T, *, K_source=None, padding="border"):
+    """Reference of :func:`mfdgeo.ops.backproject_warp` (same arguments and results)."""
+    source, depth, K, K_source, T, padding = _backproject_warp.normalize_args(
+        source, depth, K, T, K_source, padding
+    )
+    B, C, H, W = source.shape
+    out_dtype = source.dtype
+    dtype = torch.promote_types(out_dtype, torch.float32)
+    source, depth = source.to(dtype), depth.to(dtype)
+    K, K_source, T = K.to(dtype), K_source.to(dtype), T.to(dtype)
+
+    pixels = pixel_grid(H, W, dtype, source.device)
+    rays = inverse_intrinsics("backproject_warp", K) @ pixels  # [B, 3, HW]
+    points = depth.reshape(B, 1, H * W) * rays  # target camera
+    camera = T[:, :3, :3] @ points + T[:, :3, 3:]  # source camera
+    image = K_source @ camera
+    x = image[:, 0] / (image[:, 2] + 1e-7)
+    y = image[:, 1] / (image[:, 2] + 1e-7)
+    valid = (camera[:, 2] > 0) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
+    warped = bilinear_sample(source, x, y, padding).reshape(B, C, H, W)
+    return warped.to(out_dtype), valid.reshape(B, 1, H, W)
+
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+def ssim(x, y):
+    """Reference of :func:`mfdgeo.ops.ssim`: Monodepth2's SSIM module."""
+    x, y = _ssim.normalize_pair("ssim", "x", x, "y", y)
+    x = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    y = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu_x = F.avg_pool2d(x, 3, 1)
+    mu_y = F.avg_pool2d(y, 3, 1)
+    sigma_x = F.avg_pool2d(x**2, 3, 1) - mu_x**2
+    sigma_y = F.avg_pool2d(y**2, 3, 1) - mu_y**2
+    sigma_xy = F.avg_pool2d(x * y, 3, 1) - mu_x * mu_y
+    numerator = (2 * mu_x * mu_y + SSIM_C1) * (2 * sigma_xy + SSIM_C2)
+    denominator = (mu_x**2 + mu_y**2 + SSIM_C1) * (sigma_x + sigma_y + SSIM_C2)
+    return torch.clamp((1 - numerator / denominator) / 2, 0, 1)
+
+
+def photometric_error(target, reconstructed, alpha=0.85):
+    """Reference of :func:`mfdgeo.ops.photometric_error`: the composition of
+    SSIM, L1 and the channel mean, as Monodepth2's compute_reprojection_loss."""
+    op = "photometric_error"
+    target, reconstructed = _ssim.normalize_pair(
+        op, "target", target, "reconstructed", reconstructed
+    )
+    alpha = _ssim.check_alpha(op, alpha)
+    l1 = (target - reconstructed).abs().mean(1, keepdim=True)
+    return alpha * ssim(reconstructed, target).mean(1, keepdim=True) + (1 - alpha) * l1

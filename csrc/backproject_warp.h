@@ -1,0 +1,49 @@
+// backproject_warp: the source image sampled at the projection of every
+// target pixel at its own depth (Monodepth2's BackprojectDepth + Project3D +
+// grid_sample(align_corners=True)).
+//
+// Op schema (registered in register.cpp, CPU kernels in backproject_warp.cpp):
+//
+//   mfdgeo::backproject_warp_forward(source, depth, projection, padding)
+//       -> (warped, valid)
+//   mfdgeo::backproject_warp_backward(grad_warped, source, depth, projection, padding)
+//       -> (grad_source, grad_depth, grad_projection)
+//
+// Arguments (the Python wrapper mfdgeo.ops.backproject_warp builds them from
+// the public [B, C, H, W] source, [B, 1, H, W] depth, K, K_source and T):
+//   source      [B, H, W, C]  float32 or float64, channels-last
+//   depth       [B, H, W]     same dtype as source
+//   projection  [B, 4, 4]     float64, see geometry.h
+//   padding     "zeros" or "border"
+//   warped      [B, H, W, C]  channels-last, dtype of source
+//   valid       [B, H, W]     bool
+//   grad_projection [B, 4, 4] float64 (row 3, the depth row, is never differentiated)
+//
+// Target pixel (u, v) at depth d = depth[b, v, u] projects to
+// p = P[0:3] [d u, d v, d, 1], (x, y) = p_xy / (p_z + 1e-7), z = P[3] [...].
+// warped = bilinear(source, x, y) with the padding rules of geometry.h
+// (bilinear_taps), for every pixel, points behind the camera included.
+// valid = z > 0 and 0 <= x <= W-1 and 0 <= y <= H-1.
+//
+// Backward: grad_source is scattered through per-partition buffers summed in
+// a fixed order, grad_projection through per-partition sums added in the same
+// order, so gradients are deterministic for a given number of threads.
+#pragma once
+
+#include <ATen/ATen.h>
+
+#include <string>
+#include <tuple>
+
+namespace mfdgeo {
+
+std::tuple<at::Tensor, at::Tensor> backproject_warp_forward_cpu(const at::Tensor& source,
+                                                                const at::Tensor& depth,
+                                                                const at::Tensor& projection,
+                                                                c10::string_view padding);
+
+std::tuple<at::Tensor, at::Tensor, at::Tensor> backproject_warp_backward_cpu(
+    const at::Tensor& grad_warped, const at::Tensor& source, const at::Tensor& depth,
+    const at::Tensor& projection, c10::string_view padding);
+
+}  // namespace mfdgeo
