@@ -7,6 +7,7 @@
 
 #include <vector>
 
+#include "arith.h"
 #include "checks.h"
 #include "geometry.h"
 #include "parallel_scatter.h"
@@ -69,7 +70,7 @@ void forward_kernel(const Dims& n, const scalar_t* source, const scalar_t* depth
         const scalar_t w3 = static_cast<scalar_t>(samples.weight[3][u]);
         scalar_t* out = warped + (r * n.W + u) * n.C;
         for (int64_t c = 0; c < n.C; ++c)
-          out[c] = w0 * t0[c] + w1 * t1[c] + w2 * t2[c] + w3 * t3[c];
+          out[c] = bilinear_blend(w0, t0[c], w1, t1[c], w2, t2[c], w3, t3[c]);
       }
     }
   });
@@ -108,8 +109,8 @@ void backward_kernel(const Dims& n, const scalar_t* grad_warped, const scalar_t*
           for (int64_t c = 0; c < n.C; ++c) {
             const scalar_t gc = g[c];
             for (int k = 0; k < 4; ++k) {
-              grad_tap[k][c] += w[k] * gc;
-              dot[k] += gc * tap[k][c];
+              grad_tap[k][c] = multiply_add(w[k], gc, grad_tap[k][c]);
+              dot[k] = multiply_add(gc, tap[k][c], dot[k]);
             }
           }
           double grad_x = 0.0, grad_y = 0.0;

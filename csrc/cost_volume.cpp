@@ -8,6 +8,7 @@
 #include <cmath>
 #include <vector>
 
+#include "arith.h"
 #include "checks.h"
 #include "geometry.h"
 #include "parallel_scatter.h"
@@ -87,22 +88,10 @@ struct Taps {
   }
 };
 
-// Sum of N lanes as a tree of half-width vector adds (N a power of two).
-template <typename scalar_t, int N>
-inline scalar_t reduce_lanes(scalar_t* lanes) {
-  if constexpr (N == 1) {
-    return lanes[0];
-  } else {
-#pragma omp simd
-    for (int l = 0; l < N / 2; ++l) lanes[l] += lanes[l + N / 2];
-    return reduce_lanes<scalar_t, N / 2>(lanes);
-  }
-}
-
 // mean_c |t[c] - sum_k w_k tap_k[c]|, the four taps gathered as the sum runs.
 // The channel sum is kept in one vector of lanes and reduced as a tree at the
-// end: an `omp simd reduction` reduces in order, a chain of 16 dependent adds
-// per sample that cost as much as the channel loop itself.
+// end (reduce_lanes): the in-order reduction of `omp simd reduction` costs as
+// much as the channel loop itself.
 template <typename scalar_t>
 inline scalar_t bilinear_l1(const scalar_t* t, const Taps<scalar_t>& taps, int64_t C) {
   constexpr int kLanes = 64 / sizeof(scalar_t);  // one 512-bit vector
@@ -115,11 +104,12 @@ inline scalar_t bilinear_l1(const scalar_t* t, const Taps<scalar_t>& taps, int64
 #pragma omp simd
     for (int l = 0; l < kLanes; ++l) {
       const int64_t i = ch + l;
-      lanes[l] += std::abs(t[i] - (wa * a[i] + wb * b[i] + wc * c[i] + wd * d[i]));
+      lanes[l] += std::abs(t[i] - bilinear_blend(wa, a[i], wb, b[i], wc, c[i], wd, d[i]));
     }
   }
   scalar_t tail = 0;
-  for (; ch < C; ++ch) tail += std::abs(t[ch] - (wa * a[ch] + wb * b[ch] + wc * c[ch] + wd * d[ch]));
+  for (; ch < C; ++ch)
+    tail += std::abs(t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]));
   return (reduce_lanes<scalar_t, kLanes>(lanes) + tail) / static_cast<scalar_t>(C);
 }
 
@@ -174,7 +164,7 @@ inline void bilinear_l1_backward(scalar_t g, const scalar_t* t, const Taps<scala
                  wd = taps.weight[3];
 #pragma omp simd
   for (int64_t ch = 0; ch < C; ++ch) {
-    const scalar_t diff = t[ch] - (wa * a[ch] + wb * b[ch] + wc * c[ch] + wd * d[ch]);
+    const scalar_t diff = t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]);
     const scalar_t sg = diff > 0 ? g : (diff < 0 ? -g : scalar_t(0));
     signed_grad[ch] = sg;
     grad_t[ch] += sg;
@@ -186,7 +176,7 @@ inline void bilinear_l1_backward(scalar_t g, const scalar_t* t, const Taps<scala
     if (w == 0) continue;
     scalar_t* out = grad_image + taps.offset[k];
 #pragma omp simd
-    for (int64_t ch = 0; ch < C; ++ch) out[ch] -= w * signed_grad[ch];
+    for (int64_t ch = 0; ch < C; ++ch) out[ch] = multiply_add(-w, signed_grad[ch], out[ch]);
   }
 }
 

@@ -25,7 +25,9 @@ def _flag(name):
 
 def compile_flags():
     # -fopenmp at compile time, or at::parallel_for silently runs on one thread.
-    flags = ["-fopenmp", "-fno-trapping-math"]
+    # -fno-trapping-math lets loops with comparisons vectorise; -ffp-contract=off
+    # keeps results independent of the compiler's fusing (csrc/arith.h).
+    flags = ["-fopenmp", "-fno-trapping-math", "-ffp-contract=off"]
     if _flag("DEBUG"):
         flags += ["-O0", "-g"]
     else:
