@@ -48,3 +48,32 @@ def test_costvolume_benchmark_prints_a_table():
     assert lines[0].startswith("cost_volume: B=1 C=2 H=6 W=8 D=3 S=1 float32")
     header = next(i for i, line in enumerate(lines) if line.startswith("backend"))
     assert lines[header + 1].split()[:2] == ["reference", "1"]
+
+
+@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+def test_warp_benchmark_compares_with_monodepth2():
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "warp.py"),
+        "-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json",
+    ]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert report["op"] == "backproject_warp"
+    assert {row["backend"] for row in report["rows"]} == {"reference", "cpp", "monodepth2"}
+    assert "speedup_total_1t" in report["ratios"]
+
+
+@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+def test_ssim_benchmark_reports_both_ops():
+    cmd = [
+        sys.executable, str(ROOT / "benchmarks" / "ssim.py"),
+        "-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json",
+    ]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    reports = json.loads(result.stdout)
+    assert [r["op"] for r in reports] == ["ssim", "photometric_error"]
+    for report in reports:
+        assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
+        assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])

@@ -13,6 +13,8 @@ def test_demo_recovers_rendered_depth():
     assert result["median_rel_error"] < 0.05
     assert result["within_10_percent"] > 0.65
     assert result["max_backend_difference"] < 1e-4
+    # Warping with the rendered depth reconstructs the target far better.
+    assert result["photometric_error_true_depth"] < 0.5 * result["photometric_error_wrong_depth"]
 
 
 def test_renderer_depth_is_the_ray_parameter():

@@ -1,12 +1,15 @@
-"""`make demo`: the plane-sweep cost volume on a built-in synthetic scene.
+"""`make demo`: the geometry ops on a built-in synthetic scene.
 
 Renders two frames of a procedural driving-like scene (a textured road, a
 facade on each side and a wall ahead) by analytic ray casting, with exact
 depth; the camera moves 1 m forward between them. The cost volume of the
 target against the previous frame over 96 depth bins gives a lowest-cost
 depth per pixel, which is compared with the true depth, and both backends
-are timed on the same call. Until the training pipeline exists this is the
-project's main job; it needs no data and no downloads.
+are timed on the same call. Then the previous frame is warped into the
+target with the true depth (backproject_warp) and scored with the
+photometric error, against a warp with a depth twice too far. Until the
+training pipeline exists this is the project's main job; it needs no data
+and no downloads.
 """
 
 from __future__ import annotations
@@ -114,7 +117,21 @@ def main(argv=None) -> dict:
         print(f"{backend:>9}: forward {seconds * 1e3:8.1f} ms{same}")
     if len(results) == 2:
         print(f"speed-up on this call: {results['reference'][0] / results['cpp'][0]:.1f}x")
+
+    # The photometric half: warp the previous frame into the target with the
+    # rendered depth, and with a depth twice too far, and score both.
+    errors = {}
+    for name, scale in (("true depth", 1.0), ("depth x 2", 2.0)):
+        warped, valid = ops.backproject_warp(source[None], scale * depth[None, None], K.float(), T)
+        error = ops.photometric_error(target[None], warped)
+        errors[name] = float(error[valid].mean())
+    print(
+        "photometric error of the warped previous frame: "
+        + ", ".join(f"{name} {value:.4f}" for name, value in errors.items())
+    )
     return {
+        "photometric_error_true_depth": errors["true depth"],
+        "photometric_error_wrong_depth": errors["depth x 2"],
         "median_rel_error": float(rel.median()),
         "within_10_percent": float((rel < 0.1).float().mean()),
         "scored_pixels": int(scored.sum()),
