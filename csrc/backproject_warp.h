@@ -9,13 +9,18 @@
 //   mfdgeo::backproject_warp_backward(grad_warped, source, depth, projection, padding)
 //       -> (grad_source, grad_depth, grad_projection)
 //
-// Arguments (the Python wrapper mfdgeo.ops.backproject_warp builds them from
-// the public [B, C, H, W] source, [B, 1, H, W] depth, K, K_source and T):
-//   source      [B, H, W, C]  float32 or float64, channels-last
+// Arguments (the Python wrapper mfdgeo.ops.backproject_warp builds the depth
+// and the projection from the public [B, 1, H, W] depth, K, K_source and T):
+//   source      [B, C, H, W]  float32 or float64
 //   depth       [B, H, W]     same dtype as source
 //   projection  [B, 4, 4]     float64, see geometry.h
 //   padding     "zeros" or "border"
-//   warped      [B, H, W, C]  channels-last, dtype of source
+//   warped      [B, C, H, W]  dtype of source
+//
+// Planar (NCHW), unlike cost_volume: the warp's inputs are images, C = 3,
+// where channels-last buys no vector loads and costs transposing copies of
+// the source, the warped image and the source gradient on every call. The
+// bilinear taps of a row are computed once and read by every channel.
 //   valid       [B, H, W]     bool
 //   grad_projection [B, 4, 4] float64 (row 3, the depth row, is never differentiated)
 //

@@ -246,7 +246,7 @@ def raw_args(requires_grad=False, padding="border"):
     source, depth, K, T, _ = make_case(B=2, C=2, H=5, W=6)
     projection = projection_matrices("test", K, K[:, None], T[:, None])[:, 0].contiguous()
     return (
-        source.permute(0, 2, 3, 1).contiguous().requires_grad_(requires_grad),
+        source.contiguous().requires_grad_(requires_grad),
         depth[:, 0].contiguous().requires_grad_(requires_grad),
         projection.requires_grad_(requires_grad),
         padding,
@@ -338,7 +338,7 @@ def test_bad_input_raises_value_error_naming_the_argument(changes, name, expecte
 )
 def test_direct_op_calls_are_checked_in_cpp(index, value, name):
     args = [
-        torch.randn(B, H, W, C),
+        torch.randn(B, C, H, W),
         torch.rand(B, H, W) + 1,
         torch.eye(4, dtype=torch.float64).expand(B, 4, 4).contiguous(),
         "border",

@@ -35,8 +35,7 @@ def normalize_args(source, depth, K, T, K_source, padding):
 
 
 if _loader.HAVE_EXTENSION:
-    # The op takes a channels-last source [B, H, W, C] and depth [B, H, W]
-    # (csrc/backproject_warp.h).
+    # The op takes source [B, C, H, W] and depth [B, H, W] (csrc/backproject_warp.h).
     @torch.library.register_fake("mfdgeo::backproject_warp_forward")
     def _forward_fake(source, depth, projection, padding):
         return torch.empty_like(source, memory_format=torch.contiguous_format), torch.empty(
@@ -98,6 +97,6 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
         return reference.backproject_warp(source, depth, K, T, K_source=K_source, padding=padding)
     projection = projection_matrices(OP, K, K_source[:, None], T[:, None])[:, 0].contiguous()
     warped, valid = torch.ops.mfdgeo.backproject_warp_forward(
-        source.permute(0, 2, 3, 1).contiguous(), depth[:, 0].contiguous(), projection, padding
+        source.contiguous(), depth[:, 0].contiguous(), projection, padding
     )
-    return warped.permute(0, 3, 1, 2), valid[:, None]
+    return warped, valid[:, None]
