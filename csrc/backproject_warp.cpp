@@ -38,10 +38,7 @@ Dims check_inputs(const at::Tensor& source, const at::Tensor& depth, const at::T
   const int64_t B = source.size(0), C = source.size(1), H = source.size(2), W = source.size(3);
   check_shape(kOp, "depth", depth, {B, H, W});
   check_shape(kOp, "projection", projection, {B, 4, 4});
-  TORCH_CHECK_VALUE(source.scalar_type() == at::kFloat || source.scalar_type() == at::kDouble,
-                    kOp, ": argument 'source' must be float32 or float64, got ",
-                    source.scalar_type());
-  check_cpu_dtype(kOp, "source", source, source.scalar_type());
+  check_features(kOp, "source", source);
   check_cpu_dtype(kOp, "depth", depth, source.scalar_type());
   check_cpu_dtype(kOp, "projection", projection, at::kDouble);
   return {B, C, H, W, parse_padding(padding)};

@@ -47,4 +47,11 @@ inline void check_cpu_dtype(const char* op, const char* name, const at::Tensor& 
                     dtype, ", got ", t.scalar_type());
 }
 
+// The op's main floating-point tensor: float32 or float64, on the CPU.
+inline void check_features(const char* op, const char* name, const at::Tensor& t) {
+  TORCH_CHECK_VALUE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, op,
+                    ": argument '", name, "' must be float32 or float64, got ", t.scalar_type());
+  check_cpu_dtype(op, name, t, t.scalar_type());
+}
+
 }  // namespace mfdgeo

@@ -40,10 +40,7 @@ Dims check_inputs(const at::Tensor& target, const at::Tensor& sources,
                     shape_string(depth_bins.sizes()));
   const int64_t D = depth_bins.size(1);
   check_shape(kOp, "depth_bins", depth_bins, {B, D});
-  TORCH_CHECK_VALUE(target.scalar_type() == at::kFloat || target.scalar_type() == at::kDouble,
-                    kOp, ": argument 'target' must be float32 or float64, got ",
-                    target.scalar_type());
-  check_cpu_dtype(kOp, "target", target, target.scalar_type());
+  check_features(kOp, "target", target);
   check_cpu_dtype(kOp, "sources", sources, target.scalar_type());
   check_cpu_dtype(kOp, "projection", projection, at::kDouble);
   check_cpu_dtype(kOp, "depth_bins", depth_bins, at::kDouble);

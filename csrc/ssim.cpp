@@ -15,9 +15,7 @@ void check_image_pair(const char* op, const char* x_name, const at::Tensor& x, c
   TORCH_CHECK_VALUE(x.dim() == 4, op, ": argument '", x_name,
                     "' must have shape [B, C, H, W], got ", shape_string(x.sizes()));
   check_shape(op, y_name, y, {x.size(0), x.size(1), x.size(2), x.size(3)});
-  TORCH_CHECK_VALUE(x.scalar_type() == at::kFloat || x.scalar_type() == at::kDouble, op,
-                    ": argument '", x_name, "' must be float32 or float64, got ", x.scalar_type());
-  check_cpu_dtype(op, x_name, x, x.scalar_type());
+  check_features(op, x_name, x);
   check_cpu_dtype(op, y_name, y, x.scalar_type());
   TORCH_CHECK_VALUE(x.size(2) >= 2 && x.size(3) >= 2, op, ": argument '", x_name,
                     "' must be at least 2 x 2 pixels (reflection padding), got shape ",

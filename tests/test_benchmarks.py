@@ -13,16 +13,38 @@ import mfdgeo.ops as ops
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
-def test_costvolume_benchmark_reports_every_backend_and_thread_count():
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "costvolume.py"),
-        "-B", "1", "-C", "4", "-H", "8", "-W", "12", "-D", "5", "-S", "2",
-        "--threads", "1,2", "--repeats", "2", "--json",
-    ]  # fmt: skip
+def run_benchmark(script, *args):
+    """Runs benchmarks/<script> with `args`; returns its standard output."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args]
     result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout)
+    return result.stdout
+
+
+@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+def test_costvolume_benchmark_reports_every_backend_and_thread_count():
+    report = json.loads(
+        run_benchmark(
+            "costvolume.py",
+            "-B",
+            "1",
+            "-C",
+            "4",
+            "-H",
+            "8",
+            "-W",
+            "12",
+            "-D",
+            "5",
+            "-S",
+            "2",
+            "--threads",
+            "1,2",
+            "--repeats",
+            "2",
+            "--json",
+        )  # fmt: skip
+    )
     assert report["op"] == "cost_volume"
     assert "B=1 C=4 H=8 W=12 D=5 S=2" in report["setting"]
     seen = {(row["backend"], row["threads"]) for row in report["rows"]}
@@ -37,14 +59,10 @@ def test_costvolume_benchmark_reports_every_backend_and_thread_count():
 
 
 def test_costvolume_benchmark_prints_a_table():
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "costvolume.py"),
-        "-B", "1", "-C", "2", "-H", "6", "-W", "8", "-D", "3",
+    lines = run_benchmark(
+        "costvolume.py", "-B", "1", "-C", "2", "-H", "6", "-W", "8", "-D", "3",
         "--threads", "1", "--repeats", "1", "--backends", "reference", "--no-memory",
-    ]  # fmt: skip
-    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr
-    lines = result.stdout.splitlines()
+    ).splitlines()  # fmt: skip
     assert lines[0].startswith("cost_volume: B=1 C=2 H=6 W=8 D=3 S=1 float32")
     header = next(i for i, line in enumerate(lines) if line.startswith("backend"))
     assert lines[header + 1].split()[:2] == ["reference", "1"]
@@ -52,13 +70,8 @@ def test_costvolume_benchmark_prints_a_table():
 
 @pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
 def test_warp_benchmark_compares_with_monodepth2():
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "warp.py"),
-        "-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json",
-    ]  # fmt: skip
-    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout)
+    tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
+    report = json.loads(run_benchmark("warp.py", *tiny))
     assert report["op"] == "backproject_warp"
     assert {row["backend"] for row in report["rows"]} == {"reference", "cpp", "monodepth2"}
     assert "speedup_total_1t" in report["ratios"]
@@ -66,13 +79,8 @@ def test_warp_benchmark_compares_with_monodepth2():
 
 @pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
 def test_ssim_benchmark_reports_both_ops():
-    cmd = [
-        sys.executable, str(ROOT / "benchmarks" / "ssim.py"),
-        "-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json",
-    ]  # fmt: skip
-    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr
-    reports = json.loads(result.stdout)
+    tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
+    reports = json.loads(run_benchmark("ssim.py", *tiny))
     assert [r["op"] for r in reports] == ["ssim", "photometric_error"]
     for report in reports:
         assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
