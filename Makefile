@@ -37,6 +37,8 @@ demo: $(BUILD_STAMP)
 
 bench: $(BUILD_STAMP)
 	$(PY) benchmarks/costvolume.py
+	$(PY) benchmarks/warp.py
+	$(PY) benchmarks/ssim.py
 
 lint: $(DEPS_STAMP)
 	$(PY) -m ruff check .
