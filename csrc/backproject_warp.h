@@ -27,7 +27,7 @@
 // Target pixel (u, v) at depth d = depth[b, v, u] projects to
 // p = P[0:3] [d u, d v, d, 1], (x, y) = p_xy / (p_z + 1e-7), z = P[3] [...].
 // warped = bilinear(source, x, y) with the padding rules of geometry.h
-// (bilinear_taps), for every pixel, points behind the camera included.
+// (sample_row_padded), for every pixel, points behind the camera included.
 // valid = z > 0 and 0 <= x <= W-1 and 0 <= y <= H-1.
 //
 // Backward: grad_source is scattered through per-partition buffers summed in
