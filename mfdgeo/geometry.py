@@ -1,0 +1,192 @@
+"""Pose parametrisation, intrinsics per pyramid level, depth bins and
+ManyDepth's adaptive depth range.
+
+Conventions are Monodepth2's: poses are 4x4 matrices mapping points of one
+camera frame to another, a pose network outputs an axis-angle rotation and a
+translation per frame pair, and disparities come out of a sigmoid.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def rotation_from_axis_angle(axis_angle: torch.Tensor) -> torch.Tensor:
+    """Rodrigues' formula: [..., 3] axis-angle vectors -> [..., 3, 3] rotations.
+
+    The angle is the vector's norm; as Monodepth2's ``rot_from_axisangle`` the
+    axis is ``v / (|v| + 1e-7)``, so a zero vector gives the identity.
+    """
+    if axis_angle.shape[-1] != 3:
+        raise ValueError(
+            f"rotation_from_axis_angle: argument 'axis_angle' must have shape [..., 3], "
+            f"got {list(axis_angle.shape)}"
+        )
+    angle = axis_angle.norm(dim=-1, keepdim=True)
+    axis = axis_angle / (angle + 1e-7)
+    x, y, z = axis.unbind(-1)
+    zero = torch.zeros_like(x)
+    skew = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1)
+    skew = skew.reshape(*axis_angle.shape[:-1], 3, 3)
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
+    sin, cos = angle.sin()[..., None], angle.cos()[..., None]
+    return eye + sin * skew + (1 - cos) * (skew @ skew)
+
+
+def pose_vector_to_matrix(
+    axis_angle: torch.Tensor, translation: torch.Tensor, invert: bool = False
+) -> torch.Tensor:
+    """Monodepth2's ``transformation_from_parameters``: [..., 3] axis-angle and
+    [..., 3] translation -> [..., 4, 4].
+
+    ``M = [R | t]``; with ``invert=True`` the inverse transform
+    ``[Rᵀ | -Rᵀ t]`` (Monodepth2 composes ``Rᵀ @ translation(-t)``, the same).
+    Monodepth2 and ManyDepth call it with ``invert=True`` when the pose network
+    saw the frames in temporal order but a transform from the later to the
+    earlier frame is needed.
+    """
+    if translation.shape != axis_angle.shape:
+        raise ValueError(
+            "pose_vector_to_matrix: argument 'translation' must have the shape of 'axis_angle' "
+            f"{list(axis_angle.shape)}, got {list(translation.shape)}"
+        )
+    R = rotation_from_axis_angle(axis_angle)
+    t = translation[..., :, None]
+    if invert:
+        R = R.transpose(-1, -2)
+        t = -R @ t
+    top = torch.cat([R, t], dim=-1)
+    bottom = torch.zeros(*top.shape[:-2], 1, 4, dtype=top.dtype, device=top.device)
+    bottom[..., 0, 3] = 1
+    return torch.cat([top, bottom], dim=-2)
+
+
+def invert_pose(T: torch.Tensor) -> torch.Tensor:
+    """Inverse of rigid [..., 4, 4] transforms, ``[Rᵀ | -Rᵀ t]``."""
+    R = T[..., :3, :3].transpose(-1, -2)
+    t = -R @ T[..., :3, 3:]
+    out = torch.zeros_like(T)
+    out[..., :3, :3] = R
+    out[..., :3, 3:] = t
+    out[..., 3, 3] = 1
+    return out
+
+
+def disp_to_depth(disp: torch.Tensor, min_depth: float = 0.1, max_depth: float = 100.0):
+    """Monodepth2's mapping of a sigmoid output to depth.
+
+    Returns ``(scaled_disp, depth)`` with ``scaled_disp`` in
+    ``[1 / max_depth, 1 / min_depth]`` and ``depth = 1 / scaled_disp``.
+    """
+    min_disp, max_disp = 1 / max_depth, 1 / min_depth
+    scaled_disp = min_disp + (max_disp - min_disp) * disp
+    return scaled_disp, 1 / scaled_disp
+
+
+def scale_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float | None = None) -> torch.Tensor:
+    """Intrinsics of an image resized by (scale_x, scale_y): rows 0 and 1 of
+    the [..., 3, 3] or [..., 4, 4] matrix scaled (fx, cx and fy, cy)."""
+    scale_y = scale_x if scale_y is None else scale_y
+    K = K.clone()
+    K[..., 0, :3] *= scale_x
+    K[..., 1, :3] *= scale_y
+    return K
+
+
+def intrinsics_pyramid(K_normalized: torch.Tensor, width: int, height: int, num_scales: int = 4):
+    """Monodepth2 / ManyDepth: from intrinsics normalised by the image size
+    (fx / W, cx / W, fy / H, cy / H) to those of each pyramid level.
+
+    Returns ``{scale: (K, inv_K)}`` for scales 0 .. num_scales-1, level ``s``
+    being ``(width // 2**s) x (height // 2**s)``.
+    """
+    out = {}
+    for scale in range(num_scales):
+        K = scale_intrinsics(K_normalized, width // 2**scale, height // 2**scale)
+        out[scale] = (K, torch.linalg.inv(K))
+    return out
+
+
+def depth_bins(min_depth: float, max_depth: float, num_bins: int = 96, mode: str = "linear"):
+    """[num_bins] depth hypotheses from ``min_depth`` to ``max_depth``.
+
+    ``"linear"`` (the paper, ManyDepth's default) spaces depths evenly;
+    ``"inverse"`` spaces inverse depths evenly (ManyDepth's option), denser
+    near the camera. Both are increasing.
+    """
+    if not 0 < min_depth < max_depth:
+        raise ValueError(
+            f"depth_bins: need 0 < min_depth < max_depth, got {min_depth!r} and {max_depth!r}"
+        )
+    if num_bins < 1:
+        raise ValueError(f"depth_bins: argument 'num_bins' must be >= 1, got {num_bins!r}")
+    if mode == "linear":
+        return torch.linspace(min_depth, max_depth, num_bins)
+    if mode == "inverse":
+        return 1 / torch.linspace(1 / max_depth, 1 / min_depth, num_bins).flip(0)
+    raise ValueError(f"depth_bins: argument 'mode' must be 'linear' or 'inverse', got {mode!r}")
+
+
+class AdaptiveDepthRange:
+    """ManyDepth's adaptive depth range of the cost volume.
+
+    Each training step, the teacher's depths update the range: each image's
+    minimum and maximum, averaged over the batch, widened to
+    ``min = max(min_depth, 0.9 * min)`` and ``max = 1.1 * max``, then tracked
+    with ``range = momentum * range + (1 - momentum) * new`` (momentum 0.99),
+    starting at (0.1, 10). Frozen, it no longer moves (ManyDepth freezes it
+    with the teacher, after ``freeze_teacher_epoch``).
+    """
+
+    def __init__(
+        self,
+        min_depth: float = 0.1,
+        max_depth: float = 10.0,
+        floor: float = 0.1,
+        momentum: float = 0.99,
+    ):
+        self.min_depth = float(min_depth)
+        self.max_depth = float(max_depth)
+        self.floor = float(floor)
+        self.momentum = float(momentum)
+        self.frozen = False
+
+    @torch.no_grad()
+    def update(self, depth: torch.Tensor) -> tuple[float, float]:
+        """Moves the range towards that of ``depth`` [B, 1, H, W] (unless
+        frozen); returns the current (min, max)."""
+        if self.frozen:
+            return self.min_depth, self.max_depth
+        if depth.dim() < 2 or depth.shape[0] == 0:
+            raise ValueError(
+                "AdaptiveDepthRange.update: argument 'depth' must have shape [B, ...] with "
+                f"B >= 1, got {list(depth.shape)}"
+            )
+        flat = depth.detach().reshape(depth.shape[0], -1)
+        batch_min = flat.min(dim=1).values.mean().item()
+        batch_max = flat.max(dim=1).values.mean().item()
+        new_min = max(self.floor, 0.9 * batch_min)
+        new_max = 1.1 * batch_max
+        self.min_depth = self.momentum * self.min_depth + (1 - self.momentum) * new_min
+        self.max_depth = self.momentum * self.max_depth + (1 - self.momentum) * new_max
+        return self.min_depth, self.max_depth
+
+    def freeze(self) -> None:
+        self.frozen = True
+
+    def bins(self, num_bins: int = 96, mode: str = "linear") -> torch.Tensor:
+        return depth_bins(self.min_depth, self.max_depth, num_bins, mode)
+
+    def state_dict(self) -> dict:
+        return {
+            "min_depth": self.min_depth,
+            "max_depth": self.max_depth,
+            "floor": self.floor,
+            "momentum": self.momentum,
+            "frozen": self.frozen,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("min_depth", "max_depth", "floor", "momentum"):
+            setattr(self, key, float(state[key]))
+        self.frozen = bool(state["frozen"])

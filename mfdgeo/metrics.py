@@ -1,0 +1,143 @@
+"""Eigen depth metrics and the evaluation protocol of Monodepth2 / ManyDepth.
+
+The paper's appendix misprints some formulas (RMSE as a mean of absolute
+values, SqRel without the square); these are the standard definitions that
+produced every published number.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+METRIC_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
+# Garg / Eigen crop, as fractions of the ground truth's height and width.
+EIGEN_CROP = (0.40810811, 0.99189189, 0.03594771, 0.96405229)
+
+
+def _as_float64(x) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64).reshape(-1)
+
+
+def compute_errors(gt, pred) -> dict:
+    """The seven Eigen metrics of valid pixels: 1-D ``gt`` and ``pred`` (arrays
+    or tensors) of positive depths -> dict ``abs_rel, sq_rel, rmse, rmse_log,
+    a1, a2, a3`` of floats."""
+    gt, pred = _as_float64(gt), _as_float64(pred)
+    if gt.shape != pred.shape or gt.size == 0:
+        raise ValueError(
+            f"compute_errors: 'gt' and 'pred' must be non-empty and of one length, "
+            f"got {gt.size} and {pred.size}"
+        )
+    thresh = np.maximum(gt / pred, pred / gt)
+    return {
+        "abs_rel": float(np.mean(np.abs(gt - pred) / gt)),
+        "sq_rel": float(np.mean((gt - pred) ** 2 / gt)),
+        "rmse": float(np.sqrt(np.mean((gt - pred) ** 2))),
+        "rmse_log": float(np.sqrt(np.mean((np.log(gt) - np.log(pred)) ** 2))),
+        "a1": float(np.mean(thresh < 1.25)),
+        "a2": float(np.mean(thresh < 1.25**2)),
+        "a3": float(np.mean(thresh < 1.25**3)),
+    }
+
+
+def eigen_crop_mask(height: int, width: int) -> np.ndarray:
+    """[H, W] bool: the Garg / Eigen crop of the KITTI Eigen split."""
+    top, bottom, left, right = EIGEN_CROP
+    mask = np.zeros((height, width), dtype=bool)
+    mask[int(top * height) : int(bottom * height), int(left * width) : int(right * width)] = True
+    return mask
+
+
+def resize_depth(pred_depth, height: int, width: int) -> np.ndarray:
+    """Prediction [h, w] -> [height, width], resized bilinearly in inverse
+    depth (the protocol resizes the network's disparity, then inverts)."""
+    disp = 1.0 / torch.as_tensor(np.asarray(pred_depth, dtype=np.float64))
+    disp = F.interpolate(
+        disp[None, None], size=(height, width), mode="bilinear", align_corners=False
+    )
+    return (1.0 / disp[0, 0]).numpy()
+
+
+def evaluate_depth(
+    gt_depth,
+    pred_depth,
+    *,
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+    crop: str | None = "eigen",
+    median_scaling: bool = True,
+    fixed_scale: float | None = None,
+    region_mask=None,
+):
+    """One image by the protocol of the field.
+
+    Args:
+        gt_depth: [H, W] ground truth (0 where none).
+        pred_depth: [h, w] predicted depth at any resolution; resized to
+            [H, W] through inverse depth.
+        crop: ``"eigen"`` (Garg crop of the KITTI Eigen split) or None.
+        median_scaling: scale the prediction by median(gt) / median(pred) over
+            the evaluated pixels (monocular methods); otherwise ``fixed_scale``
+            (e.g. 5.4 for stereo-trained models) or none.
+        region_mask: optional [H, W] bool, e.g. dynamic objects only.
+
+    Returns:
+        (errors, ratio): the metrics dict of :func:`compute_errors` and the
+        scale applied, or (None, None) when no pixel is evaluated.
+    """
+    gt = np.asarray(gt_depth.detach().cpu() if isinstance(gt_depth, torch.Tensor) else gt_depth)
+    gt = gt.astype(np.float64)
+    H, W = gt.shape
+    pred = resize_depth(
+        pred_depth.detach().cpu() if isinstance(pred_depth, torch.Tensor) else pred_depth, H, W
+    )
+    mask = (gt > min_depth) & (gt < max_depth)
+    if crop == "eigen":
+        mask &= eigen_crop_mask(H, W)
+    elif crop is not None:
+        raise ValueError(f"evaluate_depth: argument 'crop' must be 'eigen' or None, got {crop!r}")
+    if region_mask is not None:
+        mask &= np.asarray(region_mask, dtype=bool)
+    if not mask.any():
+        return None, None
+    gt, pred = gt[mask], pred[mask]
+    if median_scaling:
+        ratio = float(np.median(gt) / np.median(pred))
+    else:
+        ratio = 1.0 if fixed_scale is None else float(fixed_scale)
+    pred = np.clip(pred * ratio, min_depth, max_depth)
+    return compute_errors(gt, pred), ratio
+
+
+def evaluate_dataset(gt_depths, pred_depths, **options) -> dict:
+    """Metrics averaged over images (each image weighs the same), with the
+    median-scaling ratios' median and standard deviation. Images without an
+    evaluated pixel (e.g. no dynamic object) are skipped and counted."""
+    per_image, ratios = [], []
+    for gt, pred in zip(gt_depths, pred_depths, strict=True):
+        errors, ratio = evaluate_depth(gt, pred, **options)
+        if errors is not None:
+            per_image.append(errors)
+            ratios.append(ratio)
+    if not per_image:
+        raise ValueError("evaluate_dataset: no image had a pixel to evaluate")
+    mean = {name: float(np.mean([e[name] for e in per_image])) for name in METRIC_NAMES}
+    mean["images"] = len(per_image)
+    mean["skipped"] = len(gt_depths) - len(per_image) if hasattr(gt_depths, "__len__") else None
+    mean["ratio_median"] = float(np.median(ratios))
+    mean["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
+    return mean
+
+
+def format_metrics(errors: dict) -> str:
+    """The paper's 7-column table: a header row and a row of values."""
+    header = " | ".join(
+        f"{name:>8}"
+        for name in ("AbsRel", "SqRel", "RMSE", "RMSElog", "d<1.25", "d<1.25^2", "d<1.25^3")
+    )
+    values = " | ".join(f"{errors[name]:8.3f}" for name in METRIC_NAMES)
+    return f"{header}\n{values}"
