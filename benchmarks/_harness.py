@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # models/ lives here
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -215,13 +215,16 @@ def format_table(report: dict) -> str:
         f"median of {report['repeats']} repeats; peak memory = peak RSS growth of one forward+"
         "backward in a fresh process",
         "",
-        f"{'backend':<10} {'threads':>7} {'forward ms':>11} {'backward ms':>12} "
-        f"{'fwd+bwd ms':>11} {'peak MB':>9}",
     ]
+    width = max([10] + [len(r["backend"]) for r in report["rows"]])
+    lines.append(
+        f"{'backend':<{width}} {'threads':>7} {'forward ms':>11} {'backward ms':>12} "
+        f"{'fwd+bwd ms':>11} {'peak MB':>9}"
+    )
     for r in report["rows"]:
         peak = "-" if r["peak_mb"] is None else f"{r['peak_mb']:.1f}"
         lines.append(
-            f"{r['backend']:<10} {r['threads']:>7} {r['forward_ms']:>11.2f} "
+            f"{r['backend']:<{width}} {r['threads']:>7} {r['forward_ms']:>11.2f} "
             f"{r['backward_ms']:>12.2f} {r['total_ms']:>11.2f} {peak:>9}"
         )
     if report["ratios"]:

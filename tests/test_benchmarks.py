@@ -85,3 +85,12 @@ def test_ssim_benchmark_reports_both_ops():
     for report in reports:
         assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
         assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])
+
+
+@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+def test_multiframe_benchmark_times_each_configuration():
+    tiny = ("-B", "1", "-H", "64", "-W", "96", "--repeats", "1", "--no-memory", "--json")
+    report = json.loads(run_benchmark("multiframe.py", "--backends", "grad_on,grad_off", *tiny))
+    assert report["op"] == "multiframe_training_step"
+    assert [row["backend"] for row in report["rows"]] == ["grad_on", "grad_off"]
+    assert all(row["backward_ms"] > 0 for row in report["rows"])

@@ -1,0 +1,20 @@
+"""The paper's networks as plain nn.Modules built on mfdgeo.ops (no torchvision)."""
+
+from .decoders import DepthDecoder, PoseDecoder
+from .fusion import MultiScaleFusion
+from .hrnet import HRNet18Encoder
+from .multiframe import MultiFrameDepthNet
+from .pose import PoseNet
+from .resnet import ResNet18Encoder
+from .teacher import SingleFrameDepthNet
+
+__all__ = [
+    "DepthDecoder",
+    "HRNet18Encoder",
+    "MultiFrameDepthNet",
+    "MultiScaleFusion",
+    "PoseDecoder",
+    "PoseNet",
+    "ResNet18Encoder",
+    "SingleFrameDepthNet",
+]

@@ -1,0 +1,116 @@
+"""The multi-frame depth network of Sec. 3.2 (ManyDepth's structure with the
+multi-scale feature fusion block)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+import mfdgeo.ops as ops
+from mfdgeo.geometry import scale_intrinsics
+
+from .decoders import DepthDecoder
+from .fusion import MultiScaleFusion
+from .layers import check_size
+from .resnet import ResNet18Encoder
+
+
+def linear_bins(
+    min_depth, max_depth, num_bins: int, batch: int, like: torch.Tensor
+) -> torch.Tensor:
+    """[B, D] bins ``min + i (max - min) / (D - 1)`` (the paper's Eq. 5), from
+    floats or [B] tensors."""
+    lo = torch.as_tensor(min_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
+    hi = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
+    steps = torch.linspace(0, 1, num_bins, dtype=like.dtype, device=like.device)
+    return (lo + (hi - lo) * steps).expand(batch, num_bins)
+
+
+class MultiFrameDepthNet(nn.Module):
+    """ResNet-18 split in two around a plane-sweep cost volume.
+
+    N_f (conv1 .. layer1) encodes target and source frames to F_1 (1/2) and
+    F_2 (1/4, 64 channels); the fusion block turns them into F_ms (128
+    channels; ``fusion=False`` matches F_2 alone, ManyDepth's choice and the
+    ablation). The cost volume of the target's features against the source
+    views over ``num_depth_bins`` linear bins, after ManyDepth's
+    post-processing (missing bins filled, volume zeroed where not every bin
+    was valid), is concatenated with the target's F_2, reduced to 64 channels
+    (3x3 conv + ReLU) and passed through N_e (layer2 .. layer4) and
+    Monodepth2's decoder.
+
+    Args:
+        cost_volume_grad: let gradients flow through the cost volume into the
+            feature encoder and the fusion block (ManyDepth builds it without
+            gradients; ``False`` does the same).
+        cost_volume_backend: ``backend`` of :func:`mfdgeo.ops.cost_volume`.
+
+    forward(target [B, 3, H, W], sources [B, S, 3, H, W] (or [B, 3, H, W]),
+    K [B, 3, 3] at full resolution, T [B, S, 4, 4] target -> source (treated
+    as constants), min_depth, max_depth (floats or [B]), zero_cost_volume
+    [B] bool (samples whose cost volume is zeroed: the augmentation)) ->
+    {("disp", s): [B, 1, H / 2**s, W / 2**s], "lowest_cost": [B, 1, H/4, W/4]
+    depth, "confidence": [B, 1, H/4, W/4] bool}.
+    """
+
+    def __init__(
+        self,
+        num_depth_bins: int = 96,
+        fusion: bool = True,
+        cost_volume_grad: bool = True,
+        cost_volume_backend: str = "auto",
+        scales=(0, 1, 2, 3),
+        weights=None,
+    ):
+        super().__init__()
+        self.num_depth_bins = num_depth_bins
+        self.cost_volume_grad = cost_volume_grad
+        self.cost_volume_backend = cost_volume_backend
+        self.encoder = ResNet18Encoder(weights=weights)
+        self.fusion = MultiScaleFusion() if fusion else None
+        self.reduce = nn.Sequential(
+            nn.Conv2d(64 + num_depth_bins, 64, 3, 1, 1), nn.ReLU(inplace=True)
+        )
+        self.decoder = DepthDecoder(self.encoder.num_ch_enc, scales)
+
+    def texture_features(self, images: torch.Tensor):
+        """N_f: (F_1 [.., 64, H/2, W/2], F_2 [.., 64, H/4, W/4])."""
+        f1 = self.encoder.stem(images)
+        return f1, self.encoder.layer1(self.encoder.maxpool(f1))
+
+    def matching_features(self, f1: torch.Tensor, f2: torch.Tensor) -> torch.Tensor:
+        return f2 if self.fusion is None else self.fusion(f1, f2)
+
+    def forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume=None) -> dict:
+        check_size(type(self).__name__, target)
+        if sources.dim() == 4:
+            sources = sources[:, None]
+        B, S = sources.shape[:2]
+        if sources.shape[2:] != target.shape[1:]:
+            raise ValueError(
+                f"{type(self).__name__}: 'sources' must be [B, S, 3, H, W] like 'target' "
+                f"{list(target.shape)}, got {list(sources.shape)}"
+            )
+        f1, f2 = self.texture_features(target)
+        source_f1, source_f2 = self.texture_features(sources.flatten(0, 1))
+        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, f2)
+        K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
+        with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
+            match_target = self.matching_features(f1, f2)
+            match_sources = self.matching_features(source_f1, source_f2)
+            match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
+            cost, count = ops.cost_volume(
+                match_target, match_sources, K_quarter, T.detach(), bins,
+                backend=self.cost_volume_backend,
+            )  # fmt: skip
+            filled, confidence, lowest_cost = ops.postprocess_cost_volume(cost, count, bins)
+        volume = filled * confidence
+        if zero_cost_volume is not None:
+            volume = volume * (~zero_cost_volume.bool()).to(volume.dtype).reshape(B, 1, 1, 1)
+        x = self.reduce(torch.cat([f2, volume], dim=1))
+        f3 = self.encoder.layer2(x)
+        f4 = self.encoder.layer3(f3)
+        outputs = self.decoder([f1, x, f3, f4, self.encoder.layer4(f4)])
+        outputs["lowest_cost"] = lowest_cost
+        outputs["confidence"] = confidence
+        return outputs

@@ -1,0 +1,42 @@
+"""Monodepth2's pose network: ResNet-18 on two stacked frames + pose decoder."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from mfdgeo.geometry import pose_vector_to_matrix
+
+from .decoders import PoseDecoder
+from .resnet import ResNet18Encoder
+
+
+class PoseNet(nn.Module):
+    """forward(target, source, source_offset) -> T [B, 4, 4], the transform
+    from the target camera to the source camera (``T_t->s``).
+
+    As Monodepth2, the frames enter in temporal order: for a source before
+    the target (``source_offset < 0``) the network sees (source, target) and
+    its output is inverted.
+    """
+
+    def __init__(self, weights=None):
+        super().__init__()
+        self.encoder = ResNet18Encoder(num_input_images=2, weights=weights)
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc, num_frames_to_predict_for=1)
+
+    def pose_vectors(self, first: torch.Tensor, second: torch.Tensor):
+        """Axis-angle and translation [B, 3] each, for frames in temporal order."""
+        axis_angle, translation = self.decoder(self.encoder(torch.cat([first, second], dim=1)))
+        return axis_angle[:, 0], translation[:, 0]
+
+    def forward(
+        self, target: torch.Tensor, source: torch.Tensor, source_offset: int
+    ) -> torch.Tensor:
+        if source_offset == 0:
+            raise ValueError("PoseNet: argument 'source_offset' must be non-zero, got 0")
+        if source_offset < 0:
+            axis_angle, translation = self.pose_vectors(source, target)
+            return pose_vector_to_matrix(axis_angle, translation, invert=True)
+        axis_angle, translation = self.pose_vectors(target, source)
+        return pose_vector_to_matrix(axis_angle, translation, invert=False)
