@@ -1,0 +1,248 @@
+"""Synthetic data, the KITTI raw loader and the ground-truth export, on
+fixtures written in the real layouts."""
+
+import filecmp
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+import mfdgeo.ops as ops
+from train import export_gt, synthetic
+from train.datasets import KITTIRawDataset, read_split
+from train.datasets.kitti import load_dense_depth
+from train.datasets.transforms import color_jitter, flip_intrinsics
+from train.kitti_format import generate_depth_map, write_calib_file
+
+H, W = 64, 208
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    synthetic.generate(str(root), sequences=3, frames=6, width=W, height=H, seed=3, progress=False)
+    return root
+
+
+def split(root, name="train"):
+    return os.path.join(root, "splits", "synthetic", f"{name}_files.txt")
+
+
+def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for out in (a, b):
+        synthetic.generate(
+            str(out), sequences=1, frames=3, width=64, height=32, seed=7, progress=False
+        )
+    drive = "2011_01_01/2011_01_01_drive_0001_sync"
+    for rel in (
+        f"{drive}/image_02/data/0000000002.png",
+        f"{drive}/velodyne_points/data/0000000002.bin",
+        f"{drive}/proj_depth/groundtruth/image_02/0000000002.png",
+        f"{drive}/dynamic_mask/image_02/0000000002.png",
+        f"{drive}/poses.txt",
+        "2011_01_01/calib_cam_to_cam.txt",
+        "2011_01_01/calib_velo_to_cam.txt",
+    ):
+        assert (a / rel).is_file(), rel
+        assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
+    other = tmp_path / "c"
+    synthetic.generate(
+        str(other), sequences=1, frames=3, width=64, height=32, seed=8, progress=False
+    )
+    assert not filecmp.cmp(
+        a / f"{drive}/image_02/data/0000000001.png",
+        other / f"{drive}/image_02/data/0000000001.png",
+        shallow=False,
+    )
+
+
+def test_splits_use_manydepth_lines_with_both_neighbours(dataset_root):
+    train, val, test = (read_split(split(dataset_root, n)) for n in ("train", "val", "test"))
+    assert len(train) == 4 and len(val) == 4 and len(test) == 4
+    assert {f for _, f, _ in train} == {1, 2, 3, 4} and all(s == "l" for _, _, s in train)
+    assert {folder for folder, _, _ in test} == {"2011_01_01/2011_01_01_drive_0003_sync"}
+
+
+def test_lidar_points_reproject_onto_the_dense_depth(dataset_root):
+    entries = read_split(split(dataset_root, "test"))
+    out = export_gt.export(str(dataset_root), "synthetic", progress=False)
+    sparse = np.load(out)["data"]
+    assert sparse.shape == (len(entries), H, W)
+    for depth, (folder, frame, _) in zip(sparse, entries, strict=True):
+        dense = load_dense_depth(
+            dataset_root / folder / "proj_depth" / "groundtruth" / "image_02" / f"{frame:010d}.png"
+        )
+        hit = depth > 0
+        assert hit.sum() > 500
+        # Same pixels (MATLAB's offset undone) and depths to the PNG's 1/256 m.
+        assert np.abs(depth[hit] - dense[hit]).max() < 0.01
+    dense_out = export_gt.export(str(dataset_root), "synthetic", dense=True, progress=False)
+    assert np.load(dense_out)["data"].shape == (len(entries), H, W)
+
+
+def test_ground_truth_geometry_explains_static_pixels_but_not_moving_ones(dataset_root):
+    entries = read_split(split(dataset_root, "train"))
+    static_errors, moving_errors = [], []
+    for folder, frame, side in entries:
+        x = KITTIRawDataset(
+            dataset_root, [(folder, frame, side)], H, W, num_scales=1, load_dynamic_mask=True
+        )[0]
+        poses = np.loadtxt(dataset_root / folder / "poses.txt").reshape(-1, 3, 4)
+        to4 = lambda p: np.vstack([p, [0, 0, 0, 1]])  # noqa: E731
+        T = torch.tensor(
+            np.linalg.inv(to4(poses[frame - 1])) @ to4(poses[frame]), dtype=torch.float32
+        )[None]
+        depth = torch.from_numpy(
+            load_dense_depth(
+                dataset_root
+                / folder
+                / "proj_depth"
+                / "groundtruth"
+                / "image_02"
+                / f"{frame:010d}.png"
+            )
+        )[None, None]
+        warped, valid = ops.backproject_warp(
+            x[("color", -1, 0)][None], depth.clamp(min=1e-3), x[("K", 0)][None], T
+        )
+        error = ops.photometric_error(x[("color", 0, 0)][None], warped)
+        has = (depth > 0) & valid
+        dynamic = x["dynamic_mask"][None]
+        static_errors.append(error[has & ~dynamic])
+        moving_errors.append(error[has & dynamic])
+    static, moving = torch.cat(static_errors).mean(), torch.cat(moving_errors)
+    assert moving.numel() > 100
+    assert static < 0.06 and static < 0.5 * moving.mean()
+
+
+def test_loader_keys_shapes_and_intrinsics_at_every_scale(dataset_root):
+    ds = KITTIRawDataset(
+        dataset_root, split(dataset_root), H, W, load_depth=True, load_dynamic_mask=True
+    )
+    x = ds[0]
+    for i in (0, -1, 1):
+        for s in range(4):
+            assert x[("color", i, s)].shape == (3, H // 2**s, W // 2**s)
+            assert x[("color", i, s)].dtype == torch.float32
+            assert torch.equal(x[("color_aug", i, s)], x[("color", i, s)])  # no augmentation
+        assert not x[("missing", i)]
+    for s in range(4):
+        w, h = W // 2**s, H // 2**s
+        K = x[("K", s)]
+        expected = torch.tensor([[0.58 * w, 0, 0.5 * w], [0, 1.92 * h, 0.5 * h], [0, 0, 1]])
+        torch.testing.assert_close(K[:3, :3], expected)
+        torch.testing.assert_close(K @ x[("inv_K", s)], torch.eye(4), atol=1e-5, rtol=0)
+    assert x["depth_gt"].shape == (1, H, W) and (x["depth_gt"] > 0).sum() > 500
+    assert x["dynamic_mask"].dtype == torch.bool
+    manydepth = KITTIRawDataset(dataset_root, split(dataset_root), 96, 320, intrinsics="manydepth")[
+        0
+    ]
+    torch.testing.assert_close(
+        manydepth[("K", 2)][:3, :3],
+        torch.tensor([[0.58 * 80, 0, 40], [0, 1.92 * 24, 12], [0, 0, 1]]),
+    )
+
+
+def test_flip_mirrors_images_and_intrinsics_and_twice_is_identity(dataset_root):
+    K = torch.tensor([[100.0, 0, 40.0, 0], [0, 100, 20, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    assert torch.equal(flip_intrinsics(flip_intrinsics(K, 96), 96), K)
+    plain = KITTIRawDataset(dataset_root, split(dataset_root), H, W)
+    train = KITTIRawDataset(dataset_root, split(dataset_root), H, W, is_train=True)
+    flipped = [i for i in range(len(train)) if train[i]["flip"]]
+    assert flipped and len(flipped) < len(train)  # both cases occur
+    i = flipped[0]
+    a, b = plain[i], train[i]
+    torch.testing.assert_close(b[("color", 0, 0)], a[("color", 0, 0)].flip(-1))
+    torch.testing.assert_close(b[("K", 1)], flip_intrinsics(a[("K", 1)], W // 2))
+
+
+def test_color_jitter_is_one_draw_per_sample_shared_by_its_frames(dataset_root):
+    train = KITTIRawDataset(dataset_root, split(dataset_root), H, W, is_train=True)
+    jittered = []
+    for epoch in range(3):
+        train.set_epoch(epoch)
+        jittered += [
+            train[i]
+            for i in range(len(train))
+            if not torch.equal(
+                train[i]["color_aug_params"],
+                torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64),
+            )
+        ]
+    assert len(jittered) >= 2
+    for x in jittered:
+        for i in (0, -1, 1):
+            for s in (0, 2):
+                torch.testing.assert_close(
+                    x[("color_aug", i, s)], color_jitter(x[("color", i, s)], x["color_aug_params"])
+                )
+    assert not torch.equal(jittered[0]["color_aug_params"], jittered[1]["color_aug_params"])
+    assert train[0]["color_aug_params"].equal(train[0]["color_aug_params"])  # reproducible
+
+
+def write_calibration(directory, P=None, velo_R=None):
+    f, cx, cy = 100.0, 50.0, 30.0
+    P = np.array([[f, 0, cx + 1, 0], [0, f, cy + 1, 0], [0, 0, 1, 0]]) if P is None else P
+    write_calib_file(
+        directory / "calib_cam_to_cam.txt",
+        {"R_rect_00": np.eye(3), "S_rect_02": np.array([100.0, 60.0]), "P_rect_02": P},
+    )
+    R = np.array([[0.0, -1, 0], [0, 0, -1], [1, 0, 0]]) if velo_R is None else velo_R
+    write_calib_file(directory / "calib_velo_to_cam.txt", {"R": R, "T": np.zeros(3)})
+
+
+def test_velodyne_projection_of_hand_placed_points(tmp_path):
+    write_calibration(tmp_path)
+    points = np.array(
+        [
+            [10.0, 0.0, 0.0, 1],  # straight ahead: camera (0, 0, 10) -> pixel (50, 30)
+            [20.0, -2.0, 1.0, 1],  # camera (2, -1, 20) -> (60, 25), depth 20
+            [15.0, -1.5, 0.75, 1],  # the same pixel, nearer: the nearest point wins
+            [-10.0, 0.0, 0.0, 1],  # behind the velodyne: dropped
+            [5.0, -20.0, 0.0, 1],  # outside the image: dropped
+        ],
+        dtype=np.float32,
+    )
+    velo = tmp_path / "points.bin"
+    points.tofile(velo)
+    depth = generate_depth_map(tmp_path, velo)
+    assert depth.shape == (60, 100)
+    assert depth[30, 50] == pytest.approx(10.0)
+    assert depth[25, 60] == pytest.approx(15.0)
+    assert (depth > 0).sum() == 2
+
+
+def test_bad_data_errors_name_the_file(tmp_path, dataset_root):
+    bad_split = tmp_path / "split.txt"
+    bad_split.write_text("2011_01_01/2011_01_01_drive_0001_sync 3 l\nonly_two_fields 3\n")
+    with pytest.raises(ValueError, match=r"split.txt, line 2"):
+        read_split(bad_split)
+    missing = KITTIRawDataset(
+        dataset_root, [("2011_01_01/2011_01_01_drive_0001_sync", 40, "l")], H, W
+    )
+    with pytest.raises(FileNotFoundError, match="0000000040.png"):
+        missing[0]
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset_root, copy)
+    drive = copy / "2011_01_01" / "2011_01_01_drive_0001_sync"
+    (drive / "image_02" / "data" / "0000000002.png").write_bytes(b"not a png")
+    broken = KITTIRawDataset(copy, [("2011_01_01/2011_01_01_drive_0001_sync", 2, "l")], H, W)
+    with pytest.raises(ValueError, match="0000000002.png"):
+        broken[0]
+    (copy / "2011_01_01" / "calib_cam_to_cam.txt").write_text(
+        "calib_time: never\nR_rect_00: 1 0 0 0 1 0 0 0 1\n"
+    )
+    uncalibrated = KITTIRawDataset(copy, [("2011_01_01/2011_01_01_drive_0001_sync", 4, "l")], H, W)
+    with pytest.raises(ValueError, match=r"calib_cam_to_cam.txt lacks .*P_rect_02"):
+        uncalibrated[0]
+
+
+def test_missing_neighbours_are_zeros_and_flagged(dataset_root):
+    first = KITTIRawDataset(
+        dataset_root, [("2011_01_01/2011_01_01_drive_0001_sync", 0, "l")], H, W
+    )[0]
+    assert first[("missing", -1)] and not first[("missing", 1)]
+    assert first[("color", -1, 0)].abs().sum() == 0 and first[("color", 1, 0)].abs().sum() > 0

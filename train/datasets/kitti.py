@@ -1,0 +1,199 @@
+"""KITTI raw (and the synthetic data, written in its layout) for training."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import torch
+from PIL import Image, UnidentifiedImageError
+
+from ..kitti_format import camera_calibration, frame_name, generate_depth_map
+from .transforms import color_jitter, flip_intrinsics, jitter_parameters, resize
+
+SIDE_TO_CAMERA = {"l": 2, "r": 3}
+# ManyDepth's / Monodepth2's fixed intrinsics, normalised by the image size.
+MANYDEPTH_K = np.array([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]], dtype=np.float32)
+
+
+def read_split(path) -> list[tuple[str, int, str]]:
+    """Lines "folder frame side" of a ManyDepth split file."""
+    entries = []
+    with open(path) as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            parts = line.split()
+            if (
+                len(parts) != 3
+                or not parts[1].lstrip("-").isdigit()
+                or parts[2] not in SIDE_TO_CAMERA
+            ):
+                raise ValueError(
+                    f"{path}, line {number}: expected 'folder frame l|r', got {line.strip()!r}"
+                )
+            entries.append((parts[0], int(parts[1]), parts[2]))
+    return entries
+
+
+def load_image(path) -> torch.Tensor:
+    """[3, H, W] float32 in [0, 1]; errors name the file."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"missing image {path}")
+    try:
+        with Image.open(path) as image:
+            array = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    except (UnidentifiedImageError, OSError) as error:
+        raise ValueError(f"cannot read image {path}: {error}") from error
+    return torch.from_numpy(array).permute(2, 0, 1).contiguous()
+
+
+def load_dense_depth(path) -> np.ndarray:
+    """KITTI depth-completion ground truth: uint16 PNG of depth * 256, 0 where
+    none -> float32 metres."""
+    try:
+        with Image.open(path) as image:
+            return np.asarray(image, dtype=np.float32) / 256.0
+    except (UnidentifiedImageError, OSError) as error:
+        raise ValueError(f"cannot read depth {path}: {error}") from error
+
+
+class KITTIRawDataset(torch.utils.data.Dataset):
+    """Frames of a ManyDepth split in KITTI raw's layout.
+
+    Each item has ManyDepth's keys: ``("color", i, s)`` and
+    ``("color_aug", i, s)`` [3, H / 2**s, W / 2**s] for frame offsets ``i``
+    (default 0, -1, 1) and scales ``s`` < ``num_scales``, ``("K", s)`` and
+    ``("inv_K", s)`` 4 x 4, optionally ``"depth_gt"`` [1, H_raw, W_raw] from
+    the velodyne points (Monodepth2's projection) and ``"dynamic_mask"``
+    [1, H, W] bool. Also ``("missing", i)``: a neighbour that does not exist
+    is replaced by zeros, as ManyDepth does, and flagged; ``"flip"`` and
+    ``"color_aug_params"`` record the augmentation.
+
+    Training augmentation: horizontal flip (probability 0.5, with K's
+    principal point mirrored) and colour jitter (probability 0.5;
+    brightness, contrast, saturation 0.8-1.2, hue +-0.1) with one parameter
+    draw per sample, shared by all its frames. Draws come from a generator
+    seeded by (seed, epoch, index): reproducible, different across samples;
+    call :meth:`set_epoch` each epoch.
+
+    ``intrinsics="calibration"`` reads P_rect_02/03 of calib_cam_to_cam.txt
+    (1-based there, as KITTI's; shifted to 0-based); ``"manydepth"`` uses
+    ManyDepth's fixed normalised K, for parity with its numbers.
+    """
+
+    def __init__(
+        self, data_path, split, height: int = 192, width: int = 640, frame_idxs=(0, -1, 1),
+        num_scales: int = 4, is_train: bool = False, img_ext: str = ".png",
+        intrinsics: str = "calibration", load_depth: bool = False,
+        load_dynamic_mask: bool = False, seed: int = 0,
+    ):  # fmt: skip
+        if intrinsics not in ("calibration", "manydepth"):
+            raise ValueError(
+                "KITTIRawDataset: 'intrinsics' must be 'calibration' or 'manydepth', "
+                f"got {intrinsics!r}"
+            )
+        self.data_path = str(data_path)
+        self.entries = read_split(split) if isinstance(split, (str, os.PathLike)) else list(split)
+        self.height, self.width = height, width
+        self.frame_idxs = tuple(frame_idxs)
+        self.num_scales = num_scales
+        self.is_train = is_train
+        self.img_ext = img_ext
+        self.intrinsics = intrinsics
+        self.load_depth = load_depth
+        self.load_dynamic_mask = load_dynamic_mask
+        self.seed = seed
+        self.epoch = 0
+        self._calibration = {}
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return len(self.entries)
+
+    def image_path(self, folder: str, frame: int, side: str) -> str:
+        camera = SIDE_TO_CAMERA[side]
+        return os.path.join(
+            self.data_path, folder, f"image_0{camera}", "data", frame_name(frame, self.img_ext)
+        )
+
+    def normalized_intrinsics(self, folder: str, side: str) -> np.ndarray:
+        """3 x 3 K divided by the raw image size (fx / W, cx / W, fy / H, cy / H)."""
+        if self.intrinsics == "manydepth":
+            return MANYDEPTH_K
+        key = (folder.split("/")[0], side)
+        if key not in self._calibration:
+            P, _, (H, W) = camera_calibration(
+                os.path.join(self.data_path, key[0]), SIDE_TO_CAMERA[side]
+            )
+            K = P[:, :3].copy()
+            K[0, 2] -= 1  # KITTI's 1-based principal point
+            K[1, 2] -= 1
+            K[0] /= W
+            K[1] /= H
+            self._calibration[key] = K.astype(np.float32)
+        return self._calibration[key]
+
+    def __getitem__(self, index: int) -> dict:
+        folder, frame, side = self.entries[index]
+        g = torch.Generator().manual_seed(hash((self.seed, self.epoch, index)) % 2**62)
+        flip = self.is_train and float(torch.rand(1, generator=g)) > 0.5
+        jitter = self.is_train and float(torch.rand(1, generator=g)) > 0.5
+        params = jitter_parameters(g) if jitter else None
+        inputs = {"flip": torch.tensor(flip)}
+        for i in self.frame_idxs:
+            path = self.image_path(folder, frame + i, side)
+            missing = i != 0 and not os.path.isfile(path)
+            if missing:
+                image = torch.zeros(3, self.height, self.width)
+            else:
+                image = load_image(path)  # raises for frame 0, naming the file
+            if flip:
+                image = image.flip(-1)
+            inputs[("missing", i)] = torch.tensor(missing)
+            for s in range(self.num_scales):
+                scaled = resize(image, self.height // 2**s, self.width // 2**s).clamp(0, 1)
+                inputs[("color", i, s)] = scaled
+                inputs[("color_aug", i, s)] = color_jitter(scaled, params) if jitter else scaled
+        inputs["color_aug_params"] = (
+            params if jitter else torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
+        )
+        K_norm = self.normalized_intrinsics(folder, side)
+        for s in range(self.num_scales):
+            w, h = self.width // 2**s, self.height // 2**s
+            K = torch.eye(4)
+            K[:3, :3] = torch.from_numpy(K_norm.copy())
+            K[0, :3] *= w
+            K[1, :3] *= h
+            if flip:
+                K = flip_intrinsics(K, w)
+            inputs[("K", s)] = K
+            inputs[("inv_K", s)] = torch.linalg.inv(K)
+        if self.load_depth:
+            calib_dir = os.path.join(self.data_path, folder.split("/")[0])
+            velo = os.path.join(
+                self.data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin")
+            )
+            if not os.path.isfile(velo):
+                raise FileNotFoundError(f"missing velodyne points {velo}")
+            depth = torch.from_numpy(
+                generate_depth_map(calib_dir, velo, SIDE_TO_CAMERA[side]).astype(np.float32)
+            )
+            inputs["depth_gt"] = (depth.flip(-1) if flip else depth)[None]
+        if self.load_dynamic_mask:
+            path = os.path.join(
+                self.data_path,
+                folder,
+                "dynamic_mask",
+                f"image_0{SIDE_TO_CAMERA[side]}",
+                frame_name(frame),
+            )
+            mask = torch.from_numpy(np.asarray(Image.open(path).convert("L")) > 127)
+            mask = mask.flip(-1) if flip else mask
+            resized = torch.nn.functional.interpolate(
+                mask[None, None].float(), size=(self.height, self.width), mode="nearest"
+            )
+            inputs["dynamic_mask"] = resized[0] > 0.5
+        return inputs

@@ -1,0 +1,367 @@
+"""Synthetic dynamic driving sequences with exact ground truth, written in the
+KITTI raw layout: `python -m train.synthetic --out DIR`.
+
+Scenes are ray cast analytically (no external renderer): a road 1.65 m
+below the camera, building facades on both sides, parked cars (boxes) and
+moving cars: some drive with the camera, some against it, some cross. Every
+surface carries a multi-scale procedural texture fixed to it (moving cars
+carry theirs), simple Lambert shading and 2 x 2 supersampling. The sky has
+no ground truth, as in KITTI. The camera drives 0.5-1.5 m per frame with
+small yaw changes. Output, for date D and drive n:
+
+  D/calib_cam_to_cam.txt, D/calib_velo_to_cam.txt
+  D/D_drive_000n_sync/image_02/data/0000000000.png ...        images
+  D/D_drive_000n_sync/velodyne_points/data/0000000000.bin ... lidar scan lines
+  D/D_drive_000n_sync/proj_depth/groundtruth/image_02/*.png   dense depth * 256 (uint16)
+  D/D_drive_000n_sync/dynamic_mask/image_02/*.png             moving objects (0/255)
+  D/D_drive_000n_sync/poses.txt                               camera-to-world, 12 numbers a line
+  splits/synthetic/{train,val,test}_files.txt                 ManyDepth's "folder frame side"
+
+Deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from PIL import Image
+from tqdm import tqdm
+
+from .kitti_format import VELO_AXES_TO_CAMERA, frame_name, write_calib_file
+
+CAMERA_HEIGHT = 1.65
+FACADE_HEIGHT = 12.0
+CAR_SIZE = (1.8, 1.5, 4.2)  # width, height, length
+VELO_TRANSLATION = np.array([0.0, -0.08, -0.27])  # velodyne -> camera offset, KITTI-like
+LIDAR_LINES = 48
+LIDAR_RANGE = 120.0  # metres, a Velodyne HDL-64E's
+MAX_DEPTH = 200.0  # no ground truth beyond (16-bit PNGs of depth * 256 stop at 256 m)
+
+
+@dataclass
+class Box:
+    centre: np.ndarray  # world position of the bottom centre at frame 0
+    velocity: np.ndarray  # metres per frame
+    texture_seed: int
+    tint: np.ndarray
+
+    def bounds(self, frame: int):
+        c = self.centre + frame * self.velocity
+        w, h, length = CAR_SIZE
+        lo = np.array([c[0] - w / 2, c[1] - h, c[2] - length / 2])
+        hi = np.array([c[0] + w / 2, c[1], c[2] + length / 2])
+        return lo, hi
+
+    @property
+    def moving(self) -> bool:
+        return bool(np.any(self.velocity != 0))
+
+
+def texture(a: torch.Tensor, b: torch.Tensor, seed: int) -> torch.Tensor:
+    """Multi-scale procedural texture of surface coordinates (metres) -> [N, 3]."""
+    g = torch.Generator().manual_seed(seed)
+    out = []
+    for _ in range(3):
+        value = torch.zeros_like(a)
+        for octave in range(5):
+            freq = 1.3 * 2.0**octave * (0.8 + 0.4 * float(torch.rand(1, generator=g)))
+            angle = float(torch.rand(1, generator=g)) * math.pi
+            phase = torch.rand(2, generator=g) * 2 * math.pi
+            ra = a * math.cos(angle) + b * math.sin(angle)
+            rb = -a * math.sin(angle) + b * math.cos(angle)
+            value = value + torch.sin(freq * ra + phase[0]) * torch.sin(freq * rb + phase[1]) / (
+                1 + octave
+            )
+        out.append(value)
+    return 0.5 + 0.22 * torch.stack(out, dim=1)
+
+
+class Scene:
+    """One sequence: static layout, cars and the camera trajectory."""
+
+    def __init__(self, rng: np.random.Generator, frames: int, static: int, moving: int, seed: int):
+        self.seed = seed
+        self.left, self.right = -rng.uniform(6.5, 9.0), rng.uniform(6.5, 9.0)
+        speed = rng.uniform(0.5, 1.5)
+        yaw = np.cumsum(rng.normal(0.0, 0.004, frames))
+        self.poses = []  # camera-to-world 4x4 per frame
+        position = np.zeros(3)
+        for k in range(frames):
+            R = np.array(
+                [
+                    [math.cos(yaw[k]), 0, math.sin(yaw[k])],
+                    [0, 1, 0],
+                    [-math.sin(yaw[k]), 0, math.cos(yaw[k])],
+                ]
+            )
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = R, position
+            self.poses.append(T)
+            position = position + R @ np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
+        length = speed * frames + 60
+        self.boxes = []
+        for i in range(static):
+            side = -1 if i % 2 == 0 else 1
+            x = side * rng.uniform(2.8, 4.5)
+            self.boxes.append(
+                Box(
+                    np.array([x, CAMERA_HEIGHT, rng.uniform(6, length)]),
+                    np.zeros(3),
+                    100 + i,
+                    rng.uniform(0.6, 1.2, 3),
+                )
+            )
+        for i in range(moving):
+            kind = i % 3
+            if kind == 0:  # with the camera, a little faster or slower
+                centre = np.array([rng.uniform(-1.5, 1.5), CAMERA_HEIGHT, rng.uniform(8, 20)])
+                velocity = np.array([0.0, 0.0, speed * rng.uniform(0.7, 1.3)])
+            elif kind == 1:  # against the camera, in the other lane
+                centre = np.array([rng.uniform(-2.5, -1.8), CAMERA_HEIGHT, rng.uniform(25, 45)])
+                velocity = np.array([0.0, 0.0, -rng.uniform(0.5, 1.2)])
+            else:  # crossing ahead
+                start = rng.choice([-1.0, 1.0]) * rng.uniform(4, 6)
+                centre = np.array([start, CAMERA_HEIGHT, rng.uniform(12, 25)])
+                velocity = np.array([-np.sign(start) * rng.uniform(0.2, 0.5), 0.0, 0.0])
+            self.boxes.append(Box(centre, velocity, 200 + i, rng.uniform(0.6, 1.2, 3)))
+
+    def render(self, frame: int, K: np.ndarray, H: int, W: int, samples: int = 2):
+        """Image [H, W, 3] uint8, depth [H, W] (0 = sky), moving mask [H, W] bool."""
+        offsets = (torch.arange(samples, dtype=torch.float64) + 0.5) / samples - 0.5
+        colour = torch.zeros(H * W, 3, dtype=torch.float64)
+        for dy in offsets:
+            for dx in offsets:
+                colour += self._cast(frame, K, H, W, float(dx), float(dy))[0]
+        colour /= samples * samples
+        _, depth, moving = self._cast(frame, K, H, W, 0.0, 0.0, shade=False)
+        image = (colour.clamp(0, 1) * 255).round().to(torch.uint8).reshape(H, W, 3).numpy()
+        return image, depth.reshape(H, W).numpy(), moving.reshape(H, W).numpy()
+
+    def _cast(self, frame, K, H, W, dx, dy, shade=True):
+        """Colour [N, 3] (None unless shade), depth [N] and moving mask [N]
+        of the rays through pixel centres offset by (dx, dy)."""
+        v, u = torch.meshgrid(
+            torch.arange(H, dtype=torch.float64) + dy,
+            torch.arange(W, dtype=torch.float64) + dx,
+            indexing="ij",
+        )
+        rays = torch.linalg.inv(torch.as_tensor(K)) @ torch.stack(
+            [u, v, torch.ones_like(u)]
+        ).reshape(3, -1)
+        pose = torch.as_tensor(self.poses[frame])
+        d = (pose[:3, :3] @ rays).T  # world directions; t along them is camera depth (ray z = 1)
+        o = pose[:3, 3]
+        n = d.shape[0]
+        inf = torch.full((n,), float("inf"), dtype=torch.float64)
+        best_t, best_id = inf.clone(), torch.full((n,), -1)
+        hits = []
+
+        def consider(t, ident):
+            better = (t > 1e-3) & (t < best_t)
+            best_t[better] = t[better]
+            best_id[better] = ident
+
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_road = torch.where(d[:, 1] > 1e-9, (CAMERA_HEIGHT - o[1]) / d[:, 1], inf)
+            consider(t_road, 0)
+            for ident, x_wall in ((1, self.left), (2, self.right)):
+                t = (x_wall - o[0]) / d[:, 0]
+                y = o[1] + t * d[:, 1]
+                t = torch.where((y > CAMERA_HEIGHT - FACADE_HEIGHT) & torch.isfinite(t), t, inf)
+                consider(t, ident)
+            for index, box in enumerate(self.boxes):
+                lo, hi = (torch.as_tensor(x) for x in box.bounds(frame))
+                t1, t2 = (lo - o) / d, (hi - o) / d
+                t_near = torch.minimum(t1, t2).nan_to_num(-float("inf")).max(dim=1).values
+                t_far = torch.maximum(t1, t2).nan_to_num(float("inf")).min(dim=1).values
+                t = torch.where((t_near <= t_far) & (t_far > 0), t_near, inf)
+                consider(t, 3 + index)
+                hits.append((lo, hi))
+        point = o + best_t[:, None].clamp(max=1e6) * d
+        # Like KITTI's: no ground truth on the sky or beyond MAX_DEPTH.
+        depth = torch.where(
+            (best_id >= 0) & (best_t <= MAX_DEPTH), best_t, torch.zeros_like(best_t)
+        )
+        moving = torch.zeros(n, dtype=torch.bool)
+        for index, box in enumerate(self.boxes):
+            if box.moving:
+                moving |= best_id == 3 + index
+        if not shade:
+            return None, depth, moving
+        colour = self._sky(d)
+        light = torch.tensor([0.3, -0.8, -0.5], dtype=torch.float64)
+        light = light / light.norm()
+        for ident in best_id.unique().tolist():
+            if ident < 0:
+                continue
+            sel = best_id == ident
+            p = point[sel]
+            if ident == 0:
+                a, b, normal, seed, tint = (
+                    p[:, 0],
+                    p[:, 2],
+                    torch.tensor([0.0, -1.0, 0.0]),
+                    1,
+                    torch.tensor([0.8, 0.8, 0.85]),
+                )
+            elif ident in (1, 2):
+                normal = torch.tensor([1.0 if ident == 1 else -1.0, 0.0, 0.0])
+                a, b, seed, tint = p[:, 2], p[:, 1], 10 + ident, torch.tensor([1.0, 0.85, 0.7])
+            else:
+                box = self.boxes[ident - 3]
+                lo, hi = hits[ident - 3]
+                local = p - lo  # texture fixed to the box
+                centre = (lo + hi) / 2
+                rel = (p - centre) / ((hi - lo) / 2)
+                axis = rel.abs().argmax(dim=1)
+                normal = torch.zeros(p.shape, dtype=torch.float64)
+                normal[torch.arange(p.shape[0]), axis] = rel[torch.arange(p.shape[0]), axis].sign()
+                a = torch.where(axis == 0, local[:, 2], local[:, 0])
+                b = torch.where(axis == 1, local[:, 2], local[:, 1])
+                seed, tint = box.texture_seed, torch.as_tensor(box.tint)
+            shade = 0.45 + 0.55 * (normal.to(torch.float64) @ light).clamp(min=0).reshape(-1, 1)
+            colour[sel] = (
+                texture(a.float(), b.float(), self.seed * 1000 + seed).double() * tint * shade
+            )
+        return colour, depth, moving
+
+    @staticmethod
+    def _sky(d: torch.Tensor) -> torch.Tensor:
+        elevation = (-d[:, 1] / d.norm(dim=1)).clamp(0, 1)[:, None]
+        return (
+            torch.tensor([0.75, 0.85, 0.95]) * (1 - elevation)
+            + torch.tensor([0.35, 0.55, 0.9]) * elevation
+        )
+
+
+def intrinsics(W: int, H: int) -> np.ndarray:
+    """KITTI-like intrinsics (ManyDepth's normalised K at this size)."""
+    return np.array([[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1.0]])
+
+
+def write_calibration(date_dir: str, K: np.ndarray, W: int, H: int) -> None:
+    # KITTI's P_rect maps to 1-based (MATLAB) pixels, which Monodepth2's
+    # ground-truth export undoes with its "- 1": shift the principal point.
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    P[0, 2] += 1
+    P[1, 2] += 1
+    P_right = P.copy()
+    P_right[0, 3] = -K[0, 0] * 0.54
+    size = np.array([W, H], dtype=np.float64)
+    write_calib_file(
+        os.path.join(date_dir, "calib_cam_to_cam.txt"),
+        {
+            "calib_time": "synthetic",
+            "R_rect_00": np.eye(3),
+            "S_rect_02": size,
+            "P_rect_02": P,
+            "S_rect_03": size,
+            "P_rect_03": P_right,
+        },
+    )
+    write_calib_file(
+        os.path.join(date_dir, "calib_velo_to_cam.txt"),
+        {"calib_time": "synthetic", "R": VELO_AXES_TO_CAMERA, "T": VELO_TRANSLATION},
+    )
+
+
+def lidar_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Points of the true depth along LIDAR_LINES scan lines (every other
+    column), in the velodyne frame, [N, 4] float32 (x, y, z, reflectance)."""
+    H, W = depth.shape
+    rows = np.unique(np.linspace(int(0.35 * H), H - 1, LIDAR_LINES).round().astype(int))
+    v, u = np.meshgrid(rows, np.arange(0, W, 2), indexing="ij")
+    d = depth[v, u]
+    keep = (d > 0) & (d <= LIDAR_RANGE)
+    u, v, d = u[keep], v[keep], d[keep]
+    cam = np.linalg.inv(K) @ np.stack([u, v, np.ones_like(u)]).astype(np.float64) * d
+    velo = VELO_AXES_TO_CAMERA.T @ (cam - VELO_TRANSLATION[:, None])
+    return np.concatenate([velo.T, np.full((velo.shape[1], 1), 0.5)], axis=1).astype(np.float32)
+
+
+def generate(
+    out: str, sequences: int = 3, frames: int = 40, width: int = 416, height: int = 128,
+    static: int = 6, moving: int = 3, seed: int = 0, date: str = "2011_01_01", progress=True,
+) -> dict:  # fmt: skip
+    """Writes the dataset; returns {"frames": n, "seconds": t, "split_dir": path}."""
+    rng = np.random.default_rng(seed)
+    K = intrinsics(width, height)
+    date_dir = os.path.join(out, date)
+    os.makedirs(date_dir, exist_ok=True)
+    write_calibration(date_dir, K, width, height)
+    start = time.perf_counter()
+    lines = []
+    bar = tqdm(total=sequences * frames, desc="rendering", unit="frame", disable=not progress)
+    for s in range(sequences):
+        drive = f"{date}_drive_{s + 1:04d}_sync"
+        root = os.path.join(date_dir, drive)
+        dirs = {
+            "image": os.path.join(root, "image_02", "data"),
+            "velo": os.path.join(root, "velodyne_points", "data"),
+            "depth": os.path.join(root, "proj_depth", "groundtruth", "image_02"),
+            "mask": os.path.join(root, "dynamic_mask", "image_02"),
+        }
+        for path in dirs.values():
+            os.makedirs(path, exist_ok=True)
+        scene = Scene(rng, frames, static, moving, seed * 100 + s)
+        with open(os.path.join(root, "poses.txt"), "w") as handle:
+            for pose in scene.poses:
+                handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
+        for k in range(frames):
+            image, depth, moving_mask = scene.render(k, K, height, width)
+            Image.fromarray(image).save(os.path.join(dirs["image"], frame_name(k)))
+            depth_png = np.clip(depth * 256.0, 0, 65535).round().astype(np.uint16)
+            Image.fromarray(depth_png).save(os.path.join(dirs["depth"], frame_name(k)))
+            Image.fromarray((moving_mask * 255).astype(np.uint8)).save(
+                os.path.join(dirs["mask"], frame_name(k))
+            )
+            lidar_points(depth, K).tofile(os.path.join(dirs["velo"], frame_name(k, ".bin")))
+            bar.update(1)
+        lines.append([f"{date}/{drive} {k} l" for k in range(1, frames - 1)])
+    bar.close()
+    split_dir = os.path.join(out, "splits", "synthetic")
+    os.makedirs(split_dir, exist_ok=True)
+    test = lines[-1:] if sequences > 1 else []
+    val = lines[-2:-1] if sequences > 2 else []
+    train = lines[: len(lines) - len(test) - len(val)]
+    for name, part in (("train", train), ("val", val), ("test", test)):
+        with open(os.path.join(split_dir, f"{name}_files.txt"), "w") as handle:
+            handle.write("".join(line + "\n" for seq in part for line in seq))
+    seconds = time.perf_counter() - start
+    return {"frames": sequences * frames, "seconds": seconds, "split_dir": split_dir}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
+    parser.add_argument("--sequences", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=40, help="frames per sequence")
+    parser.add_argument("--width", type=int, default=416)
+    parser.add_argument("--height", type=int, default=128)
+    parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
+    parser.add_argument("--moving", type=int, default=3, help="moving cars per sequence")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+    result = generate(
+        args.out,
+        args.sequences,
+        args.frames,
+        args.width,
+        args.height,
+        args.static,
+        args.moving,
+        args.seed,
+    )
+    rate = result["frames"] / result["seconds"]
+    print(f"wrote {result['frames']} frames in {result['seconds']:.1f} s ({rate:.1f} frames/s)")
+
+
+if __name__ == "__main__":
+    main()
