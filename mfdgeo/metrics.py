@@ -52,6 +52,17 @@ def eigen_crop_mask(height: int, width: int) -> np.ndarray:
     return mask
 
 
+def cityscapes_crop_mask(height: int, width: int) -> np.ndarray:
+    """ManyDepth's Cityscapes evaluation crop ("A" crop) of the ground truth
+    with its bottom quarter already removed (768 x 2048): rows 256 onwards,
+    columns 192 to 1856, scaled to other sizes."""
+    mask = np.zeros((height, width), dtype=bool)
+    top = int(round(256 * height / 768))
+    left, right = int(round(192 * width / 2048)), int(round(1856 * width / 2048))
+    mask[top:, left:right] = True
+    return mask
+
+
 def resize_depth(pred_depth, height: int, width: int) -> np.ndarray:
     """Prediction [h, w] -> [height, width], resized bilinearly in inverse
     depth (the protocol resizes the network's disparity, then inverts)."""
@@ -79,7 +90,8 @@ def evaluate_depth(
         gt_depth: [H, W] ground truth (0 where none).
         pred_depth: [h, w] predicted depth at any resolution; resized to
             [H, W] through inverse depth.
-        crop: ``"eigen"`` (Garg crop of the KITTI Eigen split) or None.
+        crop: ``"eigen"`` (Garg crop of the KITTI Eigen split), ``"cityscapes"``
+            (ManyDepth's crop of the cropped 768-row ground truth) or None.
         median_scaling: scale the prediction by median(gt) / median(pred) over
             the evaluated pixels (monocular methods); otherwise ``fixed_scale``
             (e.g. 5.4 for stereo-trained models) or none.
@@ -98,8 +110,12 @@ def evaluate_depth(
     mask = (gt > min_depth) & (gt < max_depth)
     if crop == "eigen":
         mask &= eigen_crop_mask(H, W)
+    elif crop == "cityscapes":
+        mask &= cityscapes_crop_mask(H, W)
     elif crop is not None:
-        raise ValueError(f"evaluate_depth: argument 'crop' must be 'eigen' or None, got {crop!r}")
+        raise ValueError(
+            f"evaluate_depth: argument 'crop' must be 'eigen', 'cityscapes' or None, got {crop!r}"
+        )
     if region_mask is not None:
         mask &= np.asarray(region_mask, dtype=bool)
     if not mask.any():

@@ -246,3 +246,34 @@ def test_missing_neighbours_are_zeros_and_flagged(dataset_root):
     )[0]
     assert first[("missing", -1)] and not first[("missing", 1)]
     assert first[("color", -1, 0)].abs().sum() == 0 and first[("color", 1, 0)].abs().sum() > 0
+
+
+def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_path):
+    one, two = tmp_path / "one", tmp_path / "two"
+    synthetic.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
+    synthetic.generate(
+        str(two), sequences=2, frames=3, width=64, height=32, seed=5, progress=False, workers=2
+    )
+    comparison = filecmp.dircmp(one, two)
+    assert not comparison.diff_files and not comparison.left_only and not comparison.right_only
+    for drive in ("2011_01_01_drive_0001_sync", "2011_01_01_drive_0002_sync"):
+        sub = filecmp.dircmp(
+            one / "2011_01_01" / drive / "image_02" / "data",
+            two / "2011_01_01" / drive / "image_02" / "data",
+        )
+        assert not sub.diff_files and len(sub.same_files) == 3
+    # Interrupted inside drive 2: its marker never written, a frame missing.
+    drive2 = one / "2011_01_01" / "2011_01_01_drive_0002_sync"
+    (drive2 / ".complete").unlink()
+    (drive2 / "image_02" / "data" / "0000000002.png").unlink()
+    finished = (
+        one / "2011_01_01" / "2011_01_01_drive_0001_sync" / "image_02" / "data" / "0000000000.png"
+    )
+    before = finished.stat().st_mtime_ns
+    synthetic.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
+    assert finished.stat().st_mtime_ns == before  # finished drives are not redone
+    assert filecmp.cmp(
+        drive2 / "image_02" / "data" / "0000000002.png",
+        two / "2011_01_01" / "2011_01_01_drive_0002_sync" / "image_02" / "data" / "0000000002.png",
+        shallow=False,
+    )

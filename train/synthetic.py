@@ -17,7 +17,9 @@ small yaw changes. Output, for date D and drive n:
   D/D_drive_000n_sync/poses.txt                               camera-to-world, 12 numbers a line
   splits/synthetic/{train,val,test}_files.txt                 ManyDepth's "folder frame side"
 
-Deterministic for a seed.
+Deterministic for a seed, whatever the number of worker processes. An
+interrupted run, started again with the same arguments, skips the drives it
+finished (each gets a `.complete` marker) and redoes the one it was in.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ import argparse
 import math
 import os
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -286,46 +289,72 @@ def lidar_points(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     return np.concatenate([velo.T, np.full((velo.shape[1], 1), 0.5)], axis=1).astype(np.float32)
 
 
+def render_sequence(job: dict) -> int:
+    """Renders and writes one drive; returns its number of frames. A drive
+    whose folder holds the `.complete` marker is skipped, so an interrupted
+    run resumes where it stopped."""
+    torch.set_num_threads(job["threads"])
+    root, frames, K = job["root"], job["frames"], job["K"]
+    marker = os.path.join(root, ".complete")
+    if os.path.isfile(marker):
+        return frames
+    dirs = {
+        "image": os.path.join(root, "image_02", "data"),
+        "velo": os.path.join(root, "velodyne_points", "data"),
+        "depth": os.path.join(root, "proj_depth", "groundtruth", "image_02"),
+        "mask": os.path.join(root, "dynamic_mask", "image_02"),
+    }
+    for path in dirs.values():
+        os.makedirs(path, exist_ok=True)
+    # Each drive has its own random stream: the output does not depend on
+    # how drives are spread over workers or on what was resumed.
+    rng = np.random.default_rng([job["seed"], job["index"]])
+    scene = Scene(rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"])
+    with open(os.path.join(root, "poses.txt"), "w") as handle:
+        for pose in scene.poses:
+            handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
+    for k in range(frames):
+        image, depth, moving_mask = scene.render(k, K, job["height"], job["width"])
+        Image.fromarray(image).save(os.path.join(dirs["image"], frame_name(k)))
+        depth_png = np.clip(depth * 256.0, 0, 65535).round().astype(np.uint16)
+        Image.fromarray(depth_png).save(os.path.join(dirs["depth"], frame_name(k)))
+        mask_png = (moving_mask * 255).astype(np.uint8)
+        Image.fromarray(mask_png).save(os.path.join(dirs["mask"], frame_name(k)))
+        lidar_points(depth, K).tofile(os.path.join(dirs["velo"], frame_name(k, ".bin")))
+    open(marker, "w").close()
+    return frames
+
+
 def generate(
     out: str, sequences: int = 3, frames: int = 40, width: int = 416, height: int = 128,
     static: int = 6, moving: int = 3, seed: int = 0, date: str = "2011_01_01", progress=True,
+    workers: int = 1,
 ) -> dict:  # fmt: skip
-    """Writes the dataset; returns {"frames": n, "seconds": t, "split_dir": path}."""
-    rng = np.random.default_rng(seed)
+    """Writes the dataset with ``workers`` processes (one thread each; a
+    drive per task); returns {"frames": n, "seconds": t, "split_dir": path}."""
     K = intrinsics(width, height)
     date_dir = os.path.join(out, date)
     os.makedirs(date_dir, exist_ok=True)
     write_calibration(date_dir, K, width, height)
+    drives = [f"{date}_drive_{s + 1:04d}_sync" for s in range(sequences)]
+    jobs = [
+        {"root": os.path.join(date_dir, drive), "frames": frames, "K": K, "width": width,
+         "height": height, "static": static, "moving": moving, "seed": seed, "index": s,
+         "threads": 1 if workers > 1 else torch.get_num_threads()}
+        for s, drive in enumerate(drives)
+    ]  # fmt: skip
     start = time.perf_counter()
-    lines = []
-    bar = tqdm(total=sequences * frames, desc="rendering", unit="frame", disable=not progress)
-    for s in range(sequences):
-        drive = f"{date}_drive_{s + 1:04d}_sync"
-        root = os.path.join(date_dir, drive)
-        dirs = {
-            "image": os.path.join(root, "image_02", "data"),
-            "velo": os.path.join(root, "velodyne_points", "data"),
-            "depth": os.path.join(root, "proj_depth", "groundtruth", "image_02"),
-            "mask": os.path.join(root, "dynamic_mask", "image_02"),
-        }
-        for path in dirs.values():
-            os.makedirs(path, exist_ok=True)
-        scene = Scene(rng, frames, static, moving, seed * 100 + s)
-        with open(os.path.join(root, "poses.txt"), "w") as handle:
-            for pose in scene.poses:
-                handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
-        for k in range(frames):
-            image, depth, moving_mask = scene.render(k, K, height, width)
-            Image.fromarray(image).save(os.path.join(dirs["image"], frame_name(k)))
-            depth_png = np.clip(depth * 256.0, 0, 65535).round().astype(np.uint16)
-            Image.fromarray(depth_png).save(os.path.join(dirs["depth"], frame_name(k)))
-            Image.fromarray((moving_mask * 255).astype(np.uint8)).save(
-                os.path.join(dirs["mask"], frame_name(k))
-            )
-            lidar_points(depth, K).tofile(os.path.join(dirs["velo"], frame_name(k, ".bin")))
-            bar.update(1)
-        lines.append([f"{date}/{drive} {k} l" for k in range(1, frames - 1)])
-    bar.close()
+    with tqdm(
+        total=sequences * frames, desc="rendering", unit="frame", disable=not progress
+    ) as bar:
+        if workers > 1:
+            with ProcessPoolExecutor(workers) as pool:
+                for done in pool.map(render_sequence, jobs):
+                    bar.update(done)
+        else:
+            for job in jobs:
+                bar.update(render_sequence(job))
+    lines = [[f"{date}/{drive} {k} l" for k in range(1, frames - 1)] for drive in drives]
     split_dir = os.path.join(out, "splits", "synthetic")
     os.makedirs(split_dir, exist_ok=True)
     test = lines[-1:] if sequences > 1 else []
@@ -334,8 +363,11 @@ def generate(
     for name, part in (("train", train), ("val", val), ("test", test)):
         with open(os.path.join(split_dir, f"{name}_files.txt"), "w") as handle:
             handle.write("".join(line + "\n" for seq in part for line in seq))
-    seconds = time.perf_counter() - start
-    return {"frames": sequences * frames, "seconds": seconds, "split_dir": split_dir}
+    return {
+        "frames": sequences * frames,
+        "seconds": time.perf_counter() - start,
+        "split_dir": split_dir,
+    }
 
 
 def main(argv=None) -> None:
@@ -348,17 +380,12 @@ def main(argv=None) -> None:
     parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
     parser.add_argument("--moving", type=int, default=3, help="moving cars per sequence")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
     args = parser.parse_args(argv)
     result = generate(
-        args.out,
-        args.sequences,
-        args.frames,
-        args.width,
-        args.height,
-        args.static,
-        args.moving,
-        args.seed,
-    )
+        args.out, args.sequences, args.frames, args.width, args.height, args.static,
+        args.moving, args.seed, workers=args.workers,
+    )  # fmt: skip
     rate = result["frames"] / result["seconds"]
     print(f"wrote {result['frames']} frames in {result['seconds']:.1f} s ({rate:.1f} frames/s)")
 

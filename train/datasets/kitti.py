@@ -9,7 +9,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 
 from ..kitti_format import camera_calibration, frame_name, generate_depth_map
-from .transforms import color_jitter, flip_intrinsics, jitter_parameters, resize
+from .base import FrameDataset
 
 SIDE_TO_CAMERA = {"l": 2, "r": 3}
 # ManyDepth's / Monodepth2's fixed intrinsics, normalised by the image size.
@@ -58,7 +58,7 @@ def load_dense_depth(path) -> np.ndarray:
         raise ValueError(f"cannot read depth {path}: {error}") from error
 
 
-class KITTIRawDataset(torch.utils.data.Dataset):
+class KITTIRawDataset(FrameDataset):
     """Frames of a ManyDepth split in KITTI raw's layout.
 
     Each item has ManyDepth's keys: ``("color", i, s)`` and
@@ -93,22 +93,15 @@ class KITTIRawDataset(torch.utils.data.Dataset):
                 "KITTIRawDataset: 'intrinsics' must be 'calibration' or 'manydepth', "
                 f"got {intrinsics!r}"
             )
+        super().__init__(height, width, num_scales, is_train, seed)
         self.data_path = str(data_path)
         self.entries = read_split(split) if isinstance(split, (str, os.PathLike)) else list(split)
-        self.height, self.width = height, width
         self.frame_idxs = tuple(frame_idxs)
-        self.num_scales = num_scales
-        self.is_train = is_train
         self.img_ext = img_ext
         self.intrinsics = intrinsics
         self.load_depth = load_depth
         self.load_dynamic_mask = load_dynamic_mask
-        self.seed = seed
-        self.epoch = 0
         self._calibration = {}
-
-    def set_epoch(self, epoch: int) -> None:
-        self.epoch = epoch
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -138,39 +131,13 @@ class KITTIRawDataset(torch.utils.data.Dataset):
 
     def __getitem__(self, index: int) -> dict:
         folder, frame, side = self.entries[index]
-        g = torch.Generator().manual_seed(hash((self.seed, self.epoch, index)) % 2**62)
-        flip = self.is_train and float(torch.rand(1, generator=g)) > 0.5
-        jitter = self.is_train and float(torch.rand(1, generator=g)) > 0.5
-        params = jitter_parameters(g) if jitter else None
-        inputs = {"flip": torch.tensor(flip)}
+        flip, params = self.augmentation(index)
+        frames = {}
         for i in self.frame_idxs:
             path = self.image_path(folder, frame + i, side)
-            missing = i != 0 and not os.path.isfile(path)
-            if missing:
-                image = torch.zeros(3, self.height, self.width)
-            else:
-                image = load_image(path)  # raises for frame 0, naming the file
-            if flip:
-                image = image.flip(-1)
-            inputs[("missing", i)] = torch.tensor(missing)
-            for s in range(self.num_scales):
-                scaled = resize(image, self.height // 2**s, self.width // 2**s).clamp(0, 1)
-                inputs[("color", i, s)] = scaled
-                inputs[("color_aug", i, s)] = color_jitter(scaled, params) if jitter else scaled
-        inputs["color_aug_params"] = (
-            params if jitter else torch.tensor([1.0, 1.0, 1.0, 0.0], dtype=torch.float64)
-        )
-        K_norm = self.normalized_intrinsics(folder, side)
-        for s in range(self.num_scales):
-            w, h = self.width // 2**s, self.height // 2**s
-            K = torch.eye(4)
-            K[:3, :3] = torch.from_numpy(K_norm.copy())
-            K[0, :3] *= w
-            K[1, :3] *= h
-            if flip:
-                K = flip_intrinsics(K, w)
-            inputs[("K", s)] = K
-            inputs[("inv_K", s)] = torch.linalg.inv(K)
+            # A missing neighbour becomes zeros (ManyDepth); frame 0 must exist.
+            frames[i] = None if i != 0 and not os.path.isfile(path) else load_image(path)
+        inputs = self.assemble(frames, self.normalized_intrinsics(folder, side), flip, params)
         if self.load_depth:
             calib_dir = os.path.join(self.data_path, folder.split("/")[0])
             velo = os.path.join(
