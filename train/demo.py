@@ -15,33 +15,13 @@ and no downloads.
 from __future__ import annotations
 
 import argparse
-import math
 import time
 
 import torch
 
 import mfdgeo.ops as ops
 
-CAMERA_HEIGHT = 1.65  # metres above the road, as KITTI's camera
-
-
-def _texture(a: torch.Tensor, b: torch.Tensor, seed: int) -> torch.Tensor:
-    """Multi-scale procedural texture of surface coordinates (a, b) in metres, [3, ...]."""
-    g = torch.Generator().manual_seed(seed)
-    channels = []
-    for _ in range(3):
-        value = torch.zeros_like(a)
-        for octave in range(5):
-            freq = 1.5 * 2.0**octave
-            phase = torch.rand(2, generator=g) * 2 * math.pi
-            angle = float(torch.rand(1, generator=g)) * math.pi
-            rot_a = a * math.cos(angle) + b * math.sin(angle)
-            rot_b = -a * math.sin(angle) + b * math.cos(angle)
-            value = value + torch.sin(freq * rot_a + phase[0]) * torch.sin(
-                freq * rot_b + phase[1]
-            ) / (1.0 + octave)
-        channels.append(value)
-    return 0.5 + 0.25 * torch.stack(channels)
+from .synthetic import CAMERA_HEIGHT, texture
 
 
 def render(K: torch.Tensor, center_z: float, H: int, W: int):
@@ -65,7 +45,7 @@ def render(K: torch.Tensor, center_z: float, H: int, W: int):
     image = torch.zeros(3, H * W, dtype=torch.float64)
     for index, (a, b) in enumerate(coords):
         mask = surface == index
-        image[:, mask] = _texture(a[mask], b[mask], seed=index)
+        image[:, mask] = texture(a[mask], b[mask], seed=index).T
     return image.reshape(3, H, W).float(), depth.reshape(H, W).float()
 
 

@@ -11,6 +11,24 @@ from .transforms import color_jitter, flip_intrinsics, jitter_parameters, resize
 NO_JITTER = (1.0, 1.0, 1.0, 0.0)
 
 
+def read_split_lines(path, fields: int, expected: str, valid=lambda parts: True) -> list[list[str]]:
+    """The whitespace-separated fields of each non-empty line of a split
+    file; a line with another number of fields, or failing ``valid``, raises
+    ValueError naming the file, the line and the ``expected`` form."""
+    entries = []
+    with open(path) as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            parts = line.split()
+            if len(parts) != fields or not valid(parts):
+                raise ValueError(
+                    f"{path}, line {number}: expected {expected!r}, got {line.strip()!r}"
+                )
+            entries.append(parts)
+    return entries
+
+
 class FrameDataset(torch.utils.data.Dataset):
     """Base of the loaders: subclasses read a sample's raw frames and its
     normalised intrinsics; this class augments and assembles them.

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 from PIL import Image
 
-from .base import FrameDataset
+from .base import FrameDataset, read_split_lines
 from .kitti import load_image
 
 TRIPLET_FRAME_SIZE = (1024, 384)  # width, height of each preprocessed frame
@@ -20,18 +20,7 @@ KEEP_ROWS = 0.75  # the bottom quarter (the ego car) is cropped away
 
 def read_city_split(path) -> list[tuple[str, str]]:
     """Lines "city frame_name" of a Cityscapes split file."""
-    entries = []
-    with open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            parts = line.split()
-            if len(parts) != 2:
-                raise ValueError(
-                    f"{path}, line {number}: expected 'city frame_name', got {line.strip()!r}"
-                )
-            entries.append((parts[0], parts[1]))
-    return entries
+    return [(city, name) for city, name in read_split_lines(path, 2, "city frame_name")]
 
 
 class CityscapesTripletDataset(FrameDataset):

@@ -9,7 +9,7 @@ import torch
 from PIL import Image, UnidentifiedImageError
 
 from ..kitti_format import camera_calibration, frame_name, generate_depth_map
-from .base import FrameDataset
+from .base import FrameDataset, read_split_lines
 
 SIDE_TO_CAMERA = {"l": 2, "r": 3}
 # ManyDepth's / Monodepth2's fixed intrinsics, normalised by the image size.
@@ -18,22 +18,10 @@ MANYDEPTH_K = np.array([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]], dtype=np.flo
 
 def read_split(path) -> list[tuple[str, int, str]]:
     """Lines "folder frame side" of a ManyDepth split file."""
-    entries = []
-    with open(path) as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
-            parts = line.split()
-            if (
-                len(parts) != 3
-                or not parts[1].lstrip("-").isdigit()
-                or parts[2] not in SIDE_TO_CAMERA
-            ):
-                raise ValueError(
-                    f"{path}, line {number}: expected 'folder frame l|r', got {line.strip()!r}"
-                )
-            entries.append((parts[0], int(parts[1]), parts[2]))
-    return entries
+    lines = read_split_lines(
+        path, 3, "folder frame l|r", lambda p: p[1].lstrip("-").isdigit() and p[2] in SIDE_TO_CAMERA
+    )
+    return [(folder, int(frame), side) for folder, frame, side in lines]
 
 
 def load_image(path) -> torch.Tensor:
