@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from .ops.reference import pixel_grid
+
 
 def median_align(depth: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     """``depth`` scaled per image so that its median equals ``reference``'s
@@ -31,12 +33,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     [B, 1, H, W] depth -> [B, 3, H, W]."""
     B, _, H, W = depth.shape
     K = K[..., :3, :3].to(depth.dtype).expand(B, 3, 3)
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=depth.dtype, device=depth.device),
-        torch.arange(W, dtype=depth.dtype, device=depth.device),
-        indexing="ij",
-    )
-    pixels = torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
+    pixels = pixel_grid(H, W, depth.dtype, depth.device)
     return (torch.linalg.inv(K) @ pixels * depth.reshape(B, 1, -1)).reshape(B, 3, H, W)
 
 

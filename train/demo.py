@@ -20,6 +20,7 @@ import time
 import torch
 
 import mfdgeo.ops as ops
+from mfdgeo.ops.reference import pixel_grid
 
 from .synthetic import CAMERA_HEIGHT, texture
 
@@ -28,10 +29,7 @@ def render(K: torch.Tensor, center_z: float, H: int, W: int):
     """Image [3, H, W] and depth [H, W] seen from a camera at (0, 0, center_z)
     looking along +z (x right, y down), by intersecting each pixel's ray with
     the road (y = +1.65), two facades (x = -6, x = +7) and a far wall (z = 40)."""
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij"
-    )
-    rays = torch.linalg.inv(K) @ torch.stack([u, v, torch.ones_like(u)]).reshape(3, -1)
+    rays = torch.linalg.inv(K) @ pixel_grid(H, W, torch.float64, "cpu")
     rx, ry, rz = rays  # rz == 1: the ray parameter is the depth
     inf = torch.full_like(rx, float("inf"))
     t_road = torch.where(ry > 1e-9, CAMERA_HEIGHT / ry.clamp(min=1e-9), inf)

@@ -36,6 +36,8 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
+from mfdgeo.ops.reference import pixel_grid
+
 from .kitti_format import VELO_AXES_TO_CAMERA, frame_name, write_calib_file
 
 CAMERA_HEIGHT = 1.65
@@ -149,14 +151,10 @@ class Scene:
     def _cast(self, frame, K, H, W, dx, dy, shade=True):
         """Colour [N, 3] (None unless shade), depth [N] and moving mask [N]
         of the rays through pixel centres offset by (dx, dy)."""
-        v, u = torch.meshgrid(
-            torch.arange(H, dtype=torch.float64) + dy,
-            torch.arange(W, dtype=torch.float64) + dx,
-            indexing="ij",
-        )
-        rays = torch.linalg.inv(torch.as_tensor(K)) @ torch.stack(
-            [u, v, torch.ones_like(u)]
-        ).reshape(3, -1)
+        pixels = pixel_grid(H, W, torch.float64, "cpu")
+        pixels[0] += dx
+        pixels[1] += dy
+        rays = torch.linalg.inv(torch.as_tensor(K)) @ pixels
         pose = torch.as_tensor(self.poses[frame])
         d = (pose[:3, :3] @ rays).T  # world directions; t along them is camera depth (ray z = 1)
         o = pose[:3, 3]
@@ -170,22 +168,21 @@ class Scene:
             best_t[better] = t[better]
             best_id[better] = ident
 
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_road = torch.where(d[:, 1] > 1e-9, (CAMERA_HEIGHT - o[1]) / d[:, 1], inf)
-            consider(t_road, 0)
-            for ident, x_wall in ((1, self.left), (2, self.right)):
-                t = (x_wall - o[0]) / d[:, 0]
-                y = o[1] + t * d[:, 1]
-                t = torch.where((y > CAMERA_HEIGHT - FACADE_HEIGHT) & torch.isfinite(t), t, inf)
-                consider(t, ident)
-            for index, box in enumerate(self.boxes):
-                lo, hi = (torch.as_tensor(x) for x in box.bounds(frame))
-                t1, t2 = (lo - o) / d, (hi - o) / d
-                t_near = torch.minimum(t1, t2).nan_to_num(-float("inf")).max(dim=1).values
-                t_far = torch.maximum(t1, t2).nan_to_num(float("inf")).min(dim=1).values
-                t = torch.where((t_near <= t_far) & (t_far > 0), t_near, inf)
-                consider(t, 3 + index)
-                hits.append((lo, hi))
+        t_road = torch.where(d[:, 1] > 1e-9, (CAMERA_HEIGHT - o[1]) / d[:, 1], inf)
+        consider(t_road, 0)
+        for ident, x_wall in ((1, self.left), (2, self.right)):
+            t = (x_wall - o[0]) / d[:, 0]
+            y = o[1] + t * d[:, 1]
+            t = torch.where((y > CAMERA_HEIGHT - FACADE_HEIGHT) & torch.isfinite(t), t, inf)
+            consider(t, ident)
+        for index, box in enumerate(self.boxes):
+            lo, hi = (torch.as_tensor(x) for x in box.bounds(frame))
+            t1, t2 = (lo - o) / d, (hi - o) / d
+            t_near = torch.minimum(t1, t2).nan_to_num(-float("inf")).max(dim=1).values
+            t_far = torch.maximum(t1, t2).nan_to_num(float("inf")).min(dim=1).values
+            t = torch.where((t_near <= t_far) & (t_far > 0), t_near, inf)
+            consider(t, 3 + index)
+            hits.append((lo, hi))
         point = o + best_t[:, None].clamp(max=1e6) * d
         # Like KITTI's: no ground truth on the sky or beyond MAX_DEPTH.
         depth = torch.where(
