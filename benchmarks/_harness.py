@@ -61,6 +61,15 @@ def base_parser(description: str) -> argparse.ArgumentParser:
     return parser
 
 
+def add_shape_arguments(parser, batch: int, height: int, width: int, channels: int | None = None):
+    """The tensor-shape flags every benchmark takes: -B, (-C,) -H, -W."""
+    parser.add_argument("--batch", "-B", type=int, default=batch)
+    if channels is not None:
+        parser.add_argument("--channels", "-C", type=int, default=channels)
+    parser.add_argument("--height", "-H", type=int, default=height)
+    parser.add_argument("--width", "-W", type=int, default=width)
+
+
 def _status_kb(field: str) -> int | None:
     try:
         with open("/proc/self/status") as handle:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 import torch
-from _harness import Case, base_parser, main
+from _harness import Case, add_shape_arguments, base_parser, main
 
 
 def make_inputs(args) -> dict:
@@ -57,10 +57,7 @@ CASE = Case(
 
 def parser():
     p = base_parser(__doc__.splitlines()[0])
-    p.add_argument("--batch", "-B", type=int, default=6)
-    p.add_argument("--channels", "-C", type=int, default=64)
-    p.add_argument("--height", "-H", type=int, default=48)
-    p.add_argument("--width", "-W", type=int, default=160)
+    add_shape_arguments(p, 6, 48, 160, channels=64)
     p.add_argument("--bins", "-D", type=int, default=96)
     p.add_argument("--sources", "-S", type=int, default=1)
     return p

@@ -9,7 +9,7 @@ timed backward is that of the mean finest disparity. `--json` for machines.
 from __future__ import annotations
 
 import torch
-from _harness import Case, base_parser, main
+from _harness import Case, add_shape_arguments, base_parser, main
 
 from models import MultiFrameDepthNet
 
@@ -55,9 +55,7 @@ CASE = Case(
 def parser():
     p = base_parser(__doc__.splitlines()[0])
     p.set_defaults(backends=",".join(CONFIGS), threads="2", repeats=3)
-    p.add_argument("--batch", "-B", type=int, default=2)
-    p.add_argument("--height", "-H", type=int, default=192)
-    p.add_argument("--width", "-W", type=int, default=640)
+    add_shape_arguments(p, 2, 192, 640)
     return p
 
 

@@ -12,7 +12,7 @@ import json
 import sys
 
 import torch
-from _harness import Case, base_parser, format_table, main
+from _harness import Case, add_shape_arguments, base_parser, format_table, main
 
 import mfdgeo.ops as ops
 
@@ -52,10 +52,7 @@ CASES = {
 def parser():
     p = base_parser(__doc__.splitlines()[0])
     p.add_argument("--op", default="both", choices=["ssim", "photometric_error", "both"])
-    p.add_argument("--batch", "-B", type=int, default=6)
-    p.add_argument("--channels", "-C", type=int, default=3)
-    p.add_argument("--height", "-H", type=int, default=192)
-    p.add_argument("--width", "-W", type=int, default=640)
+    add_shape_arguments(p, 6, 192, 640, channels=3)
     return p
 
 

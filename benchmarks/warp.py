@@ -8,7 +8,7 @@ into source, depth and T. `--json` for machines.
 from __future__ import annotations
 
 import torch
-from _harness import Case, base_parser, main
+from _harness import Case, add_shape_arguments, base_parser, main
 
 import mfdgeo.ops as ops
 
@@ -69,10 +69,7 @@ CASE = Case(
 def parser():
     p = base_parser(__doc__.splitlines()[0])
     p.set_defaults(backends="reference,cpp,monodepth2")
-    p.add_argument("--batch", "-B", type=int, default=6)
-    p.add_argument("--channels", "-C", type=int, default=3)
-    p.add_argument("--height", "-H", type=int, default=192)
-    p.add_argument("--width", "-W", type=int, default=640)
+    add_shape_arguments(p, 6, 192, 640, channels=3)
     p.add_argument("--padding", default="border", choices=["border", "zeros"])
     return p
 
