@@ -20,11 +20,19 @@ constexpr const char* kOp = "cost_volume";
 
 struct Dims {
   int64_t B, S, C, H, W, D, border;
+  bool manydepth;  // ManyDepth's matching rules (cost_volume.h)
   int64_t image_numel() const { return H * W * C; }
+  // cost = sum / divisor(count): max(count, 1), or ManyDepth's count + 1e-7.
+  template <typename scalar_t>
+  scalar_t divisor(int32_t count) const {
+    return manydepth ? static_cast<scalar_t>(count) + static_cast<scalar_t>(1e-7)
+                     : static_cast<scalar_t>(std::max<int32_t>(count, 1));
+  }
 };
 
 Dims check_inputs(const at::Tensor& target, const at::Tensor& sources,
-                  const at::Tensor& projection, const at::Tensor& depth_bins, int64_t border) {
+                  const at::Tensor& projection, const at::Tensor& depth_bins, int64_t border,
+                  bool manydepth) {
   TORCH_CHECK_VALUE(target.dim() == 4, kOp,
                     ": argument 'target' must have shape [B, H, W, C] (channels-last), got ",
                     shape_string(target.sizes()));
@@ -47,7 +55,7 @@ Dims check_inputs(const at::Tensor& target, const at::Tensor& sources,
   TORCH_CHECK_VALUE(border >= 0, kOp, ": argument 'border' must be >= 0, got ", border);
   TORCH_CHECK_VALUE(C >= 1, kOp, ": argument 'target' must have at least one channel, got shape ",
                     shape_string(target.sizes()));
-  return {B, S, C, H, W, D, border};
+  return {B, S, C, H, W, D, border, manydepth};
 }
 
 inline bool target_row_inside(int64_t v, const Dims& n) {
@@ -56,12 +64,24 @@ inline bool target_row_inside(int64_t v, const Dims& n) {
 
 // The valid-match rule of cost_volume.h for the target columns
 // [border, W - border) of one row. Forward and backward share it, so they
-// agree on every sample.
+// agree on every sample. ManyDepth's window reaches one pixel further
+// (x <= W - border) and has no behind-camera test.
 inline void match_row(const RowProjection& row, const Dims& n, WindowSamples* samples) {
+  const int64_t reach = n.manydepth ? 0 : 1;
   const double lo = static_cast<double>(n.border);
-  const Window window{lo, static_cast<double>(n.W - 1 - n.border), lo,
-                      static_cast<double>(n.H - 1 - n.border)};
-  sample_row_in_window(row, n.border, n.W - n.border, window, n.H, n.W, samples);
+  const double x_hi = static_cast<double>(std::min(n.W - reach - n.border, n.W - 1));
+  const double y_hi = static_cast<double>(std::min(n.H - reach - n.border, n.H - 1));
+  sample_row_in_window(row, n.border, n.W - n.border, Window{lo, x_hi, lo, y_hi}, !n.manydepth,
+                       n.H, n.W, samples);
+}
+
+// ManyDepth skips a lookup frame whose pose is all zeros (no frame: the
+// zero-cost-volume augmentation); its projection is then all zeros too.
+inline bool skipped_view(const Dims& n, const double* projection) {
+  if (!n.manydepth) return false;
+  for (int k = 0; k < 16; ++k)
+    if (projection[k] != 0.0) return false;
+  return true;
 }
 
 // The four taps of sample u of a row: pointers into a channels-last image and
@@ -129,13 +149,18 @@ void forward_kernel(const Dims& n, const scalar_t* target, const scalar_t* sourc
       const double depth = bins[b * n.D + d];
       const scalar_t* target_row = target + (b * n.H + v) * n.W * n.C;
       for (int64_t s = 0; s < n.S; ++s) {
+        const double* view_projection = projection + (b * n.S + s) * 16;
+        if (skipped_view(n, view_projection)) continue;
         const scalar_t* image = sources + (b * n.S + s) * n.image_numel();
-        const RowRays rays(projection + (b * n.S + s) * 16, static_cast<double>(v));
+        const RowRays rays(view_projection, static_cast<double>(v));
         match_row(RowProjection(rays, depth), n, &samples);
         for (int64_t u = u_begin; u < u_end; ++u) {
           if (!samples.valid[u]) continue;
-          row_sum[u] += bilinear_l1(target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C),
-                                    n.C);
+          const scalar_t e =
+              bilinear_l1(target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C), n.C);
+          // ManyDepth counts a view only where its error is non-zero.
+          if (n.manydepth && !(e > scalar_t(0))) continue;
+          row_sum[u] += e;
           row_count[u] += 1;
         }
       }
@@ -143,7 +168,7 @@ void forward_kernel(const Dims& n, const scalar_t* target, const scalar_t* sourc
       int32_t* count_row = count + r * n.W;
       for (int64_t u = u_begin; u < u_end; ++u) {
         count_row[u] = row_count[u];
-        cost_row[u] = row_sum[u] / static_cast<scalar_t>(std::max<int32_t>(row_count[u], 1));
+        cost_row[u] = row_sum[u] / n.divisor<scalar_t>(row_count[u]);
       }
     }
   });
@@ -201,14 +226,18 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
           const int32_t* count_row = count + r * n.W;
           const double depth = bins[b * n.D + d];
           for (int64_t s = 0; s < n.S; ++s) {
+            const double* view_projection = projection + (b * n.S + s) * 16;
+            if (skipped_view(n, view_projection)) continue;
             const scalar_t* image = sources + (b * n.S + s) * n.image_numel();
             scalar_t* grad_image = grad_images + s * n.image_numel();
-            const RowRays rays(projection + (b * n.S + s) * 16, static_cast<double>(v));
+            const RowRays rays(view_projection, static_cast<double>(v));
             match_row(RowProjection(rays, depth), n, &samples);
             for (int64_t u = u_begin; u < u_end; ++u) {
               if (!samples.valid[u] || grad_row[u] == scalar_t(0)) continue;
-              // cost = sum_s e_s / count and e_s = mean_c |.|
-              const scalar_t g = grad_row[u] / static_cast<scalar_t>(count_row[u]) /
+              // cost = sum_s e_s / divisor(count) and e_s = mean_c |.|. A
+              // ManyDepth view left uncounted (e_s = 0) has all-zero signs,
+              // so it adds nothing here either.
+              const scalar_t g = grad_row[u] / n.divisor<scalar_t>(count_row[u]) /
                                  static_cast<scalar_t>(n.C);
               bilinear_l1_backward(g, target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C),
                                    n.C, grad_target_row + u * n.C, grad_image,
@@ -227,8 +256,8 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
                                                            const at::Tensor& sources,
                                                            const at::Tensor& projection,
                                                            const at::Tensor& depth_bins,
-                                                           int64_t border) {
-  const Dims n = check_inputs(target, sources, projection, depth_bins, border);
+                                                           int64_t border, bool manydepth) {
+  const Dims n = check_inputs(target, sources, projection, depth_bins, border, manydepth);
   at::Tensor cost = at::zeros({n.B, n.D, n.H, n.W}, target.options());
   at::Tensor count = at::zeros({n.B, n.D, n.H, n.W}, target.options().dtype(at::kInt));
   if (cost.numel() == 0) return {cost, count};
@@ -245,8 +274,8 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
 std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
     const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
     const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
-    int64_t border) {
-  const Dims n = check_inputs(target, sources, projection, depth_bins, border);
+    int64_t border, bool manydepth) {
+  const Dims n = check_inputs(target, sources, projection, depth_bins, border, manydepth);
   check_shape(kOp, "grad_cost", grad_cost, {n.B, n.D, n.H, n.W});
   check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
   check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});

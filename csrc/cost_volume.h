@@ -3,10 +3,10 @@
 //
 // Op schema (registered in register.cpp, CPU kernels in cost_volume.cpp):
 //
-//   mfdgeo::cost_volume_forward(target, sources, projection, depth_bins, border)
-//       -> (cost, count)
+//   mfdgeo::cost_volume_forward(target, sources, projection, depth_bins, border,
+//                               manydepth=False) -> (cost, count)
 //   mfdgeo::cost_volume_backward(grad_cost, target, sources, projection,
-//                                depth_bins, count, border)
+//                                depth_bins, count, border, manydepth=False)
 //       -> (grad_target, grad_sources)
 //
 // Arguments (the Python wrapper mfdgeo.ops.cost_volume builds them from the
@@ -18,6 +18,7 @@
 //   projection  [B, S, 4, 4]     float64, see geometry.h (K, K_source, T folded)
 //   depth_bins  [B, D]           float64, positive
 //   border      int >= 0
+//   manydepth   bool, ManyDepth's matching rules (below)
 //   grad_cost   [B, D, H, W]     same dtype as target
 //   count       [B, D, H, W]     int32, the forward's count
 //
@@ -29,6 +30,15 @@
 //   count = sum_s valid_s                      (int32)
 //   cost  = sum_s valid_s * e_s / max(count, 1)
 // d|x|/dx is taken as sign(x), 0 at 0, as autograd does.
+//
+// manydepth = true follows ManyDepth's match_features instead:
+//   - a sample is valid when border <= x <= W-border, border <= y <= H-border
+//     (one pixel further than above), with no behind-camera test; the target
+//     pixel rule is unchanged;
+//   - a view whose projection is all zeros (ManyDepth's all-zero pose: no
+//     lookup frame) is skipped;
+//   - a valid view counts only where e_s > 0;
+//   - cost = sum_s counted_s * e_s / (count + 1e-7), in the features' dtype.
 //
 // grad_target [B, H, W, C] and grad_sources [B, S, H, W, C] come back
 // channels-last too.
@@ -50,11 +60,11 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
                                                            const at::Tensor& sources,
                                                            const at::Tensor& projection,
                                                            const at::Tensor& depth_bins,
-                                                           int64_t border);
+                                                           int64_t border, bool manydepth);
 
 std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
     const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
     const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
-    int64_t border);
+    int64_t border, bool manydepth);
 
 }  // namespace mfdgeo

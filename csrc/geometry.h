@@ -61,6 +61,8 @@ struct RowProjection {
 // [0, W-1] x [0, H-1]. The cell's corner is clamped to (W-2, H-2), so all four
 // taps lie inside the image and need no bounds check (x = W-1 reads tap x1
 // with weight 1); a one-pixel-wide or -tall image has step 0 on that axis.
+// `require_in_front` adds the behind-camera test (source depth z > 0);
+// ManyDepth's matching rules have none.
 // The taps are corner, corner + step_x, corner + step_y and
 // corner + step_x + step_y.
 struct WindowSamples {
@@ -91,8 +93,8 @@ struct Window {
 };
 
 inline void sample_row_in_window(const RowProjection& row, int64_t u_begin, int64_t u_end,
-                                 const Window& window, int64_t H, int64_t W,
-                                 WindowSamples* out) {
+                                 const Window& window, bool require_in_front, int64_t H,
+                                 int64_t W, WindowSamples* out) {
   out->step_x = W > 1 ? 1 : 0;
   out->step_y = H > 1 ? W : 0;
   const int64_t x_max = std::max<int64_t>(W - 2, 0), y_max = std::max<int64_t>(H - 2, 0);
@@ -109,8 +111,8 @@ inline void sample_row_in_window(const RowProjection& row, int64_t u_begin, int6
     const double x = (row.offset[0] + row.slope[0] * uu) * inv;
     const double y = (row.offset[1] + row.slope[1] * uu) * inv;
     // NaN compares false, so NaN positions are invalid.
-    const bool ok = (z > 0.0) & (x >= window.x_lo) & (x <= window.x_hi) & (y >= window.y_lo) &
-                    (y <= window.y_hi);
+    const bool ok = ((z > 0.0) | !require_in_front) & (x >= window.x_lo) &
+                    (x <= window.x_hi) & (y >= window.y_lo) & (y <= window.y_hi);
     const double xs = ok ? x : 0.0, ys = ok ? y : 0.0;  // keep the int conversion defined
     const int64_t x0 = std::min<int64_t>(static_cast<int64_t>(xs), x_max);
     const int64_t y0 = std::min<int64_t>(static_cast<int64_t>(ys), y_max);

@@ -7,10 +7,11 @@
 TORCH_LIBRARY(mfdgeo, m) {
   m.def(
       "cost_volume_forward(Tensor target, Tensor sources, Tensor projection, "
-      "Tensor depth_bins, int border) -> (Tensor, Tensor)");
+      "Tensor depth_bins, int border, bool manydepth=False) -> (Tensor, Tensor)");
   m.def(
       "cost_volume_backward(Tensor grad_cost, Tensor target, Tensor sources, "
-      "Tensor projection, Tensor depth_bins, Tensor count, int border) -> (Tensor, Tensor)");
+      "Tensor projection, Tensor depth_bins, Tensor count, int border, bool manydepth=False) "
+      "-> (Tensor, Tensor)");
   m.def(
       "backproject_warp_forward(Tensor source, Tensor depth, Tensor projection, str padding) "
       "-> (Tensor, Tensor)");

@@ -302,19 +302,23 @@ def raw_op_args(requires_grad=False, **case_kwargs):
     )
 
 
-def test_opcheck_forward():
+@pytest.mark.parametrize("manydepth", [False, True])
+def test_opcheck_forward(manydepth):
     for requires_grad in (False, True):
         args = raw_op_args(requires_grad=requires_grad, S=2, C=3, H=6, W=7, D=3)
-        torch.library.opcheck(torch.ops.mfdgeo.cost_volume_forward.default, args)
+        torch.library.opcheck(torch.ops.mfdgeo.cost_volume_forward.default, (*args, manydepth))
 
 
-def test_opcheck_backward():
+@pytest.mark.parametrize("manydepth", [False, True])
+def test_opcheck_backward(manydepth):
     target, sources, projection, bins, border = raw_op_args(S=2, C=3, H=6, W=7, D=3)
-    cost, count = torch.ops.mfdgeo.cost_volume_forward(target, sources, projection, bins, border)
+    cost, count = torch.ops.mfdgeo.cost_volume_forward(
+        target, sources, projection, bins, border, manydepth
+    )
     grad = torch.randn_like(cost)
     torch.library.opcheck(
         torch.ops.mfdgeo.cost_volume_backward.default,
-        (grad, target, sources, projection, bins, count, border),
+        (grad, target, sources, projection, bins, count, border, manydepth),
     )
 
 

@@ -9,12 +9,13 @@ from ._backend import choose_backend
 from ._geometry import projection_matrices
 
 OP = "cost_volume"
+RULES = ("mfdgeo", "manydepth")
 
 
-def normalize_args(target, sources, K, T, depth_bins, K_source, border):
+def normalize_args(target, sources, K, T, depth_bins, K_source, border, rules="mfdgeo"):
     """Checks the arguments of :func:`cost_volume` and returns them in full form:
     target [B, C, H, W], sources [B, S, C, H, W], K [B, 3, 3], K_source
-    [B, S, 3, 3], T [B, S, 4, 4], depth_bins [B, D], border."""
+    [B, S, 3, 3], T [B, S, 4, 4], depth_bins [B, D], border, rules."""
     target = _checks.require_tensor(OP, "target", target)
     if target.dim() != 4:
         _checks.fail_shape(OP, "target", "[B, C, H, W]", target)
@@ -42,40 +43,45 @@ def normalize_args(target, sources, K, T, depth_bins, K_source, border):
     _checks.require_positive(OP, "depth_bins", depth_bins)
     if isinstance(border, bool) or not isinstance(border, int) or border < 0:
         raise ValueError(f"{OP}: argument 'border' must be an int >= 0, got {border!r}")
-    return target, sources, K, K_source, T, depth_bins, border
+    if rules not in RULES:
+        raise ValueError(f"{OP}: argument 'rules' must be one of {RULES}, got {rules!r}")
+    return target, sources, K, K_source, T, depth_bins, border, rules
 
 
 if _loader.HAVE_EXTENSION:
     # The op takes channels-last features: target [B, H, W, C], sources
     # [B, S, H, W, C] (csrc/cost_volume.h).
     @torch.library.register_fake("mfdgeo::cost_volume_forward")
-    def _forward_fake(target, sources, projection, depth_bins, border):
+    def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
         B, H, W, _ = target.shape
         shape = (B, depth_bins.shape[1], H, W)
         cost = torch.empty(shape, dtype=target.dtype, device=target.device)
         return cost, torch.empty(shape, dtype=torch.int32, device=target.device)
 
     @torch.library.register_fake("mfdgeo::cost_volume_backward")
-    def _backward_fake(grad_cost, target, sources, projection, depth_bins, count, border):
+    def _backward_fake(
+        grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
+    ):
         return (
             torch.empty(target.shape, dtype=target.dtype, device=target.device),
             torch.empty(sources.shape, dtype=sources.dtype, device=sources.device),
         )
 
     def _setup_context(ctx, inputs, output):
-        target, sources, projection, depth_bins, border = inputs
+        target, sources, projection, depth_bins, border, manydepth = inputs
         ctx.save_for_backward(target, sources, projection, depth_bins, output[1])
-        ctx.border = border
+        ctx.border, ctx.manydepth = border, manydepth
 
     def _backward(ctx, grad_cost, _grad_count):
         target, sources, projection, depth_bins, count = ctx.saved_tensors
         grad_target, grad_sources = torch.ops.mfdgeo.cost_volume_backward(
-            grad_cost, target, sources, projection, depth_bins, count, ctx.border
+            grad_cost, target, sources, projection, depth_bins, count, ctx.border, ctx.manydepth
         )
         needs = ctx.needs_input_grad
         return (
             grad_target if needs[0] else None,
             grad_sources if needs[1] else None,
+            None,
             None,
             None,
             None,
@@ -86,7 +92,9 @@ if _loader.HAVE_EXTENSION:
     )
 
 
-def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, backend="auto"):
+def cost_volume(
+    target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo", backend="auto"
+):
     """Plane-sweep L1 cost volume of ``target`` against warped ``sources``.
 
     Args:
@@ -100,6 +108,12 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, b
             default ``K``.
         border: matches and target pixels within ``border`` pixels of the
             image edge are invalid.
+        rules: ``"mfdgeo"`` (the rules above) or ``"manydepth"``, ManyDepth's
+            ``match_features``: a match is valid for ``border <= x <= W - border``
+            and ``border <= y <= H - border`` with no behind-camera test, a
+            view counts only where its error is non-zero, the cost is
+            ``sum / (count + 1e-7)``, and a view whose ``T`` is all zeros (no
+            lookup frame) is skipped, so its bins are all missing.
         backend: ``"auto"`` (C++ when built and the inputs are CPU
             float32/float64), ``"cpp"`` or ``"reference"``.
 
@@ -111,14 +125,14 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, b
     Differentiable with respect to ``target`` and ``sources``; ``K``, ``T`` and
     ``depth_bins`` are treated as constants.
     """
-    target, sources, K, K_source, T, depth_bins, border = normalize_args(
-        target, sources, K, T, depth_bins, K_source, border
+    target, sources, K, K_source, T, depth_bins, border, rules = normalize_args(
+        target, sources, K, T, depth_bins, K_source, border, rules
     )
     if choose_backend(OP, backend, target) == "reference":
         from . import reference
 
         return reference.cost_volume(
-            target, sources, K, T, depth_bins, K_source=K_source, border=border
+            target, sources, K, T, depth_bins, K_source=K_source, border=border, rules=rules
         )
     projection = projection_matrices(OP, K.detach(), K_source.detach(), T.detach())
     bins = depth_bins.detach().to(torch.float64)
@@ -126,16 +140,22 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, b
     # for the backward and permutes the channels-last gradients back.
     target_hwc = target.permute(0, 2, 3, 1).contiguous()
     sources_hwc = sources.permute(0, 1, 3, 4, 2).contiguous()
-    return torch.ops.mfdgeo.cost_volume_forward(target_hwc, sources_hwc, projection, bins, border)
+    return torch.ops.mfdgeo.cost_volume_forward(
+        target_hwc, sources_hwc, projection, bins, border, rules == "manydepth"
+    )
 
 
-def postprocess_cost_volume(cost, count, depth_bins):
+def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
     """ManyDepth's post-processing of a cost volume.
 
     Args:
         cost: [B, D, H, W] from :func:`cost_volume`.
         count: [B, D, H, W] from :func:`cost_volume`.
         depth_bins: [D] or [B, D], the bins the volume was built with.
+        rules: ``"manydepth"`` picks the lowest-cost bin as ManyDepth does,
+            the first minimum of the *filled* volume, so that a missing bin
+            before the valid minimum wins a tie with it (a pixel whose valid
+            bins all cost the same); ``"mfdgeo"`` takes valid bins only.
 
     Returns:
         filled [B, D, H, W]: ``cost`` with every bin without a valid match set
@@ -160,12 +180,17 @@ def postprocess_cost_volume(cost, count, depth_bins):
         depth_bins = depth_bins.expand(B, -1)
     if tuple(depth_bins.shape) != (B, D):
         _checks.fail_shape(op, "depth_bins", f"[{D}] or [{B}, {D}]", depth_bins)
+    if rules not in RULES:
+        raise ValueError(f"{op}: argument 'rules' must be one of {RULES}, got {rules!r}")
     missing = count == 0
     # Costs are >= 0 and missing bins hold 0, so the plain max is the max over valid bins.
     filled = torch.where(missing, cost.amax(dim=1, keepdim=True), cost)
     confidence = (~missing).all(dim=1, keepdim=True)
-    masked = torch.where(missing, torch.full_like(cost, float("inf")), cost.detach())
-    lowest = masked.argmin(dim=1, keepdim=True)
-    lowest = torch.where(missing.all(dim=1, keepdim=True), torch.zeros_like(lowest), lowest)
+    if rules == "manydepth":  # argmin returns the first minimum; all-missing pixels -> bin 0
+        lowest = filled.detach().argmin(dim=1, keepdim=True)
+    else:
+        masked = torch.where(missing, torch.full_like(cost, float("inf")), cost.detach())
+        lowest = masked.argmin(dim=1, keepdim=True)
+        lowest = torch.where(missing.all(dim=1, keepdim=True), torch.zeros_like(lowest), lowest)
     bins = depth_bins.to(cost.dtype)[:, :, None, None].expand(-1, -1, *cost.shape[2:])
     return filled, confidence, torch.gather(bins, 1, lowest)

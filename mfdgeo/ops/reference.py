@@ -26,11 +26,12 @@ def to_grid_sample_coords(x: torch.Tensor, y: torch.Tensor, H: int, W: int) -> t
     return torch.stack([2 * x / max(W - 1, 1) - 1, 2 * y / max(H - 1, 1) - 1], dim=-1)
 
 
-def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
+def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo"):
     """Reference of :func:`mfdgeo.ops.cost_volume` (same arguments and results)."""
-    target, sources, K, K_source, T, depth_bins, border = _cost_volume.normalize_args(
-        target, sources, K, T, depth_bins, K_source, border
+    target, sources, K, K_source, T, depth_bins, border, rules = _cost_volume.normalize_args(
+        target, sources, K, T, depth_bins, K_source, border, rules
     )
+    manydepth = rules == "manydepth"
     B, S, C, H, W = sources.shape
     D = depth_bins.shape[1]
     # Half-precision features are matched in float32: coordinates of a few
@@ -43,6 +44,9 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
     pixels = pixel_grid(H, W, dtype, device)
     u, v = pixels[0], pixels[1]
     target_inside = (u >= border) & (u <= W - 1 - border) & (v >= border) & (v <= H - 1 - border)
+    # ManyDepth's window reaches one pixel further and has no behind-camera test.
+    x_hi = min(W - border, W - 1) if manydepth else W - 1 - border
+    y_hi = min(H - border, H - 1) if manydepth else H - 1 - border
     rays = inverse_intrinsics("cost_volume", K) @ pixels  # [B, 3, HW]
     points = depth_bins[:, :, None, None] * rays[:, None]  # [B, D, 3, HW] in the target camera
 
@@ -54,14 +58,10 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
         image = K_source[:, s, None] @ camera
         x = image[:, :, 0] / (image[:, :, 2] + 1e-7)
         y = image[:, :, 1] / (image[:, :, 2] + 1e-7)
-        valid = (
-            (camera[:, :, 2] > 0)
-            & (x >= border)
-            & (x <= W - 1 - border)
-            & (y >= border)
-            & (y <= H - 1 - border)
-            & target_inside
-        )
+        in_front = camera[:, :, 2] > 0
+        if manydepth:  # every point counts; a view with an all-zero T is skipped
+            in_front = (T[:, s] != 0).flatten(1).any(dim=1)[:, None, None]
+        valid = in_front & (x >= border) & (x <= x_hi) & (y >= border) & (y <= y_hi) & target_inside
         # Invalid points (behind the camera: inf or NaN coordinates) are moved
         # off the image so that sampling them reads zeros and passes no NaN.
         x = torch.where(valid, x, torch.full_like(x, -2.0))
@@ -72,9 +72,12 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2):
         ).reshape(B, C, D, H, W)
         error = (target[:, :, None] - warped).abs().mean(dim=1)  # [B, D, H, W]
         valid = valid.reshape(B, D, H, W)
+        if manydepth:  # a view counts only where its error is non-zero
+            valid = valid & (error > 0)
         cost_sum = cost_sum + torch.where(valid, error, torch.zeros_like(error))
         count = count + valid.to(torch.int32)
-    return (cost_sum / count.clamp(min=1).to(dtype)).to(out_dtype), count
+    divisor = count.to(dtype) + 1e-7 if manydepth else count.clamp(min=1).to(dtype)
+    return (cost_sum / divisor).to(out_dtype), count
 
 
 def _clamp_like_grid_sample(x: torch.Tensor, low: float, high: float) -> torch.Tensor:

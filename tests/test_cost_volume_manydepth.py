@@ -1,0 +1,218 @@
+"""cost_volume(rules="manydepth"): ManyDepth's matching rules, in both
+backends, against a plain-torch transcription of ManyDepth's matching written
+here from its behaviour (ResnetEncoderMatching.match_features and the
+post-processing of its forward)."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+from conftest import intrinsics, random_poses
+
+import mfdgeo.ops as ops
+
+requires_cpp = pytest.mark.skipif(
+    not ops._loader.HAVE_EXTENSION, reason="C++ extension not available"
+)
+BACKENDS = [pytest.param("cpp", marks=requires_cpp), "reference"]
+
+
+def manydepth_matching(current, lookups, poses, K, bins):
+    """ManyDepth's plane sweep, one batch item at a time as it runs.
+
+    current [B, C, h, w]; lookups [B, S, C, h, w]; poses [B, S, 4, 4]
+    (target -> lookup camera); K [B, 3, 3] at the matching resolution; bins
+    [D]. Returns (cost [B, D, h, w] after missing bins are set to the pixel's
+    maximum, raw cost, counts, confidence [B, h, w] bool, lowest-cost bin index
+    [B, h, w])."""
+    B, S, C, h, w = lookups.shape
+    D = bins.shape[0]
+    dtype = current.dtype
+    K4 = torch.eye(4, dtype=dtype).repeat(B, 1, 1)
+    K4[:, :3, :3] = K
+    inv_K4 = torch.linalg.inv(K4)
+    v, u = torch.meshgrid(torch.arange(h, dtype=dtype), torch.arange(w, dtype=dtype), indexing="ij")
+    pixels = torch.stack([u.flatten(), v.flatten(), torch.ones(h * w, dtype=dtype)])  # [3, hw]
+    filled_all, raw_all, count_all, confidence_all, argmin_all = [], [], [], [], []
+    for b in range(B):
+        cost = torch.zeros(D, h, w, dtype=dtype)
+        counts = torch.zeros(D, h, w, dtype=dtype)
+        # BackprojectDepth: depth * K^-1 [u, v, 1], made homogeneous, one per bin.
+        rays = inv_K4[b, :3, :3] @ pixels
+        world = torch.cat([bins[:, None, None] * rays, torch.ones(D, 1, h * w, dtype=dtype)], 1)
+        for s in range(S):
+            pose = poses[b, s]
+            if pose.sum() == 0:  # a missing lookup frame
+                continue
+            # Project3D: P = (K T)[:3], normalised grid coordinates.
+            P = (K4[b] @ pose)[:3]
+            cam = P @ world  # [D, 3, hw]
+            pix = cam[:, :2] / (cam[:, 2:3] + 1e-7)
+            pix = pix.reshape(D, 2, h, w).permute(0, 2, 3, 1).clone()
+            pix[..., 0] /= w - 1
+            pix[..., 1] /= h - 1
+            grid = (pix - 0.5) * 2
+            lookup = lookups[b, s][None].repeat(D, 1, 1, 1)
+            warped = F.grid_sample(
+                lookup, grid, mode="bilinear", padding_mode="zeros", align_corners=True
+            )
+            x = (grid[..., 0] / 2 + 0.5) * (w - 1)
+            y = (grid[..., 1] / 2 + 0.5) * (h - 1)
+            edge = ((x >= 2) & (x <= w - 2) & (y >= 2) & (y <= h - 2)).to(dtype)
+            current_mask = torch.zeros_like(edge)
+            current_mask[:, 2:-2, 2:-2] = 1
+            edge = edge * current_mask
+            diffs = (warped - current[b : b + 1]).abs().mean(1) * edge
+            cost = cost + diffs
+            counts = counts + (diffs > 0).to(dtype)
+        cost = cost / (counts + 1e-7)
+        missing = (cost == 0).to(dtype)
+        filled = cost * (1 - missing) + cost.max(0)[0][None] * missing
+        confidence = ((filled * (1 - missing)) > 0).sum(0) == D
+        viz = filled.clone()
+        viz[viz == 0] = 100
+        argmin_all.append(viz.min(0)[1])
+        filled_all.append(filled)
+        raw_all.append(cost)
+        count_all.append(counts)
+        confidence_all.append(confidence)
+    stack = torch.stack
+    return (
+        stack(filled_all),
+        stack(raw_all),
+        stack(count_all),
+        stack(confidence_all),
+        stack(argmin_all),
+    )
+
+
+def make_case(B=2, S=1, C=6, h=12, w=16, D=24, seed=0, max_translation=0.4, zero_views=()):
+    g = torch.Generator().manual_seed(seed)
+    current = torch.randn(B, C, h, w, generator=g, dtype=torch.float64)
+    lookups = torch.randn(B, S, C, h, w, generator=g, dtype=torch.float64)
+    K = intrinsics(h, w).expand(B, 3, 3).clone()
+    T = random_poses(B, S, g, max_translation=max_translation)
+    for b, s in zero_views:
+        T[b, s] = 0
+    bins = torch.linspace(0.3, 12.0, D, dtype=torch.float64)
+    return current, lookups, K, T, bins
+
+
+CASES = {
+    "one_view": {},
+    "two_views": {"S": 2, "seed": 1},
+    "large_motion": {"S": 2, "max_translation": 3.0, "seed": 2},
+    "zero_pose_sample": {"B": 3, "zero_views": [(1, 0)], "seed": 3},
+    "zero_pose_one_of_two": {"S": 2, "zero_views": [(0, 1)], "seed": 4},
+    "odd_sizes": {"h": 9, "w": 13, "C": 3, "D": 7, "seed": 5},
+}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("name", list(CASES))
+def test_matches_manydepth_matching(name, backend):
+    current, lookups, K, T, bins = make_case(**CASES[name])
+    filled_md, raw_md, counts_md, confidence_md, argmin_md = manydepth_matching(
+        current, lookups, T, K, bins
+    )
+    cost, count = ops.cost_volume(current, lookups, K, T, bins, rules="manydepth", backend=backend)
+    torch.testing.assert_close(count.to(torch.float64), counts_md, rtol=0, atol=0)
+    torch.testing.assert_close(cost, raw_md, rtol=1e-12, atol=1e-12)
+    filled, confidence, lowest = ops.postprocess_cost_volume(cost, count, bins, rules="manydepth")
+    torch.testing.assert_close(filled, filled_md, rtol=1e-12, atol=1e-12)
+    assert torch.equal(confidence[:, 0], confidence_md)
+    assert torch.equal(lowest[:, 0], bins[argmin_md])
+
+
+def test_rules_differ_where_manydepth_differs():
+    """The case is chosen so that each of ManyDepth's rules matters: without
+    the rule flag the volumes differ (otherwise the test above proves nothing)."""
+    current, lookups, K, T, bins = make_case(S=2, max_translation=3.0, seed=2)
+    ours, ours_count = ops.cost_volume(current, lookups, K, T, bins, backend="reference")
+    md, md_count = ops.cost_volume(current, lookups, K, T, bins, rules="manydepth")
+    assert (md_count > ours_count).any()  # the wider window and no behind-camera test
+    assert not torch.equal(ours, md)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_zero_pose_sample_is_all_missing_and_accepted(backend):
+    current, lookups, K, T, bins = make_case(B=2, S=1, zero_views=[(0, 0)])
+    cost, count = ops.cost_volume(current, lookups, K, T, bins, rules="manydepth", backend=backend)
+    assert count[0].sum() == 0 and cost[0].abs().sum() == 0
+    assert count[1].sum() > 0
+    _, confidence, _ = ops.postprocess_cost_volume(cost, count, bins, rules="manydepth")
+    assert not confidence[0].any()
+
+
+@requires_cpp
+def test_view_with_zero_error_is_not_counted():
+    """An all-zero target against an all-zero first source: every valid match
+    of that view has error exactly 0, which ManyDepth does not count."""
+    _, _, K, T2, bins = make_case(B=1, S=2, D=4)
+    current = torch.zeros(1, 6, 12, 16, dtype=torch.float64)
+    second = torch.randn(1, 6, 12, 16, dtype=torch.float64)
+    sources = torch.stack([torch.zeros_like(current), second], 1)
+    T2[:, 1] = T2[:, 0]  # both views see the same pixels
+    for backend in ("cpp", "reference"):
+        cost, count = ops.cost_volume(current, sources, K, T2, bins, rules="manydepth",
+                                      backend=backend)  # fmt: skip
+        plain, plain_count = ops.cost_volume(current, sources, K, T2, bins, backend=backend)
+        inside = plain_count[0, 0] > 0
+        assert (count[0, 0][inside] == 1).all() and (plain_count[0, 0][inside] == 2).all()
+        # ManyDepth averages over the one counted view: the second's error.
+        torch.testing.assert_close(cost[0, 0][inside], 2 * plain[0, 0][inside] / (1 + 2e-7))
+
+
+@requires_cpp
+@pytest.mark.parametrize("name", ["two_views", "zero_pose_one_of_two"])
+def test_cpp_gradients_match_reference(name):
+    current, lookups, K, T, bins = make_case(**CASES[name])
+    grads = {}
+    for backend in ("cpp", "reference"):
+        t, s = current.clone().requires_grad_(), lookups.clone().requires_grad_()
+        cost, _ = ops.cost_volume(t, s, K, T, bins, rules="manydepth", backend=backend)
+        weight = torch.linspace(-1, 1, cost.numel(), dtype=cost.dtype).reshape(cost.shape)
+        (cost * weight).sum().backward()
+        grads[backend] = (t.grad, s.grad)
+    for a, b in zip(grads["cpp"], grads["reference"], strict=True):
+        assert a.abs().sum() > 0
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+@requires_cpp
+def test_gradcheck_manydepth_rules():
+    current, lookups, K, T, bins = make_case(B=1, S=2, C=2, h=8, w=9, D=3, seed=7)
+    t, s = current.requires_grad_(), lookups.requires_grad_()
+
+    def cost(t, s):
+        return ops.cost_volume(t, s, K, T, bins, rules="manydepth", backend="cpp")[0]
+
+    assert torch.autograd.gradcheck(cost, (t, s), eps=1e-6, atol=1e-7)
+
+
+@requires_cpp
+def test_float32_matches_float64():
+    current, lookups, K, T, bins = make_case(S=2, seed=8)
+    cost64, count64 = ops.cost_volume(current, lookups, K, T, bins, rules="manydepth")
+    cost32, count32 = ops.cost_volume(current.float(), lookups.float(), K.float(), T.float(),
+                                      bins.float(), rules="manydepth")  # fmt: skip
+    assert torch.equal(count32, count64)
+    torch.testing.assert_close(cost32.double(), cost64, rtol=1e-5, atol=1e-6)
+
+
+def test_unknown_rules_are_refused():
+    current, lookups, K, T, bins = make_case()
+    with pytest.raises(ValueError, match="'rules'"):
+        ops.cost_volume(current, lookups, K, T, bins, rules="ManyDepth")
+    cost, count = ops.cost_volume(current, lookups, K, T, bins)
+    with pytest.raises(ValueError, match="'rules'"):
+        ops.postprocess_cost_volume(cost, count, bins, rules="other")
+
+
+def test_postprocess_manydepth_tie_rule():
+    """One valid bin: ManyDepth's argmin over the filled volume returns the
+    first bin (a missing bin filled with the same value); ours the valid bin."""
+    cost = torch.tensor([0.0, 0.0, 0.5, 0.0]).reshape(1, 4, 1, 1)
+    count = (cost > 0).to(torch.int32)
+    bins = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    assert ops.postprocess_cost_volume(cost, count, bins)[2].item() == 3.0
+    assert ops.postprocess_cost_volume(cost, count, bins, rules="manydepth")[2].item() == 1.0
