@@ -10,7 +10,7 @@ import mfdgeo.ops as ops
 from mfdgeo.geometry import scale_intrinsics
 
 from .decoders import DepthDecoder
-from .fusion import MultiScaleFusion
+from .fusion import F12_CHANNELS, F32_CHANNELS, MultiScaleFusion
 from .layers import check_size
 from .resnet import ResNet18Encoder
 
@@ -18,7 +18,7 @@ from .resnet import ResNet18Encoder
 def linear_bins(
     min_depth, max_depth, num_bins: int, batch: int, like: torch.Tensor
 ) -> torch.Tensor:
-    """[B, D] bins ``min + i (max - min) / (D - 1)`` (the paper's Eq. 5), from
+    """[B, D] bins ``min + i (max - min) / (D - 1)`` (the paper's Eq. 6), from
     floats or [B] tensors."""
     lo = torch.as_tensor(min_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
     hi = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
@@ -30,27 +30,35 @@ class MultiFrameDepthNet(nn.Module):
     """ResNet-18 split in two around a plane-sweep cost volume.
 
     N_f (conv1 .. layer1) encodes target and source frames to F_1 (1/2) and
-    F_2 (1/4, 64 channels); the fusion block turns them into F_ms (128
-    channels; ``fusion=False`` matches F_2 alone, ManyDepth's choice and the
-    ablation). The cost volume of the target's features against the source
-    views over ``num_depth_bins`` linear bins, after ManyDepth's
+    F_2 (1/4, 64 channels). The fusion block turns them into F_ms (Sec. 3.2.2),
+    the texture feature of the network: it is matched against the source
+    views' F_ms over ``num_depth_bins`` linear bins (Eq. 6) and also enters
+    the reduce convolution beside the cost volume. ``fusion=False`` puts F_2
+    in both places, exactly as ManyDepth. The cost volume, after ManyDepth's
     post-processing (missing bins filled, volume zeroed where not every bin
-    was valid), is concatenated with the target's F_2, reduced to 64 channels
-    (3x3 conv + ReLU) and passed through N_e (layer2 .. layer4) and
-    Monodepth2's decoder.
+    was valid), is concatenated with the texture feature, reduced to 64
+    channels (3x3 conv + ReLU) and passed through N_e (layer2 .. layer4) and
+    Monodepth2's decoder, whose 1/4-resolution skip is the pre-matching F_2
+    (ManyDepth hands its decoder ``layer1``'s output).
 
     Args:
+        fusion_channels: widths of F_12 and F_32 (F_ms has 64 + their sum).
         cost_volume_grad: let gradients flow through the cost volume into the
-            feature encoder and the fusion block (ManyDepth builds it without
-            gradients; ``False`` does the same).
+            feature encoder and the fusion block. ``False`` builds it without
+            gradients, as ManyDepth does; the texture features still learn
+            through the reduce convolution.
         cost_volume_backend: ``backend`` of :func:`mfdgeo.ops.cost_volume`.
+        matching: ``"mfdgeo"`` (the project's rules) or ``"manydepth"``
+            (ManyDepth's ``match_features``, to reproduce its checkpoints):
+            ``rules`` of :func:`mfdgeo.ops.cost_volume`.
 
     forward(target [B, 3, H, W], sources [B, S, 3, H, W] (or [B, 3, H, W]),
     K [B, 3, 3] at full resolution, T [B, S, 4, 4] target -> source (treated
-    as constants), min_depth, max_depth (floats or [B]), zero_cost_volume
-    [B] bool (samples whose cost volume is zeroed: the augmentation)) ->
+    as constants; an all-zero T means "no lookup frame" under ManyDepth's
+    matching), min_depth, max_depth (floats or [B]), zero_cost_volume [B]
+    bool (samples whose cost volume is zeroed: the augmentation)) ->
     {("disp", s): [B, 1, H / 2**s, W / 2**s], "lowest_cost": [B, 1, H/4, W/4]
-    depth, "confidence": [B, 1, H/4, W/4] bool}.
+    depth (ManyDepth returns its inverse), "confidence": [B, 1, H/4, W/4] bool}.
     """
 
     def __init__(
@@ -59,27 +67,40 @@ class MultiFrameDepthNet(nn.Module):
         fusion: bool = True,
         cost_volume_grad: bool = True,
         cost_volume_backend: str = "auto",
+        matching: str = "mfdgeo",
+        fusion_channels: tuple[int, int] = (F12_CHANNELS, F32_CHANNELS),
         scales=(0, 1, 2, 3),
         weights=None,
     ):
         super().__init__()
+        if matching not in ops.COST_VOLUME_RULES:
+            raise ValueError(
+                f"MultiFrameDepthNet: argument 'matching' must be one of "
+                f"{ops.COST_VOLUME_RULES}, got {matching!r}"
+            )
         self.num_depth_bins = num_depth_bins
         self.cost_volume_grad = cost_volume_grad
         self.cost_volume_backend = cost_volume_backend
+        self.matching = matching
         self.encoder = ResNet18Encoder(weights=weights)
-        self.fusion = MultiScaleFusion() if fusion else None
+        f2_channels = self.encoder.num_ch_enc[1]
+        self.fusion = None
+        if fusion:
+            c12, c32 = fusion_channels
+            self.fusion = MultiScaleFusion(self.encoder.num_ch_enc[0], f2_channels, c12, c32)
+        texture_channels = f2_channels if self.fusion is None else self.fusion.out_channels
         self.reduce = nn.Sequential(
-            nn.Conv2d(64 + num_depth_bins, 64, 3, 1, 1), nn.ReLU(inplace=True)
+            nn.Conv2d(texture_channels + num_depth_bins, f2_channels, 3, 1, 1),
+            nn.ReLU(inplace=True),
         )
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, scales)
 
     def texture_features(self, images: torch.Tensor):
-        """N_f: (F_1 [.., 64, H/2, W/2], F_2 [.., 64, H/4, W/4])."""
+        """N_f and the fusion block: (F_1 [.., 64, H/2, W/2], F_2 [.., 64, H/4, W/4],
+        F_ms (F_2 itself without fusion) [.., C, H/4, W/4])."""
         f1 = self.encoder.stem(images)
-        return f1, self.encoder.layer1(self.encoder.maxpool(f1))
-
-    def matching_features(self, f1: torch.Tensor, f2: torch.Tensor) -> torch.Tensor:
-        return f2 if self.fusion is None else self.fusion(f1, f2)
+        f2 = self.encoder.layer1(self.encoder.maxpool(f1))
+        return f1, f2, (f2 if self.fusion is None else self.fusion(f1, f2))
 
     def forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume=None) -> dict:
         check_size(type(self).__name__, target)
@@ -91,26 +112,27 @@ class MultiFrameDepthNet(nn.Module):
                 f"{type(self).__name__}: 'sources' must be [B, S, 3, H, W] like 'target' "
                 f"{list(target.shape)}, got {list(sources.shape)}"
             )
-        f1, f2 = self.texture_features(target)
-        source_f1, source_f2 = self.texture_features(sources.flatten(0, 1))
+        f1, f2, texture = self.texture_features(target)
         bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, f2)
         K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
         with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
-            match_target = self.matching_features(f1, f2)
-            match_sources = self.matching_features(source_f1, source_f2)
+            match_sources = self.texture_features(sources.flatten(0, 1))[2]
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
+            match_target = texture if self.cost_volume_grad else texture.detach()
             cost, count = ops.cost_volume(
                 match_target, match_sources, K_quarter, T.detach(), bins,
-                backend=self.cost_volume_backend,
+                rules=self.matching, backend=self.cost_volume_backend,
             )  # fmt: skip
-            filled, confidence, lowest_cost = ops.postprocess_cost_volume(cost, count, bins)
+            filled, confidence, lowest_cost = ops.postprocess_cost_volume(
+                cost, count, bins, rules=self.matching
+            )
         volume = filled * confidence
         if zero_cost_volume is not None:
             volume = volume * (~zero_cost_volume.bool()).to(volume.dtype).reshape(B, 1, 1, 1)
-        x = self.reduce(torch.cat([f2, volume], dim=1))
+        x = self.reduce(torch.cat([texture, volume], dim=1))
         f3 = self.encoder.layer2(x)
         f4 = self.encoder.layer3(f3)
-        outputs = self.decoder([f1, x, f3, f4, self.encoder.layer4(f4)])
+        outputs = self.decoder([f1, f2, f3, f4, self.encoder.layer4(f4)])
         outputs["lowest_cost"] = lowest_cost
         outputs["confidence"] = confidence
         return outputs

@@ -142,17 +142,70 @@ def test_every_parameter_gets_a_gradient_from_the_finest_disparity():
         assert param.grad is not None and param.grad.abs().sum() > 0, name
 
 
-def test_fusion_block_learns_only_through_the_cost_volume_gradient():
+def test_fusion_learns_through_the_depth_path_without_cost_volume_gradients():
+    """F_ms feeds the reduce convolution, so the fusion block learns even when
+    the cost volume is built without gradients (ManyDepth's choice); only then
+    do the source frames get no gradient."""
     target, sources, K, T = small_inputs()
     for grad_on in (True, False):
         torch.manual_seed(0)
         net = MultiFrameDepthNet(num_depth_bins=16, cost_volume_grad=grad_on)
-        net(target, sources, K, T, 0.5, 20.0)[("disp", 0)].mean().backward()
-        grads = [p.grad for p in net.fusion.parameters()]
+        leaf = sources.clone().requires_grad_()
+        net(target, leaf, K, T, 0.5, 20.0)[("disp", 0)].mean().backward()
+        fusion = list(net.fusion.named_parameters())
+        assert len(fusion) == 21
+        for name, param in fusion:
+            assert param.grad is not None and param.grad.abs().sum() > 0, (grad_on, name)
         if grad_on:
-            assert all(g is not None and g.abs().sum() > 0 for g in grads)
+            assert leaf.grad is not None and leaf.grad.abs().sum() > 0
         else:
-            assert all(g is None for g in grads)
+            assert leaf.grad is None
+
+
+def test_texture_feature_feeds_matching_and_reduce_and_decoder_skips_pre_matching_f2():
+    target, sources, K, T = small_inputs()
+    for fusion, texture_channels in ((True, 128), (False, 64)):
+        torch.manual_seed(0)
+        net = MultiFrameDepthNet(num_depth_bins=16, fusion=fusion).eval()
+        assert net.reduce[0].in_channels == texture_channels + 16
+        seen = {}
+        net.reduce.register_forward_hook(lambda m, args, out: seen.update(reduce=args[0]))
+        net.decoder.register_forward_hook(lambda m, args, out: seen.update(skips=args[0]))
+        with torch.no_grad():
+            net(target, sources, K, T, 0.5, 20.0)
+            f1, f2, texture = net.texture_features(target)
+        assert texture.shape[1] == texture_channels
+        assert torch.equal(seen["reduce"][:, :texture_channels], texture)
+        assert torch.equal(seen["skips"][0], f1) and torch.equal(seen["skips"][1], f2)
+        assert torch.equal(texture[:, :64], f2)  # F_ms = F_2 + F_12 + F_32
+
+
+def test_fusion_widths_are_constructor_arguments():
+    net = MultiFrameDepthNet(num_depth_bins=8, fusion_channels=(16, 8)).eval()
+    assert net.fusion.out_channels == 64 + 16 + 8
+    assert net.reduce[0].in_channels == 88 + 8
+    target, sources, K, T = small_inputs(B=1)
+    with torch.no_grad():
+        assert net(target, sources, K, T, 0.5, 20.0)[("disp", 0)].shape == (1, 1, 64, 96)
+    assert MultiFrameDepthNet().fusion.out_channels == 128  # the documented 32 / 32
+    with pytest.raises(ValueError, match="'matching'"):
+        MultiFrameDepthNet(matching="ManyDepth")
+
+
+def test_manydepth_matching_accepts_a_zero_pose_as_no_lookup_frame():
+    """Under ManyDepth's matching an all-zero pose leaves the volume all
+    missing, so that sample's output equals the zero-cost-volume one."""
+    target, sources, K, T = small_inputs()
+    torch.manual_seed(0)
+    net = MultiFrameDepthNet(num_depth_bins=16, fusion=False, matching="manydepth").eval()
+    T_missing = T.clone()
+    T_missing[0] = 0
+    with torch.no_grad():
+        missing = net(target, sources, K, T_missing, 0.5, 20.0)
+        zeroed = net(target, sources, K, T, 0.5, 20.0, zero_cost_volume=torch.tensor([True, False]))
+    assert not missing["confidence"][0].any() and missing["confidence"][1].any()
+    for s in range(4):
+        torch.testing.assert_close(missing[("disp", s)], zeroed[("disp", s)], rtol=0, atol=0)
 
 
 def test_cpp_and_reference_cost_volume_give_the_same_network_output():
@@ -176,10 +229,12 @@ def test_zero_cost_volume_augmentation_and_per_sample_ranges():
         plain = net(target, sources, K, T, 0.5, 20.0)
         zeroed = net(target, sources, K, T, 0.5, 20.0, zero_cost_volume=torch.tensor([True, False]))
         ranges = net(target, sources, K, T, torch.tensor([0.5, 1.0]), torch.tensor([20.0, 30.0]))
-    assert not torch.allclose(zeroed[("disp", 0)][0], plain[("disp", 0)][0])
+    # At initialisation the volume reaches the disparity only through layer2 ..
+    # layer4 (the 1/4 skip is the pre-matching F_2), so its effect is small.
+    assert (zeroed[("disp", 0)][0] - plain[("disp", 0)][0]).abs().max() > 1e-6
     assert torch.equal(zeroed[("disp", 0)][1], plain[("disp", 0)][1])
     assert torch.equal(ranges[("disp", 0)][0], plain[("disp", 0)][0])
-    assert not torch.allclose(ranges[("disp", 0)][1], plain[("disp", 0)][1])
+    assert (ranges[("disp", 0)][1] - plain[("disp", 0)][1]).abs().max() > 1e-6
     assert ranges["lowest_cost"][1].min() >= 1.0 and plain["lowest_cost"].max() <= 20.0
 
 

@@ -8,6 +8,7 @@ float32/float64 inputs when the extension is available.
 
 from . import _loader
 from ._backproject_warp import backproject_warp
+from ._cost_volume import RULES as COST_VOLUME_RULES
 from ._cost_volume import cost_volume, postprocess_cost_volume
 from ._loader import BackendInfo
 from ._ssim import photometric_error, ssim
@@ -21,6 +22,7 @@ def backend_info() -> BackendInfo:
 from . import reference  # noqa: E402  (imports the op modules above)
 
 __all__ = [
+    "COST_VOLUME_RULES",
     "BackendInfo",
     "backend_info",
     "backproject_warp",
