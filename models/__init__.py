@@ -3,6 +3,7 @@
 from .decoders import DepthDecoder, PoseDecoder
 from .fusion import MultiScaleFusion
 from .hrnet import HRNet18Encoder
+from .manydepth import load_manydepth, save_manydepth
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
 from .resnet import ResNet18Encoder
@@ -17,4 +18,6 @@ __all__ = [
     "PoseNet",
     "ResNet18Encoder",
     "SingleFrameDepthNet",
+    "load_manydepth",
+    "save_manydepth",
 ]

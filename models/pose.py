@@ -17,13 +17,14 @@ class PoseNet(nn.Module):
 
     As Monodepth2, the frames enter in temporal order: for a source before
     the target (``source_offset < 0``) the network sees (source, target) and
-    its output is inverted.
+    its output is inverted. Only the decoder's first predicted frame is used.
     """
 
-    def __init__(self, weights=None):
+    def __init__(self, weights=None, num_frames_to_predict_for: int = 1):
         super().__init__()
         self.encoder = ResNet18Encoder(num_input_images=2, weights=weights)
-        self.decoder = PoseDecoder(self.encoder.num_ch_enc, num_frames_to_predict_for=1)
+        # ManyDepth's decoder predicts 2 frames and uses the first; 1 is enough here.
+        self.decoder = PoseDecoder(self.encoder.num_ch_enc, num_frames_to_predict_for)
 
     def pose_vectors(self, first: torch.Tensor, second: torch.Tensor):
         """Axis-angle and translation [B, 3] each, for frames in temporal order."""

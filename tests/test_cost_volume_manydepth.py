@@ -1,12 +1,11 @@
 """cost_volume(rules="manydepth"): ManyDepth's matching rules, in both
-backends, against a plain-torch transcription of ManyDepth's matching written
-here from its behaviour (ResnetEncoderMatching.match_features and the
-post-processing of its forward)."""
+backends, against the plain-torch transcription of ManyDepth's matching in
+manydepth_reference.py."""
 
 import pytest
 import torch
-import torch.nn.functional as F
 from conftest import intrinsics, random_poses
+from manydepth_reference import manydepth_matching
 
 import mfdgeo.ops as ops
 
@@ -14,75 +13,6 @@ requires_cpp = pytest.mark.skipif(
     not ops._loader.HAVE_EXTENSION, reason="C++ extension not available"
 )
 BACKENDS = [pytest.param("cpp", marks=requires_cpp), "reference"]
-
-
-def manydepth_matching(current, lookups, poses, K, bins):
-    """ManyDepth's plane sweep, one batch item at a time as it runs.
-
-    current [B, C, h, w]; lookups [B, S, C, h, w]; poses [B, S, 4, 4]
-    (target -> lookup camera); K [B, 3, 3] at the matching resolution; bins
-    [D]. Returns (cost [B, D, h, w] after missing bins are set to the pixel's
-    maximum, raw cost, counts, confidence [B, h, w] bool, lowest-cost bin index
-    [B, h, w])."""
-    B, S, C, h, w = lookups.shape
-    D = bins.shape[0]
-    dtype = current.dtype
-    K4 = torch.eye(4, dtype=dtype).repeat(B, 1, 1)
-    K4[:, :3, :3] = K
-    inv_K4 = torch.linalg.inv(K4)
-    v, u = torch.meshgrid(torch.arange(h, dtype=dtype), torch.arange(w, dtype=dtype), indexing="ij")
-    pixels = torch.stack([u.flatten(), v.flatten(), torch.ones(h * w, dtype=dtype)])  # [3, hw]
-    filled_all, raw_all, count_all, confidence_all, argmin_all = [], [], [], [], []
-    for b in range(B):
-        cost = torch.zeros(D, h, w, dtype=dtype)
-        counts = torch.zeros(D, h, w, dtype=dtype)
-        # BackprojectDepth: depth * K^-1 [u, v, 1], made homogeneous, one per bin.
-        rays = inv_K4[b, :3, :3] @ pixels
-        world = torch.cat([bins[:, None, None] * rays, torch.ones(D, 1, h * w, dtype=dtype)], 1)
-        for s in range(S):
-            pose = poses[b, s]
-            if pose.sum() == 0:  # a missing lookup frame
-                continue
-            # Project3D: P = (K T)[:3], normalised grid coordinates.
-            P = (K4[b] @ pose)[:3]
-            cam = P @ world  # [D, 3, hw]
-            pix = cam[:, :2] / (cam[:, 2:3] + 1e-7)
-            pix = pix.reshape(D, 2, h, w).permute(0, 2, 3, 1).clone()
-            pix[..., 0] /= w - 1
-            pix[..., 1] /= h - 1
-            grid = (pix - 0.5) * 2
-            lookup = lookups[b, s][None].repeat(D, 1, 1, 1)
-            warped = F.grid_sample(
-                lookup, grid, mode="bilinear", padding_mode="zeros", align_corners=True
-            )
-            x = (grid[..., 0] / 2 + 0.5) * (w - 1)
-            y = (grid[..., 1] / 2 + 0.5) * (h - 1)
-            edge = ((x >= 2) & (x <= w - 2) & (y >= 2) & (y <= h - 2)).to(dtype)
-            current_mask = torch.zeros_like(edge)
-            current_mask[:, 2:-2, 2:-2] = 1
-            edge = edge * current_mask
-            diffs = (warped - current[b : b + 1]).abs().mean(1) * edge
-            cost = cost + diffs
-            counts = counts + (diffs > 0).to(dtype)
-        cost = cost / (counts + 1e-7)
-        missing = (cost == 0).to(dtype)
-        filled = cost * (1 - missing) + cost.max(0)[0][None] * missing
-        confidence = ((filled * (1 - missing)) > 0).sum(0) == D
-        viz = filled.clone()
-        viz[viz == 0] = 100
-        argmin_all.append(viz.min(0)[1])
-        filled_all.append(filled)
-        raw_all.append(cost)
-        count_all.append(counts)
-        confidence_all.append(confidence)
-    stack = torch.stack
-    return (
-        stack(filled_all),
-        stack(raw_all),
-        stack(count_all),
-        stack(confidence_all),
-        stack(argmin_all),
-    )
 
 
 def make_case(B=2, S=1, C=6, h=12, w=16, D=24, seed=0, max_translation=0.4, zero_views=()):

@@ -169,8 +169,12 @@ def test_texture_feature_feeds_matching_and_reduce_and_decoder_skips_pre_matchin
         net = MultiFrameDepthNet(num_depth_bins=16, fusion=fusion).eval()
         assert net.reduce[0].in_channels == texture_channels + 16
         seen = {}
-        net.reduce.register_forward_hook(lambda m, args, out: seen.update(reduce=args[0]))
-        net.decoder.register_forward_hook(lambda m, args, out: seen.update(skips=args[0]))
+
+        def keep(name, seen=seen):
+            return lambda module, args, out: seen.update({name: args[0]})
+
+        net.reduce.register_forward_hook(keep("reduce"))
+        net.decoder.register_forward_hook(keep("skips"))
         with torch.no_grad():
             net(target, sources, K, T, 0.5, 20.0)
             f1, f2, texture = net.texture_features(target)
