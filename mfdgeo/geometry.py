@@ -110,7 +110,8 @@ def intrinsics_pyramid(K_normalized: torch.Tensor, width: int, height: int, num_
 def depth_bins(min_depth: float, max_depth: float, num_bins: int = 96, mode: str = "linear"):
     """[num_bins] depth hypotheses from ``min_depth`` to ``max_depth``.
 
-    ``"linear"`` (the paper, ManyDepth's default) spaces depths evenly;
+    ``"linear"`` (the paper's Eq. 6, ``d_i = d_min + i (d_max - d_min) / (D - 1)``;
+    ManyDepth's default) spaces depths evenly;
     ``"inverse"`` spaces inverse depths evenly (ManyDepth's option), denser
     near the camera. Both are increasing.
     """
@@ -127,15 +128,33 @@ def depth_bins(min_depth: float, max_depth: float, num_bins: int = 96, mode: str
     raise ValueError(f"depth_bins: argument 'mode' must be 'linear' or 'inverse', got {mode!r}")
 
 
+def _default_all_reduce(stats: torch.Tensor):
+    """Sums ``stats`` over the default process group when there is one."""
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        dist.all_reduce(stats, op=dist.ReduceOp.SUM)
+    return stats
+
+
 class AdaptiveDepthRange:
     """ManyDepth's adaptive depth range of the cost volume.
 
     Each training step, the teacher's depths update the range: each image's
     minimum and maximum, averaged over the batch, widened to
-    ``min = max(min_depth, 0.9 * min)`` and ``max = 1.1 * max``, then tracked
+    ``min = max(floor, 0.9 * min)`` and ``max = 1.1 * max``, then tracked
     with ``range = momentum * range + (1 - momentum) * new`` (momentum 0.99),
     starting at (0.1, 10). Frozen, it no longer moves (ManyDepth freezes it
-    with the teacher, after ``freeze_teacher_epoch``).
+    with the teacher, after ``freeze_teacher_epoch``); :meth:`unfreeze`
+    resumes the updates from the frozen range. The paper (Sec. 4.2.1) keeps
+    the range fixed while the teacher and pose net are frozen; on Cityscapes
+    they are frozen after 14000 steps and unfrozen for the last 5 epochs.
+
+    In distributed training the batch is the union of every rank's batch:
+    the per-image minima and maxima are averaged over all ranks' images
+    before the widening and the EMA, so every rank tracks the same range
+    (see :meth:`update`). Every rank must then call :meth:`update` at the
+    same steps, as it calls the backward pass.
     """
 
     def __init__(
@@ -152,29 +171,72 @@ class AdaptiveDepthRange:
         self.frozen = False
 
     @torch.no_grad()
-    def update(self, depth: torch.Tensor) -> tuple[float, float]:
+    def update(self, depth: torch.Tensor, all_reduce="auto") -> tuple[float, float]:
         """Moves the range towards that of ``depth`` [B, 1, H, W] (unless
-        frozen); returns the current (min, max)."""
+        frozen); returns the current (min, max).
+
+        Args:
+            depth: [B, ...] the teacher's depths; B may be 0 on a rank when
+                other ranks have images.
+            all_reduce: how the batch statistics are combined across
+                processes before the EMA. ``"auto"``: summed over the default
+                process group with ``torch.distributed.all_reduce`` when
+                ``torch.distributed`` is available and initialised, this
+                process's batch otherwise. ``None``: this process's batch
+                only. A callable: called with a float64 tensor [3] on
+                ``depth``'s device, ``(sum of per-image minima, sum of
+                per-image maxima, number of images)``, it returns the sum over
+                processes or sums in place and returns None (so
+                ``functools.partial(torch.distributed.all_reduce, group=g)``
+                works). Summing counts, not averaging means, keeps the result
+                the mean over all images when ranks have different batch sizes.
+        """
         if self.frozen:
             return self.min_depth, self.max_depth
-        if depth.dim() < 2 or depth.shape[0] == 0:
+        if depth.dim() < 2:
             raise ValueError(
-                "AdaptiveDepthRange.update: argument 'depth' must have shape [B, ...] with "
-                f"B >= 1, got {list(depth.shape)}"
+                "AdaptiveDepthRange.update: argument 'depth' must have shape [B, ...], "
+                f"got {list(depth.shape)}"
             )
-        flat = depth.detach().reshape(depth.shape[0], -1)
-        batch_min = flat.min(dim=1).values.mean().item()
-        batch_max = flat.max(dim=1).values.mean().item()
-        new_min = max(self.floor, 0.9 * batch_min)
-        new_max = 1.1 * batch_max
+        flat = depth.detach().flatten(1).to(torch.float64)
+        if flat.numel():
+            count = flat.new_tensor(float(flat.shape[0]))
+            stats = torch.stack([flat.amin(dim=1).sum(), flat.amax(dim=1).sum(), count])
+        else:
+            stats = flat.new_zeros(3)  # no image here; other ranks may have some
+        if all_reduce == "auto":
+            all_reduce = _default_all_reduce
+        elif all_reduce is not None and not callable(all_reduce):
+            raise ValueError(
+                "AdaptiveDepthRange.update: argument 'all_reduce' must be 'auto', None or a "
+                f"callable, got {all_reduce!r}"
+            )
+        if all_reduce is not None:
+            reduced = all_reduce(stats)
+            stats = stats if reduced is None else reduced
+        sum_min, sum_max, count = stats.tolist()
+        if count == 0:
+            # After the reduction, so that every rank raises together.
+            raise ValueError(
+                "AdaptiveDepthRange.update: argument 'depth' must hold at least one image "
+                f"(over all processes), got {list(depth.shape)}"
+            )
+        new_min = max(self.floor, 0.9 * sum_min / count)
+        new_max = 1.1 * sum_max / count
         self.min_depth = self.momentum * self.min_depth + (1 - self.momentum) * new_min
         self.max_depth = self.momentum * self.max_depth + (1 - self.momentum) * new_max
         return self.min_depth, self.max_depth
 
     def freeze(self) -> None:
+        """Stops the updates (the teacher is frozen)."""
         self.frozen = True
 
+    def unfreeze(self) -> None:
+        """Resumes the updates from the current range (the teacher trains again)."""
+        self.frozen = False
+
     def bins(self, num_bins: int = 96, mode: str = "linear") -> torch.Tensor:
+        """[num_bins] depth bins over the current range (:func:`depth_bins`)."""
         return depth_bins(self.min_depth, self.max_depth, num_bins, mode)
 
     def state_dict(self) -> dict:
@@ -187,6 +249,13 @@ class AdaptiveDepthRange:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("min_depth", "max_depth", "floor", "momentum"):
+        keys = ("min_depth", "max_depth", "floor", "momentum", "frozen")
+        missing = [key for key in keys if key not in state]
+        if missing:
+            raise ValueError(
+                f"AdaptiveDepthRange.load_state_dict: argument 'state' lacks keys {missing}, "
+                f"expected {list(keys)}"
+            )
+        for key in keys[:4]:
             setattr(self, key, float(state[key]))
         self.frozen = bool(state["frozen"])

@@ -15,13 +15,13 @@ SMOOTHNESS_WEIGHT = 1e-3  # beta of the paper's total loss, as Monodepth2
 
 
 def reprojection_error(target, reconstructed, alpha: float = 0.85, backend: str = "auto"):
-    """PE(I_t, I_s->t) = alpha/2 (1 - SSIM) + (1 - alpha) |I_t - I_s->t|_1,
+    """PE(I_t, I_s->t) = alpha/2 (1 - SSIM) + (1 - alpha) |I_t - I_s->t|_1 (paper Eq. 1),
     averaged over channels: [B, C, H, W] images -> [B, 1, H, W]."""
     return ops.photometric_error(target, reconstructed, alpha, backend=backend)
 
 
 def min_reprojection(errors: torch.Tensor) -> torch.Tensor:
-    """L_ph = min_s PE: the per-pixel minimum over source views,
+    """L_ph = min_s PE (paper Eq. 3): the per-pixel minimum over source views,
     [B, S, H, W] -> [B, 1, H, W] (Monodepth2's occlusion handling)."""
     if errors.dim() != 4 or errors.shape[1] < 1:
         raise ValueError(
@@ -32,13 +32,39 @@ def min_reprojection(errors: torch.Tensor) -> torch.Tensor:
 
 
 def identity_reprojection(
-    target, sources, alpha: float = 0.85, noise: float = 1e-5, generator=None
+    target,
+    sources,
+    alpha: float = 0.85,
+    noise: float = 1e-5,
+    generator=None,
+    backend: str = "auto",
 ):
     """PE of each unwarped source against the target, plus Monodepth2's tiny
     random noise that breaks ties: target [B, C, H, W], sources [B, S, C, H, W]
-    -> [B, S, H, W]."""
+    -> [B, S, H, W]. ``alpha`` weighs the SSIM term as in
+    :func:`reprojection_error`; use the value of the warped errors, or the
+    automask compares two different errors."""
+    if target.dim() != 4:
+        raise ValueError(
+            "identity_reprojection: argument 'target' must have shape [B, C, H, W], "
+            f"got {list(target.shape)}"
+        )
+    B, C, H, W = target.shape
+    if (
+        sources.dim() != 5
+        or sources.shape[1] < 1
+        or sources.shape[:1] + sources.shape[2:] != (B, C, H, W)
+    ):
+        raise ValueError(
+            f"identity_reprojection: argument 'sources' must have shape [{B}, S, {C}, {H}, {W}] "
+            f"with S >= 1 (the target's [B, C, H, W]), got {list(sources.shape)}"
+        )
     errors = torch.cat(
-        [reprojection_error(target, sources[:, s]) for s in range(sources.shape[1])], 1
+        [
+            reprojection_error(target, sources[:, s], alpha, backend=backend)
+            for s in range(sources.shape[1])
+        ],
+        1,
     )
     jitter = torch.randn(
         errors.shape, generator=generator, dtype=errors.dtype, device=errors.device
@@ -79,7 +105,7 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor, eps: float = 1e-7) -> 
 
 
 def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-    """Edge-aware smoothness of mean-normalised disparity (Monodepth2):
+    """Edge-aware smoothness of mean-normalised disparity (paper Eq. 4, Monodepth2):
     ``mean |dx d*| exp(-mean_c |dx I|) + mean |dy d*| exp(-mean_c |dy I|)`` with
     ``d* = d / mean(d)``. disp [B, 1, H, W], image [B, C, H, W] -> scalar."""
     if disp.dim() != 4 or disp.shape[1] != 1 or image.shape[-2:] != disp.shape[-2:]:
@@ -103,7 +129,7 @@ def smoothness_term(disp, image, scale: int, weight: float = SMOOTHNESS_WEIGHT) 
 
 
 def distillation_loss(depth, teacher_depth, inconsistency_mask) -> torch.Tensor:
-    """L_c = mean(M_i |D_t - D_t,s|) (paper Eq. 9): the student's depth pulled
+    """L_c = mean(M_i |D_t - D_t,s|) (paper Eq. 14): the student's depth pulled
     towards the teacher's in the dynamic regions M_i. The teacher is a
     target, never trained by this loss (detached). The paper writes a sum;
     like ManyDepth it is averaged over all pixels here, so that its weight
@@ -113,11 +139,116 @@ def distillation_loss(depth, teacher_depth, inconsistency_mask) -> torch.Tensor:
 
 
 def robust_distillation_loss(depth, teacher_depth, robust_mask, inconsistency_mask) -> torch.Tensor:
-    """L_c for augmented samples (paper Eq. 11): mean((M_r and not M_i) |D_t - D_t,s|),
+    """L_c for augmented samples (paper Eq. 16): mean((M_r and not M_i) |D_t - D_t,s|),
     distilling only where the teacher reconstructs better (M_r) outside the
     dynamic regions. Teacher detached. All [B, 1, H, W]."""
     weight = (robust_mask & ~inconsistency_mask).to(depth.dtype)
     return (weight * (depth - teacher_depth.detach()).abs()).mean()
+
+
+TERM_NAMES = (
+    "photometric",
+    "distillation",
+    "smoothness",
+    "teacher_photometric",
+    "teacher_smoothness",
+)
+
+
+def _reference_tensor(where: str, values) -> torch.Tensor:
+    """The first tensor among ``values``: absent terms and floats take its
+    dtype and device."""
+    for value in values:
+        if isinstance(value, torch.Tensor):
+            return value
+    raise ValueError(
+        f"{where}: no term is a tensor (all absent or plain numbers), nothing to optimise"
+    )
+
+
+def _scalar_term(where: str, name: str, value, like: torch.Tensor):
+    """None (absent), a Python number or a one-element tensor -> 0-d tensor."""
+    if value is None:
+        return None
+    if not isinstance(value, torch.Tensor):
+        # e.g. L_c = 0.0 in a teacher-only stage: a constant, no gradient.
+        return torch.tensor(float(value), dtype=like.dtype, device=like.device)
+    if value.numel() != 1:
+        raise ValueError(
+            f"{where}: argument '{name}' must be a scalar (a number or a one-element tensor), "
+            f"got shape {list(value.shape)}"
+        )
+    return value.reshape(())
+
+
+def _check_map(where: str, name: str, value, shape=None):
+    if value is None:
+        return
+    if value.dim() != 4 or value.shape[1] != 1 or (shape is not None and value.shape != shape):
+        expected = "[B, 1, H, W]" if shape is None else str(list(shape))
+        raise ValueError(
+            f"{where}: argument '{name}' must have shape {expected}, got {list(value.shape)}"
+        )
+
+
+def _loss_terms(
+    where,
+    photometric,
+    smoothness,
+    teacher_photometric,
+    teacher_smoothness,
+    distillation,
+    inconsistency_mask,
+    valid,
+    teacher_valid,
+    smoothness_weight,
+    like=None,
+) -> dict:
+    """The five terms of :func:`total_loss`, not detached; None where absent.
+    Numbers become tensors of ``like``'s dtype and device (default: the
+    first tensor given)."""
+    if like is None:
+        like = _reference_tensor(
+            where, (photometric, teacher_photometric, smoothness, teacher_smoothness, distillation)
+        )
+    # Photometric maps and masks share one shape, that of the first map given.
+    shape = next((m.shape for m in (photometric, teacher_photometric) if m is not None), None)
+    for name, value in (
+        ("photometric", photometric),
+        ("teacher_photometric", teacher_photometric),
+        ("inconsistency_mask", inconsistency_mask),
+        ("valid", valid),
+        ("teacher_valid", teacher_valid),
+    ):
+        _check_map(where, name, value, shape)
+
+    def photometric_term(values, automask):
+        if values is None:
+            return None
+        keep = torch.ones_like(values, dtype=torch.bool)
+        if inconsistency_mask is not None:
+            keep = keep & ~inconsistency_mask.bool()
+        if automask is not None:
+            keep = keep & automask.bool()
+        return masked_mean(values, keep)
+
+    def weighted(value, name):
+        value = _scalar_term(where, name, value, like)
+        return None if value is None else smoothness_weight * value
+
+    return {
+        "photometric": photometric_term(photometric, valid),
+        "distillation": _scalar_term(where, "distillation", distillation, like),
+        "smoothness": weighted(smoothness, "smoothness"),
+        "teacher_photometric": photometric_term(teacher_photometric, teacher_valid),
+        "teacher_smoothness": weighted(teacher_smoothness, "teacher_smoothness"),
+    }
+
+
+def _detached_terms(terms: dict, like: torch.Tensor) -> dict:
+    """Every name of TERM_NAMES, detached; an absent term is logged as 0."""
+    zero = torch.zeros((), dtype=like.dtype, device=like.device)
+    return {name: zero if terms[name] is None else terms[name].detach() for name in TERM_NAMES}
 
 
 def total_loss(
@@ -131,37 +262,166 @@ def total_loss(
     teacher_valid=None,
     smoothness_weight: float = SMOOTHNESS_WEIGHT,
 ):
-    """The paper's final loss (Sec. 3.4):
+    """The paper's final loss (Eq. 17, Sec. 3.4) at one scale:
     ``L = (1 - M_i) L_ph + L_c + beta L_sm + (1 - M_i) L_ph,s + beta L_sm,s``.
+
+    Any term may be None (absent, contributes nothing: e.g. the student's
+    terms while only the teacher trains); at least one must be a tensor.
 
     Args:
         photometric, teacher_photometric: [B, 1, H, W] per-pixel L_ph of the
-            multi-frame network and of the teacher.
-        smoothness, teacher_smoothness: scalars, already divided by 2**scale
-            (sum :func:`smoothness_loss` / 2**scale over scales); weighted by
-            ``smoothness_weight`` (beta = 1e-3) here.
+            multi-frame network and of the teacher (both of one shape).
+        smoothness, teacher_smoothness: scalars (numbers or one-element
+            tensors), :func:`smoothness_loss` already divided by 2**scale;
+            weighted by ``smoothness_weight`` (beta = 1e-3) here. Over
+            several scales use :func:`multi_scale_total`.
         distillation: scalar L_c (:func:`distillation_loss` or
-            :func:`robust_distillation_loss`).
+            :func:`robust_distillation_loss`), a tensor or a number (0.0 where
+            there is no distillation).
         inconsistency_mask: [B, 1, H, W] bool M_i, or None (nothing masked).
         valid, teacher_valid: optional [B, 1, H, W] bool masks of pixels kept
             by automasking; the photometric terms are masked means over
-            ``valid and not M_i``.
+            ``valid and not M_i`` (plain means when both are None).
 
     Returns:
-        (total, terms): the scalar loss and a dict of its five terms, detached,
-        for logging.
+        (total, terms): the 0-d loss and a dict of its five terms
+        (:data:`TERM_NAMES`), 0-d, detached, for logging; absent terms are 0.
     """
-    static = torch.ones_like(photometric, dtype=torch.bool)
-    if inconsistency_mask is not None:
-        static = ~inconsistency_mask
-    keep = static if valid is None else static & valid
-    keep_teacher = static if teacher_valid is None else static & teacher_valid
-    terms = {
-        "photometric": masked_mean(photometric, keep),
-        "distillation": distillation,
-        "smoothness": smoothness_weight * smoothness,
-        "teacher_photometric": masked_mean(teacher_photometric, keep_teacher),
-        "teacher_smoothness": smoothness_weight * teacher_smoothness,
+    terms = _loss_terms(
+        "total_loss",
+        photometric,
+        smoothness,
+        teacher_photometric,
+        teacher_smoothness,
+        distillation,
+        inconsistency_mask,
+        valid,
+        teacher_valid,
+        smoothness_weight,
+    )
+    present = [value for value in terms.values() if value is not None]
+    total = sum(present[1:], present[0])
+    return total, _detached_terms(terms, total)
+
+
+SCALE_KEYS = (
+    "photometric",
+    "valid",
+    "smoothness",
+    "distillation",
+    "teacher_photometric",
+    "teacher_valid",
+    "teacher_smoothness",
+)
+
+
+def multi_scale_total(
+    per_scale,
+    inconsistency_mask=None,
+    smoothness_weight: float = SMOOTHNESS_WEIGHT,
+):
+    """Eq. 17 over the decoder's scales, averaged as ManyDepth averages them.
+
+    ``per_scale[s]`` holds the terms of pyramid level ``s`` (the list index is
+    the scale: 0 is full resolution, ManyDepth uses 0..3), a dict with any of
+    the keys of :data:`SCALE_KEYS`; a missing key or None is an absent term:
+
+    - ``"photometric"``: [B, 1, H, W] per-pixel L_ph of the student at *full*
+      resolution, computed from disp_s upsampled to H x W (Monodepth2 /
+      ManyDepth), e.g. :func:`min_reprojection` or the automask's minimum.
+    - ``"valid"``: [B, 1, H, W] bool pixels kept by automasking at this scale
+      (for ManyDepth's multi-frame network: its consistency mask instead).
+    - ``"smoothness"``: :func:`smoothness_loss` of disp_s (mean-normalised
+      inside) against the colour image at scale s, *unweighted*: the
+      ``smoothness_weight / 2**s`` is applied here (not
+      :func:`smoothness_term`, which would weight it twice).
+    - ``"distillation"``: scalar L_c of this scale: :func:`distillation_loss`
+      (or :func:`robust_distillation_loss`) of the student's depth from
+      disp_s upsampled to H x W against the teacher's full-resolution depth;
+      a number such as 0.0 is allowed.
+    - ``"teacher_photometric"``, ``"teacher_valid"``, ``"teacher_smoothness"``:
+      the same for the teacher. The single-scale HRNet teacher gives them at
+      scale 0 only; a multi-scale (ResNet-18) teacher at every scale.
+
+    ``inconsistency_mask`` [B, 1, H, W] bool M_i (full resolution, shared by
+    all scales since every photometric map is at full resolution) removes
+    dynamic pixels from both photometric terms.
+
+    Computes, for each of the five terms of :func:`total_loss`, the mean over
+    the scales at which it is present, and returns their sum:
+    ``total = sum_term mean_{s: term present} term_s``. When every term is
+    present at every scale this is ManyDepth's
+    ``(1 / num_scales) sum_s (total_loss at scale s)``, the student's and the
+    teacher's averages added; a teacher present at scale 0 only keeps weight
+    1, as a single-scale Monodepth2 network trained alone.
+
+    What the paper leaves open, and what is chosen here:
+    the paper's Eq. 17 has no scales; ManyDepth's 4-scale averaging is
+    followed, with smoothness weight ``1e-3 / 2**s`` (Monodepth2's); the
+    single-scale teacher's full-resolution depth is the distillation target
+    of every student scale (ManyDepth's teacher has one depth per scale);
+    L_c is averaged over pixels, not summed as Eqs. 14 and 16 write, so its
+    weight does not depend on the image size (ManyDepth's ``.mean()``).
+
+    Returns:
+        (total, terms): the 0-d loss, and the five terms (:data:`TERM_NAMES`),
+        each averaged over the scales where present, 0-d, detached, for
+        logging (0 where absent at every scale).
+    """
+    where = "multi_scale_total"
+    if len(per_scale) == 0:
+        raise ValueError(f"{where}: argument 'per_scale' must hold at least one scale, got 0")
+    for scale, entry in enumerate(per_scale):
+        unknown = set(entry) - set(SCALE_KEYS)
+        if unknown:
+            raise ValueError(
+                f"{where}: per_scale[{scale}] has unknown keys {sorted(unknown)}; "
+                f"expected some of {list(SCALE_KEYS)}"
+            )
+    # Numbers (e.g. L_c = 0.0) take the dtype and device of the first tensor of any scale.
+    like = _reference_tensor(
+        where,
+        (entry.get(k) for entry in per_scale for k in SCALE_KEYS if not k.endswith("valid")),
+    )
+    per_term = {name: [] for name in TERM_NAMES}
+    full_shape = None
+    for scale, entry in enumerate(per_scale):
+        for key in ("photometric", "teacher_photometric"):
+            value = entry.get(key)
+            if value is None:
+                continue
+            # Every scale's photometric map is at full resolution (disp upsampled).
+            full_shape = value.shape if full_shape is None else full_shape
+            if value.shape != full_shape:
+                raise ValueError(
+                    f"{where}: argument 'per_scale[{scale}][{key!r}]' must have the full-"
+                    f"resolution shape {list(full_shape)} of the other maps, "
+                    f"got {list(value.shape)}"
+                )
+        smoothness, teacher_smoothness = (
+            None if entry.get(key) is None else entry[key] / 2**scale
+            for key in ("smoothness", "teacher_smoothness")
+        )
+        terms = _loss_terms(
+            f"{where} (scale {scale})",
+            entry.get("photometric"),
+            smoothness,
+            entry.get("teacher_photometric"),
+            teacher_smoothness,
+            entry.get("distillation"),
+            inconsistency_mask,
+            entry.get("valid"),
+            entry.get("teacher_valid"),
+            smoothness_weight,
+            like,
+        )
+        for name, value in terms.items():
+            if value is not None:
+                per_term[name].append(value)
+    averaged = {
+        name: sum(values[1:], values[0]) / len(values) if values else None
+        for name, values in per_term.items()
     }
-    total = sum(terms.values())
-    return total, {name: value.detach() for name, value in terms.items()}
+    present = [value for value in averaged.values() if value is not None]
+    total = sum(present[1:], present[0])
+    return total, _detached_terms(averaged, total)

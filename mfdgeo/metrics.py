@@ -1,8 +1,17 @@
 """Eigen depth metrics and the evaluation protocol of Monodepth2 / ManyDepth.
 
-The paper's appendix misprints some formulas (RMSE as a mean of absolute
-values, SqRel without the square); these are the standard definitions that
-produced every published number.
+The paper's appendix (Sec. A) prints AbsRel and SqRel correctly but misprints
+two formulas: its RMSE, ``1/N sum sqrt((D - D_gt)^2)``, is the mean absolute
+error, and its RMSE log, ``1/N sum sqrt((log D - log D_gt)^2)``, the mean
+absolute log error (the root must be taken of the mean, not of each term).
+These are the standard Eigen definitions, which produced every published
+number (Monodepth2's and ManyDepth's ``compute_errors``), per image:
+
+- abs_rel = mean(|gt - pred| / gt)
+- sq_rel = mean((gt - pred)^2 / gt)
+- rmse = sqrt(mean((gt - pred)^2))
+- rmse_log = sqrt(mean((log gt - log pred)^2))
+- a_k = mean(max(gt / pred, pred / gt) < 1.25^k), k = 1, 2, 3
 """
 
 from __future__ import annotations

@@ -1,6 +1,9 @@
 """mfdgeo.geometry: poses, disparity, intrinsics, depth bins, adaptive range."""
 
+import functools
 import math
+import multiprocessing
+from datetime import timedelta
 
 import numpy as np
 import pytest
@@ -8,6 +11,7 @@ import torch
 from conftest import rotation
 from hypothesis import given
 from hypothesis import strategies as st
+from torch import distributed as dist
 
 from mfdgeo import geometry
 
@@ -118,3 +122,109 @@ def test_adaptive_depth_range_follows_manydepth_rule():
     restored.load_state_dict(state)
     assert (restored.min_depth, restored.max_depth, restored.frozen) == (lo2, hi2, False)
     assert restored.bins(4).tolist() == pytest.approx(np.linspace(lo2, hi2, 4).tolist())
+
+
+def test_adaptive_depth_range_unfreezes_and_round_trips_the_frozen_state():
+    tracker = geometry.AdaptiveDepthRange(min_depth=1.0, max_depth=20.0)
+    tracker.freeze()
+    assert tracker.update(torch.full((1, 1, 2, 2), 50.0)) == (1.0, 20.0)
+    state = tracker.state_dict()
+    restored = geometry.AdaptiveDepthRange()
+    restored.load_state_dict(state)
+    assert restored.frozen and restored.update(torch.full((1, 1, 2, 2), 50.0)) == (1.0, 20.0)
+    restored.unfreeze()
+    assert not restored.frozen
+    # Resumes from the frozen range: min 0.9 * 50 = 45, max 1.1 * 50 = 55.
+    lo, hi = restored.update(torch.full((1, 1, 2, 2), 50.0))
+    assert lo == pytest.approx(0.99 * 1.0 + 0.01 * 45.0) and hi == pytest.approx(0.99 * 20.0 + 0.55)
+    again = geometry.AdaptiveDepthRange()
+    again.load_state_dict(restored.state_dict())
+    assert (again.min_depth, again.max_depth, again.frozen) == (lo, hi, False)
+    with pytest.raises(ValueError, match=r"'state' lacks keys \['frozen'\]"):
+        again.load_state_dict({k: v for k, v in state.items() if k != "frozen"})
+
+
+# Rank 0's batch: minima 2 and 4, maxima 20 and 40. Rank 1's: minimum 6, maximum 90.
+RANK_BATCHES = (
+    torch.tensor([[[[2.0, 20.0]]], [[[4.0, 40.0]]]]),
+    torch.tensor([[[[6.0, 90.0]]]]),
+)
+# Over the three images: minimum 4, maximum 50, widened to 3.6 and 55.
+UNION_RANGE = (0.99 * 0.1 + 0.01 * 3.6, 0.99 * 10.0 + 0.01 * 55.0)
+
+
+def test_adaptive_depth_range_reduces_statistics_before_the_ema():
+    other = torch.tensor([6.0, 90.0, 1.0], dtype=torch.float64)  # rank 1's sums and count
+    calls = []
+
+    def returning(stats):
+        calls.append(stats.clone())
+        return stats + other
+
+    def in_place(stats):
+        stats += other
+
+    for reduce in (returning, in_place):
+        tracker = geometry.AdaptiveDepthRange()
+        assert tracker.update(RANK_BATCHES[0], all_reduce=reduce) == pytest.approx(UNION_RANGE)
+    assert calls[0].tolist() == [6.0, 60.0, 2.0] and calls[0].dtype == torch.float64
+    # A rank without an image still takes part, and moves with the others.
+    tracker = geometry.AdaptiveDepthRange()
+    empty = torch.empty(0, 1, 1, 2)
+    lo, hi = tracker.update(empty, all_reduce=lambda stats: stats + other)
+    assert (lo, hi) == pytest.approx((0.99 * 0.1 + 0.01 * 5.4, 0.99 * 10.0 + 0.01 * 99.0))
+    # Without a process group, "auto" and None are this batch alone.
+    local = (0.99 * 0.1 + 0.01 * 2.7, 0.99 * 10.0 + 0.01 * 33.0)
+    assert geometry.AdaptiveDepthRange().update(RANK_BATCHES[0]) == pytest.approx(local)
+    tracker = geometry.AdaptiveDepthRange()
+    assert tracker.update(RANK_BATCHES[0], all_reduce=None) == pytest.approx(local)
+    with pytest.raises(ValueError, match="'depth'.*at least one image"):
+        tracker.update(empty, all_reduce=None)
+    with pytest.raises(ValueError, match="'all_reduce'"):
+        tracker.update(RANK_BATCHES[0], all_reduce="sum")
+    tracker.freeze()
+    assert tracker.update(RANK_BATCHES[0], all_reduce=lambda stats: 1 / 0) == pytest.approx(local)
+
+
+def _tracked_range_worker(rank, init_method, results):
+    dist.init_process_group(
+        "gloo", init_method=init_method, rank=rank, world_size=2, timeout=timedelta(seconds=30)
+    )
+    try:
+        tracker = geometry.AdaptiveDepthRange()
+        first = tracker.update(RANK_BATCHES[rank])  # "auto": the process group
+        explicit = functools.partial(dist.all_reduce, op=dist.ReduceOp.SUM)
+        second = tracker.update(RANK_BATCHES[1 - rank] * 2, all_reduce=explicit)
+        results.put((rank, first, second))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.skipif(not dist.is_available(), reason="torch.distributed is not available")
+def test_adaptive_depth_range_is_the_same_on_every_rank(tmp_path):
+    context = multiprocessing.get_context("spawn")
+    results = context.Queue()
+    init_method = f"file://{tmp_path / 'rendezvous'}"
+    workers = [
+        context.Process(target=_tracked_range_worker, args=(rank, init_method, results))
+        for rank in range(2)
+    ]
+    for worker in workers:
+        worker.start()
+    try:
+        replies = [results.get(timeout=60) for _ in workers]
+        got = {rank: (first, second) for rank, first, second in replies}
+    finally:
+        for worker in workers:
+            worker.join(timeout=30)
+            if worker.is_alive():
+                worker.terminate()
+    assert [worker.exitcode for worker in workers] == [0, 0]
+    assert got[0] == got[1]  # bitwise the same range on both ranks
+    assert got[0][0] == pytest.approx(UNION_RANGE)
+    # The same as one process seeing both ranks' images.
+    reference = geometry.AdaptiveDepthRange()
+    reference.update(torch.cat(RANK_BATCHES), all_reduce=None)
+    assert got[0][1] == pytest.approx(
+        reference.update(torch.cat(RANK_BATCHES) * 2, all_reduce=None), rel=1e-12
+    )

@@ -30,6 +30,20 @@ def test_hand_computed_metrics():
     assert errors["a1"] == pytest.approx(2 / 3) and errors["a3"] == pytest.approx(2 / 3)
 
 
+def test_rmse_and_rmse_log_are_roots_of_means_not_the_appendix_misprints():
+    # Errors 0 and 5 m, log errors 0 and log 2: the root of the mean square
+    # differs from the appendix's mean of per-pixel roots (the mean absolute error).
+    gt = np.array([1.0, 10.0])
+    pred = np.array([1.0, 5.0])
+    errors = metrics.compute_errors(gt, pred)
+    assert errors["rmse"] == pytest.approx(5 / math.sqrt(2), rel=1e-12)  # misprint: 2.5
+    assert errors["rmse_log"] == pytest.approx(math.log(2) / math.sqrt(2), rel=1e-12)  # ln2 / 2
+    assert errors["abs_rel"] == pytest.approx((0 + 5 / 10) / 2, rel=1e-12)
+    assert errors["sq_rel"] == pytest.approx((0 + 25 / 10) / 2, rel=1e-12)  # squared, as printed
+    # Ratios 1 and 2; 2 > 1.25**3 = 1.953125.
+    assert (errors["a1"], errors["a2"], errors["a3"]) == (0.5, 0.5, 0.5)
+
+
 def test_perfect_prediction_is_exact():
     gt = np.random.default_rng(0).uniform(1, 80, 1000)
     errors = metrics.compute_errors(gt, gt.copy())
