@@ -9,6 +9,7 @@ y down, z forward.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -42,11 +43,19 @@ class GroundPlane:
     """A plane ``normal . X = -height`` in camera coordinates: ``normal`` is
     the unit normal pointing from the road towards the camera, ``height`` the
     camera's distance above the road (y_g of the paper), ``inliers`` how many
-    of the fitted points lay on it."""
+    of the given points lie on it, ``source`` where it came from: ``"fit"``
+    (fitted to the points), ``"fallback"`` (the caller's fallback plane, e.g.
+    the previous frame's) or ``"nominal"`` (level road, height from the data)."""
 
     normal: torch.Tensor  # [3]
     height: float
     inliers: int
+    source: str = "fit"
+
+    @property
+    def fallback(self) -> bool:
+        """True unless the plane was fitted to this frame's points."""
+        return self.source != "fit"
 
     def height_above(self, points: torch.Tensor) -> torch.Tensor:
         """Signed height above the plane of [..., 3, ...] points with the
@@ -57,48 +66,102 @@ class GroundPlane:
         return (points * n).sum(dim=-3) + self.height
 
 
+UP = (0.0, -1.0, 0.0)  # the camera's up axis (y points down): a level road's normal
+
+
 def fit_ground_plane(
     points: torch.Tensor,
     iterations: int = 256,
     threshold: float | None = None,
     seed: int = 0,
+    *,
+    max_tilt: float = 30.0,
+    min_inlier_fraction: float = 0.2,
+    fallback: GroundPlane | None = None,
 ) -> GroundPlane:
-    """Robust plane fit to [N, 3] points, most of them on the road: RANSAC on
-    triples, then least squares (the smallest principal axis) on the inliers,
-    twice. No semantic labels are needed.
+    """Robust road-plane fit to [N, 3] camera-frame points, most of them on
+    the road: RANSAC on triples, then least squares (the smallest principal
+    axis) on the inliers, twice. No semantic labels are needed.
 
-    ``threshold`` is the inlier distance; by default 1 % of the points' median
-    distance from the camera, since self-supervised depth has no metric scale.
-    Deterministic for a seed.
+    Orientation prior: the plane must lie below the camera with its normal
+    within ``max_tilt`` degrees of the up axis (0, -1, 0). RANSAC ignores
+    hypotheses outside it, so a vehicle's back or a wall (normal ~90 degrees
+    off) can never win, however many points it has. 30 degrees is far above
+    what a road shows (slopes up to ~10 degrees plus a few degrees of camera
+    pitch and roll) and far below a vertical surface.
+
+    Falls back when no plausible road is seen: when the best hypothesis
+    inside the prior has fewer than ``min_inlier_fraction`` of the points, or
+    the refined plane leaves the prior or that support. The default 0.2 is
+    well below the road's usual share of the candidates and above what a
+    spurious level plane gathers (a horizontal band across a vehicle's back,
+    about a tenth of the points when the vehicle fills the view). The fallback is
+    ``fallback`` if given (e.g. the previous frame's plane; same depth scale
+    assumed), else the nominal level road: normal (0, -1, 0) at the height
+    of the lowest points, the 95th percentile of their y (the median of the
+    lowest tenth). The road is the lowest visible surface, since whatever
+    stands on it is above it; a high percentile rather than the maximum
+    ignores a few spuriously far (hence too low) depths. The returned
+    plane's ``source`` says which one it is.
+
+    ``threshold`` is the inlier distance; by default 1 % of the points'
+    median distance from the camera, since self-supervised depth has no
+    metric scale. Deterministic for a seed.
     """
+    if not 0 < max_tilt < 90 or not 0 <= min_inlier_fraction <= 1:
+        raise ValueError(
+            "fit_ground_plane: 'max_tilt' must be in (0, 90) degrees and 'min_inlier_fraction' "
+            f"in [0, 1], got {max_tilt} and {min_inlier_fraction}"
+        )
+    if points.shape[-1] != 3:
+        raise ValueError(f"fit_ground_plane: 'points' must be [N, 3], got {list(points.shape)}")
     points = points.detach().to(torch.float64).reshape(-1, 3)
     points = points[torch.isfinite(points).all(dim=1)]
-    if points.shape[0] < 3:
-        raise ValueError(f"fit_ground_plane: need at least 3 finite points, got {points.shape[0]}")
+    N = points.shape[0]
+    if N < 3:
+        raise ValueError(f"fit_ground_plane: need at least 3 finite points, got {N}")
     if threshold is None:
         threshold = 0.01 * points.norm(dim=1).median().item()
+    up = torch.tensor(UP, dtype=torch.float64)
+    min_cos, min_inliers = math.cos(math.radians(max_tilt)), min_inlier_fraction * N
+
+    def plausible(normal, offset):  # oriented: camera on the positive side, plane below it
+        return (normal @ up >= min_cos) & (offset > 0)
+
     g = torch.Generator().manual_seed(seed)
-    triples = torch.randint(0, points.shape[0], (iterations, 3), generator=g)
+    triples = torch.randint(0, N, (iterations, 3), generator=g)
     a, b, c = points[triples[:, 0]], points[triples[:, 1]], points[triples[:, 2]]
     normals = torch.linalg.cross(b - a, c - a)
     norms = normals.norm(dim=1, keepdim=True)
     usable = norms[:, 0] > 1e-12
     normals = normals / norms.clamp(min=1e-12)
-    offsets = -(normals * a).sum(dim=1, keepdim=True)  # n . X + offset = 0
-    distances = (points @ normals.T + offsets.T).abs()  # [N, iterations]
-    counts = (distances < threshold).sum(dim=0) * usable
+    offsets = -(normals * a).sum(dim=1)  # n . X + offset = 0
+    sign = torch.where(offsets < 0, -1.0, 1.0)  # orient: the camera (the origin) on n's side
+    normals, offsets = normals * sign[:, None], offsets * sign
+    distances = (points @ normals.T + offsets).abs()  # [N, iterations]
+    counts = (distances < threshold).sum(dim=0) * (usable & plausible(normals, offsets))
     best = int(counts.argmax())
-    inliers = distances[:, best] < threshold
-    normal, offset = normals[best], offsets[best, 0]
-    for _ in range(2):  # refine: total least squares on the inliers, then re-select
-        subset = points[inliers]
-        centre = subset.mean(dim=0)
-        normal = torch.linalg.svd(subset - centre, full_matrices=False).Vh[-1]
-        offset = -(normal @ centre)
-        inliers = (points @ normal + offset).abs() < threshold
-    if offset < 0:  # orient: the camera (the origin) on the positive side
-        normal, offset = -normal, -offset
-    return GroundPlane(normal=normal, height=float(offset), inliers=int(inliers.sum()))
+    if counts[best] >= max(min_inliers, 3):
+        inliers = distances[:, best] < threshold
+        for _ in range(2):  # refine: total least squares on the inliers, then re-select
+            if inliers.sum() < 3:
+                break
+            subset = points[inliers]
+            centre = subset.mean(dim=0)
+            normal = torch.linalg.svd(subset - centre, full_matrices=False).Vh[-1]
+            offset = -(normal @ centre)
+            inliers = (points @ normal + offset).abs() < threshold
+        if offset < 0:
+            normal, offset = -normal, -offset
+        if plausible(normal, offset) and inliers.sum() >= min_inliers:
+            return GroundPlane(normal, float(offset), int(inliers.sum()), "fit")
+    if fallback is not None:
+        normal, height, source = fallback.normal.to(torch.float64), fallback.height, "fallback"
+    else:
+        normal, source = up, "nominal"
+        height = float(torch.quantile(points[:, 1], 0.95))
+    inliers = (points @ normal + height).abs() < threshold
+    return GroundPlane(normal, float(height), int(inliers.sum()), source)
 
 
 def ground_candidates(points: torch.Tensor, lower_fraction: float = 0.35, stride: int = 2):
@@ -111,14 +174,39 @@ def ground_candidates(points: torch.Tensor, lower_fraction: float = 0.35, stride
     return points[:, top::stride, left:right:stride].reshape(3, -1).T
 
 
-def ground_mask(depth, K, planes=None, margin: float = 0.1):
+def ground_mask(depth, K, planes=None, margin: float = 0.0, fallback=None):
     """M_g = [-y_g < Y < y_g]: pixels between the road and y_g above the
-    camera, i.e. at heights in (margin * y_g, 2 y_g) above the fitted road
-    plane. The margin (10 % of the camera height, 16 cm at KITTI's 1.65 m)
-    excludes the road itself. Returns (mask [B, 1, H, W], planes)."""
+    camera, i.e. at heights in (margin * y_g, 2 y_g) above the road plane.
+
+    The default, margin 0, is the paper's band. A margin (0.1 = 16 cm at
+    KITTI's 1.65 m) keeps road pixels, which lie on the band's lower edge
+    and fall in or out of it by D_c's noise, out of M_g, but it also drops
+    the bottom of everything standing on the road: on synthetic drives
+    (benchmarks/ground_band.py, D_c = ground truth, frames with a correct
+    plane) margin 0.1 cut M_g's recall of moving pixels from 1.00 to 0.96
+    and M_i's IoU from 0.76 to 0.74, for 0.5 points of M_i precision gained.
+
+    depth [B, 1, H, W], K [B, 3, 3] or [3, 3]. ``planes``: B GroundPlanes
+    to reuse instead of fitting. ``fallback``: a GroundPlane, or B of them
+    (None entries allowed), used where a frame shows no plausible road (see
+    :func:`fit_ground_plane`); a caller going through a sequence passes the
+    previous frame's planes. Returns (mask bool [B, 1, H, W], B planes)."""
     points = backproject(depth, K)
+    B = points.shape[0]
     if planes is None:
-        planes = [fit_ground_plane(ground_candidates(p)) for p in points]
+        if fallback is None or isinstance(fallback, GroundPlane):
+            fallback = [fallback] * B
+        if len(fallback) != B:
+            raise ValueError(
+                f"ground_mask: 'fallback' must be a GroundPlane or B = {B} of them, "
+                f"got {len(fallback)}"
+            )
+        planes = [
+            fit_ground_plane(ground_candidates(p), fallback=f)
+            for p, f in zip(points, fallback, strict=True)
+        ]
+    elif len(planes) != B:
+        raise ValueError(f"ground_mask: 'planes' must hold B = {B} planes, got {len(planes)}")
     masks = []
     for plane, p in zip(planes, points, strict=True):
         height = plane.height_above(p)
@@ -140,12 +228,13 @@ class InconsistencyMasks:
 
 def depth_inconsistency_mask(
     inconsistent_depth, consistent_depth, K, alpha: float = 2.0, beta: float = 0.85, planes=None,
-    margin: float = 0.1,
+    margin: float = 0.0, fallback=None,
 ) -> InconsistencyMasks:  # fmt: skip
     """Sec. 3.3.2: where the multi-frame depth D_i, median-aligned to the
     single-frame depth D_c, over-estimates (> alpha D_c) or under-estimates
     (< beta D_c) it, kept only near the ground (M_g, from a road plane fitted
-    to D_c; pass ``planes`` to reuse fits). All [B, 1, H, W]."""
+    to D_c; pass ``planes`` to reuse fits, ``fallback`` for frames without a
+    plausible road, ``margin`` as in :func:`ground_mask`). All [B, 1, H, W]."""
     if inconsistent_depth.shape != consistent_depth.shape or inconsistent_depth.dim() != 4:
         raise ValueError(
             "depth_inconsistency_mask: 'inconsistent_depth' and 'consistent_depth' must both be "
@@ -154,7 +243,7 @@ def depth_inconsistency_mask(
     aligned = median_align(inconsistent_depth.detach(), consistent_depth.detach())
     over = aligned > alpha * consistent_depth
     under = aligned < beta * consistent_depth
-    ground, planes = ground_mask(consistent_depth.detach(), K, planes, margin)
+    ground, planes = ground_mask(consistent_depth.detach(), K, planes, margin, fallback)
     return InconsistencyMasks((over | under) & ground, over, under, ground, aligned, planes)
 
 
@@ -189,45 +278,80 @@ def mask_quality(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
 
 # --- compact storage: the paper names mask storage as its limitation -------
 
+SIDES = ("l", "r")  # ManyDepth's split files: l = image_02, r = image_03
 
-def save_packed_masks(path, masks, frame_ids) -> None:
-    """Writes the bool masks of one sequence to ``path`` (.npz) at 1 bit per
-    pixel: masks [N, H, W] (or [N, 1, H, W]), ``frame_ids`` N ints."""
+
+def _mask_key(key, name: str) -> tuple[str, str, int]:
+    """(folder, side, frame) checked and normalised; ValueError naming ``name``."""
+    try:
+        folder, side, frame = key
+        frame = int(frame) if isinstance(frame, np.integer) else frame
+        ok = isinstance(folder, str) and side in SIDES and type(frame) is int
+    except (TypeError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(
+            f"{name} must be a (folder: str, side: 'l' | 'r', frame: int) tuple, got {key!r}"
+        )
+    return folder, side, frame
+
+
+def save_packed_masks(path, masks, keys) -> None:
+    """Writes bool masks to ``path`` (.npz) at 1 bit per pixel: masks
+    [N, H, W] (or [N, 1, H, W]), ``keys`` N distinct (folder, side, frame)
+    tuples as in ManyDepth's split files (side 'l' or 'r'), so that both
+    cameras of a drive share one file. The file holds only numeric and
+    unicode arrays (no pickle); it appears under its name only when complete."""
     masks = torch.as_tensor(masks).bool()
     if masks.dim() == 4 and masks.shape[1] == 1:
         masks = masks[:, 0]
-    if masks.dim() != 3 or masks.shape[0] != len(frame_ids):
+    keys = [_mask_key(k, f"save_packed_masks: 'keys'[{i}]") for i, k in enumerate(keys)]
+    if masks.dim() != 3 or masks.shape[0] != len(keys):
         raise ValueError(
-            f"save_packed_masks: 'masks' must be [N, H, W] with N = len(frame_ids) = "
-            f"{len(frame_ids)}, got {list(masks.shape)}"
+            f"save_packed_masks: 'masks' must be [N, H, W] with N = len(keys) = "
+            f"{len(keys)}, got {list(masks.shape)}"
         )
+    if len(set(keys)) != len(keys):
+        raise ValueError("save_packed_masks: 'keys' must be distinct, got repeated keys")
     N, H, W = masks.shape
     bits = np.packbits(masks.reshape(N, H * W).cpu().numpy(), axis=1)
+    folders, sides, frames = zip(*keys, strict=True) if keys else ((), (), ())
     tmp = f"{os.fspath(path)}.tmp.npz"
-    np.savez_compressed(tmp, bits=bits, shape=np.array([H, W]), frame_ids=np.asarray(frame_ids))
-    os.replace(tmp, path)  # never a half-written file under the real name
+    try:
+        np.savez_compressed(
+            tmp, bits=bits, shape=np.array([H, W]), folders=np.array(folders, dtype=str),
+            sides=np.array(sides, dtype=str), frames=np.array(frames, dtype=np.int64),
+        )  # fmt: skip
+        os.replace(tmp, path)  # never a half-written file under the real name
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
 
 
 class PackedMasks:
-    """Masks written by :func:`save_packed_masks`; ``masks[frame_id]`` is a
-    bool [H, W] tensor, unpacked on access."""
+    """Masks written by :func:`save_packed_masks`: ``masks[folder, side,
+    frame]`` is a bool [H, W] tensor, unpacked on access; ``keys()`` lists
+    the (folder, side, frame) tuples in file order."""
 
     def __init__(self, path):
-        with np.load(path) as data:
+        with np.load(path, allow_pickle=False) as data:
             self._bits = data["bits"]
             self.height, self.width = (int(x) for x in data["shape"])
-            self.frame_ids = [int(x) for x in data["frame_ids"]]
-        self._index = {frame: i for i, frame in enumerate(self.frame_ids)}
+            keys = zip(data["folders"], data["sides"], data["frames"], strict=True)
+            self._index = {(str(f), str(s), int(k)): i for i, (f, s, k) in enumerate(keys)}
+
+    def keys(self) -> list[tuple[str, str, int]]:
+        return list(self._index)
 
     def __len__(self) -> int:
-        return len(self.frame_ids)
+        return len(self._index)
 
-    def __contains__(self, frame_id) -> bool:
-        return int(frame_id) in self._index
+    def __contains__(self, key) -> bool:
+        return _mask_key(key, "PackedMasks: key") in self._index
 
-    def __getitem__(self, frame_id) -> torch.Tensor:
-        if int(frame_id) not in self._index:
-            raise KeyError(f"no mask for frame {frame_id}")
-        row = self._bits[self._index[int(frame_id)]]
-        flat = np.unpackbits(row, count=self.height * self.width)
+    def __getitem__(self, key) -> torch.Tensor:
+        key = _mask_key(key, "PackedMasks: key")
+        if key not in self._index:
+            raise KeyError(f"no mask for {key}")
+        flat = np.unpackbits(self._bits[self._index[key]], count=self.height * self.width)
         return torch.from_numpy(flat.reshape(self.height, self.width).astype(bool))
