@@ -140,7 +140,7 @@ def _their_name(files: dict, name: str) -> str:
     for file, (rules, _) in files.items():
         for our_prefix, their_prefix in rules:
             if name.startswith(our_prefix):
-                return f"{file}.pth: {their_prefix}{name[len(our_prefix):]}"
+                return f"{file}.pth: {their_prefix}{name[len(our_prefix) :]}"
     raise KeyError(name)
 
 

@@ -1,4 +1,4 @@
-"""The README's quick start runs as written."""
+"""The README's Python examples run as written."""
 
 import re
 from pathlib import Path
@@ -13,5 +13,7 @@ def test_quick_start_runs():
     for script in scripts:
         namespace = {}
         exec(compile(script, str(README), "exec"), namespace)
-        # The quick start ends with a backward pass through every op it shows.
-        assert namespace["target"].grad is not None and namespace["depth"].grad is not None
+        if "backward()" in script:
+            # The quick start ends with a backward pass through every op it shows.
+            assert namespace["target"].grad is not None and namespace["depth"].grad is not None
+    assert any("load_manydepth" in script for script in scripts)
