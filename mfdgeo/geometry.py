@@ -1,5 +1,6 @@
-"""Pose parametrisation, intrinsics per pyramid level, depth bins and
-ManyDepth's adaptive depth range.
+"""Pixel grids and camera rays, pose parametrisation, intrinsics per pyramid
+level, depth bins and ManyDepth's adaptive depth range. Pure torch: importing
+it never loads the C++ extension.
 
 Conventions are Monodepth2's: poses are 4x4 matrices mapping points of one
 camera frame to another, a pose network outputs an axis-angle rotation and a
@@ -9,6 +10,29 @@ translation per frame pair, and disparities come out of a sigmoid.
 from __future__ import annotations
 
 import torch
+
+
+def pixel_grid(H: int, W: int, dtype, device) -> torch.Tensor:
+    """[3, H*W] homogeneous pixel coordinates [u, v, 1], row-major: u is the
+    column, v the row, pixel centres at integers (align_corners=True)."""
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=dtype, device=device),
+        torch.arange(W, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    return torch.stack([u, v, torch.ones_like(u)]).reshape(3, H * W)
+
+
+def camera_rays(K_inv: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """``K^-1 [u, v, 1]`` of every pixel: [B, 3, 3] inverse intrinsics ->
+    [B, 3, H*W] rays, the camera-frame points at depth 1 (Monodepth2's
+    BackprojectDepth without the depth)."""
+    return K_inv @ pixel_grid(H, W, K_inv.dtype, K_inv.device)
+
+
+def to_grid_sample_coords(x: torch.Tensor, y: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Pixel coordinates -> grid_sample's [-1, 1] (align_corners=True), last dim (x, y)."""
+    return torch.stack([2 * x / max(W - 1, 1) - 1, 2 * y / max(H - 1, 1) - 1], dim=-1)
 
 
 def rotation_from_axis_angle(axis_angle: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .ops.reference import pixel_grid
+from .geometry import camera_rays
 
 
 def median_align(depth: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -34,8 +34,7 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     [B, 1, H, W] depth -> [B, 3, H, W]."""
     B, _, H, W = depth.shape
     K = K[..., :3, :3].to(depth.dtype).expand(B, 3, 3)
-    pixels = pixel_grid(H, W, depth.dtype, depth.device)
-    return (torch.linalg.inv(K) @ pixels * depth.reshape(B, 1, -1)).reshape(B, 3, H, W)
+    return (camera_rays(torch.linalg.inv(K), H, W) * depth.reshape(B, 1, -1)).reshape(B, 3, H, W)
 
 
 @dataclass

@@ -1,4 +1,3 @@
-import math
 import os
 
 import pytest
@@ -14,40 +13,31 @@ settings.register_profile(
 settings.load_profile("mfdgeo")
 
 
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "requires_cpp: needs the C++ extension (skipped, with the reason, without it)"
+    )
+
+
+def pytest_runtest_setup(item):
+    if item.get_closest_marker("requires_cpp") is None:
+        return
+    import mfdgeo.ops as ops
+
+    info = ops.backend_info()
+    if info.backend != "cpp":
+        pytest.skip(f"C++ extension not available: {info.reason}")
+
+
 @pytest.fixture(autouse=True)
 def _seed():
     torch.manual_seed(0)
 
 
-def rotation(axis, angle, dtype=torch.float64):
-    """Rodrigues rotation about `axis` by `angle` radians (test helper)."""
-    axis = torch.as_tensor(axis, dtype=dtype)
-    axis = axis / axis.norm()
-    x, y, z = axis.tolist()
-    skew = torch.tensor([[0, -z, y], [z, 0, -x], [-y, x, 0]], dtype=dtype)
-    return torch.eye(3, dtype=dtype) + math.sin(angle) * skew + (1 - math.cos(angle)) * skew @ skew
-
-
-def random_pose(generator, max_angle=0.15, max_translation=0.4, dtype=torch.float64):
-    axis = torch.randn(3, generator=generator, dtype=dtype)
-    angle = float(torch.rand(1, generator=generator)) * max_angle
-    T = torch.eye(4, dtype=dtype)
-    T[:3, :3] = rotation(axis, angle, dtype)
-    T[:3, 3] = (torch.rand(3, generator=generator, dtype=dtype) * 2 - 1) * max_translation
-    return T
-
-
-def random_poses(B, S, generator, dtype=torch.float64, **kwargs):
-    """[B, S, 4, 4] random rigid transforms."""
-    poses = [random_pose(generator, dtype=dtype, **kwargs) for _ in range(B * S)]
-    if not poses:
-        return torch.empty(B, S, 4, 4, dtype=dtype)
-    return torch.stack(poses).reshape(B, S, 4, 4)
-
-
-def intrinsics(H, W, dtype=torch.float64, scale=1.0):
-    """A KITTI-like pinhole K for an H x W image, [3, 3]."""
-    return torch.tensor(
-        [[0.58 * W * scale, 0, 0.5 * (W - 1)], [0, 1.92 * H * scale, 0.5 * (H - 1)], [0, 0, 1]],
-        dtype=dtype,
-    )
+@pytest.fixture
+def threads():
+    """``threads(n)`` sets torch's intra-op thread count for the test and
+    restores it afterwards."""
+    previous = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(previous)

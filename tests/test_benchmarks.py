@@ -8,8 +8,6 @@ from pathlib import Path
 
 import pytest
 
-import mfdgeo.ops as ops
-
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -21,7 +19,7 @@ def run_benchmark(script, *args):
     return result.stdout
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 def test_costvolume_benchmark_reports_every_backend_and_thread_count():
     report = json.loads(
         run_benchmark(
@@ -68,7 +66,7 @@ def test_costvolume_benchmark_prints_a_table():
     assert lines[header + 1].split()[:2] == ["reference", "1"]
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 def test_warp_benchmark_compares_with_monodepth2():
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
     report = json.loads(run_benchmark("warp.py", *tiny))
@@ -77,7 +75,7 @@ def test_warp_benchmark_compares_with_monodepth2():
     assert "speedup_total_1t" in report["ratios"]
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 def test_ssim_benchmark_reports_both_ops():
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
     reports = json.loads(run_benchmark("ssim.py", *tiny))
@@ -87,7 +85,7 @@ def test_ssim_benchmark_reports_both_ops():
         assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 def test_multiframe_benchmark_times_each_configuration():
     tiny = ("-B", "1", "-H", "64", "-W", "96", "--repeats", "1", "--no-memory", "--json")
     report = json.loads(run_benchmark("multiframe.py", "--backends", "grad_on,grad_off", *tiny))

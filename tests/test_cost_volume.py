@@ -5,16 +5,14 @@ import math
 
 import pytest
 import torch
-from conftest import intrinsics, random_poses, rotation
+from helpers import intrinsics, random_poses, rotation
 from hypothesis import given
 from hypothesis import strategies as st
 
 import mfdgeo.ops as ops
-from mfdgeo.ops._geometry import projection_matrices
+from mfdgeo.ops._projection import projection_matrices
 
-pytestmark = pytest.mark.skipif(
-    not ops._loader.HAVE_EXTENSION, reason="C++ extension not available"
-)
+pytestmark = pytest.mark.requires_cpp
 
 
 def make_case(

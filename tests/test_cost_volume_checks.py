@@ -5,6 +5,7 @@ import re
 
 import pytest
 import torch
+from helpers import BACKENDS
 
 import mfdgeo.ops as ops
 
@@ -61,8 +62,9 @@ BAD = [
     ({"depth_bins": torch.tensor([1.0, 0.0, 2.0])}, "depth_bins", "positive", "0.0"),
     ({"depth_bins": torch.tensor([1.0, -2.0])}, "depth_bins", "positive", "-2.0"),
     ({"depth_bins": torch.tensor([1.0, float("nan")])}, "depth_bins", "positive", "nan"),
-    ({"border": -1}, "border", "int >= 0", "-1"),
+    ({"border": -1}, "border", "int in [0, 2147483647]", "-1"),
     ({"border": 1.5}, "border", "int >= 0", "1.5"),
+    ({"border": 2**63}, "border", "int in [0, 2147483647]", str(2**63)),
     ({"backend": "cuda"}, "backend", "one of", "'cuda'"),
 ]
 
@@ -79,10 +81,8 @@ def test_bad_input_raises_value_error_naming_the_argument(changes, name, expecte
     assert got in message
 
 
-@pytest.mark.parametrize("backend", ["cpp", "reference"])
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_both_backends_check_the_same_way(backend):
-    if backend == "cpp" and not ops._loader.HAVE_EXTENSION:
-        pytest.skip("C++ extension not available")
     with pytest.raises(ValueError, match=re.escape("'sources'")):
         call(backend=backend, sources=torch.randn(B, S, C + 1, H, W))
     with pytest.raises(ValueError, match=re.escape("'depth_bins'")):
@@ -131,7 +131,7 @@ RAW_BAD = [
 ]
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 @pytest.mark.parametrize("index,value,name", RAW_BAD)
 def test_direct_op_calls_are_checked_in_cpp(index, value, name):
     args = raw_args()
@@ -140,7 +140,7 @@ def test_direct_op_calls_are_checked_in_cpp(index, value, name):
         torch.ops.mfdgeo.cost_volume_forward(*args)
 
 
-@pytest.mark.skipif(not ops._loader.HAVE_EXTENSION, reason="C++ extension not available")
+@pytest.mark.requires_cpp
 def test_direct_backward_call_checks_grad_and_count():
     target, sources, projection, bins, border = raw_args()
     cost, count = torch.ops.mfdgeo.cost_volume_forward(target, sources, projection, bins, border)

@@ -4,15 +4,10 @@ manydepth_reference.py."""
 
 import pytest
 import torch
-from conftest import intrinsics, random_poses
+from helpers import BACKENDS, intrinsics, random_poses, requires_cpp
 from manydepth_reference import manydepth_matching
 
 import mfdgeo.ops as ops
-
-requires_cpp = pytest.mark.skipif(
-    not ops._loader.HAVE_EXTENSION, reason="C++ extension not available"
-)
-BACKENDS = [pytest.param("cpp", marks=requires_cpp), "reference"]
 
 
 def make_case(B=2, S=1, C=6, h=12, w=16, D=24, seed=0, max_translation=0.4, zero_views=()):

@@ -8,7 +8,7 @@ from datetime import timedelta
 import numpy as np
 import pytest
 import torch
-from conftest import rotation
+from helpers import rotation
 from hypothesis import given
 from hypothesis import strategies as st
 from torch import distributed as dist

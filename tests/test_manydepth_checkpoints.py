@@ -10,7 +10,7 @@ import math
 
 import pytest
 import torch
-from conftest import random_poses
+from helpers import BACKENDS, random_poses
 from manydepth_reference import (
     depth_decoder,
     matching_depth_net,
@@ -19,7 +19,6 @@ from manydepth_reference import (
     transformation_from_parameters,
 )
 
-import mfdgeo.ops as ops
 from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet, load_manydepth, save_manydepth
 
 HEIGHT, WIDTH, BINS = 64, 96, 96
@@ -172,10 +171,8 @@ def folder(tmp_path):
     return tmp_path / "weights_19"
 
 
-@pytest.mark.parametrize("backend", ["cpp", "reference"])
+@pytest.mark.parametrize("backend", BACKENDS)
 def test_depth_matches_manydepth(folder, backend):
-    if backend == "cpp" and not ops._loader.HAVE_EXTENSION:
-        pytest.skip("C++ extension not available")
     nets = load_manydepth(folder)
     assert (nets["height"], nets["width"]) == (HEIGHT, WIDTH)
     assert (nets["min_depth_bin"], nets["max_depth_bin"]) == (0.4, 14.0)

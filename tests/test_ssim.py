@@ -9,9 +9,7 @@ from hypothesis import strategies as st
 
 import mfdgeo.ops as ops
 
-pytestmark = pytest.mark.skipif(
-    not ops._loader.HAVE_EXTENSION, reason="C++ extension not available"
-)
+pytestmark = pytest.mark.requires_cpp
 
 SHAPES = {
     "basic": (2, 3, 9, 13),

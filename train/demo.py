@@ -20,7 +20,7 @@ import time
 import torch
 
 import mfdgeo.ops as ops
-from mfdgeo.ops.reference import pixel_grid
+from mfdgeo.geometry import camera_rays
 
 from .synthetic import CAMERA_HEIGHT, texture
 
@@ -29,7 +29,7 @@ def render(K: torch.Tensor, center_z: float, H: int, W: int):
     """Image [3, H, W] and depth [H, W] seen from a camera at (0, 0, center_z)
     looking along +z (x right, y down), by intersecting each pixel's ray with
     the road (y = +1.65), two facades (x = -6, x = +7) and a far wall (z = 40)."""
-    rays = torch.linalg.inv(K) @ pixel_grid(H, W, torch.float64, "cpu")
+    rays = camera_rays(torch.linalg.inv(K), H, W)
     rx, ry, rz = rays  # rz == 1: the ray parameter is the depth
     inf = torch.full_like(rx, float("inf"))
     t_road = torch.where(ry > 1e-9, CAMERA_HEIGHT / ry.clamp(min=1e-9), inf)
@@ -68,7 +68,7 @@ def main(argv=None) -> dict:
     T[0, 2, 3] = 1.0  # target -> previous camera: the previous camera is 1 m behind
     bins = torch.linspace(2.0, 40.0, D)
     results = {}
-    for backend in ("cpp", "reference") if ops._loader.HAVE_EXTENSION else ("reference",):
+    for backend in ("cpp", "reference") if ops.backend_info().backend == "cpp" else ("reference",):
         args = (target[None], source[None], K.float(), T, bins)
         ops.cost_volume(*args, backend=backend)  # warm-up: thread pool, allocator
         start = time.perf_counter()

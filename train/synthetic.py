@@ -36,7 +36,7 @@ import torch
 from PIL import Image
 from tqdm import tqdm
 
-from mfdgeo.ops.reference import pixel_grid
+from mfdgeo.geometry import pixel_grid
 
 from .kitti_format import VELO_AXES_TO_CAMERA, frame_name, write_calib_file
 

@@ -11,12 +11,12 @@ BACKENDS = ("auto", "cpp", "reference")
 
 
 def cpp_unsupported_reason(tensor: torch.Tensor) -> str | None:
-    if not _loader.HAVE_EXTENSION:
-        return _loader.INFO.reason
     if tensor.device.type != "cpu":
         return f"the C++ kernels run on CPU tensors, got device {tensor.device}"
     if tensor.dtype not in KERNEL_DTYPES:
         return f"the C++ kernels take float32 or float64, got {tensor.dtype}"
+    if not _loader.have_extension():
+        return _loader.info().reason
     return None
 
 

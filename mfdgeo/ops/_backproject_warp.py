@@ -1,72 +1,57 @@
-"""Depth-based backprojection warp: C++ op registration and the public function."""
+"""Depth-based backprojection warp: the public function and its C++ op's description."""
 
 from __future__ import annotations
 
 import torch
 
-from . import _checks, _loader
+from . import _checks, _registration, reference
 from ._backend import choose_backend
-from ._geometry import projection_matrices
+from ._projection import projection_matrices
 
 OP = "backproject_warp"
-PADDINGS = ("zeros", "border")
 
 
-def normalize_args(source, depth, K, T, K_source, padding):
-    """Checks the arguments of :func:`backproject_warp`; returns source [B, C, H, W],
-    depth [B, 1, H, W], K [B, 3, 3], K_source [B, 3, 3], T [B, 4, 4], padding."""
-    source = _checks.require_tensor(OP, "source", source)
-    if source.dim() != 4:
-        _checks.fail_shape(OP, "source", "[B, C, H, W]", source)
-    B, C, H, W = source.shape
-    depth = _checks.require_tensor(OP, "depth", depth)
-    if tuple(depth.shape) != (B, 1, H, W):
-        _checks.fail_shape(OP, "depth", f"[{B}, 1, {H}, {W}]", depth)
-    _checks.require_like(OP, "depth", depth, "source", source)
-    K = _checks.intrinsics(OP, "K", K, B, source)
-    K_source = K if K_source is None else _checks.intrinsics(OP, "K_source", K_source, B, source)
-    T = _checks.require_tensor(OP, "T", T)
-    _checks.require_device(OP, "T", T, "source", source)
-    if tuple(T.shape) != (B, 4, 4):
-        _checks.fail_shape(OP, "T", f"[{B}, 4, 4]", T)
-    if padding not in PADDINGS:
-        raise ValueError(f"{OP}: argument 'padding' must be one of {PADDINGS}, got {padding!r}")
-    return source, depth, K, K_source, T, padding
-
-
-if _loader.HAVE_EXTENSION:
-    # The op takes source [B, C, H, W] and depth [B, H, W] (csrc/backproject_warp.h).
-    @torch.library.register_fake("mfdgeo::backproject_warp_forward")
-    def _forward_fake(source, depth, projection, padding):
-        return torch.empty_like(source, memory_format=torch.contiguous_format), torch.empty(
-            depth.shape, dtype=torch.bool, device=depth.device
-        )
-
-    @torch.library.register_fake("mfdgeo::backproject_warp_backward")
-    def _backward_fake(grad_warped, source, depth, projection, padding):
-        return (
-            torch.empty_like(source, memory_format=torch.contiguous_format),
-            torch.empty_like(depth, memory_format=torch.contiguous_format),
-            torch.empty_like(projection, memory_format=torch.contiguous_format),
-        )
-
-    def _setup_context(ctx, inputs, output):
-        source, depth, projection, padding = inputs
-        ctx.save_for_backward(source, depth, projection)
-        ctx.padding = padding
-
-    def _backward(ctx, grad_warped, _grad_valid):
-        source, depth, projection = ctx.saved_tensors
-        grads = torch.ops.mfdgeo.backproject_warp_backward(
-            grad_warped, source, depth, projection, ctx.padding
-        )
-        return tuple(
-            g if need else None for g, need in zip(grads, ctx.needs_input_grad, strict=False)
-        ) + (None,)
-
-    torch.library.register_autograd(
-        "mfdgeo::backproject_warp_forward", _backward, setup_context=_setup_context
+# The op takes source [B, C, H, W] and depth [B, H, W] (csrc/backproject_warp.h).
+def _check_fake(source, depth, projection, padding):
+    _registration.check_same_device(OP, source=source, depth=depth, projection=projection)
+    _registration.check_shape(OP, "source", source, (None, None, None, None))
+    B, _, H, W = source.shape
+    _registration.check_dtype(OP, "source", source, _checks.KERNEL_DTYPES)
+    _registration.check_shape(OP, "depth", depth, (B, H, W))
+    _registration.check_dtype(OP, "depth", depth, (source.dtype,))
+    _registration.check_shape(OP, "projection", projection, (B, 4, 4))
+    _registration.check_dtype(OP, "projection", projection, (torch.float64,))
+    torch._check_value(
+        padding in _checks.PADDINGS,
+        lambda: f"{OP}: argument 'padding' must be one of {_checks.PADDINGS}, got {padding!r}",
     )
+
+
+def _forward_fake(source, depth, projection, padding):
+    _check_fake(source, depth, projection, padding)
+    valid = torch.empty(depth.shape, dtype=torch.bool, device=depth.device)
+    return torch.empty_like(source, memory_format=torch.contiguous_format), valid
+
+
+def _backward_fake(grad_warped, source, depth, projection, padding):
+    _check_fake(source, depth, projection, padding)
+    _registration.check_same_device(OP, source=source, grad_warped=grad_warped)
+    _registration.check_shape(OP, "grad_warped", grad_warped, tuple(source.shape))
+    return tuple(
+        torch.empty_like(t, memory_format=torch.contiguous_format)
+        for t in (source, depth, projection)
+    )
+
+
+_registration.declare(
+    _registration.KernelOp(
+        OP,
+        tensor_inputs=3,
+        grad_inputs=(0, 1, 2),
+        forward_fake=_forward_fake,
+        backward_fake=_backward_fake,
+    )
+)
 
 
 def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", backend="auto"):
@@ -74,9 +59,11 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
 
     Args:
         source: [B, C, H, W] source-view image or features.
-        depth: [B, 1, H, W] depth of every target pixel.
-        K: [B, 3, 3] or [B, 4, 4] target intrinsics (or [3, 3] / [4, 4] shared).
-        T: [B, 4, 4] target-to-source transform.
+        depth: [B, 1, H, W] depth of every target pixel (a non-finite depth
+            marks a pixel without a position: it reads nothing, is invalid
+            and passes no gradient).
+        K: [B, 3, 3] or [B, 4, 4] target intrinsics (or [3, 3] / [4, 4] shared), finite.
+        T: [B, 4, 4] target-to-source transform, finite.
         K_source: source intrinsics like ``K``; default ``K``.
         padding: ``"border"`` (Monodepth2's default) or ``"zeros"``, as
             ``grid_sample``'s ``padding_mode``.
@@ -90,11 +77,10 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
 
     Differentiable with respect to ``source``, ``depth``, ``T`` (and ``K``).
     """
-    source, depth, K, K_source, T, padding = normalize_args(source, depth, K, T, K_source, padding)
+    args = _checks.backproject_warp_args(source, depth, K, T, K_source, padding)
+    source, depth, K, K_source, T, padding = args
     if choose_backend(OP, backend, source) == "reference":
-        from . import reference
-
-        return reference.backproject_warp(source, depth, K, T, K_source=K_source, padding=padding)
+        return reference.backproject_warp_validated(*args)
     projection = projection_matrices(OP, K, K_source[:, None], T[:, None])[:, 0].contiguous()
     warped, valid = torch.ops.mfdgeo.backproject_warp_forward(
         source.contiguous(), depth[:, 0].contiguous(), projection, padding

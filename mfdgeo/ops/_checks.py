@@ -1,16 +1,24 @@
-"""Input validation shared by the public ops and their references.
+"""Argument checks of every op: a leaf that the op modules and the references
+import, never the reverse.
 
 Every failure is a ``ValueError`` that names the op, the argument, the
-expected shape and the shape it got.
+expected shape and the shape it got. The ``*_args`` functions check one op's
+arguments and return them in full form; the op modules call them once, and
+their fallback to the reference runs on what they return.
+Data-dependent checks (values, not shapes) are skipped while torch.compile
+traces and for meta tensors, which have no values.
 """
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 
 import torch
 
 KERNEL_DTYPES = (torch.float32, torch.float64)
+# The kernels index with int64 sums of sizes and the border: bound it well inside.
+MAX_BORDER = 2**31 - 1
 
 
 def shape_str(shape: Sequence[int | str]) -> str:
@@ -23,10 +31,19 @@ def fail_shape(op: str, name: str, expected: str, tensor: torch.Tensor) -> None:
     )
 
 
+def has_values(tensor: torch.Tensor) -> bool:
+    """Whether data-dependent checks can and should look at ``tensor``."""
+    return not torch.compiler.is_compiling() and tensor.device.type != "meta"
+
+
 def require_tensor(op: str, name: str, value) -> torch.Tensor:
     if not isinstance(value, torch.Tensor):
         raise ValueError(
             f"{op}: argument '{name}' must be a torch.Tensor, got {type(value).__name__}"
+        )
+    if value.layout != torch.strided:
+        raise ValueError(
+            f"{op}: argument '{name}' must be a dense (strided) tensor, got layout {value.layout}"
         )
     if not value.is_floating_point():
         raise ValueError(
@@ -55,6 +72,19 @@ def require_device(
         )
 
 
+def require_finite_matrices(op: str, name: str, matrices: torch.Tensor) -> None:
+    """[B, ...] matrices without NaN or inf: a non-finite K or T would give an
+    empty volume or an all-invalid warp that looks like a legitimate answer."""
+    if not has_values(matrices) or matrices.numel() == 0:
+        return
+    finite = torch.isfinite(matrices.detach()).flatten(1).all(dim=1)
+    if not bool(finite.all()):
+        index = int((~finite).nonzero()[0, 0])
+        raise ValueError(
+            f"{op}: argument '{name}' must be finite, got NaN or inf at batch index {index}"
+        )
+
+
 def intrinsics(op: str, name: str, K, batch: int, ref: torch.Tensor) -> torch.Tensor:
     """[B, 3, 3] from a 3x3 or 4x4 matrix, batched ([B, ...]) or shared by the batch."""
     K = require_tensor(op, name, K)
@@ -63,7 +93,9 @@ def intrinsics(op: str, name: str, K, batch: int, ref: torch.Tensor) -> torch.Te
         K = K.expand(batch, *K.shape)
     if K.dim() != 3 or K.shape[0] != batch or K.shape[1] != K.shape[2] or K.shape[1] not in (3, 4):
         fail_shape(op, name, f"[{batch}, 3, 3] or [{batch}, 4, 4] (or [3, 3] / [4, 4])", K)
-    return K[:, :3, :3]
+    K = K[:, :3, :3]
+    require_finite_matrices(op, name, K)
+    return K
 
 
 def source_intrinsics(op: str, K_source, K: torch.Tensor, views: int, ref) -> torch.Tensor:
@@ -82,7 +114,9 @@ def source_intrinsics(op: str, K_source, K: torch.Tensor, views: int, ref) -> to
             fail_shape(
                 op, "K_source", f"[{batch}, {views}, 3, 3] or [{batch}, {views}, 4, 4]", K_source
             )
-        return K_source[:, :, :3, :3]
+        K_source = K_source[:, :, :3, :3]
+        require_finite_matrices(op, "K_source", K_source)
+        return K_source
     return intrinsics(op, "K_source", K_source, batch, ref)[:, None].expand(batch, views, 3, 3)
 
 
@@ -96,13 +130,130 @@ def poses(
         T = T[:, None]
     if T.dim() != 4 or tuple(T.shape) != (batch, views, 4, 4):
         fail_shape(op, name, f"[{batch}, {views}, 4, 4]", T)
+    require_finite_matrices(op, name, T)
     return T
 
 
 def require_positive(op: str, name: str, values: torch.Tensor) -> None:
-    """Data-dependent, so skipped while torch.compile traces (shapes are still checked)."""
-    if torch.compiler.is_compiling():
-        return
-    if values.numel() and not bool(torch.isfinite(values).all() and (values > 0).all()):
-        bad = values[~(torch.isfinite(values) & (values > 0))][0].item()
-        raise ValueError(f"{op}: argument '{name}' must be positive and finite, got a value {bad}")
+    if has_values(values) and values.numel():
+        good = torch.isfinite(values) & (values > 0)
+        if not bool(good.all()):
+            bad = values[~good][0].item()
+            raise ValueError(
+                f"{op}: argument '{name}' must be positive and finite, got a value {bad}"
+            )
+
+
+def border_width(op: str, border) -> int:
+    if isinstance(border, bool) or not isinstance(border, numbers.Integral):
+        raise ValueError(f"{op}: argument 'border' must be an int >= 0, got {border!r}")
+    if not 0 <= border <= MAX_BORDER:
+        raise ValueError(
+            f"{op}: argument 'border' must be an int in [0, {MAX_BORDER}], got {border!r}"
+        )
+    return int(border)
+
+
+def choice(op: str, name: str, value, allowed: tuple) -> str:
+    if not isinstance(value, str) or value not in allowed:
+        raise ValueError(f"{op}: argument '{name}' must be one of {allowed}, got {value!r}")
+    return value
+
+
+# --- one function per op ---------------------------------------------------
+
+COST_VOLUME_RULES = ("mfdgeo", "manydepth")
+
+
+def cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules):
+    """Checks the arguments of ``cost_volume``; returns target [B, C, H, W],
+    sources [B, S, C, H, W], K [B, 3, 3], K_source [B, S, 3, 3], T
+    [B, S, 4, 4], depth_bins [B, D], border, rules."""
+    op = "cost_volume"
+    target = require_tensor(op, "target", target)
+    if target.dim() != 4:
+        fail_shape(op, "target", "[B, C, H, W]", target)
+    B, C, H, W = target.shape
+    if C < 1:
+        fail_shape(op, "target", "[B, C, H, W] with C >= 1", target)
+    given = require_tensor(op, "sources", sources)
+    unstacked = given.dim() == 4
+    sources = given[:, None] if unstacked else given
+    if sources.dim() != 5 or sources.shape[0] != B or tuple(sources.shape[2:]) != (C, H, W):
+        expected = f"[{B}, S, {C}, {H}, {W}] (or [{B}, {C}, {H}, {W}] for S = 1)"
+        fail_shape(op, "sources", expected, given)
+    require_like(op, "sources", sources, "target", target)
+    S = sources.shape[1]
+    if S < 1:
+        fail_shape(op, "sources", f"[{B}, S, {C}, {H}, {W}] with S >= 1", sources)
+    K = intrinsics(op, "K", K, B, target)
+    K_source = source_intrinsics(op, K_source, K, S, target)
+    T = poses(op, "T", T, B, S, target, allow_unstacked=unstacked or S == 1)
+    given = require_tensor(op, "depth_bins", depth_bins)
+    require_device(op, "depth_bins", given, "target", target)
+    depth_bins = given.expand(B, -1) if given.dim() == 1 else given
+    if depth_bins.dim() != 2 or depth_bins.shape[0] != B or depth_bins.shape[1] < 1:
+        fail_shape(op, "depth_bins", f"[D] or [{B}, D] with D >= 1", given)
+    require_positive(op, "depth_bins", depth_bins)
+    border = border_width(op, border)
+    rules = choice(op, "rules", rules, COST_VOLUME_RULES)
+    return target, sources, K, K_source, T, depth_bins, border, rules
+
+
+PADDINGS = ("zeros", "border")
+
+
+def backproject_warp_args(source, depth, K, T, K_source, padding):
+    """Checks the arguments of ``backproject_warp``; returns source
+    [B, C, H, W], depth [B, 1, H, W], K [B, 3, 3], K_source [B, 3, 3],
+    T [B, 4, 4], padding."""
+    op = "backproject_warp"
+    source = require_tensor(op, "source", source)
+    if source.dim() != 4:
+        fail_shape(op, "source", "[B, C, H, W]", source)
+    B, C, H, W = source.shape
+    depth = require_tensor(op, "depth", depth)
+    if tuple(depth.shape) != (B, 1, H, W):
+        fail_shape(op, "depth", f"[{B}, 1, {H}, {W}]", depth)
+    require_like(op, "depth", depth, "source", source)
+    K = intrinsics(op, "K", K, B, source)
+    K_source = K if K_source is None else intrinsics(op, "K_source", K_source, B, source)
+    T = require_tensor(op, "T", T)
+    require_device(op, "T", T, "source", source)
+    if tuple(T.shape) != (B, 4, 4):
+        fail_shape(op, "T", f"[{B}, 4, 4]", T)
+    require_finite_matrices(op, "T", T)
+    padding = choice(op, "padding", padding, PADDINGS)
+    return source, depth, K, K_source, T, padding
+
+
+def image_pair(op: str, x_name: str, x, y_name: str, y, min_channels: int = 0):
+    """Two images of one [B, C, H, W] shape, dtype and device, H, W >= 2 (the
+    reflection padding) and C >= ``min_channels``."""
+    x = require_tensor(op, x_name, x)
+    if x.dim() != 4:
+        fail_shape(op, x_name, "[B, C, H, W]", x)
+    y = require_tensor(op, y_name, y)
+    if y.shape != x.shape:
+        fail_shape(op, y_name, shape_str(x.shape), y)
+    require_like(op, y_name, y, x_name, x)
+    if x.shape[2] < 2 or x.shape[3] < 2:
+        fail_shape(op, x_name, "[B, C, H, W] with H >= 2 and W >= 2 (reflection padding)", x)
+    if x.shape[1] < min_channels:
+        fail_shape(op, x_name, f"[B, C, H, W] with C >= {min_channels}", x)
+    return x, y
+
+
+def alpha_weight(op: str, alpha) -> float:
+    if isinstance(alpha, bool) or not isinstance(alpha, numbers.Real) or not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"{op}: argument 'alpha' must be a number in [0, 1], got {alpha!r}")
+    return float(alpha)
+
+
+def photometric_error_args(target, reconstructed, alpha):
+    """The mean over channels needs C >= 1."""
+    op = "photometric_error"
+    target, reconstructed = image_pair(
+        op, "target", target, "reconstructed", reconstructed, min_channels=1
+    )
+    return target, reconstructed, alpha_weight(op, alpha)

@@ -1,95 +1,68 @@
-"""Plane-sweep cost volume: C++ op registration and the public function."""
+"""Plane-sweep cost volume: the public function, its C++ op's description
+and ManyDepth's post-processing."""
 
 from __future__ import annotations
 
 import torch
 
-from . import _checks, _loader
+from . import _checks, _registration, reference
 from ._backend import choose_backend
-from ._geometry import projection_matrices
+from ._checks import COST_VOLUME_RULES as RULES
+from ._projection import projection_matrices
 
 OP = "cost_volume"
-RULES = ("mfdgeo", "manydepth")
 
 
-def normalize_args(target, sources, K, T, depth_bins, K_source, border, rules="mfdgeo"):
-    """Checks the arguments of :func:`cost_volume` and returns them in full form:
-    target [B, C, H, W], sources [B, S, C, H, W], K [B, 3, 3], K_source
-    [B, S, 3, 3], T [B, S, 4, 4], depth_bins [B, D], border, rules."""
-    target = _checks.require_tensor(OP, "target", target)
-    if target.dim() != 4:
-        _checks.fail_shape(OP, "target", "[B, C, H, W]", target)
-    B, C, H, W = target.shape
-    if C < 1:
-        _checks.fail_shape(OP, "target", "[B, C, H, W] with C >= 1", target)
-    given = _checks.require_tensor(OP, "sources", sources)
-    unstacked = given.dim() == 4
-    sources = given[:, None] if unstacked else given
-    if sources.dim() != 5 or sources.shape[0] != B or tuple(sources.shape[2:]) != (C, H, W):
-        expected = f"[{B}, S, {C}, {H}, {W}] (or [{B}, {C}, {H}, {W}] for S = 1)"
-        _checks.fail_shape(OP, "sources", expected, given)
-    _checks.require_like(OP, "sources", sources, "target", target)
-    S = sources.shape[1]
-    if S < 1:
-        _checks.fail_shape(OP, "sources", f"[{B}, S, {C}, {H}, {W}] with S >= 1", sources)
-    K = _checks.intrinsics(OP, "K", K, B, target)
-    K_source = _checks.source_intrinsics(OP, K_source, K, S, target)
-    T = _checks.poses(OP, "T", T, B, S, target, allow_unstacked=unstacked or S == 1)
-    given = _checks.require_tensor(OP, "depth_bins", depth_bins)
-    _checks.require_device(OP, "depth_bins", given, "target", target)
-    depth_bins = given.expand(B, -1) if given.dim() == 1 else given
-    if depth_bins.dim() != 2 or depth_bins.shape[0] != B or depth_bins.shape[1] < 1:
-        _checks.fail_shape(OP, "depth_bins", f"[D] or [{B}, D] with D >= 1", given)
-    _checks.require_positive(OP, "depth_bins", depth_bins)
-    if isinstance(border, bool) or not isinstance(border, int) or border < 0:
-        raise ValueError(f"{OP}: argument 'border' must be an int >= 0, got {border!r}")
-    if rules not in RULES:
-        raise ValueError(f"{OP}: argument 'rules' must be one of {RULES}, got {rules!r}")
-    return target, sources, K, K_source, T, depth_bins, border, rules
-
-
-if _loader.HAVE_EXTENSION:
-    # The op takes channels-last features: target [B, H, W, C], sources
-    # [B, S, H, W, C] (csrc/cost_volume.h).
-    @torch.library.register_fake("mfdgeo::cost_volume_forward")
-    def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
-        B, H, W, _ = target.shape
-        shape = (B, depth_bins.shape[1], H, W)
-        cost = torch.empty(shape, dtype=target.dtype, device=target.device)
-        return cost, torch.empty(shape, dtype=torch.int32, device=target.device)
-
-    @torch.library.register_fake("mfdgeo::cost_volume_backward")
-    def _backward_fake(
-        grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
-    ):
-        return (
-            torch.empty(target.shape, dtype=target.dtype, device=target.device),
-            torch.empty(sources.shape, dtype=sources.dtype, device=sources.device),
-        )
-
-    def _setup_context(ctx, inputs, output):
-        target, sources, projection, depth_bins, border, manydepth = inputs
-        ctx.save_for_backward(target, sources, projection, depth_bins, output[1])
-        ctx.border, ctx.manydepth = border, manydepth
-
-    def _backward(ctx, grad_cost, _grad_count):
-        target, sources, projection, depth_bins, count = ctx.saved_tensors
-        grad_target, grad_sources = torch.ops.mfdgeo.cost_volume_backward(
-            grad_cost, target, sources, projection, depth_bins, count, ctx.border, ctx.manydepth
-        )
-        needs = ctx.needs_input_grad
-        return (
-            grad_target if needs[0] else None,
-            grad_sources if needs[1] else None,
-            None,
-            None,
-            None,
-            None,
-        )
-
-    torch.library.register_autograd(
-        "mfdgeo::cost_volume_forward", _backward, setup_context=_setup_context
+# The op takes channels-last features: target [B, H, W, C], sources
+# [B, S, H, W, C] (csrc/cost_volume.h).
+def _check_fake(target, sources, projection, depth_bins):
+    _registration.check_same_device(
+        OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins
     )
+    _registration.check_shape(OP, "target", target, (None, None, None, None))
+    B, H, W, C = target.shape
+    _registration.check_dtype(OP, "target", target, _checks.KERNEL_DTYPES)
+    _registration.check_shape(OP, "sources", sources, (B, None, H, W, C))
+    _registration.check_dtype(OP, "sources", sources, (target.dtype,))
+    _registration.check_shape(OP, "projection", projection, (B, sources.shape[1], 4, 4))
+    _registration.check_dtype(OP, "projection", projection, (torch.float64,))
+    _registration.check_shape(OP, "depth_bins", depth_bins, (B, None))
+    _registration.check_dtype(OP, "depth_bins", depth_bins, (torch.float64,))
+    torch._check_value(C >= 1, lambda: f"{OP}: argument 'target' must have at least one channel")
+    return B, H, W, depth_bins.shape[1]
+
+
+def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
+    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
+    torch._check_value(
+        0 <= border <= _checks.MAX_BORDER,
+        lambda: f"{OP}: argument 'border' must be in [0, {_checks.MAX_BORDER}], got {border}",
+    )
+    cost = target.new_empty((B, D, H, W))
+    return cost, torch.empty((B, D, H, W), dtype=torch.int32, device=target.device)
+
+
+def _backward_fake(
+    grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
+):
+    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
+    _registration.check_same_device(OP, target=target, grad_cost=grad_cost, count=count)
+    _registration.check_shape(OP, "grad_cost", grad_cost, (B, D, H, W))
+    _registration.check_shape(OP, "count", count, (B, D, H, W))
+    _registration.check_dtype(OP, "count", count, (torch.int32,))
+    return torch.empty_like(target), torch.empty_like(sources)
+
+
+_registration.declare(
+    _registration.KernelOp(
+        OP,
+        tensor_inputs=4,
+        grad_inputs=(0, 1),
+        saved_outputs=(1,),
+        forward_fake=_forward_fake,
+        backward_fake=_backward_fake,
+    )
+)
 
 
 def cost_volume(
@@ -101,8 +74,8 @@ def cost_volume(
         target: [B, C, H, W] target-view features.
         sources: [B, S, C, H, W] source-view features ([B, C, H, W] for S = 1).
         K: [B, 3, 3] or [B, 4, 4] intrinsics at this resolution (or [3, 3] /
-            [4, 4] shared by the batch).
-        T: [B, S, 4, 4] target-to-source transforms ([B, 4, 4] for S = 1).
+            [4, 4] shared by the batch), finite.
+        T: [B, S, 4, 4] target-to-source transforms ([B, 4, 4] for S = 1), finite.
         depth_bins: [D] or [B, D] positive depth hypotheses.
         K_source: intrinsics of the source views, like ``K`` or [B, S, 3, 3];
             default ``K``.
@@ -125,15 +98,10 @@ def cost_volume(
     Differentiable with respect to ``target`` and ``sources``; ``K``, ``T`` and
     ``depth_bins`` are treated as constants.
     """
-    target, sources, K, K_source, T, depth_bins, border, rules = normalize_args(
-        target, sources, K, T, depth_bins, K_source, border, rules
-    )
+    args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
+    target, sources, K, K_source, T, depth_bins, border, rules = args
     if choose_backend(OP, backend, target) == "reference":
-        from . import reference
-
-        return reference.cost_volume(
-            target, sources, K, T, depth_bins, K_source=K_source, border=border, rules=rules
-        )
+        return reference.cost_volume_validated(*args)
     projection = projection_matrices(OP, K.detach(), K_source.detach(), T.detach())
     bins = depth_bins.detach().to(torch.float64)
     # Channels-last copies (free for channels_last inputs); autograd saves them
@@ -150,7 +118,8 @@ def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
 
     Args:
         cost: [B, D, H, W] from :func:`cost_volume`.
-        count: [B, D, H, W] from :func:`cost_volume`.
+        count: [B, D, H, W] integer tensor from :func:`cost_volume`, on the
+            device of ``cost``.
         depth_bins: [D] or [B, D], the bins the volume was built with.
         rules: ``"manydepth"`` picks the lowest-cost bin as ManyDepth does,
             the first minimum of the *filled* volume, so that a missing bin
@@ -174,14 +143,17 @@ def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
         raise ValueError(
             f"{op}: argument 'count' must have shape {_checks.shape_str(cost.shape)}, got {got}"
         )
+    if count.is_floating_point() or count.is_complex() or count.dtype == torch.bool:
+        raise ValueError(f"{op}: argument 'count' must be an integer tensor, got {count.dtype}")
+    _checks.require_device(op, "count", count, "cost", cost)
     B, D = cost.shape[:2]
     depth_bins = _checks.require_tensor(op, "depth_bins", depth_bins)
+    _checks.require_device(op, "depth_bins", depth_bins, "cost", cost)
     if depth_bins.dim() == 1:
         depth_bins = depth_bins.expand(B, -1)
     if tuple(depth_bins.shape) != (B, D):
         _checks.fail_shape(op, "depth_bins", f"[{D}] or [{B}, {D}]", depth_bins)
-    if rules not in RULES:
-        raise ValueError(f"{op}: argument 'rules' must be one of {RULES}, got {rules!r}")
+    rules = _checks.choice(op, "rules", rules, RULES)
     missing = count == 0
     # Costs are >= 0 and missing bins hold 0, so the plain max is the max over valid bins.
     filled = torch.where(missing, cost.amax(dim=1, keepdim=True), cost)

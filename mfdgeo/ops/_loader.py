@@ -1,6 +1,11 @@
 """Finds the C++ kernels: the built ``mfdgeo._C``, else a JIT build of
 ``csrc/`` (source checkouts), else none, and then the reference is used.
 
+Nothing happens at import: the first op call that needs the kernels (or
+:func:`mfdgeo.ops.backend_info`) loads them, and only then, if no built module
+is there, compiles ``csrc/``. Once loaded, the declared ops get their fakes and
+autograd formulas (``_registration``).
+
 Environment switches: ``MFDGEO_NO_EXTENSION=1`` forces the reference
 backend, ``MFDGEO_IGNORE_BUILT=1`` skips ``mfdgeo._C`` (to test the JIT
 build), ``MFDGEO_NO_JIT=1`` skips the JIT build, ``MFDGEO_VERBOSE_BUILD=1``
@@ -15,6 +20,9 @@ import shutil
 import warnings
 from dataclasses import dataclass
 
+import torch
+
+from . import _registration
 from ._build_flags import CSRC, compile_flags, header_files, link_flags, source_files
 
 
@@ -23,7 +31,7 @@ class BackendInfo:
     """Which implementation ``backend="auto"`` uses, and why."""
 
     backend: str  # "cpp" or "reference"
-    source: str  # "built" (mfdgeo._C), "jit" (compiled from csrc/ at import), "none"
+    source: str  # "built" (mfdgeo._C), "jit" (compiled from csrc/ on first use), "none"
     reason: str
     build_info: str = ""  # compile-time facts reported by the extension
 
@@ -57,17 +65,39 @@ def _jit_build():
     )
 
 
+def _build_info(module) -> str:
+    try:
+        return torch.ops.mfdgeo.build_info()
+    except (AttributeError, RuntimeError):  # TEMPORARY: a build from before the op
+        return module.build_info()
+
+
+def torch_version_mismatch(build_info: str) -> str | None:
+    """Why the loaded kernels cannot be used with the running torch, if so:
+    an extension only works with the torch it was compiled against."""
+    built = dict(item.split("=", 1) for item in build_info.split() if "=" in item).get("torch")
+    running = torch.__version__.split("+")[0]
+    if built is None or built == running:
+        return None
+    return (
+        f"mfdgeo._C was compiled against torch {built} but torch {running} is running; "
+        "rebuild it (pip install --no-build-isolation -e .)"
+    )
+
+
 def _load() -> tuple[object | None, BackendInfo]:
     if _flag("MFDGEO_NO_EXTENSION"):
         return None, BackendInfo("reference", "none", "MFDGEO_NO_EXTENSION is set")
-    import torch  # noqa: F401  (loads libtorch, which the extension links against)
-
     try:
         if _flag("MFDGEO_IGNORE_BUILT"):
             raise ImportError("MFDGEO_IGNORE_BUILT is set")
         from mfdgeo import _C as module
 
-        return module, BackendInfo("cpp", "built", "mfdgeo._C is installed", module.build_info())
+        info = _build_info(module)
+        mismatch = torch_version_mismatch(info)
+        if mismatch:
+            return None, BackendInfo("reference", "none", mismatch, info)
+        return module, BackendInfo("cpp", "built", "mfdgeo._C is installed", info)
     except ImportError as error:
         built_error = error
     if not CSRC.is_dir() or not source_files():
@@ -86,13 +116,34 @@ def _load() -> tuple[object | None, BackendInfo]:
         reason = f"mfdgeo._C is not built and the JIT build of csrc/ failed: {error}"
         return None, BackendInfo("reference", "none", reason)
     return module, BackendInfo(
-        "cpp", "jit", "compiled csrc/ with torch.utils.cpp_extension.load", module.build_info()
+        "cpp", "jit", "compiled csrc/ with torch.utils.cpp_extension.load", _build_info(module)
     )
 
 
-_module, INFO = _load()
-HAVE_EXTENSION = _module is not None
-if not HAVE_EXTENSION:
-    warnings.warn(f"{INFO}; ops run the pure-torch reference", RuntimeWarning, stacklevel=2)
+_state: BackendInfo | None = None
 
-__all__ = ["BackendInfo", "HAVE_EXTENSION", "INFO"]
+
+def info() -> BackendInfo:
+    """Loads the kernels on the first call (a JIT build if need be) and says
+    which backend ``backend="auto"`` uses for CPU tensors, and why."""
+    global _state
+    if _state is None:
+        module, state = _load()
+        if module is not None:
+            _registration.register_declared()
+        else:
+            warnings.warn(
+                f"{state}; ops run the pure-torch reference", RuntimeWarning, stacklevel=3
+            )
+        _state = state
+    return _state
+
+
+@torch.compiler.assume_constant_result
+def have_extension() -> bool:
+    """Whether the C++ kernels are loaded (loading them on the first call).
+    A constant for torch.compile, which calls it once while tracing."""
+    return info().backend == "cpp"
+
+
+__all__ = ["BackendInfo", "have_extension", "info", "torch_version_mismatch"]

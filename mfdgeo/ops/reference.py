@@ -1,39 +1,38 @@
 """Pure-torch references of every op: written for clarity, differentiable by
 autograd, same signatures and semantics as the C++ kernels (csrc/<op>.h).
-They also serve every device and dtype the kernels do not."""
+They also serve every device and dtype the kernels do not.
+
+Each public function checks its arguments (mfdgeo.ops._checks) and calls its
+``*_validated`` twin, which the op modules call directly when they fall back
+to the reference, so that arguments are checked once. This module depends on
+leaves only: the checks, the projection helpers and mfdgeo.geometry.
+"""
 
 from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
 
-from . import _backproject_warp, _cost_volume, _ssim
-from ._geometry import inverse_intrinsics
-
-
-def pixel_grid(H: int, W: int, dtype, device) -> torch.Tensor:
-    """[3, H*W] homogeneous pixel coordinates [u, v, 1], row-major."""
-    v, u = torch.meshgrid(
-        torch.arange(H, dtype=dtype, device=device),
-        torch.arange(W, dtype=dtype, device=device),
-        indexing="ij",
-    )
-    return torch.stack([u, v, torch.ones_like(u)]).reshape(3, H * W)
-
-
-def to_grid_sample_coords(x: torch.Tensor, y: torch.Tensor, H: int, W: int) -> torch.Tensor:
-    """Pixel coordinates -> grid_sample's [-1, 1] (align_corners=True), last dim (x, y)."""
-    return torch.stack([2 * x / max(W - 1, 1) - 1, 2 * y / max(H - 1, 1) - 1], dim=-1)
+from ..geometry import camera_rays, to_grid_sample_coords
+from . import _checks
+from ._projection import inverse_intrinsics
 
 
 def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo"):
     """Reference of :func:`mfdgeo.ops.cost_volume` (same arguments and results)."""
-    target, sources, K, K_source, T, depth_bins, border, rules = _cost_volume.normalize_args(
-        target, sources, K, T, depth_bins, K_source, border, rules
+    return cost_volume_validated(
+        *_checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     )
+
+
+def cost_volume_validated(target, sources, K, K_source, T, depth_bins, border, rules):
+    """:func:`cost_volume` on the full-form arguments of ``_checks.cost_volume_args``."""
     manydepth = rules == "manydepth"
     B, S, C, H, W = sources.shape
     D = depth_bins.shape[1]
+    if H == 0 or W == 0:  # no pixel: an empty volume, as the kernel returns
+        empty = target.new_zeros(B, D, H, W) + 0 * (target.sum() + sources.sum())
+        return empty, torch.zeros(B, D, H, W, dtype=torch.int32, device=target.device)
     # Half-precision features are matched in float32: coordinates of a few
     # hundred pixels need more than 8 or 11 bits of mantissa.
     out_dtype, device = target.dtype, target.device
@@ -41,13 +40,13 @@ def cost_volume(target, sources, K, T, depth_bins, *, K_source=None, border=2, r
     target, sources = target.to(dtype), sources.to(dtype)
     K, K_source, T, depth_bins = (x.detach().to(dtype) for x in (K, K_source, T, depth_bins))
 
-    pixels = pixel_grid(H, W, dtype, device)
-    u, v = pixels[0], pixels[1]
+    rays = camera_rays(inverse_intrinsics("cost_volume", K), H, W)  # [B, 3, HW]
+    u = torch.arange(W, device=device).repeat(H)
+    v = torch.arange(H, device=device).repeat_interleave(W)
     target_inside = (u >= border) & (u <= W - 1 - border) & (v >= border) & (v <= H - 1 - border)
     # ManyDepth's window reaches one pixel further and has no behind-camera test.
     x_hi = min(W - border, W - 1) if manydepth else W - 1 - border
     y_hi = min(H - border, H - 1) if manydepth else H - 1 - border
-    rays = inverse_intrinsics("cost_volume", K) @ pixels  # [B, 3, HW]
     points = depth_bins[:, :, None, None] * rays[:, None]  # [B, D, 3, HW] in the target camera
 
     cost_sum = target.new_zeros(B, D, H, W)
@@ -122,22 +121,31 @@ def bilinear_sample(image: torch.Tensor, x: torch.Tensor, y: torch.Tensor, paddi
 
 def backproject_warp(source, depth, K, T, *, K_source=None, padding="border"):
     """Reference of :func:`mfdgeo.ops.backproject_warp` (same arguments and results)."""
-    source, depth, K, K_source, T, padding = _backproject_warp.normalize_args(
-        source, depth, K, T, K_source, padding
+    return backproject_warp_validated(
+        *_checks.backproject_warp_args(source, depth, K, T, K_source, padding)
     )
+
+
+def backproject_warp_validated(source, depth, K, K_source, T, padding):
+    """:func:`backproject_warp` on the full-form arguments of
+    ``_checks.backproject_warp_args``."""
     B, C, H, W = source.shape
     out_dtype = source.dtype
     dtype = torch.promote_types(out_dtype, torch.float32)
     source, depth = source.to(dtype), depth.to(dtype)
     K, K_source, T = K.to(dtype), K_source.to(dtype), T.to(dtype)
 
-    pixels = pixel_grid(H, W, dtype, source.device)
-    rays = inverse_intrinsics("backproject_warp", K) @ pixels  # [B, 3, HW]
-    points = depth.reshape(B, 1, H * W) * rays  # target camera
-    camera = T[:, :3, :3] @ points + T[:, :3, 3:]  # source camera
+    depth = depth.reshape(B, 1, H * W)
+    # A pixel of non-finite depth has no position (it reads nothing and is
+    # invalid); projecting a stand-in depth keeps 0 * inf out of the gradients.
+    finite = torch.isfinite(depth[:, 0])
+    depth = torch.where(finite[:, None], depth, torch.ones_like(depth))
+    rays = camera_rays(inverse_intrinsics("backproject_warp", K), H, W)  # [B, 3, HW]
+    camera = T[:, :3, :3] @ (depth * rays) + T[:, :3, 3:]  # source camera
     image = K_source @ camera
-    x = image[:, 0] / (image[:, 2] + 1e-7)
-    y = image[:, 1] / (image[:, 2] + 1e-7)
+    nan = torch.full_like(image[:, 0], float("nan"))
+    x = torch.where(finite, image[:, 0] / (image[:, 2] + 1e-7), nan)
+    y = torch.where(finite, image[:, 1] / (image[:, 2] + 1e-7), nan)
     valid = (camera[:, 2] > 0) & (x >= 0) & (x <= W - 1) & (y >= 0) & (y <= H - 1)
     warped = bilinear_sample(source, x, y, padding).reshape(B, C, H, W)
     return warped.to(out_dtype), valid.reshape(B, 1, H, W)
@@ -149,7 +157,13 @@ SSIM_C2 = 0.03**2
 
 def ssim(x, y):
     """Reference of :func:`mfdgeo.ops.ssim`: Monodepth2's SSIM module."""
-    x, y = _ssim.normalize_pair("ssim", "x", x, "y", y)
+    return ssim_validated(*_checks.image_pair("ssim", "x", x, "y", y))
+
+
+def ssim_validated(x, y):
+    """:func:`ssim` on images checked by ``_checks.image_pair``."""
+    if x.numel() == 0:  # no plane to pad (C = 0 or B = 0): an empty map, as the kernel
+        return 0 * (x + y)
     x = F.pad(x, (1, 1, 1, 1), mode="reflect")
     y = F.pad(y, (1, 1, 1, 1), mode="reflect")
     mu_x = F.avg_pool2d(x, 3, 1)
@@ -165,10 +179,13 @@ def ssim(x, y):
 def photometric_error(target, reconstructed, alpha=0.85):
     """Reference of :func:`mfdgeo.ops.photometric_error`: the composition of
     SSIM, L1 and the channel mean, as Monodepth2's compute_reprojection_loss."""
-    op = "photometric_error"
-    target, reconstructed = _ssim.normalize_pair(
-        op, "target", target, "reconstructed", reconstructed
+    return photometric_error_validated(
+        *_checks.photometric_error_args(target, reconstructed, alpha)
     )
-    alpha = _ssim.check_alpha(op, alpha)
+
+
+def photometric_error_validated(target, reconstructed, alpha):
+    """:func:`photometric_error` on the arguments of ``_checks.photometric_error_args``."""
     l1 = (target - reconstructed).abs().mean(1, keepdim=True)
-    return alpha * ssim(reconstructed, target).mean(1, keepdim=True) + (1 - alpha) * l1
+    ssim_map = ssim_validated(reconstructed, target)
+    return alpha * ssim_map.mean(1, keepdim=True) + (1 - alpha) * l1

@@ -1,20 +1,23 @@
-"""Folds intrinsics and poses into the 4x4 projection the C++ kernels take."""
+"""Folds intrinsics and poses into the 4x4 projection the C++ kernels take
+(csrc/projection.h), and inverts intrinsics. A leaf of mfdgeo.ops."""
 
 from __future__ import annotations
 
 import torch
 
+from ._checks import has_values
+
 
 def inverse_intrinsics(op: str, K: torch.Tensor) -> torch.Tensor:
     """K^-1 of [..., 3, 3] intrinsics; ValueError for a singular K."""
     K_inv, info = torch.linalg.inv_ex(K)
-    if not torch.compiler.is_compiling() and K.numel() and bool((info != 0).any()):
+    if has_values(K) and K.numel() and bool((info != 0).any()):
         raise ValueError(f"{op}: argument 'K' is singular and has no inverse")
     return K_inv
 
 
 def projection_matrices(op: str, K: torch.Tensor, K_source: torch.Tensor, T: torch.Tensor):
-    """[B, S, 4, 4] float64 projection of csrc/geometry.h.
+    """[B, S, 4, 4] float64 projection of csrc/projection.h.
 
     K [B, 3, 3], K_source [B, S, 3, 3], T [B, S, 4, 4]. Row k of the result
     maps [d*u, d*v, d, 1] to p_x, p_y, p_z (k = 0, 1, 2) and to the point's

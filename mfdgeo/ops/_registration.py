@@ -1,0 +1,131 @@
+"""Registers every C++ op pair ``mfdgeo::<op>_forward`` / ``<op>_backward``
+from a short description: the fakes (meta kernels, for torch.compile and
+opcheck), the autograd formula with its ``needs_input_grad`` masking, and a
+clear error for second-order gradients, which the kernels do not provide.
+
+The op modules :func:`declare` their ops at import; the loader registers them
+once the library is loaded (:func:`register_declared`), since a fake can only
+be attached to an op the dispatcher knows.
+
+Every backward schema reads ``(gradients of grad_outputs, the forward's
+tensor inputs, its saved_outputs, the forward's non-tensor arguments)`` and
+returns the gradients of ``grad_inputs``, in order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class KernelOp:
+    name: str  # "cost_volume" for mfdgeo::cost_volume_forward / _backward
+    tensor_inputs: int  # the forward's leading tensor arguments; the rest are scalars
+    grad_inputs: tuple[int, ...]  # forward arguments the backward returns gradients for
+    forward_fake: Callable
+    backward_fake: Callable
+    grad_outputs: tuple[int, ...] = (0,)  # outputs whose gradients the backward takes
+    saved_outputs: tuple[int, ...] = ()  # outputs the backward takes after the inputs
+
+
+DECLARED: list[KernelOp] = []
+_registered: set[str] = set()
+_library_loaded = False
+
+
+def declare(op: KernelOp) -> KernelOp:
+    DECLARED.append(op)
+    if _library_loaded:
+        _register(op)
+    return op
+
+
+def register_declared() -> None:
+    """Called by the loader once ``torch.ops.mfdgeo`` exists."""
+    global _library_loaded
+    _library_loaded = True
+    for op in DECLARED:
+        _register(op)
+
+
+def _register(op: KernelOp) -> None:
+    if op.name in _registered:
+        return
+    _registered.add(op.name)
+    forward, backward = f"mfdgeo::{op.name}_forward", f"mfdgeo::{op.name}_backward"
+    torch.library.register_fake(forward)(op.forward_fake)
+    torch.library.register_fake(backward)(op.backward_fake)
+    backward_op = getattr(torch.ops.mfdgeo, f"{op.name}_backward")
+
+    def setup_context(ctx, inputs, output):
+        outputs = output if isinstance(output, tuple) else (output,)
+        saved = [outputs[i] for i in op.saved_outputs]
+        ctx.save_for_backward(*inputs[: op.tensor_inputs], *saved)
+        ctx.scalars = inputs[op.tensor_inputs :]
+
+    def gradient(ctx, *grads):
+        results = backward_op(
+            *(grads[i] for i in op.grad_outputs), *ctx.saved_tensors, *ctx.scalars
+        )
+        results = results if isinstance(results, tuple) else (results,)
+        masked = [None] * len(ctx.needs_input_grad)
+        for index, grad in zip(op.grad_inputs, results, strict=True):
+            if ctx.needs_input_grad[index]:
+                masked[index] = grad
+        return tuple(masked)
+
+    torch.library.register_autograd(forward, gradient, setup_context=setup_context)
+
+    def no_second_order(ctx, *grads):
+        raise NotImplementedError(
+            f"mfdgeo.ops.{op.name}: second-order gradients (differentiating the gradient, "
+            "e.g. create_graph=True then another backward) are not supported by the C++ "
+            "kernel; use backend='reference' for them"
+        )
+
+    torch.library.register_autograd(
+        backward, no_second_order, setup_context=lambda ctx, inputs, output: None
+    )
+
+
+# --- checks shared by the fakes: the kernels' checks, without values ------
+
+
+def check_same_device(op: str, **tensors: torch.Tensor) -> None:
+    """Every tensor on one device: a meta tensor among CPU ones would route the
+    call here and return uninitialised memory on the CPU."""
+    (first_name, first), *rest = tensors.items()
+    for name, tensor in rest:
+        torch._check_value(
+            tensor.device == first.device,
+            lambda name=name, tensor=tensor: (
+                f"{op}: argument '{name}' must be on the device of '{first_name}' "
+                f"({first.device}), got {tensor.device}"
+            ),
+        )
+
+
+def check_shape(op: str, name: str, tensor: torch.Tensor, expected: tuple) -> None:
+    """``expected`` holds sizes or None (any size)."""
+
+    def message():
+        want = ", ".join("*" if e is None else str(e) for e in expected)
+        return f"{op}: argument '{name}' must have shape [{want}], got {list(tensor.shape)}"
+
+    torch._check_value(tensor.dim() == len(expected), message)
+    for size, want in zip(tensor.shape, expected, strict=True):
+        if want is not None:
+            torch._check_value(size == want, message)
+
+
+def check_dtype(op: str, name: str, tensor: torch.Tensor, dtypes: tuple) -> None:
+    torch._check_value(
+        tensor.dtype in dtypes,
+        lambda: (
+            f"{op}: argument '{name}' must have dtype {' or '.join(map(str, dtypes))}, "
+            f"got {tensor.dtype}"
+        ),
+    )
