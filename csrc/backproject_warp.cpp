@@ -5,18 +5,128 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <string>
 #include <type_traits>
 #include <vector>
 
 #include "arith.h"
 #include "checks.h"
-#include "geometry.h"
 #include "parallel_scatter.h"
+#include "projection.h"
 
 namespace mfdgeo {
 namespace {
 
 constexpr const char* kOp = "backproject_warp";
+
+// Padding of bilinear sampling, as grid_sample's padding_mode.
+enum class Padding { kZeros, kBorder };
+
+// The warp's sampler, unlike the cost volume's window sampler, samples every
+// pixel with padding and keeps the weights' derivatives for the backward.
+//
+// Every target pixel of one row projected at its own depth and sampled with
+// padding, computed for the whole row in one vectorisable pass.
+//
+// Tap k of pixel u (k = 0..3: (x0,y0), (x1,y0), (x0,y1), (x1,y1)) has pixel
+// index offset[k][u], weight[k][u] and the derivatives of the weight with
+// respect to x and y. Taps outside the image have weight and derivatives 0
+// (zeros padding reads 0 there) and the offset of the nearest image pixel, so
+// that kernels may read all four taps without a branch. Border padding clamps
+// x, y into the image first, and a clamped coordinate, the border itself
+// included, has derivative 0: exactly grid_sample's rules (align_corners=True).
+// A NaN coordinate reads nothing. A pixel of non-finite depth always has one:
+// d * ray_k is inf or NaN, and x = p_0 / (p_2 + eps) is then inf / inf, inf * 0
+// or NaN, so it reads nothing and is invalid, as in the reference.
+struct PaddedRowSamples {
+  std::vector<double> x, y;    // unclamped source-image position
+  std::vector<double> inv_pz;  // 1 / (p_z + kProjectionEps), for the chain rule
+  std::vector<double> ray[3];  // d p_k / d depth
+  std::vector<uint8_t> valid;  // in front of the camera and inside the image
+  std::vector<int64_t> offset[4];
+  std::vector<double> weight[4], dweight_dx[4], dweight_dy[4];
+
+  void resize(int64_t W) {
+    for (auto* v : {&x, &y, &inv_pz, &ray[0], &ray[1], &ray[2]}) v->resize(W);
+    valid.resize(W);
+    for (int k = 0; k < 4; ++k) {
+      offset[k].resize(W);
+      weight[k].resize(W);
+      dweight_dx[k].resize(W);
+      dweight_dy[k].resize(W);
+    }
+  }
+};
+
+template <typename scalar_t>
+inline void sample_row_padded(const RowRays& rays, const scalar_t* depth, int64_t H, int64_t W,
+                              Padding padding, PaddedRowSamples* out) {
+  const double x_max = static_cast<double>(W - 1), y_max = static_cast<double>(H - 1);
+  const bool border = padding == Padding::kBorder;
+  // Zeros padding: points beyond one pixel outside read nothing; bounding
+  // them there keeps the int conversion defined.
+  const double lo_x = border ? 0.0 : -2.0, hi_x = border ? x_max : x_max + 2.0;
+  const double lo_y = border ? 0.0 : -2.0, hi_y = border ? y_max : y_max + 2.0;
+  double* xs = out->x.data();
+  double* ys = out->y.data();
+  double* inv_pz = out->inv_pz.data();
+  double *ray0 = out->ray[0].data(), *ray1 = out->ray[1].data(), *ray2 = out->ray[2].data();
+  uint8_t* valid = out->valid.data();
+  int64_t* off[4];
+  double *w[4], *dwx[4], *dwy[4];
+  for (int k = 0; k < 4; ++k) {
+    off[k] = out->offset[k].data();
+    w[k] = out->weight[k].data();
+    dwx[k] = out->dweight_dx[k].data();
+    dwy[k] = out->dweight_dy[k].data();
+  }
+#pragma omp simd
+  for (int64_t u = 0; u < W; ++u) {
+    const double uu = static_cast<double>(u), d = static_cast<double>(depth[u]);
+    const double r0 = rays.ray(0, uu), r1 = rays.ray(1, uu), r2 = rays.ray(2, uu);
+    const double inv = 1.0 / (d * r2 + rays.translation[2] + kProjectionEps);
+    const double x = (d * r0 + rays.translation[0]) * inv;
+    const double y = (d * r1 + rays.translation[1]) * inv;
+    const double z = d * rays.ray(3, uu) + rays.translation[3];
+    xs[u] = x;
+    ys[u] = y;
+    inv_pz[u] = inv;
+    ray0[u] = r0;
+    ray1[u] = r1;
+    ray2[u] = r2;
+    valid[u] = (z > 0.0) & (x >= 0.0) & (x <= x_max) & (y >= 0.0) & (y <= y_max);
+    const bool defined = (x == x) & (y == y);
+    // Strictly inside the clamping range: the coordinate keeps its derivative.
+    const bool free_x = (x > lo_x) & (x < hi_x), free_y = (y > lo_y) & (y < hi_y);
+    const double xc = free_x ? x : (x >= hi_x ? hi_x : lo_x);  // NaN -> lo (read nothing below)
+    const double yc = free_y ? y : (y >= hi_y ? hi_y : lo_y);
+    const double gx = (border & !free_x) ? 0.0 : 1.0, gy = (border & !free_y) ? 0.0 : 1.0;
+    const double fx = std::floor(xc), fy = std::floor(yc);
+    const int64_t x0 = static_cast<int64_t>(fx), y0 = static_cast<int64_t>(fy);
+    const double wx1 = xc - fx, wy1 = yc - fy, wx0 = 1.0 - wx1, wy0 = 1.0 - wy1;
+    const bool in_x0 = (x0 >= 0) & (x0 < W), in_x1 = (x0 + 1 >= 0) & (x0 + 1 < W);
+    const bool in_y0 = (y0 >= 0) & (y0 < H), in_y1 = (y0 + 1 >= 0) & (y0 + 1 < H);
+    const bool in[4] = {defined & in_x0 & in_y0, defined & in_x1 & in_y0, defined & in_x0 & in_y1,
+                        defined & in_x1 & in_y1};
+    const int64_t xa = std::min<int64_t>(std::max<int64_t>(x0, 0), W - 1);
+    const int64_t xb = std::min<int64_t>(std::max<int64_t>(x0 + 1, 0), W - 1);
+    const int64_t ya = std::min<int64_t>(std::max<int64_t>(y0, 0), H - 1) * W;
+    const int64_t yb = std::min<int64_t>(std::max<int64_t>(y0 + 1, 0), H - 1) * W;
+    const int64_t idx[4] = {ya + xa, ya + xb, yb + xa, yb + xb};
+    const double wk[4] = {wx0 * wy0, wx1 * wy0, wx0 * wy1, wx1 * wy1};
+    const double dxk[4] = {-wy0 * gx, wy0 * gx, -wy1 * gx, wy1 * gx};
+    const double dyk[4] = {-wx0 * gy, -wx1 * gy, wx0 * gy, wx1 * gy};
+    for (int k = 0; k < 4; ++k) {
+      off[k][u] = idx[k];
+      w[k][u] = in[k] ? wk[k] : 0.0;
+      dwx[k][u] = in[k] ? dxk[k] : 0.0;
+      dwy[k][u] = in[k] ? dyk[k] : 0.0;
+    }
+  }
+}
 
 struct Dims {
   int64_t B, C, H, W;
@@ -33,8 +143,7 @@ Padding parse_padding(c10::string_view padding) {
 
 Dims check_inputs(const at::Tensor& source, const at::Tensor& depth, const at::Tensor& projection,
                   c10::string_view padding) {
-  TORCH_CHECK_VALUE(source.dim() == 4, kOp, ": argument 'source' must have shape [B, C, H, W], got ",
-                    shape_string(source.sizes()));
+  check_rank(kOp, "source", source, 4, "[B, C, H, W]");
   const int64_t B = source.size(0), C = source.size(1), H = source.size(2), W = source.size(3);
   check_shape(kOp, "depth", depth, {B, H, W});
   check_shape(kOp, "projection", projection, {B, 4, 4});
@@ -113,7 +222,7 @@ void backward_kernel(const Dims& n, const scalar_t* grad_warped, const scalar_t*
                           n.W, n.padding, &s);
         // Pass 1, per pixel: scatter into the source taps, and d loss / d (x, y).
         // All four taps, branch-free: a tap outside the image has weight and
-        // derivatives 0 and points at an image pixel (geometry.h).
+        // derivatives 0 and points at an image pixel (sample_row_padded).
         for (int64_t u = 0; u < n.W; ++u) {
           int64_t offset[4];
           scalar_t w[4], dot[4] = {0, 0, 0, 0};
@@ -141,17 +250,23 @@ void backward_kernel(const Dims& n, const scalar_t* grad_warped, const scalar_t*
         // Pass 2, vectorised over the row: the chain rule to p, depth and P.
         // x = p0 / (p2 + eps), y = p1 / (p2 + eps). A clamped coordinate has
         // grad 0 and may be infinite: skip its term rather than form 0 * inf.
+        // A pixel of non-finite depth reads nothing (gx = gy = 0), but its
+        // 1 / (p2 + eps) and h = [d u, d v, d, 1] may be inf or NaN: both stand
+        // in as 0, so that it adds exactly 0 to grad_depth and grad_projection
+        // (0 * inf would make the whole sample's grad_projection NaN).
         const double dv = static_cast<double>(v);
         double sums[12] = {};
 #pragma omp simd reduction(+ : sums[:12])
         for (int64_t u = 0; u < n.W; ++u) {
-          const double gx = grad_xs[u], gy = grad_ys[u], inv = s.inv_pz[u];
+          const double depth_u = static_cast<double>(depth[row + u]);
+          const bool finite = depth_u - depth_u == 0.0;
+          const double d = finite ? depth_u : 0.0, inv = finite ? s.inv_pz[u] : 0.0;
+          const double gx = grad_xs[u], gy = grad_ys[u];
           const double term_x = gx != 0.0 ? gx * s.x[u] : 0.0;
           const double term_y = gy != 0.0 ? gy * s.y[u] : 0.0;
           const double g0 = gx * inv, g1 = gy * inv, g2 = -(term_x + term_y) * inv;
           grad_depth[row + u] =
               static_cast<scalar_t>(g0 * s.ray[0][u] + g1 * s.ray[1][u] + g2 * s.ray[2][u]);
-          const double d = static_cast<double>(depth[row + u]);
           const double h0 = d * static_cast<double>(u), h1 = d * dv;  // h = [d u, d v, d, 1]
           sums[0] += g0 * h0;
           sums[1] += g0 * h1;
@@ -219,6 +334,18 @@ std::tuple<at::Tensor, at::Tensor, at::Tensor> backproject_warp_backward_cpu(
     });
   });
   return {grad_source, grad_depth, grad_projection};
+}
+
+// The schemas of backproject_warp, written once; the arguments are specified
+// in backproject_warp.h. Python registers the fake kernels and autograd
+// (mfdgeo/ops/_backproject_warp.py).
+TORCH_LIBRARY_FRAGMENT(mfdgeo, m) {
+  m.def(
+      "backproject_warp_forward(Tensor source, Tensor depth, Tensor projection, str padding) "
+      "-> (Tensor, Tensor)");
+  m.def(
+      "backproject_warp_backward(Tensor grad_warped, Tensor source, Tensor depth, "
+      "Tensor projection, str padding) -> (Tensor, Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {

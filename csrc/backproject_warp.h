@@ -2,33 +2,37 @@
 // target pixel at its own depth (Monodepth2's BackprojectDepth + Project3D +
 // grid_sample(align_corners=True)).
 //
-// Op schema (registered in register.cpp, CPU kernels in backproject_warp.cpp):
-//
-//   mfdgeo::backproject_warp_forward(source, depth, projection, padding)
-//       -> (warped, valid)
-//   mfdgeo::backproject_warp_backward(grad_warped, source, depth, projection, padding)
-//       -> (grad_source, grad_depth, grad_projection)
+// Ops mfdgeo::backproject_warp_forward -> (warped, valid) and
+// mfdgeo::backproject_warp_backward -> (grad_source, grad_depth,
+// grad_projection). Schema: see the TORCH_LIBRARY_FRAGMENT in
+// backproject_warp.cpp, beside the CPU kernels declared below.
 //
 // Arguments (the Python wrapper mfdgeo.ops.backproject_warp builds the depth
 // and the projection from the public [B, 1, H, W] depth, K, K_source and T):
 //   source      [B, C, H, W]  float32 or float64
 //   depth       [B, H, W]     same dtype as source
-//   projection  [B, 4, 4]     float64, see geometry.h
+//   projection  [B, 4, 4]     float64, see projection.h
 //   padding     "zeros" or "border"
 //   warped      [B, C, H, W]  dtype of source
+//   valid       [B, H, W]     bool
+//   grad_warped [B, C, H, W]  dtype of source
+//   grad_source [B, C, H, W], grad_depth [B, H, W]: dtype of source
+//   grad_projection [B, 4, 4] float64 (row 3, the depth row, is never differentiated)
 //
 // Planar (NCHW), unlike cost_volume: the warp's inputs are images, C = 3,
 // where channels-last buys no vector loads and costs transposing copies of
 // the source, the warped image and the source gradient on every call. The
 // bilinear taps of a row are computed once and read by every channel.
-//   valid       [B, H, W]     bool
-//   grad_projection [B, 4, 4] float64 (row 3, the depth row, is never differentiated)
 //
 // Target pixel (u, v) at depth d = depth[b, v, u] projects to
 // p = P[0:3] [d u, d v, d, 1], (x, y) = p_xy / (p_z + 1e-7), z = P[3] [...].
-// warped = bilinear(source, x, y) with the padding rules of geometry.h
-// (sample_row_padded), for every pixel, points behind the camera included.
+// warped = bilinear(source, x, y) with the padding rules of DESIGN.md
+// (sample_row_padded in backproject_warp.cpp), for every pixel, points behind
+// the camera included.
 // valid = z > 0 and 0 <= x <= W-1 and 0 <= y <= H-1.
+// A pixel whose depth is not finite (inf or NaN) has no position: it is
+// invalid, reads nothing (warped = 0) and contributes nothing to any gradient
+// (its grad_depth is 0), so one such pixel leaves grad_projection finite.
 //
 // Backward: grad_source is scattered through per-partition buffers summed in
 // a fixed order, grad_projection through per-partition sums added in the same

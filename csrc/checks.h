@@ -20,6 +20,20 @@ inline std::string shape_string(at::IntArrayRef sizes) {
   return out.str();
 }
 
+// The rank check that comes before the sizes can be named: `layout` is the
+// shape in words, e.g. "[B, C, H, W]"; check_shape then checks the sizes.
+inline void check_rank(const char* op, const char* name, const at::Tensor& t, int64_t rank,
+                       const char* layout) {
+  TORCH_CHECK_VALUE(t.dim() == rank, op, ": argument '", name, "' must have shape ", layout,
+                    ", got ", shape_string(t.sizes()));
+}
+
+// Ops that average over channels divide by C: dimension `dim` of t must be >= 1.
+inline void check_channels(const char* op, const char* name, const at::Tensor& t, int64_t dim) {
+  TORCH_CHECK_VALUE(t.size(dim) >= 1, op, ": argument '", name,
+                    "' must have at least one channel, got shape ", shape_string(t.sizes()));
+}
+
 // `expected` uses -1 for "any size".
 inline void check_shape(const char* op, const char* name, const at::Tensor& t,
                         const std::vector<int64_t>& expected) {
@@ -29,13 +43,11 @@ inline void check_shape(const char* op, const char* name, const at::Tensor& t,
   if (!ok) {
     std::ostringstream want;
     want << "[";
-    for (size_t i = 0; i < expected.size(); ++i) {
-      want << (i ? ", " : "");
-      if (expected[i] < 0) want << "*"; else want << expected[i];
-    }
+    for (size_t i = 0; i < expected.size(); ++i)
+      want << (i ? ", " : "") << (expected[i] < 0 ? std::string("*") : std::to_string(expected[i]));
     want << "]";
-    TORCH_CHECK_VALUE(false, op, ": argument '", name, "' must have shape ", want.str(),
-                      ", got ", shape_string(t.sizes()));
+    TORCH_CHECK_VALUE(false, op, ": argument '", name, "' must have shape ", want.str(), ", got ",
+                      shape_string(t.sizes()));
   }
 }
 
@@ -43,8 +55,8 @@ inline void check_cpu_dtype(const char* op, const char* name, const at::Tensor& 
                             at::ScalarType dtype) {
   TORCH_CHECK_VALUE(t.device().is_cpu(), op, ": argument '", name,
                     "' must be a CPU tensor, got device ", t.device());
-  TORCH_CHECK_VALUE(t.scalar_type() == dtype, op, ": argument '", name, "' must have dtype ",
-                    dtype, ", got ", t.scalar_type());
+  TORCH_CHECK_VALUE(t.scalar_type() == dtype, op, ": argument '", name, "' must have dtype ", dtype,
+                    ", got ", t.scalar_type());
 }
 
 // The op's main floating-point tensor: float32 or float64, on the CPU.
@@ -52,6 +64,20 @@ inline void check_features(const char* op, const char* name, const at::Tensor& t
   TORCH_CHECK_VALUE(t.scalar_type() == at::kFloat || t.scalar_type() == at::kDouble, op,
                     ": argument '", name, "' must be float32 or float64, got ", t.scalar_type());
   check_cpu_dtype(op, name, t, t.scalar_type());
+}
+
+// x and y of the same [B, C, H, W] shape and dtype, H, W >= 2 (the SSIM
+// window's reflection padding): the image pair of ssim and photometric_error.
+// `x_name` / `y_name` name them in errors.
+inline void check_image_pair(const char* op, const char* x_name, const at::Tensor& x,
+                             const char* y_name, const at::Tensor& y) {
+  check_rank(op, x_name, x, 4, "[B, C, H, W]");
+  check_shape(op, y_name, y, {x.size(0), x.size(1), x.size(2), x.size(3)});
+  check_features(op, x_name, x);
+  check_cpu_dtype(op, y_name, y, x.scalar_type());
+  TORCH_CHECK_VALUE(x.size(2) >= 2 && x.size(3) >= 2, op, ": argument '", x_name,
+                    "' must be at least 2 x 2 pixels (reflection padding), got shape ",
+                    shape_string(x.sizes()));
 }
 
 }  // namespace mfdgeo

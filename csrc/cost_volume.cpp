@@ -5,13 +5,16 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <limits>
 #include <vector>
 
 #include "arith.h"
 #include "checks.h"
-#include "geometry.h"
 #include "parallel_scatter.h"
+#include "projection.h"
 
 namespace mfdgeo {
 namespace {
@@ -22,7 +25,8 @@ struct Dims {
   int64_t B, S, C, H, W, D, border;
   bool manydepth;  // ManyDepth's matching rules (cost_volume.h)
   int64_t image_numel() const { return H * W * C; }
-  // cost = sum / divisor(count): max(count, 1), or ManyDepth's count + 1e-7.
+  // cost = sum / divisor(count): max(count, 1), or ManyDepth's count + 1e-7;
+  // never 0 for the counts the backward accepts (check_count_range).
   template <typename scalar_t>
   scalar_t divisor(int32_t count) const {
     return manydepth ? static_cast<scalar_t>(count) + static_cast<scalar_t>(1e-7)
@@ -30,32 +34,111 @@ struct Dims {
   }
 };
 
-Dims check_inputs(const at::Tensor& target, const at::Tensor& sources,
-                  const at::Tensor& projection, const at::Tensor& depth_bins, int64_t border,
-                  bool manydepth) {
-  TORCH_CHECK_VALUE(target.dim() == 4, kOp,
-                    ": argument 'target' must have shape [B, H, W, C] (channels-last), got ",
-                    shape_string(target.sizes()));
+Dims check_inputs(const at::Tensor& target, const at::Tensor& sources, const at::Tensor& projection,
+                  const at::Tensor& depth_bins, int64_t border, bool manydepth) {
+  check_rank(kOp, "target", target, 4, "[B, H, W, C] (channels-last)");
   const int64_t B = target.size(0), H = target.size(1), W = target.size(2), C = target.size(3);
-  TORCH_CHECK_VALUE(sources.dim() == 5, kOp,
-                    ": argument 'sources' must have shape [B, S, H, W, C] (channels-last), got ",
-                    shape_string(sources.sizes()));
+  check_rank(kOp, "sources", sources, 5, "[B, S, H, W, C] (channels-last)");
   const int64_t S = sources.size(1);
   check_shape(kOp, "sources", sources, {B, S, H, W, C});
   check_shape(kOp, "projection", projection, {B, S, 4, 4});
-  TORCH_CHECK_VALUE(depth_bins.dim() == 2, kOp,
-                    ": argument 'depth_bins' must have shape [B, D], got ",
-                    shape_string(depth_bins.sizes()));
+  check_rank(kOp, "depth_bins", depth_bins, 2, "[B, D]");
   const int64_t D = depth_bins.size(1);
   check_shape(kOp, "depth_bins", depth_bins, {B, D});
   check_features(kOp, "target", target);
   check_cpu_dtype(kOp, "sources", sources, target.scalar_type());
   check_cpu_dtype(kOp, "projection", projection, at::kDouble);
   check_cpu_dtype(kOp, "depth_bins", depth_bins, at::kDouble);
-  TORCH_CHECK_VALUE(border >= 0, kOp, ": argument 'border' must be >= 0, got ", border);
-  TORCH_CHECK_VALUE(C >= 1, kOp, ": argument 'target' must have at least one channel, got shape ",
-                    shape_string(target.sizes()));
+  // The index arithmetic is int64 (W - 1 - border, ...); a border beyond int32
+  // would make it overflow for no use, since border >= (W + 1) / 2 already
+  // leaves no valid pixel.
+  TORCH_CHECK_VALUE(border >= 0 && border <= std::numeric_limits<int32_t>::max(), kOp,
+                    ": argument 'border' must be in [0, 2^31 - 1], got ", border);
+  check_channels(kOp, "target", target, 3);
   return {B, S, C, H, W, D, border, manydepth};
+}
+
+// The window sampler of the matching rules; the warp has its own (padded)
+// sampler, since it samples every pixel and needs the weights' derivatives.
+//
+// The samples of one target row that land inside a window of the source image,
+// computed for the whole row in one vectorisable pass (the per-sample scalar
+// work otherwise costs as much as the channel loop). Window bounds must lie in
+// [0, W-1] x [0, H-1]. The cell's corner is clamped to (W-2, H-2), so all four
+// taps lie inside the image and need no bounds check (x = W-1 reads tap x1
+// with weight 1); a one-pixel-wide or -tall image has step 0 on that axis.
+// `require_in_front` adds the behind-camera test (source depth z > 0);
+// ManyDepth's matching rules have none.
+// The taps are corner, corner + step_x, corner + step_y and
+// corner + step_x + step_y.
+struct WindowSamples {
+  std::vector<int64_t> corner;  // y0 * W + x0
+  std::vector<double> fx, fy;   // x - x0, y - y0: the weights of taps x1 and y1
+  std::vector<uint8_t> valid;   // in front of the camera and inside the window
+  int64_t step_x = 1, step_y = 1;
+
+  void resize(int64_t W) {
+    corner.resize(W);
+    fx.resize(W);
+    fy.resize(W);
+    valid.resize(W);
+  }
+
+  // Weights of the four taps (x0,y0), (x1,y0), (x0,y1), (x1,y1) of sample u.
+  void weights(int64_t u, double w[4]) const {
+    const double gx = 1.0 - fx[u], gy = 1.0 - fy[u];
+    w[0] = gx * gy;
+    w[1] = fx[u] * gy;
+    w[2] = gx * fy[u];
+    w[3] = fx[u] * fy[u];
+  }
+};
+
+struct Window {
+  double x_lo, x_hi, y_lo, y_hi;
+};
+
+inline void sample_row_in_window(const RowProjection& row, int64_t u_begin, int64_t u_end,
+                                 const Window& window, bool require_in_front, int64_t H, int64_t W,
+                                 WindowSamples* out) {
+  out->step_x = W > 1 ? 1 : 0;
+  out->step_y = H > 1 ? W : 0;
+  const int64_t x_max = std::max<int64_t>(W - 2, 0), y_max = std::max<int64_t>(H - 2, 0);
+  int64_t* corner = out->corner.data();
+  double* fx = out->fx.data();
+  double* fy = out->fy.data();
+  uint8_t* valid = out->valid.data();
+#pragma omp simd
+  for (int64_t u = u_begin; u < u_end; ++u) {
+    const double uu = static_cast<double>(u);
+    const double pz = row.offset[2] + row.slope[2] * uu;
+    const double z = row.offset[3] + row.slope[3] * uu;
+    const double inv = 1.0 / (pz + kProjectionEps);
+    const double x = (row.offset[0] + row.slope[0] * uu) * inv;
+    const double y = (row.offset[1] + row.slope[1] * uu) * inv;
+    // NaN compares false, so NaN positions are invalid.
+    const bool ok = ((z > 0.0) | !require_in_front) & (x >= window.x_lo) & (x <= window.x_hi) &
+                    (y >= window.y_lo) & (y <= window.y_hi);
+    const double xs = ok ? x : 0.0, ys = ok ? y : 0.0;  // keep the int conversion defined
+    const int64_t x0 = std::min<int64_t>(static_cast<int64_t>(xs), x_max);
+    const int64_t y0 = std::min<int64_t>(static_cast<int64_t>(ys), y_max);
+    corner[u] = y0 * W + x0;
+    fx[u] = xs - static_cast<double>(x0);
+    fy[u] = ys - static_cast<double>(y0);
+    valid[u] = ok;
+  }
+}
+
+// The backward trusts count to be the forward's (cost_volume.h); a count from
+// elsewhere must at least be a possible one, so that no divisor is 0 or
+// negative. One pass over count, small beside the backward.
+void check_count_range(const at::Tensor& count, int64_t S) {
+  if (count.numel() == 0) return;
+  const auto [lo, hi] = at::aminmax(count);
+  const int64_t min = lo.item<int64_t>(), max = hi.item<int64_t>();
+  TORCH_CHECK_VALUE(min >= 0 && max <= S, kOp,
+                    ": argument 'count' must hold values in [0, S] = [0, ", S,
+                    "] (the forward's count), got values in [", min, ", ", max, "]");
 }
 
 inline bool target_row_inside(int64_t v, const Dims& n) {
@@ -71,8 +154,8 @@ inline void match_row(const RowProjection& row, const Dims& n, WindowSamples* sa
   const double lo = static_cast<double>(n.border);
   const double x_hi = static_cast<double>(std::min(n.W - reach - n.border, n.W - 1));
   const double y_hi = static_cast<double>(std::min(n.H - reach - n.border, n.H - 1));
-  sample_row_in_window(row, n.border, n.W - n.border, Window{lo, x_hi, lo, y_hi}, !n.manydepth,
-                       n.H, n.W, samples);
+  sample_row_in_window(row, n.border, n.W - n.border, Window{lo, x_hi, lo, y_hi}, !n.manydepth, n.H,
+                       n.W, samples);
 }
 
 // ManyDepth skips a lookup frame whose pose is all zeros (no frame: the
@@ -113,8 +196,7 @@ template <typename scalar_t>
 inline scalar_t bilinear_l1(const scalar_t* t, const Taps<scalar_t>& taps, int64_t C) {
   constexpr int kLanes = 64 / sizeof(scalar_t);  // one 512-bit vector
   const scalar_t *a = taps.pixel[0], *b = taps.pixel[1], *c = taps.pixel[2], *d = taps.pixel[3];
-  const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2],
-                 wd = taps.weight[3];
+  const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2], wd = taps.weight[3];
   scalar_t lanes[kLanes] = {};
   int64_t ch = 0;
   for (; ch + kLanes <= C; ch += kLanes) {
@@ -132,8 +214,7 @@ inline scalar_t bilinear_l1(const scalar_t* t, const Taps<scalar_t>& taps, int64
 
 template <typename scalar_t>
 void forward_kernel(const Dims& n, const scalar_t* target, const scalar_t* sources,
-                    const double* projection, const double* bins, scalar_t* cost,
-                    int32_t* count) {
+                    const double* projection, const double* bins, scalar_t* cost, int32_t* count) {
   const int64_t u_begin = n.border, u_end = n.W - n.border;  // target columns [u_begin, u_end)
   // One task per (b, d, v) row: parallel over bins and rows, not only batch.
   at::parallel_for(0, n.B * n.D * n.H, 1, [&](int64_t begin, int64_t end) {
@@ -182,8 +263,7 @@ inline void bilinear_l1_backward(scalar_t g, const scalar_t* t, const Taps<scala
                                  int64_t C, scalar_t* grad_t, scalar_t* grad_image,
                                  scalar_t* signed_grad) {
   const scalar_t *a = taps.pixel[0], *b = taps.pixel[1], *c = taps.pixel[2], *d = taps.pixel[3];
-  const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2],
-                 wd = taps.weight[3];
+  const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2], wd = taps.weight[3];
 #pragma omp simd
   for (int64_t ch = 0; ch < C; ++ch) {
     const scalar_t diff = t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]);
@@ -237,11 +317,10 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
               // cost = sum_s e_s / divisor(count) and e_s = mean_c |.|. A
               // ManyDepth view left uncounted (e_s = 0) has all-zero signs,
               // so it adds nothing here either.
-              const scalar_t g = grad_row[u] / n.divisor<scalar_t>(count_row[u]) /
-                                 static_cast<scalar_t>(n.C);
+              const scalar_t g =
+                  grad_row[u] / n.divisor<scalar_t>(count_row[u]) / static_cast<scalar_t>(n.C);
               bilinear_l1_backward(g, target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C),
-                                   n.C, grad_target_row + u * n.C, grad_image,
-                                   signed_grad.data());
+                                   n.C, grad_target_row + u * n.C, grad_image, signed_grad.data());
             }
           }
         }
@@ -280,6 +359,7 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
   check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
   check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});
   check_cpu_dtype(kOp, "count", count, at::kInt);
+  check_count_range(count, n.S);
   at::Tensor grad_target = at::zeros({n.B, n.H, n.W, n.C}, target.options());
   at::Tensor grad_sources = at::zeros({n.B, n.S, n.H, n.W, n.C}, target.options());
   if (grad_cost.numel() == 0 || grad_sources.numel() == 0) return {grad_target, grad_sources};
@@ -293,6 +373,19 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
                               grad_target.data_ptr<scalar_t>(), grad_sources.data_ptr<scalar_t>());
   });
   return {grad_target, grad_sources};
+}
+
+// The schemas of cost_volume, written once; the arguments are specified in
+// cost_volume.h. Python registers the fake kernels and autograd
+// (mfdgeo/ops/_cost_volume.py).
+TORCH_LIBRARY_FRAGMENT(mfdgeo, m) {
+  m.def(
+      "cost_volume_forward(Tensor target, Tensor sources, Tensor projection, "
+      "Tensor depth_bins, int border, bool manydepth=False) -> (Tensor, Tensor)");
+  m.def(
+      "cost_volume_backward(Tensor grad_cost, Tensor target, Tensor sources, "
+      "Tensor projection, Tensor depth_bins, Tensor count, int border, bool manydepth=False) "
+      "-> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {

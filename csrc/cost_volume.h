@@ -1,13 +1,10 @@
 // cost_volume: plane-sweep L1 matching cost of target features against source
 // features warped over a set of depth hypotheses.
 //
-// Op schema (registered in register.cpp, CPU kernels in cost_volume.cpp):
-//
-//   mfdgeo::cost_volume_forward(target, sources, projection, depth_bins, border,
-//                               manydepth=False) -> (cost, count)
-//   mfdgeo::cost_volume_backward(grad_cost, target, sources, projection,
-//                                depth_bins, count, border, manydepth=False)
-//       -> (grad_target, grad_sources)
+// Ops mfdgeo::cost_volume_forward -> (cost, count) and
+// mfdgeo::cost_volume_backward -> (grad_target, grad_sources). Schema: see the
+// TORCH_LIBRARY_FRAGMENT in cost_volume.cpp, beside the CPU kernels declared
+// below.
 //
 // Arguments (the Python wrapper mfdgeo.ops.cost_volume builds them from the
 // public [B, C, H, W] / [B, S, C, H, W] features, K, K_source and T):
@@ -15,12 +12,12 @@
 //                                bilinear gather of C channels reads contiguous
 //                                memory (the backward reuses the saved copy)
 //   sources     [B, S, H, W, C]  same dtype as target, channels-last
-//   projection  [B, S, 4, 4]     float64, see geometry.h (K, K_source, T folded)
+//   projection  [B, S, 4, 4]     float64, see projection.h (K, K_source, T folded)
 //   depth_bins  [B, D]           float64, positive
-//   border      int >= 0
+//   border      int in [0, 2^31 - 1]
 //   manydepth   bool, ManyDepth's matching rules (below)
 //   grad_cost   [B, D, H, W]     same dtype as target
-//   count       [B, D, H, W]     int32, the forward's count
+//   count       [B, D, H, W]     int32, the forward's count, values in [0, S]
 //
 // For bin i, source s and target pixel (u, v), the pixel is projected at depth
 // depth_bins[b, i] to (x, y). The match is valid when the point is in front of
@@ -42,6 +39,13 @@
 //
 // grad_target [B, H, W, C] and grad_sources [B, S, H, W, C] come back
 // channels-last too.
+//
+// What the raw backward trusts: that count and border are the forward's, for
+// the same target, sources, projection, depth_bins and manydepth (the autograd
+// function in Python saves them so). It does not recompute count: it checks
+// only that count's values lie in [0, S], so that the divisor, max(count, 1)
+// or count + 1e-7, is never 0; any other count gives finite but wrong
+// gradients.
 //
 // Memory: the warped features are never stored: forward writes only the
 // [B, D, H, W] outputs; backward recomputes the samples and adds one

@@ -5,16 +5,24 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
 #include <cmath>
+#include <vector>
 
 #include "checks.h"
-#include "ssim.h"
 #include "ssim_window.h"
 
 namespace mfdgeo {
 namespace {
 
 constexpr const char* kOp = "photometric_error";
+
+// alpha weighs SSIM against L1; outside [0, 1] the error is no longer a
+// convex combination of the two (and may be negative).
+void check_alpha(double alpha) {
+  TORCH_CHECK_VALUE(alpha >= 0.0 && alpha <= 1.0, kOp, ": argument 'alpha' must be in [0, 1], got ",
+                    alpha);  // NaN fails too
+}
 
 template <typename scalar_t>
 void forward_kernel(const scalar_t* target, const scalar_t* reconstructed, int64_t B, int64_t C,
@@ -72,14 +80,14 @@ void backward_kernel(const scalar_t* grad, const scalar_t* target, const scalar_
 
 }  // namespace
 
-at::Tensor photometric_error_forward_cpu(const at::Tensor& target,
-                                         const at::Tensor& reconstructed, double alpha) {
+at::Tensor photometric_error_forward_cpu(const at::Tensor& target, const at::Tensor& reconstructed,
+                                         double alpha) {
   check_image_pair(kOp, "target", target, "reconstructed", reconstructed);
+  check_alpha(alpha);
   const int64_t B = target.size(0), C = target.size(1), H = target.size(2), W = target.size(3);
   at::Tensor error = at::empty({B, 1, H, W}, target.options());
   if (error.numel() == 0) return error;
-  TORCH_CHECK_VALUE(C >= 1, kOp, ": argument 'target' must have at least one channel, got shape ",
-                    shape_string(target.sizes()));
+  check_channels(kOp, "target", target, 1);
   const at::Tensor tc = target.contiguous(), rc = reconstructed.contiguous();
   AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "photometric_error_forward", [&] {
     forward_kernel<scalar_t>(tc.data_ptr<scalar_t>(), rc.data_ptr<scalar_t>(), B, C, H, W, alpha,
@@ -88,10 +96,12 @@ at::Tensor photometric_error_forward_cpu(const at::Tensor& target,
   return error;
 }
 
-std::tuple<at::Tensor, at::Tensor> photometric_error_backward_cpu(
-    const at::Tensor& grad_error, const at::Tensor& target, const at::Tensor& reconstructed,
-    double alpha) {
+std::tuple<at::Tensor, at::Tensor> photometric_error_backward_cpu(const at::Tensor& grad_error,
+                                                                  const at::Tensor& target,
+                                                                  const at::Tensor& reconstructed,
+                                                                  double alpha) {
   check_image_pair(kOp, "target", target, "reconstructed", reconstructed);
+  check_alpha(alpha);
   const int64_t B = target.size(0), C = target.size(1), H = target.size(2), W = target.size(3);
   check_shape(kOp, "grad_error", grad_error, {B, 1, H, W});
   check_cpu_dtype(kOp, "grad_error", grad_error, target.scalar_type());
@@ -101,12 +111,21 @@ std::tuple<at::Tensor, at::Tensor> photometric_error_backward_cpu(
   const at::Tensor tc = target.contiguous(), rc = reconstructed.contiguous();
   const at::Tensor gc = grad_error.contiguous();
   AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "photometric_error_backward", [&] {
-    backward_kernel<scalar_t>(gc.data_ptr<scalar_t>(), tc.data_ptr<scalar_t>(),
-                              rc.data_ptr<scalar_t>(), B, C, H, W, alpha,
-                              grad_target.data_ptr<scalar_t>(),
-                              grad_reconstructed.data_ptr<scalar_t>());
+    backward_kernel<scalar_t>(
+        gc.data_ptr<scalar_t>(), tc.data_ptr<scalar_t>(), rc.data_ptr<scalar_t>(), B, C, H, W,
+        alpha, grad_target.data_ptr<scalar_t>(), grad_reconstructed.data_ptr<scalar_t>());
   });
   return {grad_target, grad_reconstructed};
+}
+
+// The schemas of photometric_error, written once; the arguments are specified
+// in photometric_error.h. Python registers the fake kernels and autograd
+// (mfdgeo/ops/_ssim.py).
+TORCH_LIBRARY_FRAGMENT(mfdgeo, m) {
+  m.def("photometric_error_forward(Tensor target, Tensor reconstructed, float alpha) -> Tensor");
+  m.def(
+      "photometric_error_backward(Tensor grad_error, Tensor target, Tensor reconstructed, "
+      "float alpha) -> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {

@@ -5,22 +5,13 @@
 #include <ATen/Parallel.h>
 #include <torch/library.h>
 
+#include <algorithm>
+#include <vector>
+
 #include "checks.h"
 #include "ssim_window.h"
 
 namespace mfdgeo {
-
-void check_image_pair(const char* op, const char* x_name, const at::Tensor& x, const char* y_name,
-                      const at::Tensor& y) {
-  TORCH_CHECK_VALUE(x.dim() == 4, op, ": argument '", x_name,
-                    "' must have shape [B, C, H, W], got ", shape_string(x.sizes()));
-  check_shape(op, y_name, y, {x.size(0), x.size(1), x.size(2), x.size(3)});
-  check_features(op, x_name, x);
-  check_cpu_dtype(op, y_name, y, x.scalar_type());
-  TORCH_CHECK_VALUE(x.size(2) >= 2 && x.size(3) >= 2, op, ": argument '", x_name,
-                    "' must be at least 2 x 2 pixels (reflection padding), got shape ",
-                    shape_string(x.sizes()));
-}
 
 namespace {
 
@@ -79,10 +70,17 @@ std::tuple<at::Tensor, at::Tensor> ssim_backward_cpu(const at::Tensor& grad_loss
   const at::Tensor xc = x.contiguous(), yc = y.contiguous(), gc = grad_loss.contiguous();
   AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "ssim_backward", [&] {
     backward_kernel<scalar_t>(gc.data_ptr<scalar_t>(), xc.data_ptr<scalar_t>(),
-                              yc.data_ptr<scalar_t>(), x.size(0) * x.size(1), x.size(2),
-                              x.size(3), grad_x.data_ptr<scalar_t>(), grad_y.data_ptr<scalar_t>());
+                              yc.data_ptr<scalar_t>(), x.size(0) * x.size(1), x.size(2), x.size(3),
+                              grad_x.data_ptr<scalar_t>(), grad_y.data_ptr<scalar_t>());
   });
   return {grad_x, grad_y};
+}
+
+// The schemas of ssim, written once; the arguments are specified in ssim.h.
+// Python registers the fake kernels and autograd (mfdgeo/ops/_ssim.py).
+TORCH_LIBRARY_FRAGMENT(mfdgeo, m) {
+  m.def("ssim_forward(Tensor x, Tensor y) -> Tensor");
+  m.def("ssim_backward(Tensor grad_loss, Tensor x, Tensor y) -> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {

@@ -1,13 +1,13 @@
 // ssim: Monodepth2's SSIM loss map of two images.
 //
-// Op schema (registered in register.cpp, CPU kernels in ssim.cpp):
-//
-//   mfdgeo::ssim_forward(x, y) -> loss
-//   mfdgeo::ssim_backward(grad_loss, x, y) -> (grad_x, grad_y)
+// Ops mfdgeo::ssim_forward(x, y) -> loss and mfdgeo::ssim_backward ->
+// (grad_x, grad_y). Schema: see the TORCH_LIBRARY_FRAGMENT in ssim.cpp,
+// beside the CPU kernels declared below.
 //
 // Arguments:
 //   x, y        [B, C, H, W]  float32 or float64, H >= 2 and W >= 2
 //   loss        [B, C, H, W]  clamp((1 - SSIM) / 2, 0, 1)
+//   grad_loss, grad_x, grad_y  [B, C, H, W], dtype of x
 //
 // SSIM = (2 mx my + C1)(2 sxy + C2) / ((mx^2 + my^2 + C1)(sx + sy + C2)) with
 // mx, my, sx = E[x^2] - mx^2, sy, sxy = E[xy] - mx my taken over the 3x3
@@ -29,10 +29,5 @@ at::Tensor ssim_forward_cpu(const at::Tensor& x, const at::Tensor& y);
 
 std::tuple<at::Tensor, at::Tensor> ssim_backward_cpu(const at::Tensor& grad_loss,
                                                      const at::Tensor& x, const at::Tensor& y);
-
-// Checks shared with photometric_error: x and y of the same [B, C, H, W]
-// shape and dtype, H, W >= 2. `x_name` / `y_name` name them in errors.
-void check_image_pair(const char* op, const char* x_name, const at::Tensor& x, const char* y_name,
-                      const at::Tensor& y);
 
 }  // namespace mfdgeo

@@ -139,7 +139,8 @@ void backward_plane(const T* x, const T* y, const T* grad, int64_t H, int64_t W,
   // 0: E[x], 1: E[y], 2: E[x^2] (= E[y^2]'s), 3: E[xy].
   constexpr int kMaps = 4;
   const int64_t plane = H * W;
-  std::vector<T> maps(static_cast<size_t>(kMaps * plane)), column(static_cast<size_t>(kMaps * plane));
+  std::vector<T> maps(static_cast<size_t>(kMaps * plane)),
+      column(static_cast<size_t>(kMaps * plane));
   std::vector<T> means(static_cast<size_t>(kMoments * W));
   RowSums<T> sums;
   sums.compute(x, y, W, 0, H - 1);
