@@ -136,7 +136,7 @@ def test_first_call_inside_torch_compile_loads_the_kernels(tmp_path):
     assert result.stdout.split() == ["cpp", "True"]
 
 
-def test_a_build_for_another_torch_is_refused_with_a_clear_message():
+def test_a_build_for_another_torch_is_refused_with_a_clear_message(monkeypatch):
     import torch
 
     running = torch.__version__.split("+")[0]
@@ -144,3 +144,6 @@ def test_a_build_for_another_torch_is_refused_with_a_clear_message():
     message = _loader.torch_version_mismatch("openmp=201511 simd=avx2 torch=1.0.0")
     assert "compiled against torch 1.0.0" in message and running in message
     assert "rebuild" in message
+    # A local or pre-release build of the same release is the same torch.
+    monkeypatch.setattr(torch, "__version__", f"{running}a0+git1234abc")
+    assert _loader.torch_version_mismatch(f"openmp=201511 torch={running}") is None

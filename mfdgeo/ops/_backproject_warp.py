@@ -37,6 +37,7 @@ def _backward_fake(grad_warped, source, depth, projection, padding):
     _check_fake(source, depth, projection, padding)
     _registration.check_same_device(OP, source=source, grad_warped=grad_warped)
     _registration.check_shape(OP, "grad_warped", grad_warped, tuple(source.shape))
+    _registration.check_dtype(OP, "grad_warped", grad_warped, (source.dtype,))
     return tuple(
         torch.empty_like(t, memory_format=torch.contiguous_format)
         for t in (source, depth, projection)

@@ -32,12 +32,16 @@ def _check_fake(target, sources, projection, depth_bins):
     return B, H, W, depth_bins.shape[1]
 
 
-def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
-    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
+def _check_border_fake(border):
     torch._check_value(
         0 <= border <= _checks.MAX_BORDER,
         lambda: f"{OP}: argument 'border' must be in [0, {_checks.MAX_BORDER}], got {border}",
     )
+
+
+def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
+    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
+    _check_border_fake(border)
     cost = target.new_empty((B, D, H, W))
     return cost, torch.empty((B, D, H, W), dtype=torch.int32, device=target.device)
 
@@ -46,8 +50,10 @@ def _backward_fake(
     grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
 ):
     B, H, W, D = _check_fake(target, sources, projection, depth_bins)
+    _check_border_fake(border)
     _registration.check_same_device(OP, target=target, grad_cost=grad_cost, count=count)
     _registration.check_shape(OP, "grad_cost", grad_cost, (B, D, H, W))
+    _registration.check_dtype(OP, "grad_cost", grad_cost, (target.dtype,))
     _registration.check_shape(OP, "count", count, (B, D, H, W))
     _registration.check_dtype(OP, "count", count, (torch.int32,))
     return torch.empty_like(target), torch.empty_like(sources)

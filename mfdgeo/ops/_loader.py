@@ -16,6 +16,7 @@ shows the JIT compiler's output. The JIT build is cached by torch in
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import warnings
 from dataclasses import dataclass
@@ -65,18 +66,22 @@ def _jit_build():
     )
 
 
-def _build_info(module) -> str:
-    try:
-        return torch.ops.mfdgeo.build_info()
-    except (AttributeError, RuntimeError):  # TEMPORARY: a build from before the op
-        return module.build_info()
+def _build_info() -> str:
+    return torch.ops.mfdgeo.build_info()
+
+
+def _release(version: str) -> str:
+    """The release (major.minor.patch) of a version such as 2.13.0+cpu,
+    2.13.0a0+git1234 or 2.13.0.dev20261201."""
+    match = re.match(r"\d+\.\d+\.\d+", version)
+    return match.group(0) if match else version
 
 
 def torch_version_mismatch(build_info: str) -> str | None:
     """Why the loaded kernels cannot be used with the running torch, if so:
     an extension only works with the torch it was compiled against."""
     built = dict(item.split("=", 1) for item in build_info.split() if "=" in item).get("torch")
-    running = torch.__version__.split("+")[0]
+    running = _release(torch.__version__)
     if built is None or built == running:
         return None
     return (
@@ -93,7 +98,7 @@ def _load() -> tuple[object | None, BackendInfo]:
             raise ImportError("MFDGEO_IGNORE_BUILT is set")
         from mfdgeo import _C as module
 
-        info = _build_info(module)
+        info = _build_info()
         mismatch = torch_version_mismatch(info)
         if mismatch:
             return None, BackendInfo("reference", "none", mismatch, info)
@@ -116,7 +121,7 @@ def _load() -> tuple[object | None, BackendInfo]:
         reason = f"mfdgeo._C is not built and the JIT build of csrc/ failed: {error}"
         return None, BackendInfo("reference", "none", reason)
     return module, BackendInfo(
-        "cpp", "jit", "compiled csrc/ with torch.utils.cpp_extension.load", _build_info(module)
+        "cpp", "jit", "compiled csrc/ with torch.utils.cpp_extension.load", _build_info()
     )
 
 

@@ -33,6 +33,7 @@ def _backward_fake(grad_error, target, reconstructed, alpha):
     B, _, H, W = target.shape
     _registration.check_same_device(OP, target=target, grad_error=grad_error)
     _registration.check_shape(OP, "grad_error", grad_error, (B, 1, H, W))
+    _registration.check_dtype(OP, "grad_error", grad_error, (target.dtype,))
     return tuple(torch.empty_like(target, memory_format=torch.contiguous_format) for _ in range(2))
 
 
