@@ -6,19 +6,27 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := $(VENV)/.mfdgeo-built
+REQUIREMENTS := $(VENV)/requirements.txt
 CSRC := $(wildcard csrc/*.cpp csrc/*.h)
+# The dependencies and the build, test and dev extras, read from pyproject.toml.
+READ_REQUIREMENTS := import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; \
+	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev") \
+	for r in p["optional-dependencies"][k]]))
 
-.PHONY: all setup build test demo bench lint clean
+.PHONY: all setup build test demo bench lint format clean
 
 all: test
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
 
+# torch first, by its exact version: this machine has a local CPU build of it,
+# and an unpinned torch would pull a CUDA build.
 $(DEPS_STAMP): pyproject.toml | $(PY)
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet torch==2.13.0
-	$(PIP) install --quiet "setuptools>=64" wheel pybind11 ninja numpy tqdm Pillow pytest hypothesis ruff
+	$(PY) -c '$(READ_REQUIREMENTS)' > $(REQUIREMENTS)
+	$(PIP) install --quiet -r $(REQUIREMENTS)
 	touch $@
 
 $(BUILD_STAMP): $(DEPS_STAMP) $(CSRC) setup.py mfdgeo/ops/_build_flags.py
@@ -37,11 +45,18 @@ demo: $(BUILD_STAMP)
 
 bench: $(BUILD_STAMP)
 	$(PY) benchmarks/costvolume.py
-	$(PY) benchmarks/warp.py
+	$(PY) benchmarks/backproject_warp.py
 	$(PY) benchmarks/ssim.py
+	$(PY) benchmarks/photometric_error.py
 
 lint: $(DEPS_STAMP)
 	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
+	$(VENV)/bin/clang-format --dry-run -Werror $(CSRC)
+
+format: $(DEPS_STAMP)
+	$(PY) -m ruff format .
+	$(VENV)/bin/clang-format -i $(CSRC)
 
 clean:
 	rm -rf build *.egg-info mfdgeo/_C*.so $(BUILD_STAMP)

@@ -24,10 +24,6 @@ from dataclasses import dataclass
 
 import torch
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # models/ lives here
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
-
 
 @dataclass
 class Case:
@@ -68,6 +64,24 @@ def add_shape_arguments(parser, batch: int, height: int, width: int, channels: i
         parser.add_argument("--channels", "-C", type=int, default=channels)
     parser.add_argument("--height", "-H", type=int, default=height)
     parser.add_argument("--width", "-W", type=int, default=width)
+
+
+def image_pair_inputs(args) -> dict:
+    """Two random images of the shape flags, both needing gradients (the ssim
+    and photometric_error benchmarks)."""
+    dtype = getattr(torch, args.dtype)
+    shape = (args.batch, args.channels, args.height, args.width)
+    return {
+        "target": torch.rand(shape, dtype=dtype, requires_grad=True),
+        "reconstructed": torch.rand(shape, dtype=dtype, requires_grad=True),
+    }
+
+
+def describe_image_pair(a) -> str:
+    return (
+        f"B={a.batch} C={a.channels} H={a.height} W={a.width} {a.dtype}, "
+        "forward + backward into both images"
+    )
 
 
 def _status_kb(field: str) -> int | None:
@@ -165,9 +179,7 @@ def machine_description() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}"
 
 
-def main(
-    case: Case, parser: argparse.ArgumentParser, argv: list[str] | None = None, quiet: bool = False
-) -> dict:
+def main(case: Case, parser: argparse.ArgumentParser, argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     args = parser.parse_args(argv)
     threads = sorted({int(t) for t in args.threads.split(",") if t.strip()})
@@ -190,8 +202,6 @@ def main(
         "rows": rows,
         "ratios": _ratios(rows, memory, threads),
     }
-    if quiet:
-        return report
     if args.json:
         print(json.dumps(report, indent=2))
     else:

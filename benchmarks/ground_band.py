@@ -26,21 +26,16 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import tempfile
 
 import numpy as np
 import torch
 from PIL import Image
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # train/ lives here
-if ROOT not in sys.path:
-    sys.path.insert(0, ROOT)
-
-from mfdgeo import masks  # noqa: E402
-from train.datasets.kitti import KITTIRawDataset, load_dense_depth  # noqa: E402
-from train.kitti_format import frame_name  # noqa: E402
-from train.synthetic import CAMERA_HEIGHT, MAX_DEPTH, generate  # noqa: E402
+from mfdgeo import masks
+from train.datasets.kitti import KITTIRawDataset, load_dense_depth
+from train.kitti_format import frame_name
+from train.synthetic import CAMERA_HEIGHT, MAX_DEPTH, generate
 
 
 def components(mask: torch.Tensor) -> torch.Tensor:

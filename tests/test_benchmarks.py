@@ -69,20 +69,20 @@ def test_costvolume_benchmark_prints_a_table():
 @pytest.mark.requires_cpp
 def test_warp_benchmark_compares_with_monodepth2():
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
-    report = json.loads(run_benchmark("warp.py", *tiny))
+    report = json.loads(run_benchmark("backproject_warp.py", *tiny))
     assert report["op"] == "backproject_warp"
     assert {row["backend"] for row in report["rows"]} == {"reference", "cpp", "monodepth2"}
     assert "speedup_total_1t" in report["ratios"]
 
 
 @pytest.mark.requires_cpp
-def test_ssim_benchmark_reports_both_ops():
+@pytest.mark.parametrize("op", ["ssim", "photometric_error"])
+def test_image_pair_benchmarks_are_named_after_their_op(op):
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
-    reports = json.loads(run_benchmark("ssim.py", *tiny))
-    assert [r["op"] for r in reports] == ["ssim", "photometric_error"]
-    for report in reports:
-        assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
-        assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])
+    report = json.loads(run_benchmark(f"{op}.py", *tiny))
+    assert report["op"] == op and "B=1 C=3 H=8 W=12" in report["setting"]
+    assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
+    assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])
 
 
 @pytest.mark.requires_cpp
