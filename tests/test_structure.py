@@ -1,0 +1,71 @@
+"""The package's shape, read from its source: imports run one way (DESIGN.md:
+train -> models -> mfdgeo -> mfdgeo.ops -> mfdgeo._C) and mfdgeo has no cycle."""
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = {
+    ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): p
+    for package in ("mfdgeo", "models", "train")
+    for p in sorted((ROOT / package).rglob("*.py"))
+}
+
+
+def imports_of(name: str) -> set[str]:
+    """The modules of this repository that module ``name`` imports, at any
+    depth of its code (function-level imports count too). ``from p import m``
+    depends on the submodule m where m is one, else on p."""
+    path = MODULES[name]
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            found.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            target = node.module or ""
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                target = ".".join(base + ([node.module] if node.module else []))
+            for alias in node.names:
+                found.add(
+                    f"{target}.{alias.name}" if f"{target}.{alias.name}" in MODULES else target
+                )
+    return {m for m in found if m in MODULES and m != name}
+
+
+def test_mfdgeo_has_no_import_cycle():
+    edges = {name: imports_of(name) for name in MODULES if name.startswith("mfdgeo")}
+    state = {}
+
+    def visit(node, path):
+        state[node] = "open"
+        for nxt in sorted(edges[node]):
+            assert state.get(nxt) != "open", "import cycle: " + " -> ".join([*path, node, nxt])
+            if nxt not in state:
+                visit(nxt, [*path, node])
+        state[node] = "done"
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node, [])
+
+
+def test_dependencies_run_one_way():
+    for name in MODULES:
+        deps = imports_of(name)
+        if name.startswith("mfdgeo"):
+            assert not any(d.startswith(("models", "train")) for d in deps), name
+        if name.startswith("models"):
+            assert not any(d.startswith("train") for d in deps), name
+    # The leaves of mfdgeo.ops: the checks import nothing of the project, the
+    # projection helpers only the checks, the reference only leaves.
+    assert imports_of("mfdgeo.ops._checks") == set()
+    assert imports_of("mfdgeo.ops._projection") == {"mfdgeo.ops._checks"}
+    leaves = {"mfdgeo.ops._checks", "mfdgeo.ops._projection", "mfdgeo.geometry"}
+    assert imports_of("mfdgeo.ops.reference") <= leaves
+    # Geometry, masks, metrics and the data code never reach mfdgeo.ops.
+    pure = ["mfdgeo.geometry", "mfdgeo.masks", "mfdgeo.metrics"]
+    pure += [name for name in MODULES if name.startswith("train.datasets")]
+    for name in pure:
+        assert not any(d.startswith("mfdgeo.ops") for d in imports_of(name)), name
