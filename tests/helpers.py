@@ -47,3 +47,121 @@ def intrinsics(H, W, dtype=torch.float64, scale=1.0):
         [[0.58 * W * scale, 0, 0.5 * (W - 1)], [0, 1.92 * H * scale, 0.5 * (H - 1)], [0, 0, 1]],
         dtype=dtype,
     )
+
+
+# --- seeded random cases of the ops (float64 unless asked otherwise) --------
+
+
+def cost_volume_case(
+    B=2,
+    S=1,
+    C=5,
+    H=11,
+    W=14,
+    D=8,
+    border=2,
+    dtype=torch.float64,
+    per_batch_bins=False,
+    k_source=False,
+    noncontiguous=False,
+    seed=0,
+    max_angle=0.15,
+    max_translation=0.4,
+    bins_range=(0.5, 10.0),
+):
+    """Arguments of ``cost_volume``: (target [B, C, H, W], sources [B, S, C, H, W],
+    K [B, 3, 3], T [B, S, 4, 4], depth_bins [D] (or [B, D] with
+    ``per_batch_bins``), kwargs with ``border`` and, with ``k_source``, a
+    [B, S, 3, 3] ``K_source``)."""
+    g = torch.Generator().manual_seed(seed)
+    if noncontiguous:
+        target = torch.randn(B, H, W, C, generator=g, dtype=dtype).permute(0, 3, 1, 2)
+        sources = torch.randn(B, S, 2 * C, H, W, generator=g, dtype=dtype)[:, :, ::2]
+    else:
+        target = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+        sources = torch.randn(B, S, C, H, W, generator=g, dtype=dtype)
+    K = intrinsics(H, W, dtype).expand(B, 3, 3).clone()
+    T = random_poses(B, S, g, max_angle=max_angle, max_translation=max_translation).to(dtype)
+    if per_batch_bins:
+        lo = 0.5 + torch.rand(B, 1, generator=g, dtype=torch.float64)
+        bins = (lo + torch.linspace(0, 8, D, dtype=torch.float64) * (1 + lo)).to(dtype)
+    else:
+        bins = torch.linspace(*bins_range, D, dtype=dtype)
+    kwargs = {"border": border}
+    if k_source:
+        K_source = intrinsics(H, W, dtype, scale=1.1).expand(B, S, 3, 3).clone()
+        K_source[..., 0, 2] += 0.7
+        kwargs["K_source"] = K_source
+    return target, sources, K, T, bins, kwargs
+
+
+def warp_case(
+    B=2,
+    C=3,
+    H=9,
+    W=13,
+    dtype=torch.float64,
+    seed=0,
+    k_source=False,
+    noncontiguous=False,
+    max_angle=0.1,
+    max_translation=0.5,
+    depth_range=(1.0, 20.0),
+):
+    """Arguments of ``backproject_warp``: (source [B, C, H, W], depth
+    [B, 1, H, W], K [B, 3, 3], T [B, 4, 4], kwargs with, with ``k_source``, a
+    [B, 3, 3] ``K_source``)."""
+    g = torch.Generator().manual_seed(seed)
+    if noncontiguous:
+        source = torch.randn(B, H, W, 2 * C, generator=g, dtype=dtype)[..., ::2].permute(0, 3, 1, 2)
+    else:
+        source = torch.randn(B, C, H, W, generator=g, dtype=dtype)
+    lo, hi = depth_range
+    depth = lo + (hi - lo) * torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    K = intrinsics(H, W, dtype).expand(B, 3, 3).clone()
+    T = random_poses(B, 1, g, max_angle=max_angle, max_translation=max_translation)[:, 0].to(dtype)
+    kwargs = {}
+    if k_source:
+        K_source = intrinsics(H, W, dtype, scale=0.9).expand(B, 3, 3).clone()
+        K_source[:, 1, 2] -= 0.6
+        kwargs["K_source"] = K_source
+    return source, depth, K, T, kwargs
+
+
+# [B, C, H, W] of the image ops' reference comparisons: H, W >= 2 (the reflection padding).
+IMAGE_SHAPES = {
+    "basic": (2, 3, 9, 13),
+    "two_by_two": (1, 2, 2, 2),
+    "two_rows": (2, 1, 2, 7),
+    "two_columns": (1, 3, 6, 2),
+    "odd": (3, 5, 7, 11),
+    "one_channel": (2, 1, 12, 5),
+    "empty_batch": (0, 3, 6, 8),
+}
+
+
+def images(shape, dtype=torch.float64, seed=0, noncontiguous=False):
+    """Two random images in [0, 1) of `shape` ([B, C, H, W]), optionally channel-strided."""
+    g = torch.Generator().manual_seed(seed)
+    B, C, H, W = shape
+
+    def make():
+        if noncontiguous:
+            wide = torch.rand(B, H, W, 2 * C, generator=g, dtype=dtype)
+            return wide[..., ::2].permute(0, 3, 1, 2)
+        return torch.rand(B, C, H, W, generator=g, dtype=dtype)
+
+    return make(), make()
+
+
+def assert_close_to_scale(actual, expected, rel, msg=""):
+    """max |actual - expected| <= rel * max(|expected|), elementwise shapes equal:
+    a tolerance relative to the tensor's scale, for results summed in another
+    order (small elements are not held to a tighter absolute bound than large)."""
+    assert actual.shape == expected.shape, msg
+    assert actual.dtype == expected.dtype, msg
+    if expected.numel() == 0:
+        return
+    scale = expected.abs().max().item()
+    error = (actual - expected).abs().max().item()
+    assert error <= rel * scale, f"{msg}: max error {error:.3g} > {rel:g} * {scale:.3g}"

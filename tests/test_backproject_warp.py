@@ -1,40 +1,22 @@
-"""backproject_warp: C++ kernel against the reference and against Monodepth2's
-formulation, gradients, properties, registration, input checks."""
+"""backproject_warp: the C++ kernel against the reference on many shapes and
+against Monodepth2's formulation, gradients against the reference, geometric
+properties, non-finite depth. The contracts every op keeps (opcheck,
+torch.compile, gradcheck, determinism, float32, input checks) are in
+test_op_contracts.py."""
 
 import math
 
 import pytest
 import torch
 import torch.nn.functional as F
-from helpers import intrinsics, random_poses, rotation
+from helpers import BACKENDS, assert_close_to_scale, rotation
+from helpers import warp_case as make_case
 from hypothesis import given
 from hypothesis import strategies as st
 
 import mfdgeo.ops as ops
-from mfdgeo.ops._projection import projection_matrices
 
 pytestmark = pytest.mark.requires_cpp
-
-
-def make_case(
-    B=2, C=3, H=9, W=13, dtype=torch.float64, seed=0, k_source=False, noncontiguous=False,
-    max_angle=0.1, max_translation=0.5, depth_range=(1.0, 20.0),
-):  # fmt: skip
-    g = torch.Generator().manual_seed(seed)
-    if noncontiguous:
-        source = torch.randn(B, H, W, 2 * C, generator=g, dtype=dtype)[..., ::2].permute(0, 3, 1, 2)
-    else:
-        source = torch.randn(B, C, H, W, generator=g, dtype=dtype)
-    lo, hi = depth_range
-    depth = lo + (hi - lo) * torch.rand(B, 1, H, W, generator=g, dtype=dtype)
-    K = intrinsics(H, W, dtype).expand(B, 3, 3).clone()
-    T = random_poses(B, 1, g, max_angle=max_angle, max_translation=max_translation)[:, 0].to(dtype)
-    kwargs = {}
-    if k_source:
-        K_source = intrinsics(H, W, dtype, scale=0.9).expand(B, 3, 3).clone()
-        K_source[:, 1, 2] -= 0.6
-        kwargs["K_source"] = K_source
-    return source, depth, K, T, kwargs
 
 
 def monodepth2_warp(source, depth, K, T, padding, K_source=None):
@@ -119,19 +101,6 @@ def test_points_behind_the_camera_are_sampled_and_marked_invalid():
         torch.testing.assert_close(warped, expected, rtol=1e-9, atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["float32_basic", "float32_large_motion"])
-def test_float32_matches_float64_reference(name):
-    case = CASES[name.removeprefix("float32_")]
-    source, depth, K, T, kwargs = make_case(**case, dtype=torch.float32)
-    warped, valid = ops.backproject_warp(source, depth, K, T, backend="cpp", **kwargs)
-    assert warped.dtype == torch.float32
-    ref, ref_valid = ops.backproject_warp(
-        source.double(), depth.double(), K.double(), T.double(), backend="reference"
-    )
-    assert torch.equal(valid, ref_valid)
-    torch.testing.assert_close(warped.double(), ref, rtol=1e-5, atol=1e-5)
-
-
 def _grads(backend, source, depth, K, T, padding, kwargs, weight):
     leaves = [x.clone().requires_grad_() for x in (source, depth, K, T)]
     warped, _ = ops.backproject_warp(*leaves, padding=padding, backend=backend, **kwargs)
@@ -153,18 +122,6 @@ def test_gradients_match_reference(name, padding):
         if name != "one_column" or name_ == "source":
             assert a.abs().sum() > 0, name_
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-10, msg=name_)
-
-
-@pytest.mark.parametrize("padding", ["border", "zeros"])
-@pytest.mark.parametrize("backend", ["cpp", "reference"])
-def test_gradcheck(backend, padding):
-    source, depth, K, T, kwargs = make_case(B=2, C=2, H=5, W=6, seed=3, max_translation=1.0)
-    inputs = tuple(x.clone().requires_grad_() for x in (source, depth, T))
-
-    def fn(s, d, t):
-        return ops.backproject_warp(s, d, K, t, padding=padding, backend=backend)[0]
-
-    assert torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-7, rtol=1e-5)
 
 
 @given(
@@ -221,126 +178,46 @@ def test_x_translation_shifts_the_image_by_fx_tx_over_d(seed, shift, depth):
         assert not rows[:, (x < -1e-6) | (x > W - 1 + 1e-6)].any()
 
 
-def test_backward_is_bitwise_deterministic():
-    source, depth, K, T, _ = make_case(
-        B=2, C=3, H=40, W=56, dtype=torch.float32, max_translation=1.0
-    )
-    previous = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        runs = []
-        for _ in range(2):
-            leaves = [x.clone().requires_grad_() for x in (source, depth, T)]
-            warped, _ = ops.backproject_warp(leaves[0], leaves[1], K, leaves[2], backend="cpp")
-            warped.square().sum().backward()
-            runs.append([x.grad for x in leaves])
-    finally:
-        torch.set_num_threads(previous)
-    for a, b in zip(*runs, strict=True):
-        assert torch.equal(a, b)
-
-
-def raw_args(requires_grad=False, padding="border"):
-    source, depth, K, T, _ = make_case(B=2, C=2, H=5, W=6)
-    projection = projection_matrices("test", K, K[:, None], T[:, None])[:, 0].contiguous()
-    return (
-        source.contiguous().requires_grad_(requires_grad),
-        depth[:, 0].contiguous().requires_grad_(requires_grad),
-        projection.requires_grad_(requires_grad),
-        padding,
-    )
-
-
+@pytest.mark.parametrize("value", [math.inf, -math.inf, math.nan], ids=["inf", "-inf", "nan"])
 @pytest.mark.parametrize("padding", ["border", "zeros"])
-def test_opcheck(padding):
-    for requires_grad in (False, True):
-        torch.library.opcheck(
-            torch.ops.mfdgeo.backproject_warp_forward.default, raw_args(requires_grad, padding)
-        )
-    source, depth, projection, padding = raw_args(False, padding)
-    warped, _ = torch.ops.mfdgeo.backproject_warp_forward(source, depth, projection, padding)
-    torch.library.opcheck(
-        torch.ops.mfdgeo.backproject_warp_backward.default,
-        (torch.randn_like(warped), source, depth, projection, padding),
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_non_finite_depth_pixel_changes_nothing_else(backend, padding, value):
+    """A pixel without a depth reads nothing, is invalid and passes no
+    gradient; every other pixel, and the K and T gradients of its sample, are
+    those of the same computation with that pixel left out of the loss (a
+    non-finite depth used to make K.grad and T.grad NaN for the whole sample)."""
+    source, depth, K, T, _ = make_case(B=2, C=3, H=7, W=9, seed=6, max_translation=1.0)
+    b, v, u = 1, 5, 4
+    poisoned = depth.clone()
+    poisoned[b, 0, v, u] = value
+    weight = torch.randn(
+        source.shape, generator=torch.Generator().manual_seed(7), dtype=source.dtype
     )
 
+    def run(d, mask):
+        leaves = [x.clone().requires_grad_() for x in (source, d, K, T)]
+        warped, valid = ops.backproject_warp(*leaves, padding=padding, backend=backend)
+        grads = torch.autograd.grad((warped * weight * mask).sum(), leaves)
+        return warped.detach(), valid, grads
 
-def test_torch_compile_fullgraph():
-    source, depth, K, T, _ = make_case(B=2, C=3, H=8, W=10)
+    warped, valid, grads = run(poisoned, torch.ones_like(source))
+    for name, grad in zip(("source", "depth", "K", "T"), grads, strict=True):
+        assert torch.isfinite(grad).all(), name
+    assert grads[1][b, 0, v, u] == 0
+    assert (warped[b, :, v, u] == 0).all() and not valid[b, 0, v, u]
 
-    def loss(s, d, t):
-        warped, valid = ops.backproject_warp(s, d, K, t, padding="zeros")
-        return (warped.square() * valid).sum()
-
-    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")
-    results = []
-    for fn in (loss, compiled):
-        leaves = [x.clone().requires_grad_() for x in (source, depth, T)]
-        value = fn(*leaves)
-        value.backward()
-        results.append([value] + [x.grad for x in leaves])
-    for eager, traced in zip(*results, strict=True):
-        torch.testing.assert_close(traced, eager, rtol=1e-12, atol=1e-12)
-
-
-B, C, H, W = 2, 3, 6, 8
-
-
-def good():
-    return {
-        "source": torch.randn(B, C, H, W),
-        "depth": torch.rand(B, 1, H, W) + 1,
-        "K": torch.tensor([[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]),
-        "T": torch.eye(4).expand(B, 4, 4),
-    }
-
-
-BAD = [
-    ({"source": torch.randn(C, H, W)}, "source", "[B, C, H, W]", "[3, 6, 8]"),
-    ({"source": torch.randint(0, 9, (B, C, H, W))}, "source", "floating", "torch.int64"),
-    ({"depth": torch.rand(B, H, W)}, "depth", "[2, 1, 6, 8]", "[2, 6, 8]"),
-    ({"depth": torch.rand(B, 1, H, W + 1)}, "depth", "[2, 1, 6, 8]", "[2, 1, 6, 9]"),
-    ({"depth": torch.rand(B, 1, H, W, dtype=torch.float64)}, "depth", "dtype", "torch.float64"),
-    ({"K": torch.randn(B, 2, 3)}, "K", "[2, 3, 3] or [2, 4, 4]", "[2, 2, 3]"),
-    ({"K": torch.zeros(3, 3)}, "K", "singular", ""),
-    ({"K_source": torch.eye(3).expand(B + 1, 3, 3)}, "K_source", "[2, 3, 3]", "[3, 3, 3]"),
-    ({"T": torch.eye(4).expand(B, 1, 4, 4)}, "T", "[2, 4, 4]", "[2, 1, 4, 4]"),
-    ({"T": torch.eye(4)}, "T", "[2, 4, 4]", "[4, 4]"),
-    ({"padding": "reflection"}, "padding", "('zeros', 'border')", "'reflection'"),
-    ({"backend": "gpu"}, "backend", "one of", "'gpu'"),
-]
-
-
-@pytest.mark.parametrize(
-    "changes,name,expected,got", BAD, ids=[f"{b[1]}-{i}" for i, b in enumerate(BAD)]
-)
-def test_bad_input_raises_value_error_naming_the_argument(changes, name, expected, got):
-    args = good()
-    args.update(changes)
-    positional = [args.pop(k) for k in ("source", "depth", "K", "T")]
-    with pytest.raises(ValueError) as info:
-        ops.backproject_warp(*positional, **args)
-    message = str(info.value)
-    assert f"'{name}'" in message and expected in message and got in message
-
-
-@pytest.mark.parametrize(
-    "index,value,name",
-    [
-        (1, torch.rand(B, H + 1, W), "depth"),
-        (1, torch.rand(B, H, W, dtype=torch.float64), "depth"),
-        (2, torch.eye(4).expand(B, 4, 4), "projection"),
-        (2, torch.eye(4, dtype=torch.float64).expand(B + 1, 4, 4), "projection"),
-        (3, "mirror", "padding"),
-    ],
-)
-def test_direct_op_calls_are_checked_in_cpp(index, value, name):
-    args = [
-        torch.randn(B, C, H, W),
-        torch.rand(B, H, W) + 1,
-        torch.eye(4, dtype=torch.float64).expand(B, 4, 4).contiguous(),
-        "border",
-    ]
-    args[index] = value
-    with pytest.raises(ValueError, match=f"'{name}'"):
-        torch.ops.mfdgeo.backproject_warp_forward(*args)
+    mask = torch.ones_like(source)
+    mask[b, :, v, u] = 0
+    warped_ref, valid_ref, grads_ref = run(depth, mask)
+    assert valid_ref[b, 0, v, u]  # with its finite depth the pixel is a valid match
+    others = torch.ones_like(valid)
+    others[b, 0, v, u] = False
+    assert torch.equal(valid[others], valid_ref[others])
+    assert torch.equal(warped[others.expand_as(warped)], warped_ref[others.expand_as(warped)])
+    # The pixel's own depth gradient is 0 (checked above); compare the others.
+    grads, grads_ref = list(grads), list(grads_ref)
+    grads[1], grads_ref[1] = grads[1].clone(), grads_ref[1].clone()
+    grads[1][b, 0, v, u] = grads_ref[1][b, 0, v, u] = 0
+    for name, grad, expected in zip(("source", "depth", "K", "T"), grads, grads_ref, strict=True):
+        assert expected[b].abs().sum() > 0, name  # the pixel's sample has gradients to compare
+        assert_close_to_scale(grad, expected, 1e-12, name)

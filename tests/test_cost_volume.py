@@ -1,56 +1,20 @@
-"""cost_volume: C++ kernel against the reference, gradients, properties,
-registration, and input checks."""
+"""cost_volume: the C++ kernel against the reference on many shapes and
+options, gradients against the reference, geometric properties, and ManyDepth's
+post-processing. The contracts every op keeps (opcheck, torch.compile,
+gradcheck, determinism, float32, input checks) are in test_op_contracts.py."""
 
 import math
 
 import pytest
 import torch
-from helpers import intrinsics, random_poses, rotation
+from helpers import cost_volume_case as make_case
+from helpers import intrinsics, rotation
 from hypothesis import given
 from hypothesis import strategies as st
 
 import mfdgeo.ops as ops
-from mfdgeo.ops._projection import projection_matrices
 
 pytestmark = pytest.mark.requires_cpp
-
-
-def make_case(
-    B=2,
-    S=1,
-    C=5,
-    H=11,
-    W=14,
-    D=8,
-    border=2,
-    dtype=torch.float64,
-    per_batch_bins=False,
-    k_source=False,
-    noncontiguous=False,
-    seed=0,
-    max_angle=0.15,
-    max_translation=0.4,
-):
-    g = torch.Generator().manual_seed(seed)
-    if noncontiguous:
-        target = torch.randn(B, H, W, C, generator=g, dtype=dtype).permute(0, 3, 1, 2)
-        sources = torch.randn(B, S, 2 * C, H, W, generator=g, dtype=dtype)[:, :, ::2]
-    else:
-        target = torch.randn(B, C, H, W, generator=g, dtype=dtype)
-        sources = torch.randn(B, S, C, H, W, generator=g, dtype=dtype)
-    K = intrinsics(H, W, dtype).expand(B, 3, 3).clone()
-    T = random_poses(B, S, g, max_angle=max_angle, max_translation=max_translation).to(dtype)
-    if per_batch_bins:
-        lo = 0.5 + torch.rand(B, 1, generator=g, dtype=torch.float64)
-        bins = (lo + torch.linspace(0, 8, D, dtype=torch.float64) * (1 + lo)).to(dtype)
-    else:
-        bins = torch.linspace(0.5, 10.0, D, dtype=dtype)
-    kwargs = {"border": border}
-    if k_source:
-        K_source = intrinsics(H, W, dtype, scale=1.1).expand(B, S, 3, 3).clone()
-        K_source[..., 0, 2] += 0.7
-        kwargs["K_source"] = K_source
-    return target, sources, K, T, bins, kwargs
 
 
 CASES = {
@@ -93,24 +57,6 @@ def test_matches_reference_float64(name):
         assert 0 < (count > 0).float().mean() < 1
 
 
-@pytest.mark.parametrize("name", ["basic", "three_views", "noncontiguous", "many_channels"])
-def test_float32_matches_float64_reference(name):
-    # The kernel computes geometry in float64 for any feature dtype, so its
-    # valid set equals the float64 reference's; costs differ by float32 rounding.
-    case = make_case(**CASES[name], dtype=torch.float32)
-    cost, count = run(case, "cpp", torch.float32)
-    assert cost.dtype == torch.float32
-    ref_cost, ref_count = run(case, "reference", torch.float64)
-    assert torch.equal(count, ref_count)
-    torch.testing.assert_close(cost.double(), ref_cost, rtol=1e-5, atol=1e-5)
-    # And against the float32 reference, allowing for the odd match that
-    # float32 geometry puts on the other side of a border.
-    f32_cost, f32_count = run(case, "reference", torch.float32)
-    agree = count == f32_count
-    assert agree.float().mean() > 0.999
-    torch.testing.assert_close(cost[agree], f32_cost[agree], rtol=1e-4, atol=1e-4)
-
-
 @pytest.mark.parametrize("name", ["basic", "two_views_k_source", "per_batch_bins", "noncontiguous"])
 def test_gradients_match_reference(name):
     target, sources, K, T, bins, kwargs = make_case(**CASES[name])
@@ -126,20 +72,6 @@ def test_gradients_match_reference(name):
     for cpp, ref in zip(grads["cpp"], grads["reference"], strict=True):
         assert cpp.abs().sum() > 0
         torch.testing.assert_close(cpp, ref, rtol=1e-10, atol=1e-12)
-
-
-@pytest.mark.parametrize("backend", ["cpp", "reference"])
-@pytest.mark.parametrize("S", [1, 2])
-def test_gradcheck(backend, S):
-    target, sources, K, T, bins, kwargs = make_case(B=2, S=S, C=3, H=6, W=7, D=4, border=1, seed=S)
-    target.requires_grad_()
-    sources.requires_grad_()
-
-    def fn(t, s):
-        return ops.cost_volume(t, s, K, T, bins, backend=backend, **kwargs)[0]
-
-    # Piecewise linear in the features: finite differences are exact to rounding.
-    assert torch.autograd.gradcheck(fn, (target, sources), eps=1e-6, atol=1e-8, rtol=1e-6)
 
 
 def test_sources_as_four_dimensional_tensor_means_one_view():
@@ -263,82 +195,6 @@ def test_translation_recovers_the_depth_of_a_shifted_image(backend):
         depth[0, 0][confidence[0, 0]], torch.full_like(depth[0, 0][confidence[0, 0]], true_depth)
     )
     assert confidence.sum() > 0
-
-
-def test_backward_is_bitwise_deterministic():
-    target, sources, K, T, bins, kwargs = make_case(
-        B=2, S=2, C=16, H=24, W=32, D=12, dtype=torch.float32
-    )
-    previous = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        results = []
-        for _ in range(2):
-            t = target.clone().requires_grad_()
-            s = sources.clone().requires_grad_()
-            cost, _ = ops.cost_volume(t, s, K, T, bins, backend="cpp", **kwargs)
-            cost.sum().backward()
-            results.append((t.grad, s.grad))
-    finally:
-        torch.set_num_threads(previous)
-    assert torch.equal(results[0][0], results[1][0])
-    assert torch.equal(results[0][1], results[1][1])
-
-
-def raw_op_args(requires_grad=False, **case_kwargs):
-    target, sources, K, T, bins, kwargs = make_case(**case_kwargs)
-    B, S = sources.shape[:2]
-    K_source = kwargs.get("K_source", K[:, None].expand(B, S, 3, 3))
-    projection = projection_matrices("test", K, K_source, T)
-    bins = bins.expand(B, -1).to(torch.float64).contiguous()
-    return (
-        target.permute(0, 2, 3, 1).contiguous().requires_grad_(requires_grad),
-        sources.permute(0, 1, 3, 4, 2).contiguous().requires_grad_(requires_grad),
-        projection,
-        bins,
-        kwargs["border"],
-    )
-
-
-@pytest.mark.parametrize("manydepth", [False, True])
-def test_opcheck_forward(manydepth):
-    for requires_grad in (False, True):
-        args = raw_op_args(requires_grad=requires_grad, S=2, C=3, H=6, W=7, D=3)
-        torch.library.opcheck(torch.ops.mfdgeo.cost_volume_forward.default, (*args, manydepth))
-
-
-@pytest.mark.parametrize("manydepth", [False, True])
-def test_opcheck_backward(manydepth):
-    target, sources, projection, bins, border = raw_op_args(S=2, C=3, H=6, W=7, D=3)
-    cost, count = torch.ops.mfdgeo.cost_volume_forward(
-        target, sources, projection, bins, border, manydepth
-    )
-    grad = torch.randn_like(cost)
-    torch.library.opcheck(
-        torch.ops.mfdgeo.cost_volume_backward.default,
-        (grad, target, sources, projection, bins, count, border, manydepth),
-    )
-
-
-@pytest.mark.parametrize("compiler", ["aot_eager", "inductor"])
-def test_torch_compile_fullgraph(compiler):
-    target, sources, K, T, bins, kwargs = make_case(S=2, C=4, H=8, W=10, D=5)
-
-    def loss(t, s):
-        cost, count = ops.cost_volume(t, s, K, T, bins, **kwargs)
-        filled, confidence, depth = ops.postprocess_cost_volume(cost, count, bins)
-        return (filled * confidence).sum() + depth.sum(), cost
-
-    compiled = torch.compile(loss, fullgraph=True, backend=compiler)
-    results = []
-    for fn in (loss, compiled):
-        t = target.clone().requires_grad_()
-        s = sources.clone().requires_grad_()
-        value, cost = fn(t, s)
-        value.backward()
-        results.append((value, cost, t.grad, s.grad))
-    for eager, traced in zip(*results, strict=True):
-        torch.testing.assert_close(traced, eager, rtol=1e-12, atol=1e-12)
 
 
 def test_gradient_to_poses_is_not_propagated_by_either_backend():

@@ -1,24 +1,23 @@
 """cost_volume(rules="manydepth"): ManyDepth's matching rules, in both
 backends, against the plain-torch transcription of ManyDepth's matching in
-manydepth_reference.py."""
+manydepth_reference.py. Its gradcheck and float32 cases are in
+test_op_contracts.py (variants "manydepth")."""
 
 import pytest
 import torch
-from helpers import BACKENDS, intrinsics, random_poses, requires_cpp
+from helpers import BACKENDS, cost_volume_case, requires_cpp
 from manydepth_reference import manydepth_matching
 
 import mfdgeo.ops as ops
 
 
 def make_case(B=2, S=1, C=6, h=12, w=16, D=24, seed=0, max_translation=0.4, zero_views=()):
-    g = torch.Generator().manual_seed(seed)
-    current = torch.randn(B, C, h, w, generator=g, dtype=torch.float64)
-    lookups = torch.randn(B, S, C, h, w, generator=g, dtype=torch.float64)
-    K = intrinsics(h, w).expand(B, 3, 3).clone()
-    T = random_poses(B, S, g, max_translation=max_translation)
+    current, lookups, K, T, bins, _ = cost_volume_case(
+        B=B, S=S, C=C, H=h, W=w, D=D, seed=seed, max_translation=max_translation,
+        bins_range=(0.3, 12.0),
+    )  # fmt: skip
     for b, s in zero_views:
         T[b, s] = 0
-    bins = torch.linspace(0.3, 12.0, D, dtype=torch.float64)
     return current, lookups, K, T, bins
 
 
@@ -101,27 +100,6 @@ def test_cpp_gradients_match_reference(name):
     for a, b in zip(grads["cpp"], grads["reference"], strict=True):
         assert a.abs().sum() > 0
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
-
-
-@requires_cpp
-def test_gradcheck_manydepth_rules():
-    current, lookups, K, T, bins = make_case(B=1, S=2, C=2, h=8, w=9, D=3, seed=7)
-    t, s = current.requires_grad_(), lookups.requires_grad_()
-
-    def cost(t, s):
-        return ops.cost_volume(t, s, K, T, bins, rules="manydepth", backend="cpp")[0]
-
-    assert torch.autograd.gradcheck(cost, (t, s), eps=1e-6, atol=1e-7)
-
-
-@requires_cpp
-def test_float32_matches_float64():
-    current, lookups, K, T, bins = make_case(S=2, seed=8)
-    cost64, count64 = ops.cost_volume(current, lookups, K, T, bins, rules="manydepth")
-    cost32, count32 = ops.cost_volume(current.float(), lookups.float(), K.float(), T.float(),
-                                      bins.float(), rules="manydepth")  # fmt: skip
-    assert torch.equal(count32, count64)
-    torch.testing.assert_close(cost32.double(), cost64, rtol=1e-5, atol=1e-6)
 
 
 def test_unknown_rules_are_refused():
