@@ -84,6 +84,20 @@ def describe_image_pair(a) -> str:
     )
 
 
+def run_image_pair_benchmark(name: str, op: Callable, description: str) -> None:
+    """The benchmark of an op on two images, ``op(target, reconstructed,
+    backend=...)``: 640 x 192, B = 6, 3 channels by default."""
+    case = Case(
+        name,
+        describe_image_pair,
+        image_pair_inputs,
+        lambda i, b: op(i["target"], i["reconstructed"], backend=b),
+    )
+    parser = base_parser(description)
+    add_shape_arguments(parser, 6, 192, 640, channels=3)
+    main(case, parser)
+
+
 def _status_kb(field: str) -> int | None:
     try:
         with open("/proc/self/status") as handle:

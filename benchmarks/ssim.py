@@ -5,32 +5,9 @@ Default: 640 x 192, B = 6, 3 channels, float32, gradients into both images.
 `--json` for machines.
 """
 
-from __future__ import annotations
-
-from _harness import (
-    Case,
-    add_shape_arguments,
-    base_parser,
-    describe_image_pair,
-    image_pair_inputs,
-    main,
-)
+from _harness import run_image_pair_benchmark
 
 import mfdgeo.ops as ops
 
-CASE = Case(
-    "ssim",
-    describe_image_pair,
-    image_pair_inputs,
-    lambda i, b: ops.ssim(i["target"], i["reconstructed"], backend=b),
-)
-
-
-def parser():
-    p = base_parser(__doc__.splitlines()[0])
-    add_shape_arguments(p, 6, 192, 640, channels=3)
-    return p
-
-
 if __name__ == "__main__":
-    main(CASE, parser())
+    run_image_pair_benchmark("ssim", ops.ssim, __doc__.splitlines()[0])
