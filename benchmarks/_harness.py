@@ -133,6 +133,9 @@ def _worker(case: Case, args, threads: list[int]) -> None:
     """One backend in a fresh process: memory first (nothing freed before it
     can hide its peak), then the timings at every thread count."""
     backend = args.worker
+    import mfdgeo.ops
+
+    mfdgeo.ops.backend_info()  # load the kernels first: their loading is not the op's memory
     torch.manual_seed(args.seed)
     inputs = case.make_inputs(args)
     peak = None if args.no_memory else _peak_memory_mb(case, inputs, backend)

@@ -190,5 +190,15 @@ void backward_plane(const T* x, const T* y, const T* grad, int64_t H, int64_t W,
   }
 }
 
+// Compiled once, in ssim_window.cpp: where GCC compiles these hot loops
+// inside an op's translation unit, what else that unit holds (its op
+// registration) changed their code and made the backward 50 % slower.
+#define MFDGEO_SSIM_WINDOW_INSTANCES(EXTERN, T)                                             \
+  EXTERN template void loss_rows<T>(const T*, const T*, int64_t, int64_t, int64_t, int64_t, \
+                                    RowSums<T>*, std::vector<T>*, T*);                      \
+  EXTERN template void backward_plane<T>(const T*, const T*, const T*, int64_t, int64_t, T*, T*);
+MFDGEO_SSIM_WINDOW_INSTANCES(extern, float)
+MFDGEO_SSIM_WINDOW_INSTANCES(extern, double)
+
 }  // namespace ssim_window
 }  // namespace mfdgeo
