@@ -1,0 +1,129 @@
+"""train.options: ManyDepth's option names and defaults, the recipes, and one
+clear line with exit code 2 for every bad option, before training starts."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from train import options
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def data(tmp_path):
+    """A data folder with its own split files, as the synthetic generator writes."""
+    split = tmp_path / "data" / "splits" / "synthetic"
+    split.mkdir(parents=True)
+    for name in ("train_files.txt", "val_files.txt"):
+        (split / name).write_text("drive_0001 1 l\n")
+    (tmp_path / "teacher").mkdir()
+    return tmp_path
+
+
+def parse(data, *argv):
+    base = ["--data_path", str(data / "data"), "--split", "synthetic", "--device", "cpu"]
+    return options.parse_options([*base, *argv])
+
+
+def error_of(capsys, data, *argv):
+    with pytest.raises(SystemExit) as stop:
+        parse(data, *argv)
+    assert stop.value.code == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    return lines[0]
+
+
+def test_defaults_are_manydepths(data):
+    """ManyDepth's options.py defaults (facts read from it)."""
+    opt = parse(data)
+    expected = {
+        "model_name": "mdp", "height": 192, "width": 640, "batch_size": 12,
+        "learning_rate": 1e-4, "num_epochs": 20, "scheduler_step_size": 15,
+        "freeze_teacher_epoch": 15, "freeze_teacher_step": -1, "num_depth_bins": 96,
+        "depth_binning": "linear", "num_matching_frames": 1, "pytorch_random_seed": None,
+        "num_workers": 12, "log_frequency": 250, "save_frequency": 1,
+        "models_to_load": ["encoder", "depth", "pose_encoder", "pose"],
+        "min_depth": 0.1, "max_depth": 100.0, "scales": [0, 1, 2, 3], "frame_ids": [0, -1, 1],
+        "disparity_smoothness": 1e-3, "png": False, "disable_automasking": False,
+        "no_matching_augmentation": False, "dataset": "kitti",
+    }  # fmt: skip
+    assert {k: getattr(opt, k) for k in expected} == expected
+    assert options.build_parser().parse_args([]).split == "eigen_zhou"
+
+
+def test_recipes_are_presets_and_the_command_line_wins(data):
+    teacher = parse(data)
+    assert (teacher.recipe, teacher.teacher, teacher.no_fusion) == ("teacher", "hrnet18", False)
+    assert teacher.cost_volume_grad is True
+    manydepth = parse(data, "--recipe", "manydepth")
+    assert (manydepth.teacher, manydepth.no_fusion, manydepth.cost_volume_grad) == (
+        "resnet18", True, False,
+    )  # fmt: skip
+    mixed = parse(data, "--recipe", "manydepth", "--teacher", "hrnet18", "--cost_volume_grad")
+    assert (mixed.teacher, mixed.no_fusion, mixed.cost_volume_grad) == ("hrnet18", True, True)
+    stage2 = parse(data, "--recipe", "inconsistent", "--mono_weights_folder", str(data / "teacher"))
+    assert (stage2.teacher, stage2.no_fusion, stage2.cost_volume_grad) == ("hrnet18", False, True)
+    assert parse(data, "--no_cost_volume_grad").cost_volume_grad is False
+
+
+def test_split_files_come_from_the_data_before_the_repository(data):
+    assert options.split_folder(parse(data)) == data / "data" / "splits" / "synthetic"
+
+
+@pytest.mark.parametrize(
+    "argv,names",
+    [
+        (["--height", "100"], "--height must be a positive multiple of 32, got 100"),
+        (["--width", "650"], "--width must be a positive multiple of 32, got 650"),
+        (["--batch_size", "0"], "--batch_size must be >= 1"),
+        (["--max_steps", "0"], "--max_steps must be >= 1"),
+        (["--min_depth", "5", "--max_depth", "1"], "--min_depth and --max_depth"),
+        (["--frame_ids", "-1", "1"], "--frame_ids must include 0"),
+        (["--scales", "1", "2"], "--scales must include 0"),
+        (["--recipe", "manydepth", "--frame_ids", "0", "1"], "--frame_ids must include them"),
+        (["--recipe", "manydepth", "--num_matching_frames", "2"], "frames [-1, -2]"),
+        (["--recipe", "inconsistent"], "--mono_weights_folder is required"),
+        (["--unfreeze_teacher_epoch", "3"], "--unfreeze_teacher_epoch (3) must come after"),
+        (["--load_weights_folder", "/no/such/weights"], "--load_weights_folder: no such folder"),
+        (["--split", "no_such_split"], "--split no_such_split: no train_files.txt in"),
+        (["--recipe", "final"], "argument --recipe: invalid choice: 'final'"),
+        (["--dataset", "nuscenes"], "argument --dataset: invalid choice"),
+        (["--no_such_option"], "unrecognized arguments: --no_such_option"),
+    ],
+)
+def test_bad_options_give_one_line_and_exit_2(capsys, data, argv, names):
+    line = error_of(capsys, data, *argv)
+    assert line.startswith("python -m train.train: error: ")
+    assert names in line
+
+
+def test_missing_files_are_named(capsys, data):
+    (data / "data" / "splits" / "synthetic" / "val_files.txt").unlink()
+    assert "missing file" in error_of(capsys, data) and "val_files.txt" in error_of(capsys, data)
+    line = error_of(capsys, data, "--data_path", str(data / "nowhere"))
+    assert "--data_path: no such folder" in line
+
+
+def test_cuda_without_a_device_is_refused(capsys, data, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    line = error_of(capsys, data, "--device", "cuda")
+    assert "--device cuda was requested but torch sees no CUDA device" in line
+    assert parse(data).device == "cpu"
+    opt = options.apply_recipe(options.build_parser().parse_args([]))
+    assert opt.device == "cpu"  # the default follows torch.cuda.is_available()
+
+
+def test_the_command_line_reports_a_bad_option_in_one_line():
+    result = subprocess.run(
+        [sys.executable, "-c", "from train import options; options.parse_options()", "--height",
+         "100"], capture_output=True, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert result.returncode == 2
+    assert result.stderr.strip().splitlines() == [
+        "python -m train.train: error: --height must be a positive multiple of 32, got 100"
+    ]

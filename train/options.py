@@ -1,0 +1,216 @@
+"""Options of ``python -m train.train``: ManyDepth's names and defaults where
+ManyDepth has the option, this project's additions beside them, and the
+recipes (``--recipe``), which are named presets of the options.
+
+Everything that can be checked before training starts is checked here, and a
+bad option or an inconsistent set-up ends the program with one line naming
+the option or the file and exit code 2 (argparse's convention).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+import torch
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+DATASETS = ("kitti", "cityscapes_preprocessed", "synthetic")
+TEACHERS = ("hrnet18", "resnet18")
+MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth")
+
+# Each recipe fixes which networks train and with which losses; its values
+# are the defaults of the options below, and an option given on the command
+# line wins over its recipe.
+RECIPES = {
+    # Stage 1: the single-frame HRNet-18 teacher, Monodepth2's recipe.
+    "teacher": {"teacher": "hrnet18"},
+    # ManyDepth's own training: no fusion, ResNet-18 teacher, its consistency
+    # mask, and a cost volume without gradients, as ManyDepth builds it.
+    "manydepth": {"teacher": "resnet18", "no_fusion": True, "cost_volume_grad": False},
+    # Stage 2: the multi-frame network with fusion, both matching
+    # augmentations, no regularisation of dynamic regions; augmented samples
+    # are distilled from a frozen stage-1 teacher (--mono_weights_folder).
+    "inconsistent": {"teacher": "hrnet18"},
+}
+MULTI_FRAME_RECIPES = ("manydepth", "inconsistent")
+SPLIT_FILES = ("train_files.txt", "val_files.txt")
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """Errors are one line, ``prog: error: message``, and exit code 2: the
+    usage block of this many options would bury the message."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog="python -m train.train",
+        description="Train a stage of the paper's method (or ManyDepth's recipe).",
+    )
+    add = p.add_argument
+    # Paths (ManyDepth's).
+    add("--data_path", default=str(REPOSITORY / "kitti_data"), help="the training data")
+    add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
+    add("--model_name", default="mdp", help="the run's folder under --log_dir")
+    add("--split", default="eigen_zhou", help="split files: <data_path>/splits/<split>/ or "
+        "the repository's splits/<split>/")  # fmt: skip
+    add("--dataset", default="kitti", choices=DATASETS)
+    add("--png", action="store_true", help="the images are .png (else .jpg)")
+    add("--height", type=int, default=192)
+    add("--width", type=int, default=640)
+    add("--min_depth", type=float, default=0.1)
+    add("--max_depth", type=float, default=100.0)
+    add("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="scales of the loss")
+    add("--frame_ids", type=int, nargs="+", default=[0, -1, 1], help="frames to load")
+    add("--disparity_smoothness", type=float, default=1e-3)
+    # Cost volume (ManyDepth's).
+    add("--num_depth_bins", type=int, default=96)
+    add("--depth_binning", default="linear", choices=["linear", "inverse"])
+    add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
+    add("--no_matching_augmentation", action="store_true",
+        help="no static-camera or zero-cost-volume augmentation")  # fmt: skip
+    add("--disable_automasking", action="store_true")
+    # Optimisation and schedules (ManyDepth's).
+    add("--batch_size", type=int, default=12)
+    add("--learning_rate", type=float, default=1e-4)
+    add("--num_epochs", type=int, default=20)
+    add("--scheduler_step_size", type=int, default=15, help="epochs before lr x 0.1")
+    add("--freeze_teacher_epoch", type=int, default=15,
+        help="freeze teacher and pose net at this epoch")  # fmt: skip
+    add("--freeze_teacher_step", type=int, default=-1, help="or at this step (-1: never)")
+    add("--pytorch_random_seed", type=int, default=None)
+    # System, loading, logging (ManyDepth's).
+    add("--num_workers", type=int, default=12)
+    add("--load_weights_folder", default=None, help="start from these weights")
+    add("--models_to_load", nargs="+", default=["encoder", "depth", "pose_encoder", "pose"],
+        choices=MODELS)  # fmt: skip
+    add("--mono_weights_folder", default=None, help="a trained single-frame teacher")
+    add("--log_frequency", type=int, default=250, help="steps between log lines")
+    add("--save_frequency", type=int, default=1, help="epochs between checkpoints")
+    # This project's.
+    add("--recipe", default="teacher", choices=sorted(RECIPES))
+    add("--teacher", choices=TEACHERS, help="teacher backbone (default: the recipe's)")
+    add("--no_fusion", action="store_true", default=None,
+        help="match F_2 instead of the fused F_ms (ManyDepth's network)")  # fmt: skip
+    grad = p.add_mutually_exclusive_group()
+    grad.add_argument("--cost_volume_grad", dest="cost_volume_grad", action="store_true",
+                      default=None, help="gradients through the cost volume")  # fmt: skip
+    grad.add_argument("--no_cost_volume_grad", dest="cost_volume_grad", action="store_false")
+    add("--unfreeze_teacher_epoch", type=int, default=None,
+        help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
+    add("--max_steps", type=int, default=None, help="stop after this many steps")
+    add("--resume", action="store_true", help="continue the run from its resume file")
+    add("--device", choices=["cpu", "cuda"], default=None,
+        help="default: cuda when available")  # fmt: skip
+    add("--threads", type=int, default=None, help="torch threads of the main process")
+    return p
+
+
+def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
+    """Options left unset (None) take their recipe's value, then the
+    project's defaults; the device defaults to CUDA when there is one."""
+    preset = RECIPES[opt.recipe]
+    for name in ("teacher", "no_fusion", "cost_volume_grad"):
+        if getattr(opt, name) is None:
+            setattr(opt, name, preset.get(name))
+    opt.teacher = opt.teacher or "hrnet18"
+    opt.no_fusion = bool(opt.no_fusion)
+    opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
+    if opt.device is None:
+        opt.device = "cuda" if torch.cuda.is_available() else "cpu"
+    return opt
+
+
+def split_folder(opt: argparse.Namespace) -> Path | None:
+    """Where the split files are: ``<data_path>/splits/<split>/`` (the
+    synthetic generator writes them there) before the repository's
+    ``splits/<split>/`` (ManyDepth's place); None when neither has them."""
+    for root in (Path(opt.data_path) / "splits", REPOSITORY / "splits"):
+        if (root / opt.split / SPLIT_FILES[0]).is_file():
+            return root / opt.split
+    return None
+
+
+def problems(opt: argparse.Namespace) -> list[str]:
+    """Everything wrong with the options, each a line naming the option or file."""
+    found = []
+    for name in ("height", "width"):
+        if getattr(opt, name) <= 0 or getattr(opt, name) % 32:
+            found.append(f"--{name} must be a positive multiple of 32, got {getattr(opt, name)}")
+    for name in ("batch_size", "num_epochs", "num_depth_bins", "save_frequency", "log_frequency"):
+        if getattr(opt, name) < 1:
+            found.append(f"--{name} must be >= 1, got {getattr(opt, name)}")
+    for name in ("num_workers", "num_matching_frames"):
+        if getattr(opt, name) < 0:
+            found.append(f"--{name} must be >= 0, got {getattr(opt, name)}")
+    if opt.max_steps is not None and opt.max_steps < 1:
+        found.append(f"--max_steps must be >= 1, got {opt.max_steps}")
+    if opt.threads is not None and opt.threads < 1:
+        found.append(f"--threads must be >= 1, got {opt.threads}")
+    if not 0 < opt.min_depth < opt.max_depth:
+        found.append(
+            f"--min_depth and --max_depth must satisfy 0 < min < max, got {opt.min_depth} "
+            f"and {opt.max_depth}"
+        )
+    if any(s < 0 or s > 3 for s in opt.scales) or 0 not in opt.scales:
+        found.append(f"--scales must include 0 and lie in 0..3, got {opt.scales}")
+    if 0 not in opt.frame_ids:
+        found.append(f"--frame_ids must include 0 (the target frame), got {opt.frame_ids}")
+    if opt.recipe in MULTI_FRAME_RECIPES:
+        needed = [-i for i in range(1, opt.num_matching_frames + 1)]
+        if opt.num_matching_frames < 1 or any(f not in opt.frame_ids for f in needed):
+            found.append(
+                f"--recipe {opt.recipe} matches against frames {needed or [-1]}: "
+                f"--frame_ids must include them, got {opt.frame_ids}"
+            )
+    if opt.recipe == "inconsistent" and opt.mono_weights_folder is None:
+        found.append(
+            "--recipe inconsistent distils from a frozen stage-1 teacher: "
+            "--mono_weights_folder is required"
+        )
+    if opt.unfreeze_teacher_epoch is not None and opt.unfreeze_teacher_epoch <= max(
+        opt.freeze_teacher_epoch, 0
+    ):
+        found.append(
+            f"--unfreeze_teacher_epoch ({opt.unfreeze_teacher_epoch}) must come after "
+            f"--freeze_teacher_epoch ({opt.freeze_teacher_epoch})"
+        )
+    if opt.device == "cuda" and not torch.cuda.is_available():
+        found.append("--device cuda was requested but torch sees no CUDA device")
+    for name in ("data_path",):
+        if not Path(getattr(opt, name)).is_dir():
+            found.append(f"--{name}: no such folder {getattr(opt, name)}")
+    for name in ("load_weights_folder", "mono_weights_folder"):
+        folder = getattr(opt, name)
+        if folder is not None and not Path(folder).is_dir():
+            found.append(f"--{name}: no such folder {folder}")
+    if Path(opt.data_path).is_dir():
+        folder = split_folder(opt)
+        if folder is None:
+            found.append(
+                f"--split {opt.split}: no {SPLIT_FILES[0]} in "
+                f"{Path(opt.data_path) / 'splits' / opt.split} or "
+                f"{REPOSITORY / 'splits' / opt.split}"
+            )
+        else:
+            found += [
+                f"--split {opt.split}: missing file {folder / name}"
+                for name in SPLIT_FILES[1:]
+                if not (folder / name).is_file()
+            ]
+    return found
+
+
+def parse_options(argv=None) -> argparse.Namespace:
+    """Parses, applies the recipe and checks; a problem exits with code 2
+    and one line naming the first problem's option or file."""
+    parser = build_parser()
+    opt = apply_recipe(parser.parse_args(argv))
+    found = problems(opt)
+    if found:
+        parser.error(found[0])
+    return opt
