@@ -7,8 +7,8 @@ import math
 
 import pytest
 import torch
+from helpers import assert_backends_agree_in_gradient, intrinsics, rotation
 from helpers import cost_volume_case as make_case
-from helpers import intrinsics, rotation
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -60,18 +60,15 @@ def test_matches_reference_float64(name):
 @pytest.mark.parametrize("name", ["basic", "two_views_k_source", "per_batch_bins", "noncontiguous"])
 def test_gradients_match_reference(name):
     target, sources, K, T, bins, kwargs = make_case(**CASES[name])
-    grads = {}
-    for backend in ("cpp", "reference"):
-        t = target.clone().requires_grad_()
-        s = sources.clone().requires_grad_()
+
+    def loss(t, s, backend):
         cost, _ = ops.cost_volume(t, s, K, T, bins, backend=backend, **kwargs)
         weight = torch.randn(
             cost.shape, generator=torch.Generator().manual_seed(1), dtype=cost.dtype
         )
-        grads[backend] = torch.autograd.grad((cost * weight).sum(), (t, s))
-    for cpp, ref in zip(grads["cpp"], grads["reference"], strict=True):
-        assert cpp.abs().sum() > 0
-        torch.testing.assert_close(cpp, ref, rtol=1e-10, atol=1e-12)
+        return (cost * weight).sum()
+
+    assert_backends_agree_in_gradient(loss, (target, sources), rtol=1e-10, atol=1e-12)
 
 
 def test_sources_as_four_dimensional_tensor_means_one_view():

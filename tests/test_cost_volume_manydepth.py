@@ -5,7 +5,7 @@ test_op_contracts.py (variants "manydepth")."""
 
 import pytest
 import torch
-from helpers import BACKENDS, cost_volume_case, requires_cpp
+from helpers import BACKENDS, assert_backends_agree_in_gradient, cost_volume_case, requires_cpp
 from manydepth_reference import manydepth_matching
 
 import mfdgeo.ops as ops
@@ -90,16 +90,13 @@ def test_view_with_zero_error_is_not_counted():
 @pytest.mark.parametrize("name", ["two_views", "zero_pose_one_of_two"])
 def test_cpp_gradients_match_reference(name):
     current, lookups, K, T, bins = make_case(**CASES[name])
-    grads = {}
-    for backend in ("cpp", "reference"):
-        t, s = current.clone().requires_grad_(), lookups.clone().requires_grad_()
+
+    def loss(t, s, backend):
         cost, _ = ops.cost_volume(t, s, K, T, bins, rules="manydepth", backend=backend)
         weight = torch.linspace(-1, 1, cost.numel(), dtype=cost.dtype).reshape(cost.shape)
-        (cost * weight).sum().backward()
-        grads[backend] = (t.grad, s.grad)
-    for a, b in zip(grads["cpp"], grads["reference"], strict=True):
-        assert a.abs().sum() > 0
-        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+        return (cost * weight).sum()
+
+    assert_backends_agree_in_gradient(loss, (current, lookups), rtol=1e-10, atol=1e-12)
 
 
 def test_unknown_rules_are_refused():

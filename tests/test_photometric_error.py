@@ -7,7 +7,7 @@ test_op_contracts.py."""
 import pytest
 import torch
 from helpers import IMAGE_SHAPES as SHAPES
-from helpers import images
+from helpers import assert_backends_agree_in_gradient, images
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -40,14 +40,14 @@ def test_gradients_match_reference(name, alpha):
     x, y = images(SHAPES[name], seed=2)
     weight = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
     err_weight = weight[:, :1]
-    results = {}
-    for backend in ("cpp", "reference"):
-        a, b = x.clone().requires_grad_(), y.clone().requires_grad_()
-        err = ops.photometric_error(a, b, alpha, backend=backend)
-        results[backend] = torch.autograd.grad((err * err_weight).sum(), (a, b))
-    for cpp, ref in zip(results["cpp"], results["reference"], strict=True):
-        assert cpp.abs().sum() > 0
-        torch.testing.assert_close(cpp, ref, rtol=1e-9, atol=1e-11)
+    assert_backends_agree_in_gradient(
+        lambda a, b, backend: (
+            ops.photometric_error(a, b, alpha, backend=backend) * err_weight
+        ).sum(),
+        (x, y),
+        rtol=1e-9,
+        atol=1e-11,
+    )
 
 
 @given(seed=st.integers(0, 2**16), H=st.integers(2, 9), W=st.integers(2, 9), C=st.integers(1, 3))

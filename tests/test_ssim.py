@@ -6,7 +6,7 @@ are in test_op_contracts.py; photometric_error is in test_photometric_error.py."
 import pytest
 import torch
 from helpers import IMAGE_SHAPES as SHAPES
-from helpers import images
+from helpers import assert_backends_agree_in_gradient, images
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -39,15 +39,12 @@ def test_images_with_structure_match_reference_in_float32():
 def test_gradients_match_reference(name):
     x, y = images(SHAPES[name], seed=2)
     weight = torch.randn(x.shape, generator=torch.Generator().manual_seed(3), dtype=x.dtype)
-    results = {}
-    for backend in ("cpp", "reference"):
-        a, b = x.clone().requires_grad_(), y.clone().requires_grad_()
-        results[backend] = torch.autograd.grad(
-            (ops.ssim(a, b, backend=backend) * weight).sum(), (a, b)
-        )
-    for cpp, ref in zip(results["cpp"], results["reference"], strict=True):
-        assert cpp.abs().sum() > 0
-        torch.testing.assert_close(cpp, ref, rtol=1e-9, atol=1e-11)
+    assert_backends_agree_in_gradient(
+        lambda a, b, backend: (ops.ssim(a, b, backend=backend) * weight).sum(),
+        (x, y),
+        rtol=1e-9,
+        atol=1e-11,
+    )
 
 
 @given(seed=st.integers(0, 2**16), H=st.integers(2, 9), W=st.integers(2, 9), C=st.integers(1, 3))
