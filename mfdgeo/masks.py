@@ -10,13 +10,13 @@ y down, z forward.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from .geometry import camera_rays
+from .io import write_atomic
 
 
 def median_align(depth: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -315,16 +315,11 @@ def save_packed_masks(path, masks, keys) -> None:
     N, H, W = masks.shape
     bits = np.packbits(masks.reshape(N, H * W).cpu().numpy(), axis=1)
     folders, sides, frames = zip(*keys, strict=True) if keys else ((), (), ())
-    tmp = f"{os.fspath(path)}.tmp.npz"
-    try:
-        np.savez_compressed(
-            tmp, bits=bits, shape=np.array([H, W]), folders=np.array(folders, dtype=str),
-            sides=np.array(sides, dtype=str), frames=np.array(frames, dtype=np.int64),
-        )  # fmt: skip
-        os.replace(tmp, path)  # never a half-written file under the real name
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    arrays = {
+        "bits": bits, "shape": np.array([H, W]), "folders": np.array(folders, dtype=str),
+        "sides": np.array(sides, dtype=str), "frames": np.array(frames, dtype=np.int64),
+    }  # fmt: skip
+    write_atomic(path, lambda handle: np.savez_compressed(handle, **arrays))
 
 
 class PackedMasks:

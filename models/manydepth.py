@@ -17,10 +17,11 @@ A folder as ManyDepth's trainer writes it (``models/weights_{epoch}/``):
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
+
+from mfdgeo.io import save_atomic
 
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
@@ -261,15 +262,6 @@ def _backprojection_grids(num_bins: int, height: int, width: int) -> dict:
     }
 
 
-def _save_atomic(state: dict, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_manydepth(
     folder,
     depth: MultiFrameDepthNet,
@@ -332,4 +324,4 @@ def save_manydepth(
         files.update(_to_manydepth(TEACHER_FILES, teacher))
         files["mono_encoder"].update(fc)
     for file, state in files.items():
-        _save_atomic(state, folder / f"{file}.pth")
+        save_atomic(state, folder / f"{file}.pth")
