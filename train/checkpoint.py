@@ -1,0 +1,181 @@
+"""Checkpoints of a run: weights folders in ManyDepth's layout and one resume
+file. Every write is atomic (``mfdgeo.io``); every load is
+``torch.load(weights_only=True)``; a file that cannot be read raises an error
+naming it, and the resume file falls back to the previous one.
+
+A run folder ``log_dir/model_name/`` holds::
+
+    opt.json                     the options (also in each weights folder)
+    models/weights_{epoch}/      encoder.pth depth.pth pose_encoder.pth pose.pth
+                                 mono_encoder.pth mono_depth.pth adam.pth opt.json
+    resume.pt, resume.prev.pt    everything needed to continue exactly
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import warnings
+from pathlib import Path
+
+import torch
+
+from mfdgeo.io import save_atomic, write_text_atomic
+from models import load_manydepth, save_manydepth
+
+from .networks import Networks, architecture, build_networks
+
+# ManyDepth's file pairs: (the network's body, its decoder).
+FILES = {"depth": ("encoder", "depth"), "pose": ("pose_encoder", "pose"),
+         "teacher": ("mono_encoder", "mono_depth")}  # fmt: skip
+METADATA = ("height", "width", "min_depth_bin", "max_depth_bin")
+RESUME, PREVIOUS_RESUME = "resume.pt", "resume.prev.pt"
+
+
+def read_state(path) -> dict:
+    """``torch.load(path, weights_only=True)``; ValueError naming the file
+    when it is truncated or corrupt, FileNotFoundError when absent."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"missing checkpoint file {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for damaged files
+        raise ValueError(f"cannot read checkpoint file {path}: {error}") from error
+
+
+def is_manydepth_network(arch: dict) -> bool:
+    """ManyDepth's own structure (no fusion, ResNet-18 teacher, 4 scales):
+    its weights are written in ManyDepth's format, readable by ManyDepth."""
+    return (
+        arch.get("recipe") in ("manydepth", "inconsistent", "final")
+        and arch.get("no_fusion", False)
+        and arch.get("teacher") == "resnet18"
+        and tuple(arch.get("scales", (0, 1, 2, 3))) == (0, 1, 2, 3)
+    )
+
+
+def _split(module: torch.nn.Module) -> tuple[dict, dict]:
+    """(body, decoder) state dicts: keys under ``decoder.`` go to the second
+    file, without the prefix; ManyDepth splits its networks the same way."""
+    body, decoder = {}, {}
+    for name, value in module.state_dict().items():
+        if name.startswith("decoder."):
+            decoder[name[len("decoder.") :]] = value
+        else:
+            body[name] = value
+    return body, decoder
+
+
+def save_weights(folder, nets: Networks, options: dict, optimizer=None) -> None:
+    """Writes ``nets`` to ``folder`` with ManyDepth's file names, the depth
+    range and image size in ``encoder.pth`` as ManyDepth stores them, the
+    optimiser as ``adam.pth`` and the options as ``opt.json``."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    arch = architecture(options)
+    meta = {
+        "height": nets.height,
+        "width": nets.width,
+        "min_depth_bin": float(nets.min_depth_bin),
+        "max_depth_bin": float(nets.max_depth_bin),
+    }
+    if is_manydepth_network(arch) and nets.depth is not None:
+        save_manydepth(folder, nets.depth, nets.pose, nets.teacher, **meta)
+    else:
+        for name, net in nets.modules().items():
+            body, decoder = _split(net)
+            if name == "depth":
+                body = {**body, **meta}
+            save_atomic(body, folder / f"{FILES[name][0]}.pth")
+            save_atomic(decoder, folder / f"{FILES[name][1]}.pth")
+    if optimizer is not None:
+        save_atomic(optimizer.state_dict(), folder / "adam.pth")
+    record = {**options, "format": "manydepth" if is_manydepth_network(arch) else "mfdgeo", **meta}
+    write_text_atomic(folder / "opt.json", json.dumps(record, indent=2, default=str))
+
+
+def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> None:
+    body = read_state(folder / f"{files[0]}.pth")
+    decoder = read_state(folder / f"{files[1]}.pth")
+    state = {k: v for k, v in body.items() if k not in METADATA}
+    state.update({f"decoder.{k}": v for k, v in decoder.items()})
+    try:
+        net.load_state_dict(state)
+    except RuntimeError as error:
+        raise ValueError(
+            f"{folder / (files[0] + '.pth')} and {files[1]}.pth do not fit the network "
+            f"of {folder / 'opt.json'}: {error}"
+        ) from error
+
+
+def load_networks(folder, device="cpu") -> Networks:
+    """The networks of a weights folder, in eval mode: this project's folders
+    (read by their ``opt.json``) and ManyDepth's (``models.load_manydepth``,
+    with ManyDepth's matching rules)."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"no weights folder {folder}")
+    options = {}
+    if (folder / "opt.json").is_file():
+        try:
+            options = json.loads((folder / "opt.json").read_text())
+        except json.JSONDecodeError as error:
+            raise ValueError(f"cannot read {folder / 'opt.json'}: {error}") from error
+    if options.get("format") == "mfdgeo":
+        nets = build_networks(options)
+        for name, net in list(nets.modules().items()):
+            files = FILES[name]
+            if (folder / f"{files[0]}.pth").is_file():
+                _load_pair(net, folder, files)
+            else:
+                setattr(nets, name, None)  # e.g. a teacher run has no multi-frame network
+        if nets.depth is not None:
+            encoder = read_state(folder / "encoder.pth")
+            nets.min_depth_bin = float(encoder["min_depth_bin"])
+            nets.max_depth_bin = float(encoder["max_depth_bin"])
+        else:
+            nets.min_depth_bin = float(options.get("min_depth_bin", nets.min_depth_bin))
+            nets.max_depth_bin = float(options.get("max_depth_bin", nets.max_depth_bin))
+        return nets.eval().to(device)
+    try:
+        loaded = load_manydepth(folder, compat=options.get("matching", "manydepth") == "manydepth")
+    except (ValueError, FileNotFoundError) as error:
+        raise type(error)(f"{folder}: {error}") from error
+    nets = Networks(
+        depth=loaded["depth"], pose=loaded["pose"], teacher=loaded["teacher"],
+        min_depth_bin=loaded["min_depth_bin"], max_depth_bin=loaded["max_depth_bin"],
+        height=loaded["height"], width=loaded["width"],
+        min_depth=options.get("min_depth", 0.1), max_depth=options.get("max_depth", 100.0),
+        options=options,
+    )  # fmt: skip
+    return nets.eval().to(device)
+
+
+def save_resume(run_dir, state: dict) -> None:
+    """Writes the resume file; the one before becomes ``resume.prev.pt``, the
+    fallback when the newest cannot be read."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    current = run_dir / RESUME
+    if current.is_file():
+        os.replace(current, run_dir / PREVIOUS_RESUME)
+    save_atomic(state, current)
+
+
+def load_resume(run_dir) -> dict:
+    """The newest readable resume file of ``run_dir``; a damaged one is
+    named in a warning and the previous one is used."""
+    run_dir = Path(run_dir)
+    problems = []
+    for name in (RESUME, PREVIOUS_RESUME):
+        try:
+            return read_state(run_dir / name)
+        except FileNotFoundError as error:
+            problems.append(str(error))
+        except ValueError as error:
+            warnings.warn(f"{error}; falling back to the previous resume file", stacklevel=2)
+            problems.append(str(error))
+    raise FileNotFoundError(
+        f"--resume: no readable resume file in {run_dir}: " + "; ".join(problems)
+    )
