@@ -28,7 +28,12 @@ RECIPES = {
     "teacher": {"teacher": "hrnet18"},
     # ManyDepth's own training: no fusion, ResNet-18 teacher, its consistency
     # mask, and a cost volume without gradients, as ManyDepth builds it.
-    "manydepth": {"teacher": "resnet18", "no_fusion": True, "cost_volume_grad": False},
+    "manydepth": {
+        "teacher": "resnet18",
+        "no_fusion": True,
+        "cost_volume_grad": False,
+        "matching": "manydepth",
+    },  # fmt: skip
     # Stage 2: the multi-frame network with fusion, both matching
     # augmentations, no regularisation of dynamic regions; augmented samples
     # are distilled from a frozen stage-1 teacher (--mono_weights_folder).
@@ -65,7 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
     add("--min_depth", type=float, default=0.1)
     add("--max_depth", type=float, default=100.0)
     add("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="scales of the loss")
-    add("--frame_ids", type=int, nargs="+", default=[0, -1, 1], help="frames to load")
+    add("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
+        help="the target and the neighbours of the photometric loss (the cost volume's "
+        "frames -1 .. -num_matching_frames are loaded besides)")  # fmt: skip
     add("--disparity_smoothness", type=float, default=1e-3)
     # Cost volume (ManyDepth's).
     add("--num_depth_bins", type=int, default=96)
@@ -100,6 +107,13 @@ def build_parser() -> argparse.ArgumentParser:
     grad.add_argument("--cost_volume_grad", dest="cost_volume_grad", action="store_true",
                       default=None, help="gradients through the cost volume")  # fmt: skip
     grad.add_argument("--no_cost_volume_grad", dest="cost_volume_grad", action="store_false")
+    add("--matching", choices=["mfdgeo", "manydepth"], default=None,
+        help="cost-volume rules (default: the recipe's)")  # fmt: skip
+    add("--checkpoint_steps", type=int, default=None,
+        help="also write the resume file every N steps (for long epochs)")  # fmt: skip
+    add("--num_val_images", type=int, default=200,
+        help="val images scored each epoch (0: no validation)")  # fmt: skip
+    add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
     add("--unfreeze_teacher_epoch", type=int, default=None,
         help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
     add("--max_steps", type=int, default=None, help="stop after this many steps")
@@ -114,11 +128,12 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     """Options left unset (None) take their recipe's value, then the
     project's defaults; the device defaults to CUDA when there is one."""
     preset = RECIPES[opt.recipe]
-    for name in ("teacher", "no_fusion", "cost_volume_grad"):
+    for name in ("teacher", "no_fusion", "cost_volume_grad", "matching"):
         if getattr(opt, name) is None:
             setattr(opt, name, preset.get(name))
     opt.teacher = opt.teacher or "hrnet18"
     opt.no_fusion = bool(opt.no_fusion)
+    opt.matching = opt.matching or "mfdgeo"
     opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
     if opt.device is None:
         opt.device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -149,6 +164,24 @@ def problems(opt: argparse.Namespace) -> list[str]:
             found.append(f"--{name} must be >= 0, got {getattr(opt, name)}")
     if opt.max_steps is not None and opt.max_steps < 1:
         found.append(f"--max_steps must be >= 1, got {opt.max_steps}")
+    if opt.checkpoint_steps is not None and opt.checkpoint_steps < 1:
+        found.append(f"--checkpoint_steps must be >= 1, got {opt.checkpoint_steps}")
+    if opt.num_val_images < 0:
+        found.append(f"--num_val_images must be >= 0, got {opt.num_val_images}")
+    if opt.depth_binning != "linear":
+        found.append(
+            "--depth_binning inverse: the multi-frame network uses linear bins (the paper's "
+            "Eq. 6); only 'linear' is supported"
+        )
+    if opt.sync_bn and opt.device != "cuda":
+        found.append("--sync_bn needs --device cuda (torch's SyncBatchNorm has no CPU kernel)")
+    if opt.dataset == "cityscapes_preprocessed" and (
+        opt.num_matching_frames > 1 or sorted(opt.frame_ids) != [-1, 0, 1]
+    ):
+        found.append(
+            "--dataset cityscapes_preprocessed holds triplets: --frame_ids must be 0 -1 1 and "
+            f"--num_matching_frames 1, got {opt.frame_ids} and {opt.num_matching_frames}"
+        )
     if opt.threads is not None and opt.threads < 1:
         found.append(f"--threads must be >= 1, got {opt.threads}")
     if not 0 < opt.min_depth < opt.max_depth:
@@ -160,13 +193,11 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--scales must include 0 and lie in 0..3, got {opt.scales}")
     if 0 not in opt.frame_ids:
         found.append(f"--frame_ids must include 0 (the target frame), got {opt.frame_ids}")
-    if opt.recipe in MULTI_FRAME_RECIPES:
-        needed = [-i for i in range(1, opt.num_matching_frames + 1)]
-        if opt.num_matching_frames < 1 or any(f not in opt.frame_ids for f in needed):
-            found.append(
-                f"--recipe {opt.recipe} matches against frames {needed or [-1]}: "
-                f"--frame_ids must include them, got {opt.frame_ids}"
-            )
+    if opt.recipe in MULTI_FRAME_RECIPES and opt.num_matching_frames < 1:
+        found.append(
+            f"--recipe {opt.recipe} needs at least one frame in its cost volume: "
+            f"--num_matching_frames must be >= 1, got {opt.num_matching_frames}"
+        )
     if opt.recipe == "inconsistent" and opt.mono_weights_folder is None:
         found.append(
             "--recipe inconsistent distils from a frozen stage-1 teacher: "

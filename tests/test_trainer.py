@@ -1,0 +1,235 @@
+"""The trainer end to end, at tiny sizes on generated synthetic data: each
+recipe trains (its loss falls) and writes ManyDepth-layout checkpoints; a run
+killed with SIGKILL and resumed ends bitwise where an uninterrupted run ends;
+SIGTERM saves; the freeze schedule keeps the LR schedule; torchrun with two
+gloo processes keeps the ranks identical."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from models import load_manydepth
+from train import checkpoint
+from train.logging import read_metrics
+from train.networks import disparity_to_depth
+from train.synthetic import generate
+from train.train import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
+        "--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1",
+        "--log_frequency", "1", "--num_val_images", "2"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    generate(str(root), sequences=3, frames=8, width=128, height=64, progress=False)
+    return root  # 6 training lines: 3 batches of 2 per epoch
+
+
+@pytest.fixture(scope="module")
+def teacher_run(data, tmp_path_factory):
+    """A stage-1 teacher, for the recipes that start from one."""
+    log_dir = tmp_path_factory.mktemp("teacher")
+    main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "t",
+          "--recipe", "teacher", "--num_epochs", "1"])  # fmt: skip
+    return log_dir / "t" / "models" / "weights_0"
+
+
+def args(data, log_dir, name, *extra):
+    return [*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", name,
+            *extra]  # fmt: skip
+
+
+def losses(run: Path) -> list[float]:
+    return [line["loss"] for line in read_metrics(run / "metrics.jsonl") if "loss" in line]
+
+
+def mean(values):
+    return sum(values) / len(values)
+
+
+RECIPE_FILES = {
+    "teacher": {"mono_encoder.pth", "mono_depth.pth", "pose_encoder.pth", "pose.pth"},
+    "manydepth": {
+        "encoder.pth",
+        "depth.pth",
+        "pose_encoder.pth",
+        "pose.pth",
+        "mono_encoder.pth",
+        "mono_depth.pth",
+    },  # fmt: skip
+}
+RECIPE_FILES["inconsistent"] = RECIPE_FILES["manydepth"]
+
+
+@pytest.mark.parametrize("recipe", ["teacher", "manydepth", "inconsistent"])
+def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, recipe):
+    extra = ["--mono_weights_folder", str(teacher_run)] if recipe == "inconsistent" else []
+    main(args(data, tmp_path, recipe, "--recipe", recipe, "--num_epochs", "4",
+              "--save_frequency", "2", "--no_matching_augmentation", *extra))  # fmt: skip
+    run = tmp_path / recipe
+    values = losses(run)
+    assert len(values) == 12
+    assert mean(values[-3:]) < 0.9 * mean(values[:3]), values
+    assert sorted(p.name for p in (run / "models").iterdir()) == ["weights_1", "weights_3"]
+    files = {p.name for p in (run / "models" / "weights_3").iterdir()}
+    assert RECIPE_FILES[recipe] | {"adam.pth", "opt.json"} <= files
+    nets = checkpoint.load_networks(run / "models" / "weights_3")
+    assert (nets.depth is None) == (recipe == "teacher")
+    validation = [line for line in read_metrics(run / "metrics.jsonl") if "val/abs_rel" in line]
+    assert len(validation) == 4 and all(0 < line["val/abs_rel"] < 10 for line in validation)
+    assert (run / "resume.pt").is_file() and (run / "opt.json").is_file()
+
+
+def test_manydepth_recipe_writes_folders_manydepth_reads(tmp_path, data):
+    main(args(data, tmp_path, "m", "--recipe", "manydepth", "--max_steps", "2"))
+    folder = tmp_path / "m" / "models" / "weights_0"
+    theirs = load_manydepth(folder)  # ManyDepth's format, read strictly
+    state = checkpoint.read_state(tmp_path / "m" / "resume.pt")
+    ours = state["models"]["depth"]
+    for name, value in theirs["depth"].state_dict().items():
+        assert torch.equal(value, ours[name]), name
+    assert theirs["min_depth_bin"] == pytest.approx(state["depth_range"]["min_depth"])
+    assert theirs["height"] == 64 and theirs["width"] == 96
+
+
+def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, data, teacher_run):
+    main(args(data, tmp_path, "i", "--recipe", "inconsistent", "--max_steps", "1",
+              "--mono_weights_folder", str(teacher_run)))  # fmt: skip
+    teacher = checkpoint.load_networks(teacher_run).teacher
+    from train.datasets import KITTIRawDataset
+
+    lines = data / "splits" / "synthetic" / "train_files.txt"
+    dataset = KITTIRawDataset(data, lines, 64, 96, frame_idxs=(0,))
+    minima, maxima = [], []
+    with torch.no_grad():
+        for i in range(len(dataset)):  # 6 lines: fewer than the 4 batches of 2 it may use
+            image = dataset[i][("color", 0, 0)][None]
+            depth = disparity_to_depth(teacher(image)[("disp", 0)], (64, 96), 0.1, 100.0)
+            minima.append(float(depth.min()))
+            maxima.append(float(depth.max()))
+    line = read_metrics(tmp_path / "i" / "metrics.jsonl")[0]
+    # Frozen teacher: the range is its own, not ManyDepth's 0.1 .. 10, and does not move.
+    assert line["min_depth_bin"] == pytest.approx(max(0.1, 0.9 * mean(minima)), rel=1e-5)
+    assert line["max_depth_bin"] == pytest.approx(1.1 * mean(maxima), rel=1e-5)
+
+
+def test_freezing_keeps_the_lr_schedule_and_fixes_teacher_pose_and_bins(tmp_path, data):
+    main(args(data, tmp_path, "f", "--recipe", "manydepth", "--num_epochs", "3",
+              "--scheduler_step_size", "1", "--freeze_teacher_epoch", "1"))  # fmt: skip
+    lines = [line for line in read_metrics(tmp_path / "f" / "metrics.jsonl") if "loss" in line]
+    by_epoch = {}
+    for line in lines:
+        by_epoch.setdefault(line["epoch"], []).append(line)
+    # StepLR goes on after freezing (ManyDepth's rebuilt optimiser never decays, #46).
+    assert [by_epoch[e][0]["lr"] for e in range(3)] == pytest.approx([1e-4, 1e-5, 1e-6])
+    frozen = [(line["min_depth_bin"], line["max_depth_bin"]) for line in lines[3:]]
+    assert len(set(frozen)) == 1 and lines[0]["min_depth_bin"] != lines[3]["min_depth_bin"]
+    first = checkpoint.load_networks(tmp_path / "f" / "models" / "weights_0")
+    last = checkpoint.load_networks(tmp_path / "f" / "models" / "weights_2")
+    for net in ("teacher", "pose"):
+        a, b = getattr(first, net).state_dict(), getattr(last, net).state_dict()
+        assert all(torch.equal(a[k], b[k]) for k in a), net
+    a, b = first.depth.state_dict(), last.depth.state_dict()
+    assert not all(torch.equal(a[k], b[k]) for k in a)
+
+
+def run_in_subprocess(argv):
+    return subprocess.Popen([sys.executable, "-m", "train.train", *argv], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def wait_for_step(run: Path, step: int, process, timeout: float = 120.0) -> None:
+    start = time.time()
+    while time.time() - start < timeout:
+        if process.poll() is not None:
+            raise AssertionError(f"the run ended early: {process.communicate()[1][-2000:]}")
+        path = run / "metrics.jsonl"
+        if path.is_file() and any(line.get("step", 0) >= step for line in read_metrics(path)):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"no step {step} within {timeout} s")
+
+
+def test_a_run_killed_mid_epoch_resumes_bitwise(tmp_path, data):
+    common = ["--recipe", "manydepth", "--num_epochs", "3", "--checkpoint_steps", "2",
+              "--max_steps", "7", "--pytorch_random_seed", "3"]  # fmt: skip
+    main(args(data, tmp_path, "whole", *common))
+    killed = run_in_subprocess(args(data, tmp_path, "killed", *common))
+    wait_for_step(tmp_path / "killed", 5, killed)  # epoch 1, after the resume file of step 4
+    killed.send_signal(signal.SIGKILL)
+    killed.wait()
+    state = checkpoint.read_state(tmp_path / "killed" / "resume.pt")
+    assert 4 <= state["step"] < 7 and state["batch_in_epoch"] > 0  # mid-epoch
+    main(args(data, tmp_path, "killed", *common, "--resume"))
+    whole = checkpoint.read_state(tmp_path / "whole" / "resume.pt")
+    resumed = checkpoint.read_state(tmp_path / "killed" / "resume.pt")
+    assert resumed["step"] == whole["step"] == 7
+    for net, state in whole["models"].items():
+        for name, value in state.items():
+            assert torch.equal(value, resumed["models"][net][name]), f"{net}.{name}"
+    assert resumed["depth_range"] == whole["depth_range"]
+    assert torch.equal(resumed["rng"]["generator"], whole["rng"]["generator"])
+    # The log holds each step once: what the killed run logged after its resume file is redone.
+    logged = [line["step"] for line in read_metrics(tmp_path / "killed") if "loss" in line]
+    assert logged == list(range(1, 8))
+
+
+def test_sigterm_saves_a_resume_file_and_says_how_to_continue(tmp_path, data):
+    process = run_in_subprocess(args(data, tmp_path, "term", "--recipe", "teacher"))
+    wait_for_step(tmp_path / "term", 1, process)
+    process.send_signal(signal.SIGTERM)
+    _, err = process.communicate(timeout=120)
+    assert process.returncode == 128 + signal.SIGTERM
+    assert "--resume" in err
+    assert checkpoint.read_state(tmp_path / "term" / "resume.pt")["step"] >= 1
+
+
+def test_a_damaged_resume_file_falls_back_to_the_previous_one(tmp_path, data):
+    main(args(data, tmp_path, "d", "--recipe", "teacher", "--max_steps", "2",
+              "--checkpoint_steps", "1"))  # fmt: skip
+    run = tmp_path / "d"
+    (run / "resume.pt").write_bytes((run / "resume.pt").read_bytes()[:1000])  # truncated
+    with pytest.warns(UserWarning, match=r"resume\.pt"):
+        state = checkpoint.load_resume(run)
+    assert state["step"] == 1  # resume.prev.pt, written one step earlier
+    (run / "resume.prev.pt").write_bytes(b"not a checkpoint")
+    with pytest.warns(UserWarning), pytest.raises(FileNotFoundError, match="no readable"):
+        checkpoint.load_resume(run)
+
+
+def test_too_small_a_split_is_one_line_before_training(tmp_path, data, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(args(data, tmp_path, "s", "--batch_size", "7"))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train_files.txt: 6 samples" in err[0]
+    assert not (tmp_path / "s").exists()
+
+
+def test_torchrun_two_gloo_processes_keep_identical_ranks(tmp_path, data):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
+               "--master_port", "29531", "-m", "train.train",
+               *args(data, tmp_path, "ddp", "--recipe", "manydepth", "--num_epochs", "6",
+                     "--save_frequency", "6", "--no_matching_augmentation")]  # fmt: skip
+    done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    ranks = [json.loads((tmp_path / "ddp" / "ranks" / f"rank{r}.json").read_text()) for r in (0, 1)]
+    assert ranks[0]["step"] == ranks[1]["step"] == 6  # 6 lines, 2 ranks x 2: a batch an epoch
+    for key in ("weights_sha256", "min_depth_bin", "max_depth_bin"):
+        assert ranks[0][key] == ranks[1][key], key
+    assert ranks[0]["min_depth_bin"] != 0.1  # the range moved, the same way on both ranks
+    values = losses(tmp_path / "ddp")
+    assert len(values) == 6 and mean(values[-2:]) < mean(values[:2]), values

@@ -1,0 +1,186 @@
+"""The loss of each recipe: a step's networks' outputs -> (loss, terms, masks).
+
+The trainer runs the networks and fills a :class:`StepOutputs`; one function
+per recipe turns it into the multi-scale loss of ``mfdgeo.losses``. Shapes:
+images [B, 3, H, W]; depths and per-pixel maps [B, 1, H, W] at full
+resolution (every scale's disparity is upsampled first, as Monodepth2 and
+ManyDepth do); error stacks over source views [B, S, H, W].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+import mfdgeo.ops as ops
+from mfdgeo.losses import (
+    automask_manydepth,
+    automask_monodepth2,
+    identity_reprojection,
+    min_reprojection,
+    multi_scale_total,
+    reprojection_error,
+    smoothness_loss,
+)
+from mfdgeo.masks import manydepth_consistency_mask
+
+
+@dataclass
+class StepOutputs:
+    """What one training step computed, for the objectives.
+
+    ``colors[s]`` is the un-augmented target at scale s (smoothness);
+    ``sources`` {offset: [B, 3, H, W]} the un-augmented neighbours at full
+    resolution (the warps' inputs); ``poses`` {offset: [B, 4, 4]} T_target->source
+    from the pose net (with gradients when it trains); ``K`` [B, 4, 4] at full
+    resolution. ``teacher_depths`` / ``teacher_disps`` {scale: ...} exist for the
+    teacher's scales (HRNet: 0 only); ``depths`` / ``disps`` for the multi-frame
+    network's (absent in the teacher recipe). ``augmented`` [B] bool marks
+    samples with a matching augmentation; ``lowest_cost`` and ``confidence``
+    come from the cost volume, at full resolution (nearest).
+    """
+
+    target: torch.Tensor
+    colors: dict
+    sources: dict
+    poses: dict
+    K: torch.Tensor
+    teacher_disps: dict
+    teacher_depths: dict
+    identity: torch.Tensor | None
+    disps: dict = field(default_factory=dict)
+    depths: dict = field(default_factory=dict)
+    augmented: torch.Tensor | None = None
+    lowest_cost: torch.Tensor | None = None
+    confidence: torch.Tensor | None = None
+    teacher_trains: bool = True
+    pose_trains: bool = True
+
+
+def identity_errors(target, sources: dict, generator=None):
+    """[B, S, H, W] photometric errors of the unwarped neighbours (automasking),
+    with Monodepth2's 1e-5 noise drawn once per step from ``generator``."""
+    stack = torch.stack([sources[f] for f in sorted(sources)], dim=1)
+    return identity_reprojection(target, stack, generator=generator)
+
+
+def reprojections(target, sources: dict, depth, K, poses: dict) -> torch.Tensor:
+    """[B, S, H, W]: each neighbour warped into the target with ``depth`` and its
+    pose (``backproject_warp``, border padding as Monodepth2), scored by PE."""
+    errors = []
+    for f in sorted(sources):
+        warped, _ = ops.backproject_warp(sources[f], depth, K, poses[f], padding="border")
+        errors.append(reprojection_error(target, warped))
+    return torch.cat(errors, dim=1)
+
+
+def teacher_terms(out: StepOutputs, scale: int, monodepth2: bool) -> dict:
+    """The single-frame network's photometric and smoothness terms at one
+    scale. ``monodepth2``: Monodepth2's automask (minimum over warped and
+    identity errors, averaged over all pixels); else ManyDepth's form (the
+    warped minimum, averaged where it beats the identity minimum)."""
+    errors = reprojections(out.target, out.sources, out.teacher_depths[scale], out.K, out.poses)
+    entry = {}
+    if out.identity is None:
+        entry["teacher_photometric"] = min_reprojection(errors)
+    elif monodepth2:
+        entry["teacher_photometric"], _ = automask_monodepth2(errors, out.identity)
+    else:
+        entry["teacher_photometric"] = min_reprojection(errors)
+        entry["teacher_valid"] = automask_manydepth(errors, out.identity)
+    if out.teacher_trains:
+        entry["teacher_smoothness"] = smoothness_loss(out.teacher_disps[scale], out.colors[scale])
+    return entry
+
+
+def _teacher_target(out: StepOutputs, scale: int) -> torch.Tensor:
+    """The distillation target at a student scale: the teacher's depth at
+    that scale where it has one (ResNet-18, ManyDepth), else its full-resolution
+    depth (the single-scale HRNet teacher)."""
+    return out.teacher_depths.get(scale, out.teacher_depths[0]).detach()
+
+
+def _student_errors(out: StepOutputs, scale: int):
+    """(L_ph [B, 1, H, W], automask [B, 1, H, W] bool or None) of the
+    multi-frame network; its warps use the detached poses (ManyDepth: the
+    pose net learns from the teacher's loss only)."""
+    detached = {f: T.detach() for f, T in out.poses.items()}
+    errors = reprojections(out.target, out.sources, out.depths[scale], out.K, detached)
+    automask = None if out.identity is None else automask_manydepth(errors, out.identity)
+    return min_reprojection(errors), automask
+
+
+def _with_teacher(out: StepOutputs, entries: list, monodepth2: bool) -> list:
+    """Adds the teacher's terms when the teacher or the pose net trains
+    (a frozen teacher with a training pose net still gives the pose its loss)."""
+    if out.teacher_trains or out.pose_trains:
+        for scale in out.teacher_depths:
+            entries[scale].update(teacher_terms(out, scale, monodepth2))
+    return entries
+
+
+def teacher_objective(out: StepOutputs):
+    """Stage 1: the single-frame network and the pose net, Monodepth2's recipe."""
+    entries = [{} for _ in range(max(out.teacher_depths) + 1)]
+    return (*multi_scale_total(_with_teacher(out, entries, monodepth2=True)), {})
+
+
+def manydepth_objective(out: StepOutputs):
+    """ManyDepth's recipe: the multi-frame photometric loss where the cost
+    volume agrees with the teacher (its consistency mask) and the sample is
+    not augmented; elsewhere the depth is distilled from the teacher (L_c);
+    the teacher and pose net train beside it until frozen."""
+    consistent = manydepth_consistency_mask(
+        out.lowest_cost, out.teacher_depths[0].detach(), out.confidence
+    )
+    normal = ~out.augmented.reshape(-1, 1, 1, 1)
+    entries = []
+    for scale in sorted(out.depths):
+        photometric, automask = _student_errors(out, scale)
+        valid = consistent & normal
+        valid = valid if automask is None else valid & automask
+        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        entries.append({
+            "photometric": photometric, "valid": valid,
+            "distillation": ((~valid).to(gap.dtype) * gap).mean(),
+            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+        })  # fmt: skip
+    total, terms = multi_scale_total(_with_teacher(out, entries, monodepth2=False))
+    return total, terms, {"consistency": consistent}
+
+
+def inconsistent_objective(out: StepOutputs):
+    """Stage 2: the multi-frame network without regularisation of dynamic
+    regions. Normal samples get the plain (automasked) photometric loss;
+    augmented samples are distilled from the frozen teacher on every pixel."""
+    augmented = out.augmented.reshape(-1, 1, 1, 1)
+    entries = []
+    for scale in sorted(out.depths):
+        photometric, automask = _student_errors(out, scale)
+        valid = ~augmented.expand_as(photometric)
+        valid = valid if automask is None else valid & automask
+        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        entries.append({
+            "photometric": photometric, "valid": valid,
+            "distillation": (augmented.to(gap.dtype) * gap).mean(),
+            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+        })  # fmt: skip
+    total, terms = multi_scale_total(_with_teacher(out, entries, monodepth2=False))
+    return total, terms, {}
+
+
+OBJECTIVES = {
+    "teacher": teacher_objective,
+    "manydepth": manydepth_objective,
+    "inconsistent": inconsistent_objective,
+}
+
+
+def upsample_nearest(x: torch.Tensor, size) -> torch.Tensor:
+    """[B, 1, h, w] (bool or float) -> [B, 1, H, W], nearest (ManyDepth's
+    upsampling of the lowest-cost depth and the confidence)."""
+    if x.dtype == torch.bool:
+        return F.interpolate(x.float(), size=tuple(size), mode="nearest") > 0.5
+    return F.interpolate(x, size=tuple(size), mode="nearest")

@@ -1,0 +1,627 @@
+"""The training loop of every recipe: data, one step, the freeze schedule, one
+optimiser, checkpoints, resume, distributed data parallelism and logging.
+
+What a step computes is ManyDepth's (see DESIGN.md, Training): loss poses
+from the colour-augmented frames, the cost volume's poses from a second pose
+pass without gradients, per-sample matching augmentation, the teacher's depth
+for the adaptive depth range, and the recipe's loss (``train.objectives``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+
+from mfdgeo.geometry import AdaptiveDepthRange
+from mfdgeo.io import write_text_atomic
+from mfdgeo.metrics import evaluate_dataset
+
+from . import checkpoint
+from .datasets import CityscapesTripletDataset, KITTIRawDataset
+from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
+from .networks import (
+    MULTI_FRAME_RECIPES,
+    Networks,
+    build_networks,
+    disparity_to_depth,
+    matching_poses,
+    predict_depth,
+)
+from .objectives import OBJECTIVES, StepOutputs, identity_errors, upsample_nearest
+from .options import split_folder
+
+# --models_to_load names -> (network, which half: its body or its decoder)
+PARTS = {
+    "encoder": ("depth", "body"), "depth": ("depth", "decoder"),
+    "pose_encoder": ("pose", "body"), "pose": ("pose", "decoder"),
+    "mono_encoder": ("teacher", "body"), "mono_depth": ("teacher", "decoder"),
+}  # fmt: skip
+MONO_MODELS = ("mono_encoder", "mono_depth", "pose_encoder", "pose")  # ManyDepth's load_mono_model
+RANGE_INIT_BATCHES = 4  # batches of a pre-trained teacher's depth that start the depth range
+
+
+class SkippingSampler(torch.utils.data.DistributedSampler):
+    """torch's DistributedSampler (seed + epoch permutation, this rank's
+    share) that can start mid-epoch: a resumed run skips the samples it
+    had already trained on. One replica when not distributed."""
+
+    def __init__(self, dataset, num_replicas: int, rank: int, seed: int):
+        super().__init__(dataset, num_replicas, rank, shuffle=True, seed=seed, drop_last=False)
+        self.skip = 0
+
+    def __iter__(self):
+        return iter(list(super().__iter__())[self.skip :])
+
+    def __len__(self) -> int:
+        return super().__len__() - self.skip
+
+
+def worker_init_fn(worker_id: int) -> None:
+    """One intra-op thread per loader worker, so that workers do not compete
+    with the main process's OpenMP kernels for the cores; seeds numpy and
+    random from the worker's torch seed (itself from the epoch's generator)."""
+    torch.set_num_threads(1)
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+def _part_state(net: torch.nn.Module, half: str) -> dict:
+    return {
+        k: v for k, v in net.state_dict().items() if k.startswith("decoder.") == (half == "decoder")
+    }
+
+
+def copy_parts(source: Networks, target: Networks, models, folder) -> list[str]:
+    """Copies the ManyDepth-named parts ``models`` of ``source``'s networks
+    into ``target``'s; returns the names copied. A part the folder lacks, or
+    that does not fit, raises ValueError naming the folder."""
+    copied = []
+    for name in models:
+        net_name, half = PARTS[name]
+        src, dst = getattr(source, net_name), getattr(target, net_name)
+        if dst is None:
+            continue  # e.g. encoder / depth for the teacher recipe
+        if src is None:
+            raise ValueError(f"{folder}: has no {name}.pth to load")
+        part, expected = _part_state(src, half), _part_state(dst, half)
+        wrong = sorted(set(part) ^ set(expected)) + [
+            k for k in set(part) & set(expected) if part[k].shape != expected[k].shape
+        ]
+        if wrong:
+            raise ValueError(
+                f"{folder}: {name}.pth does not fit this run's network (keys or shapes differ: "
+                f"{wrong[:5]}{' ...' if len(wrong) > 5 else ''})"
+            )
+        dst.load_state_dict({**dst.state_dict(), **part})
+        copied.append(name)
+    return copied
+
+
+class Trainer:
+    """``Trainer(opt).train()``: one run of a recipe, resumable, on one
+    process or under ``torchrun`` (gloo on CPU, NCCL on CUDA)."""
+
+    def __init__(self, opt):
+        self.opt = opt
+        self.rank, self.world = self._init_distributed()
+        if opt.threads:
+            torch.set_num_threads(opt.threads)
+        self.device = torch.device(
+            f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if opt.device == "cuda" else "cpu"
+        )
+        self.seed = 0 if opt.pytorch_random_seed is None else opt.pytorch_random_seed
+        torch.manual_seed(self.seed)
+        np.random.seed(self.seed)
+        random.seed(self.seed)
+        self.run_dir = Path(opt.log_dir) / opt.model_name
+        self.options = dict(vars(opt))
+        self.nets = build_networks(opt)
+        if opt.sync_bn:
+            for name, net in self.nets.modules().items():
+                setattr(self.nets, name, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
+        self.nets.to(self.device)
+        self.multi_frame = opt.recipe in MULTI_FRAME_RECIPES
+        self.matching_ids = [-i for i in range(1, opt.num_matching_frames + 1)]
+        if not self.multi_frame:
+            self.matching_ids = []
+        self.loss_ids = [f for f in opt.frame_ids if f != 0]
+        self.depth_range = AdaptiveDepthRange(floor=opt.min_depth)
+        # The matching augmentation's draws and the automask's noise.
+        self.generator = torch.Generator(self.device).manual_seed(self.seed)
+        self.params = [p for net in self.nets.modules().values() for p in net.parameters()]
+        self.optimizer = torch.optim.Adam(self.params, opt.learning_rate)
+        self.scheduler = torch.optim.lr_scheduler.StepLR(
+            self.optimizer, opt.scheduler_step_size, 0.1
+        )
+        self.epoch, self.step, self.batch_in_epoch = 0, 0, 0
+        self.pretrained_teacher = False
+        self._load_initial_weights()
+        self.train_set, self.val_set = self._datasets()
+        self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
+        self.logger = None  # made when training starts, after a resume has trimmed the log
+        self.stop_signal = None
+        self.preview = None
+        self._saved_at = None
+
+    # --- set-up ------------------------------------------------------------
+
+    def _init_distributed(self):
+        world = int(os.environ.get("WORLD_SIZE", "1"))
+        if world > 1 and not dist.is_initialized():
+            backend = "nccl" if self.opt.device == "cuda" else "gloo"
+            if backend == "nccl":
+                torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
+            dist.init_process_group(backend)
+        if world > 1:
+            return dist.get_rank(), dist.get_world_size()
+        return 0, 1
+
+    def _load_initial_weights(self) -> None:
+        opt = self.opt
+        if opt.mono_weights_folder:
+            loaded = checkpoint.load_networks(opt.mono_weights_folder)
+            copy_parts(loaded, self.nets, MONO_MODELS, opt.mono_weights_folder)
+            self.pretrained_teacher = True
+        if opt.load_weights_folder:
+            loaded = checkpoint.load_networks(opt.load_weights_folder)
+            copied = copy_parts(loaded, self.nets, opt.models_to_load, opt.load_weights_folder)
+            if any(PARTS[name][0] == "teacher" for name in copied):
+                self.pretrained_teacher = True
+            if loaded.depth is not None and self.nets.depth is not None:
+                self.depth_range.min_depth = loaded.min_depth_bin
+                self.depth_range.max_depth = loaded.max_depth_bin
+        self.nets.to(self.device)
+
+    def _dataset(self, lines: str, is_train: bool, load_depth: bool = False):
+        opt = self.opt
+        frames = sorted(set(opt.frame_ids) | set(self.matching_ids), reverse=True)
+        if opt.dataset == "cityscapes_preprocessed":
+            return CityscapesTripletDataset(opt.data_path, lines, opt.height, opt.width,
+                                            is_train=is_train, seed=self.seed)  # fmt: skip
+        return KITTIRawDataset(
+            opt.data_path, lines, opt.height, opt.width, frame_idxs=frames, is_train=is_train,
+            img_ext=".png" if opt.png or opt.dataset == "synthetic" else ".jpg",
+            intrinsics="manydepth" if opt.dataset == "kitti" else "calibration",
+            load_depth=load_depth, seed=self.seed,
+        )  # fmt: skip
+
+    def _datasets(self):
+        folder = split_folder(self.opt)
+        train = self._dataset(folder / "train_files.txt", is_train=True)
+        if len(train) < self.opt.batch_size * self.world:
+            raise ValueError(
+                f"{folder / 'train_files.txt'}: {len(train)} samples, fewer than one batch "
+                f"(--batch_size {self.opt.batch_size} x {self.world} processes)"
+            )
+        has_gt = self.opt.dataset != "cityscapes_preprocessed"
+        val = self._dataset(folder / "val_files.txt", is_train=False, load_depth=has_gt)
+        return train, (val if has_gt and len(val) else None)
+
+    def loader(self, epoch: int, skip_batches: int = 0):
+        self.sampler.set_epoch(epoch)
+        self.sampler.skip = skip_batches * self.opt.batch_size
+        self.train_set.set_epoch(epoch)
+        return torch.utils.data.DataLoader(
+            self.train_set, self.opt.batch_size, sampler=self.sampler,
+            num_workers=self.opt.num_workers, drop_last=True, worker_init_fn=worker_init_fn,
+            generator=torch.Generator().manual_seed(self.seed * 1000 + epoch),
+            pin_memory=self.device.type == "cuda", persistent_workers=False,
+        )  # fmt: skip
+
+    # --- the freeze schedule -------------------------------------------------
+
+    def schedule_active(self) -> bool:
+        """Teacher and pose train (ManyDepth's ``train_teacher_and_pose``):
+        until --freeze_teacher_epoch / --freeze_teacher_step, and again from
+        --unfreeze_teacher_epoch. The teacher recipe always trains them."""
+        opt = self.opt
+        if opt.recipe == "teacher":
+            return True
+        if opt.unfreeze_teacher_epoch is not None and self.epoch >= opt.unfreeze_teacher_epoch:
+            return True
+        frozen_by_epoch = 0 <= opt.freeze_teacher_epoch <= self.epoch
+        frozen_by_step = 0 <= opt.freeze_teacher_step <= self.step
+        return not (frozen_by_epoch or frozen_by_step)
+
+    def apply_schedule(self) -> tuple[bool, bool]:
+        """Sets requires_grad and the BatchNorm mode of teacher and pose net
+        (the optimiser is never rebuilt, so the LR schedule goes on);
+        returns (teacher_trains, pose_trains)."""
+        active = self.schedule_active()
+        pose_trains = active
+        # Stage 2 distils from a frozen stage-1 teacher; its pose net trains.
+        teacher_trains = active and self.opt.recipe != "inconsistent"
+        for net, trains in ((self.nets.teacher, teacher_trains), (self.nets.pose, pose_trains)):
+            net.train(trains)
+            net.requires_grad_(trains)
+        if self.nets.depth is not None:
+            self.nets.depth.train()
+        # The bins follow the teacher: fixed while it is frozen.
+        if teacher_trains:
+            self.depth_range.unfreeze()
+        else:
+            self.depth_range.freeze()
+        return teacher_trains, pose_trains
+
+    # --- one step -------------------------------------------------------------
+
+    def _to_device(self, batch: dict) -> dict:
+        return {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+
+    def forward(self, batch: dict, teacher_trains: bool, pose_trains: bool) -> StepOutputs:
+        opt = self.opt
+        color_aug = {
+            f: batch[("color_aug", f, 0)] for f in set(self.loss_ids) | set(self.matching_ids) | {0}
+        }
+        K = batch[("K", 0)]
+        with torch.set_grad_enabled(pose_trains):
+            poses = {f: self.nets.pose(color_aug[0], color_aug[f], f) for f in self.loss_ids}
+        with torch.set_grad_enabled(teacher_trains):
+            teacher = self.nets.teacher(color_aug[0])
+        size = (opt.height, opt.width)
+        teacher_disps = {s: teacher[("disp", s)] for s in opt.scales if ("disp", s) in teacher}
+        out = StepOutputs(
+            target=batch[("color", 0, 0)],
+            colors={s: batch[("color", 0, s)] for s in opt.scales},
+            sources={f: batch[("color", f, 0)] for f in self.loss_ids},
+            poses=poses, K=K, teacher_disps=teacher_disps,
+            teacher_depths={s: disparity_to_depth(d, size, opt.min_depth, opt.max_depth)
+                            for s, d in teacher_disps.items()},
+            identity=None, teacher_trains=teacher_trains, pose_trains=pose_trains,
+        )  # fmt: skip
+        if not opt.disable_automasking:
+            out.identity = identity_errors(out.target, out.sources, self.generator)
+        if self.multi_frame:
+            self._multi_frame(batch, color_aug, out)
+        return out
+
+    def _multi_frame(self, batch: dict, color_aug: dict, out: StepOutputs) -> None:
+        opt = self.opt
+        B = out.target.shape[0]
+        with torch.no_grad():  # the cost volume's poses: a second pass, no gradients
+            T = matching_poses(self.nets.pose, color_aug, self.matching_ids)
+        # A missing neighbour (zeros from the loader) gets a zero pose: no match.
+        missing = torch.stack([batch[("missing", f)] for f in self.matching_ids], 1)
+        for i in range(1, missing.shape[1]):  # a chain through a missing frame is broken too
+            missing[:, i] |= missing[:, i - 1]
+        T = T * (~missing).to(T.dtype)[..., None, None]
+        lookups = torch.stack([color_aug[f] for f in self.matching_ids], dim=1)
+        augmented = torch.zeros(B, dtype=torch.bool, device=self.device)
+        if not opt.no_matching_augmentation:
+            draw = torch.rand(B, generator=self.generator, device=self.device)
+            static, zero = draw < 0.25, (draw >= 0.25) & (draw < 0.5)
+            # Static camera: the lookups are the un-augmented target, the pose stays.
+            lookups = torch.where(static[:, None, None, None, None], out.target[:, None], lookups)
+            # Zero cost volume: zero poses, no valid match anywhere.
+            T = T * (~zero).to(T.dtype)[:, None, None, None]
+            augmented = static | zero
+        outputs = self.nets.depth(
+            color_aug[0], lookups, out.K[:, :3, :3], T,
+            self.depth_range.min_depth, self.depth_range.max_depth,
+        )  # fmt: skip
+        size = (opt.height, opt.width)
+        out.disps = {s: outputs[("disp", s)] for s in opt.scales}
+        out.depths = {
+            s: disparity_to_depth(d, size, opt.min_depth, opt.max_depth)
+            for s, d in out.disps.items()
+        }
+        out.augmented = augmented
+        out.lowest_cost = upsample_nearest(outputs["lowest_cost"], size)
+        out.confidence = upsample_nearest(outputs["confidence"], size)
+
+    def _average_across_ranks(self) -> None:
+        """Data parallelism: gradients of the trainable parameters, and the
+        BatchNorm statistics, averaged over ranks, so that every rank keeps the
+        same weights. (DDP's wrapper cannot follow the freeze schedule: it fixes
+        the set of trainable parameters when it is built.)"""
+        if self.world == 1:
+            return
+        trainable = [p for p in self.params if p.requires_grad]
+        for p in trainable:
+            if p.grad is None:
+                p.grad = torch.zeros_like(p)
+        buffers = [b for net in self.nets.modules().values() for b in net.buffers()
+                   if b.is_floating_point()]  # fmt: skip
+        tensors = [p.grad for p in trainable] + buffers
+        if not tensors:
+            return
+        flat = torch.cat([t.reshape(-1) for t in tensors])
+        dist.all_reduce(flat)
+        flat /= self.world
+        offset = 0
+        for t in tensors:
+            t.copy_(flat[offset : offset + t.numel()].view_as(t))
+            offset += t.numel()
+
+    def train_step(self, batch: dict) -> dict:
+        batch = self._to_device(batch)
+        teacher_trains, pose_trains = self.apply_schedule()
+        out = self.forward(batch, teacher_trains, pose_trains)
+        loss, terms, masks = OBJECTIVES[self.opt.recipe](out)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self._average_across_ranks()
+        self.optimizer.step()
+        if teacher_trains:  # after the step, as ManyDepth: this step used the old range
+            self.depth_range.update(out.teacher_depths[0])
+        self.preview = (out, masks)
+        return {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
+
+    # --- checkpoints and resume ----------------------------------------------
+
+    def weights_folder(self, epoch: int) -> Path:
+        return self.run_dir / "models" / f"weights_{epoch}"
+
+    def save_weights(self, epoch: int) -> None:
+        if self.rank:
+            return
+        self.nets.min_depth_bin = self.depth_range.min_depth
+        self.nets.max_depth_bin = self.depth_range.max_depth
+        # Without the DDP wrapper the networks are saved as they are.
+        checkpoint.save_weights(self.weights_folder(epoch), self.nets, self.options, self.optimizer)
+
+    def resume_state(self) -> dict:
+        return {
+            "models": {name: net.state_dict() for name, net in self.nets.modules().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "epoch": self.epoch,
+            "step": self.step,
+            "batch_in_epoch": self.batch_in_epoch,
+            "depth_range": self.depth_range.state_dict(),
+            "rng": {
+                "torch": torch.get_rng_state(),
+                "generator": self.generator.get_state(),
+                "numpy": _numpy_state(),
+                "python": _python_state(),
+                # The data order and the augmentation draws are functions of
+                # (seed, epoch, index), so workers carry no state of their own.
+                "sampler_seed": self.seed,
+            },
+            "options": {k: v for k, v in self.options.items() if _plain(v)},
+        }
+
+    def save_resume(self) -> None:
+        # Once per position: a second save would make resume.prev.pt a copy of resume.pt.
+        position = (self.epoch, self.step)
+        if self.rank == 0 and position != self._saved_at:
+            checkpoint.save_resume(self.run_dir, self.resume_state())
+        self._saved_at = position
+
+    def load_resume(self) -> None:
+        state = checkpoint.load_resume(self.run_dir)
+        for name, net in self.nets.modules().items():
+            net.load_state_dict(state["models"][name])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.epoch, self.step = state["epoch"], state["step"]
+        self.batch_in_epoch = state["batch_in_epoch"]
+        self.depth_range.load_state_dict(state["depth_range"])
+        # Lines a killed run logged after its resume file are logged again now.
+        metrics = self.run_dir / "metrics.jsonl"
+        if self.rank == 0 and metrics.is_file():
+            kept = [line for line in read_metrics(metrics) if line.get("step", 0) <= self.step]
+            write_text_atomic(metrics, "".join(json.dumps(line) + "\n" for line in kept))
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])
+        self.generator.set_state(rng["generator"])
+        np.random.set_state(_numpy_state(rng["numpy"]))
+        random.setstate(_python_state(rng["python"]))
+
+    # --- the depth range of a pre-trained teacher ------------------------------
+
+    @torch.no_grad()
+    def init_depth_range(self) -> None:
+        """Starts the bins from a pre-trained teacher's own depth on the first
+        training images (un-augmented, eval mode) instead of ManyDepth's 0.1-10,
+        which is far off for a trained teacher (manydepth #25)."""
+        was_training = self.nets.teacher.training
+        self.nets.teacher.eval()
+        n = min(len(self.train_set), RANGE_INIT_BATCHES * self.opt.batch_size)
+        unaugmented = _unaugmented(self.train_set)
+        depths = []
+        for i in range(self.rank, n, self.world):
+            sample = unaugmented[i]
+            image = sample[("color", 0, 0)][None].to(self.device)
+            disp = self.nets.teacher(image)[("disp", 0)]
+            depths.append(disparity_to_depth(disp, image.shape[-2:], self.opt.min_depth,
+                                             self.opt.max_depth))  # fmt: skip
+        start = AdaptiveDepthRange(floor=self.opt.min_depth, momentum=0.0)
+        start.update(torch.cat(depths) if depths else torch.empty(0, 1))
+        self.depth_range.min_depth, self.depth_range.max_depth = start.min_depth, start.max_depth
+        self.nets.teacher.train(was_training)
+
+    # --- validation and previews -----------------------------------------------
+
+    @torch.no_grad()
+    def validate(self) -> dict:
+        """Eigen metrics (median scaling) of the run's main network on the first
+        --num_val_images of the val split; the test split is never used here."""
+        if self.val_set is None or self.opt.num_val_images == 0 or self.rank:
+            return {}
+        modes = {name: net.training for name, net in self.nets.modules().items()}
+        self.nets.eval()
+        self.nets.min_depth_bin = self.depth_range.min_depth
+        self.nets.max_depth_bin = self.depth_range.max_depth
+        gts, preds = [], []
+        for i in range(min(len(self.val_set), self.opt.num_val_images)):
+            sample = self.val_set[i]
+            image = sample[("color", 0, 0)][None].to(self.device)
+            K = sample[("K", 0)][None].to(self.device)
+            if self.multi_frame:
+                previous = {f: sample[("color", f, 0)][None].to(self.device)
+                            for f in self.matching_ids}  # fmt: skip
+                depth = predict_depth(self.nets, image, K, previous, offsets=[-1])["depth"]
+            else:
+                depth = predict_depth(self.nets, image, K, mode="mono")["depth"]
+            gts.append(sample["depth_gt"][0].numpy())
+            preds.append(depth[0, 0].cpu().numpy())
+        for name, net in self.nets.modules().items():
+            net.train(modes[name])
+        crop = "eigen" if self.opt.dataset == "kitti" else None
+        try:
+            metrics = evaluate_dataset(gts, preds, crop=crop, max_depth=80.0)
+        except ValueError:
+            return {}
+        return {f"val/{k}": v for k, v in metrics.items() if isinstance(v, float)}
+
+    def write_preview(self) -> None:
+        if self.preview is None or self.rank:
+            return
+        out, masks = self.preview
+        depths = {"teacher": out.teacher_depths[0][0, 0].detach()}
+        if out.depths:
+            depths = {"depth": out.depths[0][0, 0].detach(), **depths,
+                      "lowest cost": out.lowest_cost[0, 0]}  # fmt: skip
+        shown = {name: m[0, 0] for name, m in masks.items()}
+        self.logger.write_preview(self.epoch, out.target[0].cpu(), depths, shown)
+        images = {"input": out.target[0].cpu()}
+        images.update({f"depth/{k}": colorize_depth(v.cpu()) for k, v in depths.items()})
+        images.update({f"mask/{k}": colorize_mask(v.cpu()) for k, v in shown.items()})
+        self.logger.log_images(self.step, images)
+
+    # --- the loop ---------------------------------------------------------------
+
+    def _handle_signal(self, signum, frame) -> None:
+        self.stop_signal = signum
+
+    def train(self) -> dict:
+        """Runs to --num_epochs (or --max_steps); returns the last log line."""
+        opt = self.opt
+        if opt.resume:
+            self.load_resume()
+        elif self.pretrained_teacher and self.multi_frame:
+            self.init_depth_range()
+        self.logger = RunLogger(self.run_dir, enabled=self.rank == 0)
+        if self.rank == 0:
+            text = json.dumps(self.options, indent=2, default=str)
+            write_text_atomic(self.run_dir / "opt.json", text)
+        previous = {
+            s: signal.signal(s, self._handle_signal) for s in (signal.SIGINT, signal.SIGTERM)
+        }
+        last = {}
+        try:
+            last = self._loop()
+        finally:
+            for s, handler in previous.items():
+                signal.signal(s, handler)
+            self.logger.close()
+        if self.world > 1:
+            self._write_rank_digest()
+        return last
+
+    def _loop(self) -> dict:
+        opt = self.opt
+        last = {}
+        while self.epoch < opt.num_epochs:
+            loader = self.loader(self.epoch, self.batch_in_epoch)
+            per_epoch = len(loader) + self.batch_in_epoch
+            bar = self.logger.progress(total=per_epoch, initial=self.batch_in_epoch,
+                                       desc=f"epoch {self.epoch}")  # fmt: skip
+            tick = time.perf_counter()
+            for batch in loader:
+                terms = self.train_step(batch)
+                self.step += 1
+                self.batch_in_epoch += 1
+                now = time.perf_counter()
+                rate = opt.batch_size * self.world / max(now - tick, 1e-9)
+                tick = now
+                if not math.isfinite(terms["loss"]):
+                    raise FloatingPointError(f"step {self.step}: the loss is {terms['loss']}")
+                bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
+                bar.update(1)
+                last = {
+                    **terms,
+                    "lr": self.optimizer.param_groups[0]["lr"],
+                    "min_depth_bin": self.depth_range.min_depth,
+                    "max_depth_bin": self.depth_range.max_depth,
+                    "samples_per_s": rate,
+                }
+                if self.step % opt.log_frequency == 0 or self.step == 1:
+                    self.logger.log_scalars(self.step, last, epoch=self.epoch)
+                if opt.checkpoint_steps and self.step % opt.checkpoint_steps == 0:
+                    self.save_resume()
+                if self.stop_signal is not None:
+                    bar.close()
+                    self.save_resume()
+                    name = signal.Signals(self.stop_signal).name
+                    print(f"{name}: saved {self.run_dir / checkpoint.RESUME} at step "
+                          f"{self.step}; continue with --resume", file=sys.stderr)  # fmt: skip
+                    raise SystemExit(128 + self.stop_signal)
+                if opt.max_steps is not None and self.step >= opt.max_steps:
+                    bar.close()
+                    self.save_weights(self.epoch)
+                    self.save_resume()
+                    return last
+            bar.close()
+            self.scheduler.step()
+            metrics = self.validate()
+            if metrics:
+                self.logger.log_scalars(self.step, metrics, epoch=self.epoch)
+            self.write_preview()
+            if (self.epoch + 1) % opt.save_frequency == 0 or self.epoch + 1 == opt.num_epochs:
+                self.save_weights(self.epoch)
+            self.epoch += 1
+            self.batch_in_epoch = 0
+            self.save_resume()
+        return last
+
+    def _write_rank_digest(self) -> None:
+        """Each rank writes a digest of its weights and its depth range, so that
+        anyone can check that the ranks agree (they must, bitwise)."""
+        digest = hashlib.sha256()
+        for _, net in sorted(self.nets.modules().items()):
+            for key, value in sorted(net.state_dict().items()):
+                digest.update(key.encode())
+                digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+        folder = self.run_dir / "ranks"
+        folder.mkdir(parents=True, exist_ok=True)
+        record = {
+            "rank": self.rank,
+            "step": self.step,
+            "weights_sha256": digest.hexdigest(),
+            "min_depth_bin": self.depth_range.min_depth,
+            "max_depth_bin": self.depth_range.max_depth,
+        }
+        write_text_atomic(folder / f"rank{self.rank}.json", json.dumps(record))
+
+
+def _unaugmented(dataset):
+    """A shallow copy of a training dataset that does not augment."""
+    copy = object.__new__(type(dataset))
+    copy.__dict__.update(dataset.__dict__)
+    copy.is_train = False
+    return copy
+
+
+def _plain(value) -> bool:
+    return value is None or isinstance(value, (bool, int, float, str, list, tuple))
+
+
+def _numpy_state(state=None):
+    """numpy's RNG state as plain lists (weights-only loads take no arrays) and back."""
+    if state is None:
+        name, keys, pos, has_gauss, gauss = np.random.get_state()
+        return [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)]
+    name, keys, pos, has_gauss, gauss = state
+    return (name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss)
+
+
+def _python_state(state=None):
+    if state is None:
+        version, internal, gauss = random.getstate()
+        return [version, list(internal), gauss]
+    version, internal, gauss = state
+    return (version, tuple(internal), gauss)
