@@ -300,13 +300,7 @@ class Trainer:
         lookups = torch.stack([color_aug[f] for f in self.matching_ids], dim=1)
         augmented = torch.zeros(B, dtype=torch.bool, device=self.device)
         if not opt.no_matching_augmentation:
-            draw = torch.rand(B, generator=self.generator, device=self.device)
-            static, zero = draw < 0.25, (draw >= 0.25) & (draw < 0.5)
-            # Static camera: the lookups are the un-augmented target, the pose stays.
-            lookups = torch.where(static[:, None, None, None, None], out.target[:, None], lookups)
-            # Zero cost volume: zero poses, no valid match anywhere.
-            T = T * (~zero).to(T.dtype)[:, None, None, None]
-            augmented = static | zero
+            lookups, T, augmented = matching_augmentation(lookups, T, out.target, self.generator)
         outputs = self.nets.depth(
             color_aug[0], lookups, out.K[:, :3, :3], T,
             self.depth_range.min_depth, self.depth_range.max_depth,
@@ -596,6 +590,23 @@ class Trainer:
             "max_depth_bin": self.depth_range.max_depth,
         }
         write_text_atomic(folder / f"rank{self.rank}.json", json.dumps(record))
+
+
+def matching_augmentation(lookups, T, target, generator, probability: float = 0.25):
+    """ManyDepth's per-sample augmentation of the cost volume, each with
+    ``probability``, mutually exclusive: *static camera* (every lookup frame
+    becomes the un-augmented ``target``, the pose stays) and *zero cost
+    volume* (the poses become zero: no valid match anywhere).
+
+    lookups [B, S, 3, H, W], T [B, S, 4, 4], target [B, 3, H, W] ->
+    (lookups, T, augmented [B] bool)."""
+    B = lookups.shape[0]
+    draw = torch.rand(B, generator=generator, device=generator.device).to(lookups.device)
+    static = draw < probability
+    zero = (draw >= probability) & (draw < 2 * probability)
+    lookups = torch.where(static[:, None, None, None, None], target[:, None], lookups)
+    T = T * (~zero).to(T.dtype)[:, None, None, None]
+    return lookups, T, static | zero
 
 
 def _unaugmented(dataset):

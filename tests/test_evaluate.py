@@ -1,0 +1,297 @@
+"""train.evaluate: its numbers against an independent path through the data
+(images, ground truth and masks read here with PIL, depth from
+predict_depth, metrics from mfdgeo.metrics.evaluate_dataset), its flags, the
+Eigen layout and crop, ManyDepth folders, and one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
+from models import save_manydepth
+from train import evaluate as ev
+from train.checkpoint import save_weights
+from train.datasets.cityscapes import CityscapesEvalDataset
+from train.export_gt import export
+from train.networks import build_networks, predict_depth
+from train.synthetic import generate
+
+W, H = 128, 64
+DATE = "2011_01_01"
+DRIVE = f"{DATE}/{DATE}_drive_0001_sync"
+FRAMES = [1, 2, 3, 4]  # the test lines: frames 0 and 5 lack a neighbour on one side
+BATCH = "4"  # one batch, as the reference: float32 convolutions differ slightly across batch sizes
+CAMERA = torch.tensor([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])  # train.synthetic's K / size
+
+
+def network_options(**changes) -> dict:
+    return {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
+            "num_depth_bins": 16, "height": H, "width": W, "min_depth": 0.1, "max_depth": 100.0,
+            "scales": [0, 1, 2, 3], "matching": "mfdgeo", "cost_volume_grad": True,
+            **changes}  # fmt: skip
+
+
+def random_networks(seed: int, **changes):
+    torch.manual_seed(seed)
+    nets = build_networks(network_options(**changes)).eval()
+    nets.min_depth_bin, nets.max_depth_bin = 0.5, 40.0
+    with torch.no_grad():
+        # A random network barely listens to its cost volume: amplify it, so
+        # that the matching flags move the metrics far beyond the tolerances.
+        nets.depth.reduce[0].weight[:, -16:] *= 100
+    return nets
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synthetic")
+    # One drive (rendering is the slow part), its frames as the test split.
+    generate(str(root), sequences=1, frames=6, width=W, height=H, progress=False)
+    lines = "".join(f"{DRIVE} {f} l\n" for f in FRAMES)
+    (root / "splits" / "synthetic" / "test_files.txt").write_text(lines)
+    return root
+
+
+@pytest.fixture(scope="module")
+def fused(tmp_path_factory):
+    """This project's network (fusion, HRNet-18 teacher) and its weights folder."""
+    nets = random_networks(1)
+    folder = tmp_path_factory.mktemp("fused")
+    save_weights(folder, nets, network_options())
+    return nets, folder
+
+
+@pytest.fixture(scope="module")
+def default(data, fused):
+    """The fused network's depths and metrics without flags, computed here."""
+    depths = reference_depths(fused[0], data)
+    return depths, expected(data, depths)
+
+
+def read_image(root, frame: int) -> torch.Tensor:
+    path = root / DRIVE / "image_02" / "data" / f"{frame:010d}.png"
+    if not path.is_file():  # ManyDepth loads a missing neighbour as a black frame
+        return torch.zeros(3, H, W)
+    pixels = np.asarray(Image.open(path).convert("RGB"), np.float32) / 255
+    return torch.from_numpy(pixels).permute(2, 0, 1)
+
+
+def read_png(root, kind: str, frame: int) -> np.ndarray:
+    return np.asarray(Image.open(root / DRIVE / kind / "image_02" / f"{frame:010d}.png"))
+
+
+def reference_depths(nets, root, mode="multi", offset=-1, static=False, zero=False) -> np.ndarray:
+    """[N, H, W] depth of the test frames, computed here."""
+    target = torch.stack([read_image(root, f) for f in FRAMES])
+    previous = {
+        o: target if static else torch.stack([read_image(root, f + o) for f in FRAMES])
+        for o in range(-1, offset - 1, -1)
+    }
+    K = torch.eye(4).repeat(len(FRAMES), 1, 1)
+    K[:, :3, :3] = CAMERA * torch.tensor([[W], [H], [1.0]])
+    out = predict_depth(nets, target, K, previous, mode, zero, static, offsets=[offset])
+    return out["depth"][:, 0].numpy()
+
+
+def expected(root, depths, crop=None, gts=None) -> dict:
+    """Full-image, dynamic and static metrics by evaluate_dataset, the
+    regions given by zeroing the ground truth elsewhere."""
+    if gts is None:
+        gts = [read_png(root, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
+    masks = [read_png(root, "dynamic_mask", f) > 0 for f in FRAMES]
+    out = {}
+    for prefix, keep in (("", None), ("dynamic_", True), ("static_", False)):
+        region = gts
+        if keep is not None:
+            region = [np.where(m == keep, g, 0) for g, m in zip(gts, masks, strict=True)]
+        found = evaluate_dataset(region, list(depths), crop=crop)
+        out.update({prefix + name: found[name] for name in METRIC_NAMES})
+        out[prefix + "images"] = found["images"]
+    return out
+
+
+def assert_metrics(result: dict, wanted: dict) -> None:
+    for key, value in wanted.items():
+        assert result[key] == pytest.approx(value, abs=1e-9, rel=0), key
+
+
+def cli(tmp_path, *argv) -> dict:
+    out = tmp_path / "metrics.json"
+    ev.main([*argv, "--json", str(out), "--num_workers", "0", "--batch_size", BATCH])
+    return json.loads(out.read_text())
+
+
+def test_synthetic_metrics_match_an_independent_computation(data, fused, default, tmp_path, capsys):
+    folder = shutil.copytree(fused[1], tmp_path / "weights")
+    result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(data),
+                 "--eval_split", "synthetic", "--save_pred_disps")  # fmt: skip
+    regions = [p + name for p in ("", "dynamic_", "static_") for name in METRIC_NAMES]
+    assert set(regions) <= set(result)
+    assert_metrics(result, default[1])
+    assert result["images"] == result["dynamic_images"] == len(FRAMES)
+    assert result["mode"] == "multi" and result["missing_source_frames"] == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith(" Scaling ratios | med: ") for line in lines)
+    header = lines.index("  " + "".join(f"{name:>8} | " for name in METRIC_NAMES))
+    row = [float(v) for v in lines[header + 1].rstrip("\\").split("&")[1:]]
+    assert row == pytest.approx([result[name] for name in METRIC_NAMES], abs=5e-4)
+    assert "dynamic regions" in lines[header + 2] and "static regions" in lines[header + 4]
+    # --save_pred_disps: ManyDepth's disparities (1 / depth) beside the weights.
+    disps = np.load(folder / "multi_synthetic_split.npy")
+    assert disps.shape == (len(FRAMES), H, W)
+    np.testing.assert_allclose(1 / disps, default[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "flags, reference",
+    [
+        ({"mode": "mono"}, {"mode": "mono"}),
+        ({"zero_cost_volume": True}, {"zero": True}),
+        ({"static_camera": True}, {"static": True}),  # ManyDepth: poses between copies too
+        ({"source_offset": -2}, {"offset": -2}),
+        ({"source_offset": -3}, {"offset": -3}),
+    ],
+)
+def test_flags_change_what_is_evaluated(data, fused, default, flags, reference):
+    nets, _ = fused
+    test_set = ev.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2, -3))
+    result = ev.evaluate(nets, test_set, batch_size=int(BATCH), **flags)
+    wanted = expected(data, reference_depths(nets, data, **reference))
+    assert_metrics(result, wanted)
+    assert max(abs(wanted[k] - default[1][k]) for k in wanted if k[-6:] != "images") > 1e-6
+    # Black frames, as ManyDepth: frame 1 lacks frame -1 (offset -2); frame 2 lacks -1 too (-3).
+    assert result["missing_source_frames"] == {-2: 1, -3: 2}.get(flags.get("source_offset"), 0)
+
+
+def test_a_manydepth_folder_gives_the_numbers_of_its_network(data, tmp_path):
+    nets = random_networks(2, recipe="manydepth", teacher="resnet18", no_fusion=True,
+                           matching="manydepth", cost_volume_grad=False)  # fmt: skip
+    folder = tmp_path / "manydepth"
+    save_manydepth(folder, nets.depth, nets.pose, nets.teacher, height=H, width=W,
+                   min_depth_bin=0.5, max_depth_bin=40.0)  # fmt: skip
+    assert not (folder / "opt.json").exists()
+    args = ["--load_weights_folder", str(folder), "--data_path", str(data), "--eval_split",
+            "synthetic"]  # fmt: skip
+    assert_metrics(cli(tmp_path, *args), expected(data, reference_depths(nets, data)))
+    teacher = cli(tmp_path, *args, "--eval_teacher", "--save_pred_disps")
+    assert teacher["mode"] == "mono"
+    assert_metrics(teacher, expected(data, reference_depths(nets, data, mode="mono")))
+    assert np.load(folder / "teacher_synthetic_split.npy").shape == (len(FRAMES), H, W)
+
+
+def test_eigen_layout_applies_the_crop(data, fused, default, tmp_path):
+    root = tmp_path / "kitti"
+    (root / "splits" / "eigen").mkdir(parents=True)
+    os.symlink(data / DATE, root / DATE)
+    lines = "".join(f"{DRIVE} {f} l\n" for f in FRAMES)
+    (root / "splits" / "eigen" / "test_files.txt").write_text(lines)
+    npz = export(str(root), "eigen", dense=True, progress=False)
+    gts = np.load(npz)["data"]
+    result = cli(
+        tmp_path, "--load_weights_folder", str(fused[1]), "--data_path", str(root), "--png"
+    )
+    assert_metrics(result, expected(data, default[0], crop="eigen", gts=list(gts)))
+
+    def abs_rel(changed) -> float:  # the split's ground truth and crop, as the CLI loads them
+        np.savez_compressed(npz, data=changed)
+        test_set = ev.load_test_set(root, "eigen", H, W, png=True)
+        return ev.score(test_set.gt_depths, default[0], crop=test_set.crop)["abs_rel"]
+
+    # A far-off value above the crop (row 2 of 64; the crop starts at row 26)
+    # changes nothing, though it would without the crop; inside, it does.
+    outside, inside = gts.copy(), gts.copy()
+    outside[:, 2, W // 2] = inside[:, 40, W // 2] = 79.0
+    assert abs_rel(outside) == pytest.approx(result["abs_rel"], abs=1e-12)
+    uncropped = evaluate_dataset(list(outside), list(default[0]), crop=None)["abs_rel"]
+    assert abs(uncropped - result["abs_rel"]) > 1e-6
+    assert abs(abs_rel(inside) - result["abs_rel"]) > 1e-6
+
+
+def test_cityscapes_reads_manydepths_gt_folder_and_crops(fused, tmp_path):
+    """ManyDepth's layout at a quarter of the size: gt_depths/ beside the
+    split file, the bottom quarter and then the sides and top cropped."""
+    nets, folder = fused
+    city, names = "berlin", ["berlin_000123_000019", "berlin_000124_000019"]
+    rng = np.random.default_rng(0)
+    for name in names:
+        previous = name[:-6] + "000018"
+        for sub, frame in (("leftImg8bit", name), ("leftImg8bit_sequence", previous)):
+            (tmp_path / sub / "test" / city).mkdir(parents=True, exist_ok=True)
+            pixels = rng.integers(0, 256, (256, 512, 3), dtype=np.uint8)
+            Image.fromarray(pixels).save(
+                tmp_path / sub / "test" / city / f"{frame}_leftImg8bit.png"
+            )
+        camera = tmp_path / "camera_trainvaltest" / "camera" / "test" / city / f"{name}_camera.json"
+        camera.parent.mkdir(parents=True, exist_ok=True)
+        camera.write_text(json.dumps({"intrinsic": {"fx": 565, "fy": 566, "u0": 274, "v0": 128}}))
+    split = tmp_path / "splits" / "cityscapes"
+    (split / "gt_depths").mkdir(parents=True)
+    (split / "test_files.txt").write_text("".join(f"{city} {name}\n" for name in names))
+    gts = [rng.uniform(2, 60, (256, 512)).astype(np.float32) for _ in names]
+    for i, gt in enumerate(gts):
+        gt[192:] = 1e4  # the bottom quarter (the ego car): cropped away before anything else
+        np.save(split / "gt_depths" / f"{i:03d}_depth.npy", gt)
+    result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(tmp_path),
+                 "--eval_split", "cityscapes")  # fmt: skip
+    items = [CityscapesEvalDataset(tmp_path, split / "test_files.txt", H, W)[i] for i in (0, 1)]
+    batch = {k: torch.stack([item[k] for item in items]) for k in items[0]}
+    previous = {-1: batch[("color", -1, 0)]}
+    depths = predict_depth(nets, batch[("color", 0, 0)], batch[("K", 0)], previous)["depth"][:, 0]
+    wanted = evaluate_dataset([gt[:192] for gt in gts], list(depths.numpy()), crop="cityscapes")
+    assert_metrics(result, {name: wanted[name] for name in METRIC_NAMES})
+    assert "dynamic_abs_rel" not in result
+
+
+def test_a_dynamic_masks_folder_replaces_the_datas_masks(data, tmp_path):
+    masks = [np.zeros((H, W), bool) for _ in FRAMES]
+    masks[1][30:, : W // 2] = True
+    masks[2][40:, 20:] = True
+    masks[3][:, ::3] = True  # masks[0] has no dynamic pixel: left out of the dynamic mean
+    for i, mask in enumerate(masks):
+        Image.fromarray(mask.astype(np.uint8) * 255).save(tmp_path / f"{i:03d}_mask.png")
+    test_set = ev.load_test_set(data, "synthetic", H, W, frames=(0,), dynamic_masks=tmp_path)
+    depths = np.random.default_rng(0).uniform(1, 30, (len(FRAMES), H // 2, W // 2))
+    result = ev.score(test_set.gt_depths, depths, test_set.dynamic_masks, crop=None)
+    gts = [read_png(data, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
+    regions = [np.where(m, g, 0) for g, m in zip(gts, masks, strict=True)]
+    dynamic = evaluate_dataset(regions, list(depths), crop=None)
+    assert result["dynamic_images"] == 3
+    assert_metrics(result, {"dynamic_" + name: dynamic[name] for name in METRIC_NAMES})
+
+
+def fails(capsys, *argv) -> tuple[int, str]:
+    with pytest.raises(SystemExit) as exit_info:
+        ev.main(list(argv))
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    return exit_info.value.code, err
+
+
+def test_bad_input_gives_one_line_naming_the_file(data, fused, tmp_path, capsys):
+    _, folder = fused
+    nowhere = tmp_path / "nowhere"
+    code, err = fails(capsys, "--load_weights_folder", str(nowhere), "--data_path", str(data))
+    assert code == 2 and str(nowhere) in err
+    no_gt = tmp_path / "no_gt"
+    (no_gt / "splits" / "eigen").mkdir(parents=True)
+    (no_gt / "splits" / "eigen" / "test_files.txt").write_text(f"{DRIVE} 2 l\n")
+    code, err = fails(capsys, "--load_weights_folder", str(folder), "--data_path", str(no_gt))
+    assert code == 2 and str(no_gt / "splits" / "eigen" / "gt_depths.npz") in err
+    args = ["--load_weights_folder", str(folder), "--data_path", str(data)]
+    code, err = fails(capsys, *args, "--eval_split", "cityscapes")
+    assert code == 2 and "test_files.txt" in err
+    code, err = fails(capsys, *args, "--eval_split", "synthetic", "--eval_teacher",
+                      "--source_offset", "-2")  # fmt: skip
+    assert code == 2 and "--source_offset" in err
+    broken = shutil.copytree(folder, tmp_path / "broken")
+    (broken / "encoder.pth").write_bytes(b"not a checkpoint")
+    code, err = fails(capsys, "--load_weights_folder", str(broken), "--data_path", str(data),
+                      "--eval_split", "synthetic")  # fmt: skip
+    assert code == 1 and str(broken / "encoder.pth") in err
