@@ -106,3 +106,14 @@ def test_matching_augmentation_draws_a_quarter_each_exclusively():
     for part in (static, zero):
         assert abs(part.float().mean().item() - 0.25) < 0.03  # 4.4 sigma at n = 4000
     assert torch.equal(new_T[static], T[static])  # the static camera keeps its pose
+
+
+def test_disparity_smoothness_weighs_both_networks_smoothness():
+    terms = []
+    for weight in (1e-3, 3e-3):
+        step = outputs(teacher_trains=True, pose_trains=True)
+        step.smoothness_weight = weight
+        terms.append(manydepth_objective(step)[1])
+    for name in ("smoothness", "teacher_smoothness"):
+        assert float(terms[0][name]) > 0
+        assert float(terms[1][name]) == pytest.approx(3 * float(terms[0][name]), rel=1e-6)

@@ -19,8 +19,10 @@ import torch
 
 from models import load_manydepth
 from train import checkpoint
+from train.evaluate import evaluate, load_test_set
+from train.evaluate import main as evaluate_main
 from train.logging import read_metrics
-from train.networks import disparity_to_depth
+from train.networks import build_networks, disparity_to_depth
 from train.synthetic import generate
 from train.train import main
 
@@ -90,6 +92,24 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, recipe)
     validation = [line for line in read_metrics(run / "metrics.jsonl") if "val/abs_rel" in line]
     assert len(validation) == 4 and all(0 < line["val/abs_rel"] < 10 for line in validation)
     assert (run / "resume.pt").is_file() and (run / "opt.json").is_file()
+    # train.evaluate of the saved folder gives the numbers of the trained networks
+    # themselves (the resume file's states, the tracker's bins), evaluated in memory.
+    report = tmp_path / "eval.json"
+    mode = ["--eval_teacher"] if recipe == "teacher" else []
+    folder = run / "models" / "weights_3"
+    evaluate_main(["--load_weights_folder", str(folder), "--data_path", str(data),
+                   "--eval_split", "synthetic", "--json", str(report), *mode])  # fmt: skip
+    state = checkpoint.read_state(run / "resume.pt")
+    trained = build_networks(state["options"])
+    for name, net in trained.modules().items():
+        net.load_state_dict(state["models"][name])
+    trained.min_depth_bin = state["depth_range"]["min_depth"]
+    trained.max_depth_bin = state["depth_range"]["max_depth"]
+    test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
+    expected = evaluate(trained.eval(), test_set, mode="mono" if mode else "multi")
+    saved = json.loads(report.read_text())
+    for name in ("abs_rel", "rmse", "a1", "dynamic_abs_rel", "static_abs_rel"):
+        assert saved[name] == pytest.approx(expected[name], rel=1e-9, abs=1e-12), name
 
 
 def test_manydepth_recipe_writes_folders_manydepth_reads(tmp_path, data):
@@ -200,6 +220,8 @@ def test_a_damaged_resume_file_falls_back_to_the_previous_one(tmp_path, data):
     main(args(data, tmp_path, "d", "--recipe", "teacher", "--max_steps", "2",
               "--checkpoint_steps", "1"))  # fmt: skip
     run = tmp_path / "d"
+    names = sorted(p.name for p in (run / "models").iterdir())
+    assert names == ["weights_0", "weights_step_1", "weights_step_2"]
     (run / "resume.pt").write_bytes((run / "resume.pt").read_bytes()[:1000])  # truncated
     with pytest.warns(UserWarning, match=r"resume\.pt"):
         state = checkpoint.load_resume(run)
@@ -218,18 +240,26 @@ def test_too_small_a_split_is_one_line_before_training(tmp_path, data, capsys):
     assert not (tmp_path / "s").exists()
 
 
-def test_torchrun_two_gloo_processes_keep_identical_ranks(tmp_path, data):
+def torchrun(data, log_dir, name, port, *extra):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-               "--master_port", "29531", "-m", "train.train",
-               *args(data, tmp_path, "ddp", "--recipe", "manydepth", "--num_epochs", "6",
-                     "--save_frequency", "6", "--no_matching_augmentation")]  # fmt: skip
+               "--master_port", str(port), "-m", "train.train",
+               *args(data, log_dir, name, "--recipe", "manydepth", "--num_epochs", "6",
+                     "--save_frequency", "6", "--no_matching_augmentation", *extra)]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
-    ranks = [json.loads((tmp_path / "ddp" / "ranks" / f"rank{r}.json").read_text()) for r in (0, 1)]
+    return [json.loads((log_dir / name / "ranks" / f"rank{r}.json").read_text()) for r in (0, 1)]
+
+
+def test_torchrun_two_gloo_processes_keep_identical_ranks_and_resume(tmp_path, data):
+    ranks = torchrun(data, tmp_path, "ddp", 29531)
     assert ranks[0]["step"] == ranks[1]["step"] == 6  # 6 lines, 2 ranks x 2: a batch an epoch
     for key in ("weights_sha256", "min_depth_bin", "max_depth_bin"):
         assert ranks[0][key] == ranks[1][key], key
     assert ranks[0]["min_depth_bin"] != 0.1  # the range moved, the same way on both ranks
     values = losses(tmp_path / "ddp")
     assert len(values) == 6 and mean(values[-2:]) < mean(values[:2]), values
+    # Stopped after 3 steps and resumed under torchrun: the same weights, bitwise.
+    torchrun(data, tmp_path, "split", 29532, "--max_steps", "3")
+    resumed = torchrun(data, tmp_path, "split", 29533, "--resume")
+    assert resumed == ranks

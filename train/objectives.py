@@ -57,6 +57,7 @@ class StepOutputs:
     confidence: torch.Tensor | None = None
     teacher_trains: bool = True
     pose_trains: bool = True
+    smoothness_weight: float = 1e-3  # --disparity_smoothness
 
 
 def identity_errors(target, sources: dict, generator=None):
@@ -124,7 +125,8 @@ def _with_teacher(out: StepOutputs, entries: list, monodepth2: bool) -> list:
 def teacher_objective(out: StepOutputs):
     """Stage 1: the single-frame network and the pose net, Monodepth2's recipe."""
     entries = [{} for _ in range(max(out.teacher_depths) + 1)]
-    return (*multi_scale_total(_with_teacher(out, entries, monodepth2=True)), {})
+    entries = _with_teacher(out, entries, monodepth2=True)
+    return (*multi_scale_total(entries, smoothness_weight=out.smoothness_weight), {})
 
 
 def manydepth_objective(out: StepOutputs):
@@ -147,7 +149,9 @@ def manydepth_objective(out: StepOutputs):
             "distillation": ((~valid).to(gap.dtype) * gap).mean(),
             "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
         })  # fmt: skip
-    total, terms = multi_scale_total(_with_teacher(out, entries, monodepth2=False))
+    total, terms = multi_scale_total(
+        _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
+    )
     return total, terms, {"consistency": consistent}
 
 
@@ -167,7 +171,9 @@ def inconsistent_objective(out: StepOutputs):
             "distillation": (augmented.to(gap.dtype) * gap).mean(),
             "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
         })  # fmt: skip
-    total, terms = multi_scale_total(_with_teacher(out, entries, monodepth2=False))
+    total, terms = multi_scale_total(
+        _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
+    )
     return total, terms, {}
 
 

@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
     add("--matching", choices=["mfdgeo", "manydepth"], default=None,
         help="cost-volume rules (default: the recipe's)")  # fmt: skip
     add("--checkpoint_steps", type=int, default=None,
-        help="also write the resume file every N steps (for long epochs)")  # fmt: skip
+        help="also write weights_step_{N}/ and the resume file every N steps")  # fmt: skip
     add("--num_val_images", type=int, default=200,
         help="val images scored each epoch (0: no validation)")  # fmt: skip
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")

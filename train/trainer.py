@@ -280,6 +280,7 @@ class Trainer:
             teacher_depths={s: disparity_to_depth(d, size, opt.min_depth, opt.max_depth)
                             for s, d in teacher_disps.items()},
             identity=None, teacher_trains=teacher_trains, pose_trains=pose_trains,
+            smoothness_weight=opt.disparity_smoothness,
         )  # fmt: skip
         if not opt.disable_automasking:
             out.identity = identity_errors(out.target, out.sources, self.generator)
@@ -355,16 +356,16 @@ class Trainer:
 
     # --- checkpoints and resume ----------------------------------------------
 
-    def weights_folder(self, epoch: int) -> Path:
-        return self.run_dir / "models" / f"weights_{epoch}"
-
-    def save_weights(self, epoch: int) -> None:
+    def save_weights(self, name: str) -> None:
+        """ManyDepth's layout under models/: ``weights_{epoch}`` at the end of
+        an epoch (or at --max_steps), ``weights_step_{step}`` every
+        --checkpoint_steps."""
         if self.rank:
             return
         self.nets.min_depth_bin = self.depth_range.min_depth
         self.nets.max_depth_bin = self.depth_range.max_depth
-        # Without the DDP wrapper the networks are saved as they are.
-        checkpoint.save_weights(self.weights_folder(epoch), self.nets, self.options, self.optimizer)
+        folder = self.run_dir / "models" / name
+        checkpoint.save_weights(folder, self.nets, self.options, self.optimizer)
 
     def resume_state(self) -> dict:
         return {
@@ -546,6 +547,7 @@ class Trainer:
                 if self.step % opt.log_frequency == 0 or self.step == 1:
                     self.logger.log_scalars(self.step, last, epoch=self.epoch)
                 if opt.checkpoint_steps and self.step % opt.checkpoint_steps == 0:
+                    self.save_weights(f"weights_step_{self.step}")
                     self.save_resume()
                 if self.stop_signal is not None:
                     bar.close()
@@ -556,7 +558,7 @@ class Trainer:
                     raise SystemExit(128 + self.stop_signal)
                 if opt.max_steps is not None and self.step >= opt.max_steps:
                     bar.close()
-                    self.save_weights(self.epoch)
+                    self.save_weights(f"weights_{self.epoch}")
                     self.save_resume()
                     return last
             bar.close()
@@ -566,7 +568,7 @@ class Trainer:
                 self.logger.log_scalars(self.step, metrics, epoch=self.epoch)
             self.write_preview()
             if (self.epoch + 1) % opt.save_frequency == 0 or self.epoch + 1 == opt.num_epochs:
-                self.save_weights(self.epoch)
+                self.save_weights(f"weights_{self.epoch}")
             self.epoch += 1
             self.batch_in_epoch = 0
             self.save_resume()
