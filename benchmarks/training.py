@@ -2,7 +2,8 @@
 ``python -m train.train`` on generated synthetic data, and the cost of a
 resume (a run of 2N steps against N steps, then --resume for N more).
 
-    python benchmarks/training.py [--steps 6] [--threads 2] [--json]
+    python benchmarks/training.py [--steps 6] [--threads 2] [--configs 640x192x2,416x128x4]
+                                  [--no_resume] [--json]
 
 Each (recipe, resolution) runs in its own process, so that its peak resident
 memory is its own. Samples/s is the median over the steps after the first
@@ -23,7 +24,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIGS = [(640, 192, 2), (416, 128, 4)]  # width, height, batch: KITTI's size, the synthetic data's
+CONFIGS = "640x192x2,416x128x4"  # width x height x batch: KITTI's size, the synthetic data's
 RECIPES = ("teacher", "manydepth", "inconsistent")
 
 
@@ -66,15 +67,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--configs", default=CONFIGS, help="WxHxB,... (the last one: resume)")
+    parser.add_argument("--no_resume", action="store_true", help="skip the resume timing")
     parser.add_argument("--json", action="store_true")
-    args, rest = parser.parse_known_args()
+    args = parser.parse_args()
+    configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     sys.path.insert(0, str(ROOT))
     from train.synthetic import generate
 
     records = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        for width, height, batch in CONFIGS:
+        for width, height, batch in configs:
             data = tmp / f"data_{width}"
             # 2 training drives of 14 lines: one epoch holds every timed step.
             generate(str(data), sequences=4, frames=16, width=width, height=height,
@@ -92,20 +96,7 @@ def main() -> None:
                     "threads": args.threads, "samples_per_s": samples_per_second(tmp / name),
                     "peak_mb": child_out["peak_mb"], "wall_s": seconds,
                 })  # fmt: skip
-        # Resume: 2N steps in one run against N steps, killed by the limit, then N more.
-        width, height, batch = CONFIGS[1]
-        data = tmp / f"data_{width}"
-        n = args.steps
-        whole, _ = run(train_args(data, tmp, "whole", "manydepth", width, height, batch, 2 * n,
-                                  args.threads))  # fmt: skip
-        first, _ = run(train_args(data, tmp, "split", "manydepth", width, height, batch, n,
-                                  args.threads))  # fmt: skip
-        second, _ = run(train_args(data, tmp, "split", "manydepth", width, height, batch, 2 * n,
-                                   args.threads, ["--resume"]))  # fmt: skip
-        resume = {
-            "recipe": "manydepth", "width": width, "height": height, "batch": batch,
-            "steps": 2 * n, "uninterrupted_s": whole, "resumed_s": first + second,
-        }  # fmt: skip
+        resume = None if args.no_resume else time_resume(tmp, configs[-1], args)
     if args.json:
         print(json.dumps({"training": records, "resume": resume}, indent=2))
         return
@@ -113,11 +104,30 @@ def main() -> None:
     for r in records:
         print(f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['batch']:>5} "
               f"{r['samples_per_s']:9.2f} {r['peak_mb']:8.0f}")  # fmt: skip
-    print(
-        f"resume ({resume['steps']} steps of manydepth at {width}x{height}): uninterrupted "
-        f"{resume['uninterrupted_s']:.1f} s, stopped at half and resumed "
-        f"{resume['resumed_s']:.1f} s (two process starts, one resume load)"
+    if resume:
+        print(
+            f"resume ({resume['steps']} steps of manydepth at {resume['width']}x"
+            f"{resume['height']}): uninterrupted {resume['uninterrupted_s']:.1f} s, stopped at "
+            f"half and resumed {resume['resumed_s']:.1f} s (two process starts, one resume load)"
+        )
+
+
+def time_resume(tmp: Path, config, args) -> dict:
+    """2N steps of manydepth in one run against N steps, stopped by --max_steps,
+    then --resume for N more (on the data of the last config)."""
+    width, height, batch = config
+    data = tmp / f"data_{width}"
+    n = args.steps
+    common = (width, height, batch)
+    whole, _ = run(train_args(data, tmp, "whole", "manydepth", *common, 2 * n, args.threads))
+    first, _ = run(train_args(data, tmp, "split", "manydepth", *common, n, args.threads))
+    second, _ = run(
+        train_args(data, tmp, "split", "manydepth", *common, 2 * n, args.threads, ["--resume"])
     )
+    return {
+        "recipe": "manydepth", "width": width, "height": height, "batch": batch,
+        "steps": 2 * n, "uninterrupted_s": whole, "resumed_s": first + second,
+    }  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -92,3 +92,25 @@ def test_multiframe_benchmark_times_each_configuration():
     assert report["op"] == "multiframe_training_step"
     assert [row["backend"] for row in report["rows"]] == ["grad_on", "grad_off"]
     assert all(row["backward_ms"] > 0 for row in report["rows"])
+
+
+def test_training_benchmark_reports_every_recipe():
+    report = json.loads(
+        run_benchmark(
+            "training.py",
+            "--steps",
+            "3",
+            "--threads",
+            "1",
+            "--configs",
+            "96x64x2",
+            "--no_resume",
+            "--json",
+        )  # fmt: skip
+    )
+    recipes = [r["recipe"] for r in report["training"]]
+    assert recipes == ["teacher", "manydepth", "inconsistent"]
+    for record in report["training"]:
+        assert record["samples_per_s"] > 0 and record["peak_mb"] > 100
+        assert (record["width"], record["height"], record["batch"]) == (96, 64, 2)
+    assert report["resume"] is None  # timed in the README's run, skipped here for time
