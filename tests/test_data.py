@@ -146,6 +146,23 @@ def test_loader_keys_shapes_and_intrinsics_at_every_scale(dataset_root):
     )
 
 
+def test_inconsistency_masks_are_read_flipped_and_resized_with_their_image(dataset_root):
+    lines = read_split(split(dataset_root))
+    g = torch.Generator().manual_seed(0)
+    # Stored at half the training resolution, as a stage-3 run at another size would.
+    store = {(f, s, k): torch.rand(H // 2, W // 2, generator=g) > 0.5 for f, k, s in lines}
+    data = KITTIRawDataset(dataset_root, split(dataset_root), H, W, is_train=True,
+                           inconsistency_masks=store)  # fmt: skip
+    seen = set()
+    for i, (folder, frame, side) in enumerate(lines):
+        item = data[i]
+        expected = store[(folder, side, frame)].repeat_interleave(2, 0).repeat_interleave(2, 1)
+        expected = expected.flip(-1) if item["flip"] else expected
+        assert torch.equal(item["inconsistency_mask"], expected[None])
+        seen.add(bool(item["flip"]))
+    assert seen == {True, False}
+
+
 def test_flip_mirrors_images_and_intrinsics_and_twice_is_identity(dataset_root):
     K = torch.tensor([[100.0, 0, 40.0, 0], [0, 100, 20, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     assert torch.equal(flip_intrinsics(flip_intrinsics(K, 96), 96), K)

@@ -8,6 +8,7 @@ import torch
 
 from train.objectives import (
     StepOutputs,
+    final_objective,
     identity_errors,
     inconsistent_objective,
     manydepth_objective,
@@ -117,3 +118,47 @@ def test_disparity_smoothness_weighs_both_networks_smoothness():
     for name in ("smoothness", "teacher_smoothness"):
         assert float(terms[0][name]) > 0
         assert float(terms[1][name]) == pytest.approx(3 * float(terms[0][name]), rel=1e-6)
+
+
+def left_half(shape=(B, 1, H, W)):
+    mask = torch.zeros(shape, dtype=torch.bool)
+    mask[..., : W // 2] = True
+    return mask
+
+
+def test_final_distils_normal_samples_in_m_i_only():
+    # Both samples normal and 1 m off the teacher; M_i covers the left half of each image.
+    step = outputs(student_offset=(1.0, 1.0), teacher_trains=True, pose_trains=True)
+    step.inconsistency_mask = left_half()
+    _, terms, _ = final_objective(step)
+    assert float(terms["distillation"]) == pytest.approx(0.5, abs=1e-6)
+    step.inconsistency_mask = None  # the ablation without M_i: no distillation of normal samples
+    _, terms, _ = final_objective(step)
+    assert float(terms["distillation"]) == 0.0
+
+
+def test_final_distils_augmented_samples_where_the_teacher_is_better_outside_m_i():
+    # Sample 1 augmented and 1 m off; M_i the left half. Without M_r: the right half of
+    # sample 1, a quarter of all pixels.
+    step = outputs(augmented=(False, True), student_offset=(0.0, 1.0), teacher_trains=True,
+                   pose_trains=True)  # fmt: skip
+    step.inconsistency_mask = left_half()
+    step.robust_mask = False
+    _, terms, _ = final_objective(step)
+    assert float(terms["distillation"]) == pytest.approx(0.25, abs=1e-6)
+    # With M_r: only where the teacher's error is lower; M_r of random frames is mixed.
+    step.robust_mask = True
+    _, terms, masks = final_objective(step)
+    reliable = masks["robust"]
+    assert 0.05 < reliable.float().mean() < 0.95
+    expected = reliable[1, :, :, W // 2 :].float().sum() / (B * H * W)
+    assert float(terms["distillation"]) == pytest.approx(float(expected), abs=1e-6)
+
+
+def test_final_removes_m_i_from_both_photometric_losses():
+    step = outputs(teacher_trains=True, pose_trains=True)
+    _, terms, _ = final_objective(step)
+    assert float(terms["photometric"]) > 0 and float(terms["teacher_photometric"]) > 0
+    step.inconsistency_mask = torch.ones(B, 1, H, W, dtype=torch.bool)  # everything dynamic
+    _, terms, _ = final_objective(step)
+    assert float(terms["photometric"]) == 0 and float(terms["teacher_photometric"]) == 0

@@ -24,7 +24,7 @@ from mfdgeo.losses import (
     reprojection_error,
     smoothness_loss,
 )
-from mfdgeo.masks import manydepth_consistency_mask
+from mfdgeo.masks import manydepth_consistency_mask, robust_mask
 
 
 @dataclass
@@ -58,6 +58,8 @@ class StepOutputs:
     teacher_trains: bool = True
     pose_trains: bool = True
     smoothness_weight: float = 1e-3  # --disparity_smoothness
+    inconsistency_mask: torch.Tensor | None = None  # stage 3's M_i [B, 1, H, W] bool
+    robust_mask: bool = True  # the final recipe's M_r (False: --no_robust_mask)
 
 
 def identity_errors(target, sources: dict, generator=None):
@@ -177,10 +179,58 @@ def inconsistent_objective(out: StepOutputs):
     return total, terms, {}
 
 
+def final_objective(out: StepOutputs):
+    """Stage 4, the paper's Eq. 17 with the teacher trained jointly:
+    ``(1 - M_i) L_ph + L_c + beta L_sm + (1 - M_i) L_ph,s + beta L_sm,s``.
+
+    L_c distils the student towards the (detached) teacher: for normal
+    samples in the dynamic regions M_i (Eq. 14); for augmented samples, whose
+    cost volume is empty or static, where the teacher reconstructs better,
+    M_r = [L_ph,s < L_ph], outside M_i (Eq. 16). M_r compares the two
+    networks' full-resolution errors of scale 0 and serves every scale.
+    Augmented samples get no multi-frame photometric loss (as in ManyDepth).
+    No M_i (``inconsistency_mask`` None, the ablation) masks nothing and
+    distils normal samples nowhere; no M_r distils augmented samples outside M_i.
+    """
+    normal = ~out.augmented.reshape(-1, 1, 1, 1)
+    scales = sorted(out.depths)
+    entries = _with_teacher(out, [{} for _ in scales], monodepth2=False)
+    shape = out.target[:, :1].shape
+    dynamic = out.inconsistency_mask
+    if dynamic is None:
+        dynamic = torch.zeros(shape, dtype=torch.bool, device=out.target.device)
+    reliable = None
+    for scale in scales:
+        photometric, automask = _student_errors(out, scale)
+        if reliable is None:
+            reliable = torch.ones_like(dynamic)
+            if out.robust_mask:
+                teacher = entries[0].get("teacher_photometric")
+                if teacher is None:  # teacher and pose frozen: its errors, without gradients
+                    with torch.no_grad():
+                        teacher = teacher_terms(out, 0, monodepth2=False)["teacher_photometric"]
+                reliable = robust_mask(teacher, photometric)
+        valid = normal.expand_as(photometric)
+        valid = valid if automask is None else valid & automask
+        weight = torch.where(normal, dynamic, reliable & ~dynamic)
+        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        entries[scale].update({
+            "photometric": photometric, "valid": valid,
+            "distillation": (weight.to(gap.dtype) * gap).mean(),
+            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+        })  # fmt: skip
+    total, terms = multi_scale_total(
+        entries, inconsistency_mask=out.inconsistency_mask,
+        smoothness_weight=out.smoothness_weight,
+    )  # fmt: skip
+    return total, terms, {"inconsistency": dynamic, "robust": reliable}
+
+
 OBJECTIVES = {
     "teacher": teacher_objective,
     "manydepth": manydepth_objective,
     "inconsistent": inconsistent_objective,
+    "final": final_objective,
 }
 
 

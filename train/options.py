@@ -38,8 +38,12 @@ RECIPES = {
     # augmentations, no regularisation of dynamic regions; augmented samples
     # are distilled from a frozen stage-1 teacher (--mono_weights_folder).
     "inconsistent": {"teacher": "hrnet18"},
+    # Stage 4: the paper's Eq. 17 with the stage-3 masks; the teacher trains
+    # jointly and, as on KITTI in the paper, is never frozen.
+    "final": {"teacher": "hrnet18", "freeze_teacher_epoch": -1},
 }
-MULTI_FRAME_RECIPES = ("manydepth", "inconsistent")
+MULTI_FRAME_RECIPES = ("manydepth", "inconsistent", "final")
+MANYDEPTH_FREEZE_EPOCH = 15
 SPLIT_FILES = ("train_files.txt", "val_files.txt")
 
 
@@ -86,8 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
     add("--learning_rate", type=float, default=1e-4)
     add("--num_epochs", type=int, default=20)
     add("--scheduler_step_size", type=int, default=15, help="epochs before lr x 0.1")
-    add("--freeze_teacher_epoch", type=int, default=15,
-        help="freeze teacher and pose net at this epoch")  # fmt: skip
+    add("--freeze_teacher_epoch", type=int, default=None,
+        help="freeze teacher and pose net at this epoch (-1: never; default: 15, ManyDepth's, "
+        "or the recipe's)")  # fmt: skip
     add("--freeze_teacher_step", type=int, default=-1, help="or at this step (-1: never)")
     add("--pytorch_random_seed", type=int, default=None)
     # System, loading, logging (ManyDepth's).
@@ -114,6 +119,12 @@ def build_parser() -> argparse.ArgumentParser:
     add("--num_val_images", type=int, default=200,
         help="val images scored each epoch (0: no validation)")  # fmt: skip
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
+    add("--inconsistency_masks", default=None,
+        help="stage 3's masks M_i (train.make_masks --out), for --recipe final")  # fmt: skip
+    add("--no_inconsistency_mask", action="store_true",
+        help="final recipe without M_i (the ablation's baseline)")  # fmt: skip
+    add("--no_robust_mask", action="store_true",
+        help="final recipe without M_r: distil augmented samples outside M_i")  # fmt: skip
     add("--unfreeze_teacher_epoch", type=int, default=None,
         help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
     add("--max_steps", type=int, default=None, help="stop after this many steps")
@@ -128,12 +139,14 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     """Options left unset (None) take their recipe's value, then the
     project's defaults; the device defaults to CUDA when there is one."""
     preset = RECIPES[opt.recipe]
-    for name in ("teacher", "no_fusion", "cost_volume_grad", "matching"):
+    for name in ("teacher", "no_fusion", "cost_volume_grad", "matching", "freeze_teacher_epoch"):
         if getattr(opt, name) is None:
             setattr(opt, name, preset.get(name))
     opt.teacher = opt.teacher or "hrnet18"
     opt.no_fusion = bool(opt.no_fusion)
     opt.matching = opt.matching or "mfdgeo"
+    if opt.freeze_teacher_epoch is None:
+        opt.freeze_teacher_epoch = MANYDEPTH_FREEZE_EPOCH
     opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
     if opt.device is None:
         opt.device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -198,6 +211,19 @@ def problems(opt: argparse.Namespace) -> list[str]:
             f"--recipe {opt.recipe} needs at least one frame in its cost volume: "
             f"--num_matching_frames must be >= 1, got {opt.num_matching_frames}"
         )
+    if opt.recipe == "final" and opt.dataset == "cityscapes_preprocessed":
+        found.append(
+            "--recipe final reads stage 3's masks for KITTI-layout data (kitti, synthetic); "
+            "--dataset cityscapes_preprocessed has no mask loader yet"
+        )
+    if opt.recipe == "final" and not opt.no_inconsistency_mask:
+        if opt.inconsistency_masks is None:
+            found.append(
+                "--recipe final needs stage 3's masks: --inconsistency_masks DIR "
+                "(or --no_inconsistency_mask)"
+            )
+        elif not Path(opt.inconsistency_masks).is_dir():
+            found.append(f"--inconsistency_masks: no such folder {opt.inconsistency_masks}")
     if opt.recipe == "inconsistent" and opt.mono_weights_folder is None:
         found.append(
             "--recipe inconsistent distils from a frozen stage-1 teacher: "

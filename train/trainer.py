@@ -186,6 +186,11 @@ class Trainer:
 
     def _dataset(self, lines: str, is_train: bool, load_depth: bool = False):
         opt = self.opt
+        masks = None
+        if is_train and opt.recipe == "final" and not opt.no_inconsistency_mask:
+            from .make_masks import MaskStore
+
+            masks = MaskStore(opt.inconsistency_masks)
         frames = sorted(set(opt.frame_ids) | set(self.matching_ids), reverse=True)
         if opt.dataset == "cityscapes_preprocessed":
             return CityscapesTripletDataset(opt.data_path, lines, opt.height, opt.width,
@@ -194,7 +199,7 @@ class Trainer:
             opt.data_path, lines, opt.height, opt.width, frame_idxs=frames, is_train=is_train,
             img_ext=".png" if opt.png or opt.dataset == "synthetic" else ".jpg",
             intrinsics="manydepth" if opt.dataset == "kitti" else "calibration",
-            load_depth=load_depth, seed=self.seed,
+            load_depth=load_depth, seed=self.seed, inconsistency_masks=masks,
         )  # fmt: skip
 
     def _datasets(self):
@@ -281,6 +286,8 @@ class Trainer:
                             for s, d in teacher_disps.items()},
             identity=None, teacher_trains=teacher_trains, pose_trains=pose_trains,
             smoothness_weight=opt.disparity_smoothness,
+            inconsistency_mask=batch.get("inconsistency_mask"),
+            robust_mask=not opt.no_robust_mask,
         )  # fmt: skip
         if not opt.disable_automasking:
             out.identity = identity_errors(out.target, out.sources, self.generator)

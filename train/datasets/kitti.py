@@ -46,6 +46,14 @@ def load_dense_depth(path) -> np.ndarray:
         raise ValueError(f"cannot read depth {path}: {error}") from error
 
 
+def resize_mask(mask: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """bool [h, w] -> bool [1, height, width], nearest (a mask stays a mask)."""
+    resized = torch.nn.functional.interpolate(
+        mask[None, None].float(), size=(height, width), mode="nearest"
+    )
+    return resized[0] > 0.5
+
+
 class KITTIRawDataset(FrameDataset):
     """Frames of a ManyDepth split in KITTI raw's layout.
 
@@ -54,7 +62,9 @@ class KITTIRawDataset(FrameDataset):
     (default 0, -1, 1) and scales ``s`` < ``num_scales``, ``("K", s)`` and
     ``("inv_K", s)`` 4 x 4, optionally ``"depth_gt"`` [1, H_raw, W_raw] from
     the velodyne points (Monodepth2's projection) and ``"dynamic_mask"``
-    [1, H, W] bool. Also ``("missing", i)``: a neighbour that does not exist
+    [1, H, W] bool, and ``"inconsistency_mask"`` [1, H, W] bool (stage 3's
+    M_i, from ``inconsistency_masks``), both flipped with the image and
+    resized nearest. Also ``("missing", i)``: a neighbour that does not exist
     is replaced by zeros, as ManyDepth does, and flagged; ``"flip"`` and
     ``"color_aug_params"`` record the augmentation.
 
@@ -74,7 +84,7 @@ class KITTIRawDataset(FrameDataset):
         self, data_path, split, height: int = 192, width: int = 640, frame_idxs=(0, -1, 1),
         num_scales: int = 4, is_train: bool = False, img_ext: str = ".png",
         intrinsics: str = "calibration", load_depth: bool = False,
-        load_dynamic_mask: bool = False, seed: int = 0,
+        load_dynamic_mask: bool = False, seed: int = 0, inconsistency_masks=None,
     ):  # fmt: skip
         if intrinsics not in ("calibration", "manydepth"):
             raise ValueError(
@@ -89,6 +99,8 @@ class KITTIRawDataset(FrameDataset):
         self.intrinsics = intrinsics
         self.load_depth = load_depth
         self.load_dynamic_mask = load_dynamic_mask
+        # Stage 3's M_i: a mapping (folder, side, frame) -> bool [h, w] (make_masks.MaskStore).
+        self.inconsistency_masks = inconsistency_masks
         self._calibration = {}
 
     def __len__(self) -> int:
@@ -137,6 +149,10 @@ class KITTIRawDataset(FrameDataset):
                 generate_depth_map(calib_dir, velo, SIDE_TO_CAMERA[side]).astype(np.float32)
             )
             inputs["depth_gt"] = (depth.flip(-1) if flip else depth)[None]
+        if self.inconsistency_masks is not None:
+            mask = self.inconsistency_masks[(folder, side, frame)]
+            inputs["inconsistency_mask"] = resize_mask(mask.flip(-1) if flip else mask,
+                                                       self.height, self.width)  # fmt: skip
         if self.load_dynamic_mask:
             path = os.path.join(
                 self.data_path,
@@ -147,8 +163,5 @@ class KITTIRawDataset(FrameDataset):
             )
             mask = torch.from_numpy(np.asarray(Image.open(path).convert("L")) > 127)
             mask = mask.flip(-1) if flip else mask
-            resized = torch.nn.functional.interpolate(
-                mask[None, None].float(), size=(self.height, self.width), mode="nearest"
-            )
-            inputs["dynamic_mask"] = resized[0] > 0.5
+            inputs["dynamic_mask"] = resize_mask(mask, self.height, self.width)
         return inputs
