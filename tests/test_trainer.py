@@ -22,6 +22,7 @@ from train import checkpoint
 from train.evaluate import evaluate, load_test_set
 from train.evaluate import main as evaluate_main
 from train.logging import read_metrics
+from train.make_masks import main as make_masks_main
 from train.networks import build_networks, disparity_to_depth
 from train.synthetic import generate
 from train.train import main
@@ -48,6 +49,21 @@ def teacher_run(data, tmp_path_factory):
     return log_dir / "t" / "models" / "weights_0"
 
 
+@pytest.fixture(scope="module")
+def stage_3(data, teacher_run, tmp_path_factory):
+    """A stage-2 network from the teacher, and stage 3's masks of both."""
+    log_dir = tmp_path_factory.mktemp("stage2")
+    main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "i",
+          "--recipe", "inconsistent", "--num_epochs", "1", "--mono_weights_folder",
+          str(teacher_run)])  # fmt: skip
+    inconsistent = log_dir / "i" / "models" / "weights_0"
+    masks = log_dir / "masks"
+    make_masks_main(["--teacher_folder", str(teacher_run), "--inconsistent_folder",
+                     str(inconsistent), "--data_path", str(data), "--split", "synthetic",
+                     "--dataset", "synthetic", "--out", str(masks), "--no_progress"])  # fmt: skip
+    return inconsistent, masks
+
+
 def args(data, log_dir, name, *extra):
     return [*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", name,
             *extra]  # fmt: skip
@@ -72,12 +88,23 @@ RECIPE_FILES = {
         "mono_depth.pth",
     },  # fmt: skip
 }
-RECIPE_FILES["inconsistent"] = RECIPE_FILES["manydepth"]
+RECIPE_FILES["inconsistent"] = RECIPE_FILES["final"] = RECIPE_FILES["manydepth"]
 
 
-@pytest.mark.parametrize("recipe", ["teacher", "manydepth", "inconsistent"])
-def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, recipe):
-    extra = ["--mono_weights_folder", str(teacher_run)] if recipe == "inconsistent" else []
+def recipe_args(recipe, teacher_run, stage_3):
+    if recipe == "inconsistent":
+        return ["--mono_weights_folder", str(teacher_run)]
+    if recipe == "final":  # the pipeline's initialisation: teacher of stage 1, pose of stage 2
+        inconsistent, masks = stage_3
+        return ["--inconsistency_masks", str(masks), "--mono_weights_folder", str(teacher_run),
+                "--load_weights_folder", str(inconsistent), "--models_to_load", "pose_encoder",
+                "pose"]  # fmt: skip
+    return []
+
+
+@pytest.mark.parametrize("recipe", ["teacher", "manydepth", "inconsistent", "final"])
+def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3, recipe):
+    extra = recipe_args(recipe, teacher_run, stage_3 if recipe == "final" else None)
     main(args(data, tmp_path, recipe, "--recipe", recipe, "--num_epochs", "4",
               "--save_frequency", "2", "--no_matching_augmentation", *extra))  # fmt: skip
     run = tmp_path / recipe
@@ -263,3 +290,13 @@ def test_torchrun_two_gloo_processes_keep_identical_ranks_and_resume(tmp_path, d
     torchrun(data, tmp_path, "split", 29532, "--max_steps", "3")
     resumed = torchrun(data, tmp_path, "split", 29533, "--resume")
     assert resumed == ranks
+
+
+def test_final_without_masks_for_the_split_is_one_line_before_training(tmp_path, data, capsys):
+    empty = tmp_path / "masks"
+    empty.mkdir()
+    with pytest.raises(SystemExit) as exit_info:
+        main(args(data, tmp_path, "f", "--recipe", "final", "--inconsistency_masks", str(empty)))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no mask for 6 of 6 training frames" in err[0]

@@ -48,7 +48,7 @@ from .datasets.cityscapes import CityscapesEvalDataset, load_cityscapes_gt, load
 from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, load_dense_depth
 from .kitti_format import frame_name
 from .networks import Networks, predict_depth
-from .options import REPOSITORY, OneLineParser
+from .options import REPOSITORY, OneLineParser, one_line
 
 SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
 CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
@@ -454,17 +454,11 @@ def run(args) -> dict:
 
 def main(argv=None) -> dict:
     parser = build_parser()
-    args = parser.parse_args(argv)
-    found = problems(args)
-    if found:
-        parser.error(found[0])
+    args = parser.parse_checked(argv, problems)
     try:
         return run(args)
     except (FileNotFoundError, ValueError, OSError) as error:
-        # The message's first line names the file; a loader worker's error
-        # carries a traceback, whose last line is the message.
-        lines = [line for line in str(error).splitlines() if line.strip()] or [repr(error)]
-        parser.exit(1, f"{PROG}: error: {lines[-1 if 'Original Traceback' in str(error) else 0]}\n")
+        parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
 
 
 if __name__ == "__main__":

@@ -54,6 +54,22 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
+    def parse_checked(self, argv, problems):
+        """Parses ``argv``; the first of ``problems(args)`` (lines naming an
+        option or a file) ends the program with code 2."""
+        args = self.parse_args(argv)
+        found = problems(args)
+        if found:
+            self.error(found[0])
+        return args
+
+
+def one_line(error: Exception) -> str:
+    """An error's message as one line: its first, or, for an error raised in a
+    DataLoader worker (which carries the worker's traceback), its last."""
+    lines = [line for line in str(error).splitlines() if line.strip()] or [repr(error)]
+    return lines[-1 if "Original Traceback" in str(error) else 0]
+
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(

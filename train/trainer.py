@@ -28,8 +28,9 @@ from mfdgeo.io import write_text_atomic
 from mfdgeo.metrics import evaluate_dataset
 
 from . import checkpoint
-from .datasets import CityscapesTripletDataset, KITTIRawDataset
+from .datasets import CityscapesTripletDataset, KITTIRawDataset, read_split
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
+from .make_masks import MaskStore
 from .networks import (
     MULTI_FRAME_RECIPES,
     Networks,
@@ -188,9 +189,15 @@ class Trainer:
         opt = self.opt
         masks = None
         if is_train and opt.recipe == "final" and not opt.no_inconsistency_mask:
-            from .make_masks import MaskStore
-
             masks = MaskStore(opt.inconsistency_masks)
+            keys = [(folder, side, frame) for folder, frame, side in read_split(lines)]
+            missing = masks.missing(keys)
+            if missing:
+                raise ValueError(
+                    f"--inconsistency_masks {opt.inconsistency_masks}: no mask for {len(missing)} "
+                    f"of {len(keys)} training frames, e.g. {missing[0]} (run train.make_masks "
+                    "on this split)"
+                )
         frames = sorted(set(opt.frame_ids) | set(self.matching_ids), reverse=True)
         if opt.dataset == "cityscapes_preprocessed":
             return CityscapesTripletDataset(opt.data_path, lines, opt.height, opt.width,
