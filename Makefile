@@ -13,7 +13,7 @@ READ_REQUIREMENTS := import tomllib; p = tomllib.load(open("pyproject.toml", "rb
 	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev") \
 	for r in p["optional-dependencies"][k]]))
 
-.PHONY: all setup build test demo bench lint format clean
+.PHONY: all setup build test demo reproduce bench lint format clean
 
 all: test
 
@@ -40,8 +40,14 @@ build: $(BUILD_STAMP)
 test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
 
+# The paper's four stages on synthetic data (generated if missing), with a
+# report: a short run, about 8 minutes on 2 cores.
 demo: $(BUILD_STAMP)
-	$(PY) -m train.demo
+	$(PY) -m train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
+
+# The same with longer schedules and the ablation (Table 4): about 2 hours on 2 cores.
+reproduce: $(BUILD_STAMP)
+	$(PY) -m train.pipeline --preset full --data_path data/full --log_dir runs/full
 
 bench: $(BUILD_STAMP)
 	$(PY) benchmarks/costvolume.py

@@ -1,0 +1,234 @@
+"""``python -m train.pipeline`` end to end at a tiny size: the four stages on
+generated data, report.json equal to ``train.evaluate`` of the stage folders,
+one figure per test sequence; a second run skips every stage, a deleted
+marker redoes only its stage, an interrupted stage resumes; the full preset's
+ablation runs get their switches and initialisation, and its Table-4
+analogue is written."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
+from train import pipeline
+from train.checkpoint import load_networks
+from train.evaluate import evaluate, load_test_set
+from train.logging import read_metrics
+
+# 3 drives of 6 frames: 4 train, 4 val and 4 test lines; 2 steps an epoch.
+TINY = {
+    **pipeline.PRESETS["demo"],
+    "name": "tiny",
+    "data": {"sequences": 3, "frames": 6, "width": 96, "height": 64, "static": 3, "moving": 2,
+             "seed": 0},
+    "height": 64, "width": 96, "batch_size": 2, "num_depth_bins": 8, "num_val_images": 0,
+    "log_frequency": 1,
+    # The four stages and one of the ablation's runs, the one without masks.
+    "stages": ["teacher", "inconsistent", "masks", "final", "baseline"],
+    "steps": {"teacher": 2, "inconsistent": 2, "final": 2, "baseline": 2},
+}  # fmt: skip
+STAGES = ("teacher", "inconsistent", "masks", "final", "baseline")
+TRAINED = ("teacher", "inconsistent", "final", "baseline")
+NETWORKS = {"teacher": "mono", "inconsistent": "multi", "final": "multi", "final_teacher": "mono",
+            "baseline": "multi"}  # fmt: skip
+
+
+def markers(log_dir: Path) -> dict:
+    return {s: json.loads((log_dir / s / pipeline.MARKER).read_text()) for s in STAGES}
+
+
+def steps_logged(run_dir: Path) -> list[int]:
+    return [line["step"] for line in read_metrics(run_dir)]
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipeline")
+    data, log_dir = root / "data", root / "runs"
+    report = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    return data, log_dir, report
+
+
+def test_report_holds_every_stage_and_table(run):
+    data, log_dir, report = run
+    saved = json.loads((log_dir / "report.json").read_text())
+    assert saved == json.loads(json.dumps(report))
+    for key in NETWORKS:
+        for prefix in ("", "static_", "dynamic_"):
+            values = [saved[key][prefix + name] for name in METRIC_NAMES]
+            assert all(isinstance(v, float) and np.isfinite(v) for v in values), (key, prefix)
+            assert saved[key][prefix + "images"] == 4
+    for name in ("mi", "manydepth"):
+        assert set(saved["mask_quality"][name]) == {"precision", "recall", "iou"}
+        assert all(0 <= v <= 1 for v in saved["mask_quality"][name].values())
+    quality = json.loads((log_dir / "masks" / "mask_quality.json").read_text())
+    assert saved["mask_quality"]["mi"]["iou"] == quality["mi"]["iou"]
+    assert list(saved["stage_seconds"]) == ["data", *STAGES]
+    assert all(saved["stage_seconds"][s] > 0 for s in STAGES)
+    assert saved["preset"] == "tiny" and saved["schedule"]["final"]["steps"] == 2
+    assert "pose_encoder pose" in saved["initialisation"]
+    for stage in TRAINED:
+        assert steps_logged(log_dir / stage) == [1, 2]
+        assert not (log_dir / stage / "resume.pt").exists()
+    text = (log_dir / "report.md").read_text()
+    for title in ("full image", "static regions", "dynamic regions", "Mask quality", "Stage times"):
+        assert title in text
+    assert "Table 4" not in text  # only with the whole ablation
+    opt = json.loads((pipeline.weights_folder(log_dir / "baseline") / "opt.json").read_text())
+    assert opt["no_inconsistency_mask"] and opt["no_robust_mask"] and opt["recipe"] == "final"
+    assert opt["inconsistency_masks"] is None and opt["mono_weights_folder"].endswith("weights_0")
+    row = next(line for line in text.splitlines() if line.startswith("| final, stage 4"))
+    assert row.split("|")[2].strip() == f"{saved['final']['abs_rel']:.3f}"
+
+
+def test_report_numbers_are_those_of_evaluate(run):
+    data, log_dir, report = run
+    test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
+    for key, mode in NETWORKS.items():
+        stage = "final" if key == "final_teacher" else key
+        nets = load_networks(pipeline.weights_folder(log_dir / stage))
+        expected = evaluate(nets, test_set, mode=mode)
+        for name in METRIC_NAMES:
+            for prefix in ("", "static_", "dynamic_"):
+                assert report[key][prefix + name] == pytest.approx(expected[prefix + name]), key
+    # The constant map: ones, median-scaled, evaluated by the metrics module itself.
+    gts = [test_set.gt_depths[i] for i in range(len(test_set.gt_depths))]
+    expected = evaluate_dataset(gts, [np.ones_like(gt) for gt in gts], crop=None)
+    for name in METRIC_NAMES:
+        assert report["constant_depth"][name] == pytest.approx(expected[name])
+    # The networks beat nothing at 2 steps, but they differ from each other.
+    assert report["teacher"]["abs_rel"] != report["final"]["abs_rel"]
+
+
+def test_one_figure_per_test_sequence(run):
+    data, log_dir, report = run
+    lines = (data / "splits" / "synthetic" / "test_files.txt").read_text().split("\n")
+    sequences = sorted({Path(line.split()[0]).name for line in lines if line.strip()})
+    figures = sorted((log_dir / "figures").glob("*.png"))
+    assert [f.stem for f in figures] == sequences
+    assert sorted(report["figures"]) == [str(f) for f in figures]
+    with Image.open(figures[0]) as image:
+        # six tiles (image, truth, teacher, final, M_i, motion) of 2 x 64 rows
+        assert image.size == (192, 6 * 128)
+
+
+def test_reruns_skip_redo_and_resume(run, monkeypatch):
+    data, log_dir, report = run
+    before = markers(log_dir)
+    # A second run trains nothing.
+    again = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    assert markers(log_dir) == before
+    assert again["stage_seconds"] == report["stage_seconds"]
+    assert steps_logged(log_dir / "final") == [1, 2]
+    # Another schedule is refused, not mixed into the report.
+    with pytest.raises(RuntimeError, match="another schedule"):
+        pipeline.run_pipeline(data, log_dir, TINY, threads=1, steps_scale=2.0)
+    # Deleting a marker redoes that stage only.
+    (log_dir / "final" / pipeline.MARKER).unlink()
+    redone = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    after = markers(log_dir)
+    others = [s for s in STAGES if s != "final"]
+    assert {s: after[s]["id"] for s in others} == {s: before[s]["id"] for s in others}
+    assert after["final"]["id"] != before["final"]["id"] and not after["final"]["resumed"]
+    assert steps_logged(log_dir / "final") == [1, 2]
+    assert redone["stage_seconds"]["teacher"] == report["stage_seconds"]["teacher"]
+    assert redone["stage_seconds"]["final"] != report["stage_seconds"]["final"]
+
+    # An interrupted stage resumes: the trainer stops after step 1 as on SIGINT.
+    (log_dir / "final" / pipeline.MARKER).unlink()
+    real_train = pipeline.train_main
+
+    def interrupted(argv):
+        argv = list(argv)
+        argv[argv.index("--max_steps") + 1] = "1"
+        real_train(argv)
+        raise SystemExit(130)
+
+    monkeypatch.setattr(pipeline, "train_main", interrupted)
+    started = time.time()
+    with pytest.raises(SystemExit):
+        pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    assert not (log_dir / "final" / pipeline.MARKER).exists()
+    assert (log_dir / "final" / "resume.pt").is_file()
+    monkeypatch.setattr(pipeline, "train_main", real_train)
+    resumed = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    final = markers(log_dir)["final"]
+    assert final["resumed"] and "--resume" in final["argv"]
+    assert steps_logged(log_dir / "final") == [1, 2]
+    assert resumed["resumed"] == ["final"]
+    assert 0 < resumed["stage_seconds"]["final"] <= time.time() - started
+    nets = load_networks(pipeline.weights_folder(log_dir / "final"))
+    test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
+    assert resumed["final"]["abs_rel"] == pytest.approx(evaluate(nets, test_set)["abs_rel"])
+
+
+def test_full_preset_ablation_runs(tmp_path):
+    for stage in ("teacher", "inconsistent"):
+        (tmp_path / stage / "models" / "weights_3").mkdir(parents=True)
+        (tmp_path / stage / "models" / "weights_12").mkdir(parents=True)
+    preset = pipeline.resolve_preset("full", steps_scale=0.1, max_steps_per_stage=100)
+    assert preset["steps"]["teacher"] == 90 and preset["steps"]["manydepth"] == 100
+    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 900  # not changed in place
+    system = {"threads": 1, "num_workers": 0, "device": None}
+    argv = {}
+    for stage in ("final", "baseline", "mi", "manydepth"):
+        schedule = pipeline.stage_schedule(preset, stage, train_lines=580)
+        argv[stage] = " ".join(pipeline.train_argv(stage, schedule, "D", tmp_path, system))
+    init = (
+        f"--mono_weights_folder {tmp_path}/teacher/models/weights_12 --load_weights_folder "
+        f"{tmp_path}/inconsistent/models/weights_12 --models_to_load pose_encoder pose"
+    )
+    masks = f"--inconsistency_masks {tmp_path}/masks"
+    for stage in ("final", "baseline", "mi"):
+        assert "--recipe final" in argv[stage] and init in argv[stage]
+        assert f"--model_name {stage}" in argv[stage]
+    assert masks in argv["final"] and "--no_" not in argv["final"]
+    assert argv["baseline"].endswith("--no_inconsistency_mask --no_robust_mask")
+    assert masks not in argv["baseline"]
+    assert masks in argv["mi"] and argv["mi"].endswith("--no_robust_mask")
+    assert "--recipe manydepth" in argv["manydepth"] and "weights_folder" not in argv["manydepth"]
+    assert "--freeze_teacher_step 75" in argv["manydepth"]  # 3/4 of its steps
+    # 580 lines / batch 4 = 145 steps an epoch: 55 steps are one epoch.
+    assert "--num_epochs 1 " in argv["final"] and "--max_steps 55 " in argv["final"]
+
+
+def test_table_4_analogue_lists_the_ablation_in_order():
+    metrics = {p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_",
+               "dynamic_")}  # fmt: skip
+    metrics.update(images=4, static_images=4, dynamic_images=3)
+    report = {key: dict(metrics) for key in pipeline.EVALUATED}
+    report["baseline"]["dynamic_abs_rel"] = 0.5
+    report.update(
+        preset="full", preset_definition=pipeline.PRESETS["full"], constant_depth=metrics,
+        initialisation=pipeline.INITIALISATION, resumed=["mi"], report_seconds=3.0,
+        mask_quality={"mi": {"precision": 0.5, "recall": 0.25, "iou": 0.2},
+                      "manydepth": {"precision": 0.1, "recall": 0.9, "iou": 0.1}},
+        stage_seconds={"data": 1.0, "teacher": 2.0, "mi": 4.0},
+    )  # fmt: skip
+    text = pipeline.report_markdown(report)
+    table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
+    rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]
+    assert [row[0].strip() for row in rows] == [
+        "method", "ManyDepth", "Baseline", "Baseline + M_i", "Baseline + M_i + M_r"
+    ]  # fmt: skip
+    assert rows[0][1:] == [" AbsRel ", " RMSE ", " RMSE log ", " δ<1.25 ", " δ<1.25² "]
+    assert rows[2][1].strip() == "0.500"  # dynamic AbsRel of the baseline
+    assert "| M_i (stage 3) | 0.500 | 0.250 | 0.200 |" in text
+    assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text
+    assert "short run" not in text  # the demo's note
+
+
+def test_command_line_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as error:
+        pipeline.main(["--data_path", str(tmp_path), "--log_dir", str(tmp_path),
+                       "--steps_scale", "0"])  # fmt: skip
+    assert error.value.code == 2
+    with pytest.raises(SystemExit) as error:
+        pipeline.main(["--data_path", str(tmp_path), "--log_dir", str(tmp_path), "--preset", "x"])
+    assert error.value.code == 2

@@ -1,0 +1,680 @@
+"""The paper's four stages in order, then the report:
+``python -m train.pipeline --data_path D --log_dir L --preset {demo,full}``.
+
+Stages, each the output folder under ``L`` it finishes::
+
+    data          D (train.synthetic) unless D already holds the synthetic split
+    teacher       L/teacher       stage 1: single-frame HRNet-18 teacher + pose net
+    inconsistent  L/inconsistent  stage 2: multi-frame network, distilled from stage 1
+    masks         L/masks         stage 3: M_i of every training frame (train.make_masks)
+    final         L/final         stage 4: Eq. 17 with the stage-3 masks
+    (--preset full only, the ablation from the same stages 1-3)
+    baseline      L/baseline      final without M_i and M_r
+    mi            L/mi            final without M_r (+ M_i)
+    manydepth     L/manydepth     ManyDepth's recipe from scratch
+
+Initialisation of stage 4 (and of baseline and mi): the teacher from stage 1
+(``--mono_weights_folder``), the pose net from stage 2 (``--load_weights_folder
+--models_to_load pose_encoder pose``), the multi-frame network fresh.
+ManyDepth's recipe is one run in ManyDepth, so it starts from scratch (no
+ImageNet weights here, as for every stage) and trains for as many steps as our
+final teacher has had (stage 1 + stage 4).
+
+A stage is finished when ``L/<stage>/.complete`` exists and was written with
+the same schedule and from the same inputs (the markers of the stages it
+reads); a finished stage is skipped. A stage that was interrupted resumes
+(``--resume`` for a training stage with a resume file short of its steps;
+``train.make_masks`` skips the drives it finished); its time counts the
+earlier attempt up to its last save. A stage made from an input stage that
+was redone, or whose marker is gone although it had ended, starts again from
+an empty folder: delete ``L/<stage>/.complete`` to redo a stage, and the
+stages that read it follow. A stage folder made or started with another
+schedule or other data is refused (use another ``--log_dir``), so that one
+report never mixes schedules.
+
+A finished training stage keeps its weights folder, metrics.jsonl, previews
+and TensorBoard events; its resume files (~2/3 of its size, 0.5-1 GB) are
+deleted. ``L/data.json`` records the data's generation (seconds, settings)
+and the sha256 of its split files, which every stage's marker names.
+
+Every run then evaluates each stage's networks on the test split (full image,
+static and dynamic regions from the synthetic data's motion masks), and
+writes ``L/report.json``, ``L/report.md`` and ``L/figures/<sequence>.png``.
+
+``--steps_scale`` / ``--max_steps_per_stage`` shorten the schedules (tests,
+smoke runs); ``--threads`` defaults to the cores but one (see
+:func:`default_threads`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from mfdgeo.io import write_atomic, write_text_atomic
+from mfdgeo.masks import depth_inconsistency_mask
+from mfdgeo.metrics import METRIC_NAMES
+
+from . import checkpoint, make_masks, synthetic
+from .evaluate import evaluate, load_test_set, score
+from .logging import preview_panel
+from .networks import predict_depth
+from .train import main as train_main
+
+SPLIT = "synthetic"
+SPLIT_FILES = ("train_files.txt", "val_files.txt", "test_files.txt")
+MARKER, STARTED = ".complete", ".started.json"
+TRAINING_STAGES = ("teacher", "inconsistent", "final", "baseline", "mi", "manydepth")
+# The stages each stage reads (besides the data).
+INPUTS = {
+    "teacher": (),
+    "inconsistent": ("teacher",),
+    "masks": ("teacher", "inconsistent"),
+    "final": ("teacher", "inconsistent", "masks"),
+    "baseline": ("teacher", "inconsistent"),
+    "mi": ("teacher", "inconsistent", "masks"),
+    "manydepth": (),
+}
+# The networks of the report: (stage, evaluation mode).
+EVALUATED = {
+    "teacher": ("teacher", "mono"),
+    "inconsistent": ("inconsistent", "multi"),
+    "final": ("final", "multi"),
+    "final_teacher": ("final", "mono"),
+    "baseline": ("baseline", "multi"),
+    "mi": ("mi", "multi"),
+    "manydepth": ("manydepth", "multi"),
+}
+LABELS = {
+    "constant_depth": "constant depth (median-scaled)",
+    "teacher": "teacher, stage 1 (single frame)",
+    "inconsistent": "inconsistent, stage 2 (D_i)",
+    "final": "final, stage 4 (M_i + M_r)",
+    "final_teacher": "final's teacher, stage 4 (single frame)",
+    "baseline": "baseline (no M_i, no M_r)",
+    "mi": "baseline + M_i",
+    "manydepth": "ManyDepth's recipe",
+}
+INITIALISATION = (
+    "Stage 4 (final, and the ablation's baseline and mi) starts from the stage-1 teacher "
+    "(--mono_weights_folder teacher), the stage-2 pose net (--load_weights_folder inconsistent "
+    "--models_to_load pose_encoder pose) and a fresh multi-frame network; stage 2 starts from "
+    "the stage-1 teacher (frozen) and pose net; ManyDepth's recipe starts from scratch and "
+    "trains for stage 1 + stage 4 steps. No stage uses ImageNet weights."
+)
+DEMO_NOTE = (
+    "The demo is a short run at a small size: its numbers show that the pipeline works, not the "
+    "paper's results. `make reproduce` (python -m train.pipeline --preset full --data_path "
+    "data/full --log_dir runs/full) trains longer and adds the ablation (the Table-4 analogue)."
+)
+
+# Schedules. Steps are per stage; epochs follow from the train split's size
+# (--num_epochs = steps / steps per epoch, rounded up). The LR drops x0.1
+# after 3/4 of the epochs (the paper: 15 of 20) and ManyDepth's freeze of
+# teacher and pose net (its epoch 15 of 20) is at 3/4 of the steps, for the
+# recipes that freeze (inconsistent, manydepth); the final recipe never
+# freezes (the paper on KITTI).
+#
+# demo, measured twice on this project's 2-core machine (otherwise idle, 1
+# torch thread): 7 min 40 s and 8 min 0 s in all (`time python -m
+# train.pipeline --preset demo ...`) -- data 7-8 s, teacher 158-163 s (1.05
+# s a step), inconsistent 107-115 s (1.1), masks 11 s, final 166-170 s (1.66),
+# report and figures 9 s. A second run, which skips every stage, takes 13 s.
+# full, not measured: from the demo's step times, 1.05 T + 1.1 I + 1.66 F x 3
+# (final, baseline, mi) + 1.2 (T + F) (manydepth) = ~6100 s of training for
+# T = 900, I = 600, F = 550, plus ~3 min of data, masks, validation and
+# report: ~1 h 45 min on the same machine.
+PRESETS = {
+    "demo": {
+        "name": "demo",
+        "data": {"sequences": 6, "frames": 30, "width": 192, "height": 64,
+                 "static": 6, "moving": 3, "seed": 0},
+        "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
+        "learning_rate": 1e-4, "num_val_images": 8, "log_frequency": 10, "seed": 0,
+        "stages": ["teacher", "inconsistent", "masks", "final"],
+        "steps": {"teacher": 150, "inconsistent": 100, "final": 100},
+        "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
+    },
+    "full": {
+        "name": "full",
+        "data": {"sequences": 12, "frames": 60, "width": 192, "height": 64,
+                 "static": 6, "moving": 3, "seed": 0},
+        "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
+        "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
+        "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth"],
+        # manydepth: teacher + final steps, the updates our final teacher has had.
+        "steps": {"teacher": 900, "inconsistent": 600, "final": 550, "baseline": 550,
+                  "mi": 550, "manydepth": 1450},
+        "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
+    },
+}  # fmt: skip
+
+
+# --- schedules ------------------------------------------------------------------
+
+
+def resolve_preset(preset, steps_scale: float = 1.0, max_steps_per_stage: int | None = None):
+    """A deep copy of ``preset`` (a name of PRESETS or a dict of its form)
+    with every stage's steps scaled by ``steps_scale`` (at least 1) and
+    capped at ``max_steps_per_stage``."""
+    if isinstance(preset, str):
+        if preset not in PRESETS:
+            raise ValueError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+        preset = PRESETS[preset]
+    preset = copy.deepcopy(preset)
+    for stage, steps in preset["steps"].items():
+        steps = max(1, int(round(steps * steps_scale)))
+        if max_steps_per_stage is not None:
+            steps = min(steps, max_steps_per_stage)
+        preset["steps"][stage] = steps
+    unknown = [s for s in preset["stages"] if s not in INPUTS]
+    if unknown or preset["stages"][:4] != ["teacher", "inconsistent", "masks", "final"]:
+        raise ValueError(f"a preset's stages start with the paper's four, got {preset['stages']}")
+    return preset
+
+
+def stage_schedule(preset: dict, stage: str, train_lines: int) -> dict:
+    """What a stage is run with, besides paths: compared on a rerun."""
+    if stage == "masks":
+        return {"height": preset["height"], "width": preset["width"]}
+    steps = preset["steps"][stage]
+    per_epoch = max(1, train_lines // preset["batch_size"])
+    epochs = max(1, math.ceil(steps / per_epoch))
+    schedule = {
+        "recipe": {"baseline": "final", "mi": "final"}.get(stage, stage),
+        "steps": steps,
+        "num_epochs": epochs,
+        "scheduler_step_size": max(1, int(preset["lr_drop_fraction"] * epochs)),
+        **{k: preset[k] for k in ("height", "width", "batch_size", "num_depth_bins",
+                                  "learning_rate", "num_val_images", "log_frequency", "seed")},
+    }  # fmt: skip
+    if stage in ("inconsistent", "manydepth"):
+        schedule["freeze_teacher_step"] = max(1, int(preset["freeze_fraction"] * steps))
+    schedule["switches"] = {
+        "baseline": ["--no_inconsistency_mask", "--no_robust_mask"], "mi": ["--no_robust_mask"]
+    }.get(stage, [])  # fmt: skip
+    return schedule
+
+
+def weights_folder(run_dir) -> Path:
+    """The last ``models/weights_{epoch}`` of a run."""
+    folders = [p for p in (Path(run_dir) / "models").glob("weights_*") if p.name[8:].isdigit()]
+    if not folders:
+        raise FileNotFoundError(f"{run_dir} holds no models/weights_{{epoch}} folder")
+    return max(folders, key=lambda p: int(p.name[8:]))
+
+
+def train_argv(stage: str, schedule: dict, data_path, log_dir, system: dict) -> list[str]:
+    """The ``python -m train.train`` command line of a training stage."""
+    log_dir = Path(log_dir)
+    s = schedule
+    argv = [
+        "--dataset", "synthetic", "--split", SPLIT, "--data_path", str(data_path),
+        "--log_dir", str(log_dir), "--model_name", stage, "--recipe", s["recipe"],
+        "--height", str(s["height"]), "--width", str(s["width"]),
+        "--batch_size", str(s["batch_size"]), "--num_depth_bins", str(s["num_depth_bins"]),
+        "--learning_rate", str(s["learning_rate"]), "--num_epochs", str(s["num_epochs"]),
+        "--scheduler_step_size", str(s["scheduler_step_size"]), "--max_steps", str(s["steps"]),
+        "--save_frequency", str(s["num_epochs"]), "--log_frequency", str(s["log_frequency"]),
+        "--num_val_images", str(s["num_val_images"]), "--pytorch_random_seed", str(s["seed"]),
+        "--num_workers", str(system["num_workers"]),
+    ]  # fmt: skip
+    if system.get("threads"):
+        argv += ["--threads", str(system["threads"])]
+    if system.get("device"):
+        argv += ["--device", system["device"]]
+    if "freeze_teacher_step" in s:
+        argv += ["--freeze_teacher_epoch", "-1", "--freeze_teacher_step",
+                 str(s["freeze_teacher_step"])]  # fmt: skip
+    teacher = str(weights_folder(log_dir / "teacher")) if stage != "teacher" else None
+    if stage == "inconsistent":
+        argv += ["--mono_weights_folder", teacher]
+    if s["recipe"] == "final":
+        argv += ["--mono_weights_folder", teacher,
+                 "--load_weights_folder", str(weights_folder(log_dir / "inconsistent")),
+                 "--models_to_load", "pose_encoder", "pose"]  # fmt: skip
+        if "--no_inconsistency_mask" not in s["switches"]:
+            argv += ["--inconsistency_masks", str(log_dir / "masks")]
+    return argv + list(s["switches"])
+
+
+def masks_argv(schedule: dict, data_path, log_dir, system: dict) -> list[str]:
+    log_dir = Path(log_dir)
+    argv = [
+        "--teacher_folder", str(weights_folder(log_dir / "teacher")),
+        "--inconsistent_folder", str(weights_folder(log_dir / "inconsistent")),
+        "--data_path", str(data_path), "--split", SPLIT, "--dataset", "synthetic",
+        "--out", str(log_dir / "masks"), "--height", str(schedule["height"]),
+        "--width", str(schedule["width"]), "--num_workers", str(system["num_workers"]),
+    ]  # fmt: skip
+    if system.get("device"):
+        argv += ["--device", system["device"]]
+    return argv
+
+
+# --- markers --------------------------------------------------------------------
+
+
+def _read_json(path) -> dict | None:
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path, record: dict) -> None:
+    write_text_atomic(path, json.dumps(record, indent=2, default=str) + "\n")
+
+
+def split_digest(data_path) -> str:
+    """sha256 of the split files: the identity of the data the stages read."""
+    digest = hashlib.sha256()
+    for name in SPLIT_FILES:
+        digest.update((Path(data_path) / "splits" / SPLIT / name).read_bytes())
+    return digest.hexdigest()
+
+
+def stage_inputs(log_dir, stage: str, data_id: str) -> dict:
+    """{"data": ..., input stage: its marker's id} of ``stage``."""
+    inputs = {"data": data_id}
+    for name in INPUTS[stage]:
+        marker = _read_json(Path(log_dir) / name / MARKER)
+        inputs[name] = None if marker is None else marker.get("id")
+    return inputs
+
+
+def stage_status(folder: Path, wanted: dict) -> str:
+    """ "complete", "resume" (interrupted, same schedule and inputs), "fresh"
+    (nothing, or made from other inputs, or its marker deleted) or
+    "conflict" (made or started with another schedule or other data)."""
+    marker = _read_json(folder / MARKER)
+    started = _read_json(folder / STARTED)
+    record = marker if marker is not None else started
+    if record is None:
+        return "fresh"
+    same_data = record.get("inputs", {}).get("data") == wanted["inputs"]["data"]
+    if record.get("schedule") != wanted["schedule"] or not same_data:
+        return "conflict"
+    if record.get("inputs") != wanted["inputs"]:
+        return "fresh"
+    return "complete" if marker is not None else "resume"
+
+
+def _resume_step(run_dir: Path) -> int | None:
+    """The step of a run's resume file, None without a readable one."""
+    try:
+        return int(checkpoint.load_resume(run_dir)["step"])
+    except (FileNotFoundError, ValueError, KeyError):
+        return None
+
+
+# --- stages ---------------------------------------------------------------------
+
+
+def ensure_data(data_path, log_dir, preset: dict) -> dict:
+    """Generates the synthetic data unless ``data_path`` holds its split
+    (train.synthetic resumes an interrupted generation); returns the data
+    record ``L/data.json`` keeps (its seconds are those of the generation)."""
+    data_path, log_dir = Path(data_path), Path(log_dir)
+    record_path = log_dir / "data.json"
+    present = all((data_path / "splits" / SPLIT / n).is_file() for n in SPLIT_FILES)
+    seconds, generated = 0.0, False
+    if not present:
+        d = preset["data"]
+        print(f"-> data: generating {d['sequences']} sequences of {d['frames']} frames at "
+              f"{d['width']}x{d['height']} in {data_path}")  # fmt: skip
+        start = time.perf_counter()
+        synthetic.generate(
+            str(data_path), d["sequences"], d["frames"], d["width"], d["height"], d["static"],
+            d["moving"], d["seed"], workers=max(1, min(2, os.cpu_count() or 1)),
+        )  # fmt: skip
+        seconds, generated = time.perf_counter() - start, True
+    data_id = split_digest(data_path)
+    previous = _read_json(record_path)
+    if not generated and previous is not None and previous.get("id") == data_id:
+        return previous
+    record = {
+        "id": data_id,
+        "seconds": seconds,
+        "generated": generated,
+        "data_path": str(data_path),
+        "generator": preset["data"] if generated else None,
+    }
+    if not generated:
+        print(f"-> data: using {data_path / 'splits' / SPLIT}")
+    log_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(record_path, record)
+    return record
+
+
+def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system: dict) -> dict:
+    """Runs ``stage`` unless it is finished; returns its marker."""
+    log_dir = Path(log_dir)
+    folder = log_dir / stage
+    lines = (Path(data_path) / "splits" / SPLIT / "train_files.txt").read_text().splitlines()
+    schedule = stage_schedule(preset, stage, sum(1 for line in lines if line.strip()))
+    wanted = {"schedule": schedule, "inputs": stage_inputs(log_dir, stage, data_id)}
+    missing = [name for name, value in wanted["inputs"].items() if value is None]
+    if missing:
+        raise RuntimeError(f"stage {stage} needs the finished stages {missing}")
+    status = stage_status(folder, wanted)
+    if status == "conflict":
+        raise RuntimeError(
+            f"{folder} was made with another schedule or other data than this run's "
+            f"({schedule}, data {data_path}): use another --log_dir, or delete {folder} to make "
+            "it again"
+        )
+    if status == "complete":
+        marker = _read_json(folder / MARKER)
+        print(f"-> {stage}: finished before ({marker['seconds']:.0f} s), skipped")
+        return marker
+    resume, previous_seconds = False, 0.0
+    if status == "resume" and stage in TRAINING_STAGES:
+        step = _resume_step(folder)
+        resume = step is not None and step < schedule["steps"]
+        status = "resume" if resume else "fresh"
+    elif status == "resume":  # make_masks resumes, unless it had finished (marker deleted)
+        summary = _read_json(folder / make_masks.SUMMARY) or {}
+        status = "fresh" if summary.get("complete") else "resume"
+    if status == "resume":
+        started = _read_json(folder / STARTED)
+        # An earlier attempt's work is counted up to its last save.
+        saved = [p.stat().st_mtime for p in (folder / checkpoint.RESUME, folder) if p.exists()]
+        previous_seconds = started.get("previous_seconds", 0.0) + max(
+            0.0, max(saved) - started["attempt_started"]
+        )
+    elif folder.exists():
+        print(f"-> {stage}: {folder} is not a finished stage of this schedule: starting it again")
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    _write_json(folder / STARTED, {**wanted, "attempt_started": time.time(),
+                                   "previous_seconds": previous_seconds})  # fmt: skip
+    if stage == "masks":
+        argv = masks_argv(schedule, data_path, log_dir, system)
+        print(f"-> {stage}: python -m train.make_masks {' '.join(argv)}")
+        start = time.perf_counter()
+        make_masks.main(argv)
+    else:
+        argv = train_argv(stage, schedule, data_path, log_dir, system)
+        if resume:
+            argv.append("--resume")
+        print(f"-> {stage}: python -m train.train {' '.join(argv)}")
+        start = time.perf_counter()
+        train_main(argv)
+    seconds = previous_seconds + time.perf_counter() - start
+    outputs = str(folder if stage == "masks" else weights_folder(folder))
+    marker = {
+        **wanted,
+        "id": uuid.uuid4().hex,
+        "seconds": seconds,
+        "resumed": status == "resume",
+        "finished": time.time(),
+        "output": outputs,
+        "argv": argv,
+    }
+    _write_json(folder / MARKER, marker)
+    for name in (checkpoint.RESUME, checkpoint.PREVIOUS_RESUME):  # a finished run needs none
+        (folder / name).unlink(missing_ok=True)
+    print(f"-> {stage}: finished in {seconds:.0f} s")
+    return marker
+
+
+# --- the report -----------------------------------------------------------------
+
+
+def evaluate_stage(log_dir, data_path, stage: str, mode: str, test_sets: dict, device) -> dict:
+    """``train.evaluate.evaluate`` of a stage's last weights folder on the
+    test split (``test_sets`` caches one per resolution)."""
+    nets = checkpoint.load_networks(weights_folder(Path(log_dir) / stage), device)
+    key = (nets.height, nets.width)
+    if key not in test_sets:
+        test_sets[key] = load_test_set(data_path, SPLIT, *key, frames=(0, -1))
+    return evaluate(nets, test_sets[key], mode=mode, device=device)
+
+
+def constant_depth(test_set) -> dict:
+    """The metrics of a constant depth map (ones), median-scaled to each
+    image's ground truth: the floor any depth network must beat."""
+    gts = [test_set.gt_depths[i] for i in range(len(test_set.gt_depths))]
+    return score(gts, [np.ones_like(gt) for gt in gts], test_set.dynamic_masks, crop=test_set.crop)
+
+
+def _middle_frames(entries) -> dict:
+    """{sequence folder: index of its middle test line}."""
+    by_folder = {}
+    for index, (folder, frame, _side) in enumerate(entries):
+        by_folder.setdefault(folder, []).append((frame, index))
+    return {f: sorted(rows)[len(rows) // 2][1] for f, rows in sorted(by_folder.items())}
+
+
+@torch.no_grad()
+def write_figures(log_dir, data_path, device) -> list[str]:
+    """One PNG per test sequence (its middle frame): the image, the ground
+    truth, the teacher's (stage 1) and the final network's (stage 4) depth,
+    M_i of stages 2 and 1 on this frame, and the true motion mask."""
+    log_dir = Path(log_dir)
+    nets = {s: checkpoint.load_networks(weights_folder(log_dir / s), device)
+            for s in ("teacher", "inconsistent", "final")}  # fmt: skip
+    h, w = nets["final"].height, nets["final"].width
+    test_set = load_test_set(data_path, SPLIT, h, w, frames=(0, -1))
+    folder = log_dir / "figures"
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for sequence, index in _middle_frames(test_set.dataset.entries).items():
+        sample = test_set.dataset[index]
+        image = sample[("color", 0, 0)][None].to(device)
+        K = sample[("K", 0)][None].to(device)
+        previous = {-1: sample[("color", -1, 0)][None].to(device)}
+        d_c = predict_depth(nets["teacher"], image, K, mode="mono")["depth"]
+        d_i = predict_depth(nets["inconsistent"], image, K, previous)["depth"]
+        d_f = predict_depth(nets["final"], image, K, previous)["depth"]
+        m_i = depth_inconsistency_mask(d_i.cpu(), d_c.cpu(), K[:, :3, :3].cpu()).inconsistent
+        gt = test_set.gt_depths[index]
+        scale = max(1, math.ceil(max(gt.shape[0], 128) / h))
+        shown = F.interpolate(image.cpu(), scale_factor=scale, mode="bilinear", align_corners=False)
+        depths = {"ground truth": gt, "teacher (stage 1)": d_c[0, 0].cpu(),
+                  "final (stage 4)": d_f[0, 0].cpu()}  # fmt: skip
+        masks = {"M_i (stages 2, 1)": m_i[0, 0]}
+        if test_set.dynamic_masks is not None:
+            masks["motion (ground truth)"] = test_set.dynamic_masks[index]
+        panel = preview_panel(shown[0], depths, masks)
+        path = folder / f"{Path(sequence).name}.png"
+        write_atomic(path, lambda handle, p=panel: Image.fromarray(p).save(handle, format="PNG"))
+        written.append(str(path))
+    return written
+
+
+def _row(label: str, results: dict, prefix: str, names=METRIC_NAMES) -> str:
+    values = [results.get(prefix + n) for n in names]
+    cells = " | ".join("-" if v is None else f"{v:.3f}" for v in values)
+    return f"| {label} | {cells} |"
+
+
+HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSE log",
+           "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}  # fmt: skip
+
+
+def _table(rows: list[str], names=METRIC_NAMES, first: str = "network") -> list[str]:
+    header = f"| {first} | " + " | ".join(HEADERS[n] for n in names) + " |"
+    return [header, "|" + "---|" * (len(names) + 1), *rows]
+
+
+def report_markdown(report: dict) -> str:
+    """The paper-style tables of ``report`` (report.json's content)."""
+    networks = ["constant_depth"] + [k for k in EVALUATED if k in report]
+    lines = [f"# mfdgeo pipeline report: preset {report['preset']}", ""]
+    if report["preset"] == "demo":
+        lines += [DEMO_NOTE, ""]
+    p = report["preset_definition"]
+    steps = ", ".join(f"{k} {v}" for k, v in p["steps"].items() if k in p["stages"])
+    lines += [
+        f"Schedule: {p['width']}x{p['height']}, batch {p['batch_size']}, "
+        f"{p['num_depth_bins']} depth bins, steps: {steps}.",
+        "",
+        f"Initialisation: {report['initialisation']}",
+        "",
+        "Constant depth: a map of ones, median-scaled like every network (per image and "
+        "region): what a network must beat.",
+        "",
+    ]
+    regions = (("", "full image"), ("static_", "static regions"), ("dynamic_", "dynamic regions"))
+    for prefix, title in regions:
+        test = report["final"].get(prefix + "images")
+        lines += [f"## Test split, {title} ({test} images)", ""]
+        rows = [_row(LABELS[k], report[k], prefix) for k in networks]
+        lines += [*_table(rows), ""]
+    quality = report["mask_quality"]
+    lines += [
+        "## Mask quality on the training frames (pooled over pixels, against the motion masks)",
+        "",
+        "| mask | precision | recall | IoU |",
+        "|---|---|---|---|",
+    ]
+    for key, label in (("mi", "M_i (stage 3)"), ("manydepth", "ManyDepth's inconsistency mask")):
+        q = quality[key]
+        lines.append(f"| {label} | {q['precision']:.3f} | {q['recall']:.3f} | {q['iou']:.3f} |")
+    lines.append("")
+    if all(k in report for k in ("manydepth", "baseline", "mi")):
+        names = ("abs_rel", "rmse", "rmse_log", "a1", "a2")
+        rows = [
+            _row(label, report[key], "dynamic_", names)
+            for key, label in (("manydepth", "ManyDepth"), ("baseline", "Baseline"),
+                               ("mi", "Baseline + M_i"), ("final", "Baseline + M_i + M_r"))
+        ]  # fmt: skip
+        lines += ["## Table 4 analogue: dynamic regions of the test split", ""]
+        lines += [*_table(rows, names, "method"), ""]
+    lines += ["## Stage times", "", "| stage | seconds |", "|---|---|"]
+    for stage, seconds in report["stage_seconds"].items():
+        resumed = " (resumed)" if stage in report["resumed"] else ""
+        lines.append(f"| {stage}{resumed} | {seconds:.0f} |")
+    total = sum(report["stage_seconds"].values())
+    lines += [f"| total | {total:.0f} |", "",
+              f"Report and figures: {report['report_seconds']:.0f} s.", ""]  # fmt: skip
+    return "\n".join(lines)
+
+
+def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, device) -> dict:
+    log_dir = Path(log_dir)
+    start = time.perf_counter()
+    test_sets = {}
+    report = {"preset": preset["name"]}
+    for key, (stage, mode) in EVALUATED.items():
+        if stage in markers:
+            print(f"-> evaluating {key} ({stage}, {mode}) on the test split")
+            report[key] = evaluate_stage(log_dir, data_path, stage, mode, test_sets, device)
+    report["constant_depth"] = constant_depth(next(iter(test_sets.values())))
+    quality = _read_json(log_dir / "masks" / make_masks.QUALITY)
+    if quality is None:
+        raise FileNotFoundError(f"missing {log_dir / 'masks' / make_masks.QUALITY}")
+    report["mask_quality"] = {
+        k: {m: quality[k][m] for m in ("precision", "recall", "iou")} for k in ("mi", "manydepth")
+    }
+    report["stage_seconds"] = {"data": data["seconds"]}
+    report["stage_seconds"].update({s: m["seconds"] for s, m in markers.items()})
+    report["resumed"] = [s for s, m in markers.items() if m.get("resumed")]
+    report["schedule"] = {s: m["schedule"] for s, m in markers.items()}
+    report["preset_definition"] = preset
+    report["initialisation"] = INITIALISATION
+    report["weights"] = {s: m["output"] for s, m in markers.items()}
+    report["data"] = data
+    report["figures"] = write_figures(log_dir, data_path, device)
+    report["report_seconds"] = time.perf_counter() - start
+    _write_json(log_dir / "report.json", report)
+    write_text_atomic(log_dir / "report.md", report_markdown(report))
+    return report
+
+
+# --- the pipeline ---------------------------------------------------------------
+
+
+def run_pipeline(
+    data_path, log_dir, preset="demo", *, steps_scale: float = 1.0,
+    max_steps_per_stage: int | None = None, threads: int | None = None, num_workers: int = 0,
+    device: str | None = None,
+) -> dict:  # fmt: skip
+    """Runs the preset's stages (skipping finished ones), evaluates and
+    writes the report; returns report.json's content. ``preset`` is a name
+    of PRESETS or a dict of the same form."""
+    preset = resolve_preset(preset, steps_scale, max_steps_per_stage)
+    log_dir = Path(log_dir)
+    log_dir.mkdir(parents=True, exist_ok=True)
+    threads = default_threads() if threads is None else threads
+    system = {"threads": threads, "num_workers": num_workers, "device": device}
+    data = ensure_data(data_path, log_dir, preset)
+    markers = {}
+    for stage in preset["stages"]:
+        markers[stage] = run_stage(stage, preset, data_path, log_dir, data["id"], system)
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    return write_report(log_dir, data_path, preset, markers, data, device)
+
+
+def default_threads() -> int:
+    """All cores but one. On a 2-core machine that another process also
+    uses, 2 OpenMP threads made a training step 10-50x slower than 1 thread
+    (each parallel region waits for the descheduled thread); 1 thread was
+    1.3x slower than 2 on an idle machine."""
+    return max(1, (os.cpu_count() or 1) - 1)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m train.pipeline",
+        description="The paper's four stages (and, with --preset full, the ablation), then "
+        "the report.",
+    )
+    p.add_argument("--data_path", required=True, help="synthetic data (generated if missing)")
+    p.add_argument("--log_dir", required=True, help="stage folders, report and figures")
+    p.add_argument("--preset", choices=sorted(PRESETS), default="demo")
+    p.add_argument("--steps_scale", type=float, default=1.0, help="scales every stage's steps")
+    p.add_argument("--max_steps_per_stage", type=int, default=None, help="caps them")
+    p.add_argument(
+        "--threads", type=int, default=default_threads(), help="torch threads (default: cores - 1)"
+    )
+    p.add_argument("--num_workers", type=int, default=0, help="data loader processes")
+    p.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    return p
+
+
+def main(argv=None) -> dict:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.steps_scale <= 0 or (args.max_steps_per_stage is not None
+                                 and args.max_steps_per_stage < 1):  # fmt: skip
+        parser.error("--steps_scale must be > 0 and --max_steps_per_stage >= 1")
+    start = time.perf_counter()
+    try:
+        report = run_pipeline(
+            args.data_path, args.log_dir, args.preset, steps_scale=args.steps_scale,
+            max_steps_per_stage=args.max_steps_per_stage, threads=args.threads,
+            num_workers=args.num_workers, device=args.device,
+        )  # fmt: skip
+    except (RuntimeError, FileNotFoundError, ValueError) as error:
+        parser.exit(1, f"{parser.prog}: error: {error}\n")
+    log_dir = Path(args.log_dir)
+    print()
+    print((log_dir / "report.md").read_text())
+    print(f"-> report: {log_dir / 'report.json'}, {log_dir / 'report.md'}")
+    print("-> figures: " + ", ".join(report["figures"]))
+    print(f"-> this run took {time.perf_counter() - start:.0f} s")
+    if args.preset == "demo":
+        print(DEMO_NOTE)
+    sys.stdout.flush()
+    return report
+
+
+if __name__ == "__main__":
+    main()
