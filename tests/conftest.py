@@ -1,4 +1,5 @@
 import os
+import shutil
 
 import pytest
 import torch
@@ -41,3 +42,23 @@ def threads():
     previous = torch.get_num_threads()
     yield torch.set_num_threads
     torch.set_num_threads(previous)
+
+
+@pytest.fixture(scope="module")
+def module_tmp(tmp_path_factory, request):
+    """``module_tmp(name)``: a new folder for a module's shared fixtures,
+    removed when the module's tests are done unless one of them failed.
+    Trained runs take 0.1-1 GB each and CI's disk is shared, so they must not
+    pile up until the session ends (passing tests' ``tmp_path`` folders go at
+    once: ``tmp_path_retention_policy``)."""
+    failed_before = request.session.testsfailed
+    made = []
+
+    def make(name: str):
+        made.append(tmp_path_factory.mktemp(name))
+        return made[-1]
+
+    yield make
+    if request.session.testsfailed == failed_before:
+        for folder in made:
+            shutil.rmtree(folder, ignore_errors=True)

@@ -20,8 +20,8 @@ H, W = 64, 208
 
 
 @pytest.fixture(scope="module")
-def dataset_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synthetic")
+def dataset_root(module_tmp):
+    root = module_tmp("synthetic")
     synthetic.generate(str(root), sequences=3, frames=6, width=W, height=H, seed=3, progress=False)
     return root
 

@@ -50,8 +50,8 @@ def random_networks(seed: int, **changes):
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synthetic")
+def data(module_tmp):
+    root = module_tmp("synthetic")
     # One drive (rendering is the slow part), its frames as the test split.
     generate(str(root), sequences=1, frames=6, width=W, height=H, progress=False)
     lines = "".join(f"{DRIVE} {f} l\n" for f in FRAMES)
@@ -60,10 +60,10 @@ def data(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def fused(tmp_path_factory):
+def fused(module_tmp):
     """This project's network (fusion, HRNet-18 teacher) and its weights folder."""
     nets = random_networks(1)
-    folder = tmp_path_factory.mktemp("fused")
+    folder = module_tmp("fused")
     save_weights(folder, nets, network_options())
     return nets, folder
 

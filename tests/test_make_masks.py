@@ -47,8 +47,8 @@ def _sharpen(nets, factor=20.0):
 
 
 @pytest.fixture(scope="module")
-def setup(tmp_path_factory):
-    root = tmp_path_factory.mktemp("make_masks")
+def setup(module_tmp):
+    root = module_tmp("make_masks")
     data = root / "data"
     generate(str(data), sequences=2, frames=6, width=RAW_W, height=RAW_H, progress=False)
     torch.manual_seed(0)

@@ -48,8 +48,8 @@ def steps_logged(run_dir: Path) -> list[int]:
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
-    root = tmp_path_factory.mktemp("pipeline")
+def run(module_tmp):
+    root = module_tmp("pipeline")
     data, log_dir = root / "data", root / "runs"
     report = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
     return data, log_dir, report

@@ -38,12 +38,12 @@ MOTORCYCLE_K = [
 
 
 @pytest.fixture(scope="module")
-def folders(tmp_path_factory):
+def folders(module_tmp):
     """One set of random weights written twice: by ``save_weights`` (a
     project checkpoint, with opt.json) and by ``save_manydepth`` (ManyDepth's
     folder: no opt.json, ManyDepth's matching rules when read)."""
     torch.manual_seed(1)
-    root = tmp_path_factory.mktemp("weights")
+    root = module_tmp("weights")
     nets = build_networks(OPTIONS)
     nets.min_depth_bin, nets.max_depth_bin = 1.0, 40.0
     save_weights(root / "project", nets, OPTIONS)
@@ -60,11 +60,11 @@ def loaded(folders):
 
 
 @pytest.fixture(scope="module")
-def motorcycle(tmp_path_factory):
+def motorcycle(module_tmp):
     from skimage.data import stereo_motorcycle
 
     left, right, _ = stereo_motorcycle()
-    root = tmp_path_factory.mktemp("motorcycle")
+    root = module_tmp("motorcycle")
     Image.fromarray(left).save(root / "left.png")
     Image.fromarray(right).save(root / "right.png")
     (root / "K.json").write_text(json.dumps(MOTORCYCLE_K))

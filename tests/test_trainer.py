@@ -34,34 +34,42 @@ TINY = ["--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--w
 
 
 @pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synthetic")
+def data(module_tmp):
+    root = module_tmp("synthetic")
     generate(str(root), sequences=3, frames=8, width=128, height=64, progress=False)
     return root  # 6 training lines: 3 batches of 2 per epoch
 
 
 @pytest.fixture(scope="module")
-def teacher_run(data, tmp_path_factory):
+def teacher_run(data, module_tmp):
     """A stage-1 teacher, for the recipes that start from one."""
-    log_dir = tmp_path_factory.mktemp("teacher")
+    log_dir = module_tmp("teacher")
     main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "t",
           "--recipe", "teacher", "--num_epochs", "1"])  # fmt: skip
+    drop_resume_files(log_dir / "t")
     return log_dir / "t" / "models" / "weights_0"
 
 
 @pytest.fixture(scope="module")
-def stage_3(data, teacher_run, tmp_path_factory):
+def stage_3(data, teacher_run, module_tmp):
     """A stage-2 network from the teacher, and stage 3's masks of both."""
-    log_dir = tmp_path_factory.mktemp("stage2")
+    log_dir = module_tmp("stage2")
     main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "i",
           "--recipe", "inconsistent", "--num_epochs", "1", "--mono_weights_folder",
           str(teacher_run)])  # fmt: skip
+    drop_resume_files(log_dir / "i")
     inconsistent = log_dir / "i" / "models" / "weights_0"
     masks = log_dir / "masks"
     make_masks_main(["--teacher_folder", str(teacher_run), "--inconsistent_folder",
                      str(inconsistent), "--data_path", str(data), "--split", "synthetic",
                      "--dataset", "synthetic", "--out", str(masks), "--no_progress"])  # fmt: skip
     return inconsistent, masks
+
+
+def drop_resume_files(run: Path) -> None:
+    """A fixture's finished run needs no resume files (0.5 GB each here)."""
+    for name in (checkpoint.RESUME, checkpoint.PREVIOUS_RESUME):
+        (run / name).unlink()
 
 
 def args(data, log_dir, name, *extra):
@@ -113,7 +121,8 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3
     assert mean(values[-3:]) < 0.9 * mean(values[:3]), values
     assert sorted(p.name for p in (run / "models").iterdir()) == ["weights_1", "weights_3"]
     files = {p.name for p in (run / "models" / "weights_3").iterdir()}
-    assert RECIPE_FILES[recipe] | {"adam.pth", "opt.json"} <= files
+    assert RECIPE_FILES[recipe] | {"opt.json"} <= files
+    assert "adam.pth" not in files  # only with --save_optimizer: resume.pt holds the optimiser
     nets = checkpoint.load_networks(run / "models" / "weights_3")
     assert (nets.depth is None) == (recipe == "teacher")
     validation = [line for line in read_metrics(run / "metrics.jsonl") if "val/abs_rel" in line]
@@ -211,7 +220,8 @@ def wait_for_step(run: Path, step: int, process, timeout: float = 120.0) -> None
 
 def test_a_run_killed_mid_epoch_resumes_bitwise(tmp_path, data):
     common = ["--recipe", "manydepth", "--num_epochs", "3", "--checkpoint_steps", "2",
-              "--max_steps", "7", "--pytorch_random_seed", "3"]  # fmt: skip
+              "--keep_step_checkpoints", "1", "--save_frequency", "3", "--max_steps", "7",
+              "--pytorch_random_seed", "3"]  # fmt: skip
     main(args(data, tmp_path, "whole", *common))
     killed = run_in_subprocess(args(data, tmp_path, "killed", *common))
     wait_for_step(tmp_path / "killed", 5, killed)  # epoch 1, after the resume file of step 4
@@ -244,15 +254,22 @@ def test_sigterm_saves_a_resume_file_and_says_how_to_continue(tmp_path, data):
 
 
 def test_a_damaged_resume_file_falls_back_to_the_previous_one(tmp_path, data):
-    main(args(data, tmp_path, "d", "--recipe", "teacher", "--max_steps", "2",
-              "--checkpoint_steps", "1"))  # fmt: skip
+    main(args(data, tmp_path, "d", "--recipe", "teacher", "--max_steps", "3",
+              "--checkpoint_steps", "1", "--keep_step_checkpoints", "2",
+              "--save_optimizer"))  # fmt: skip
     run = tmp_path / "d"
     names = sorted(p.name for p in (run / "models").iterdir())
-    assert names == ["weights_0", "weights_step_1", "weights_step_2"]
+    assert names == ["weights_0", "weights_step_2", "weights_step_3"]  # step 1's removed
+    # ManyDepth's adam.pth: the optimiser of that step, the resume file's.
+    adam = checkpoint.read_state(run / "models" / "weights_step_3" / "adam.pth")
+    saved = checkpoint.read_state(run / "resume.pt")["optimizer"]
+    assert adam["param_groups"] == saved["param_groups"]
+    moments = [(adam["state"][k]["exp_avg"], saved["state"][k]["exp_avg"]) for k in adam["state"]]
+    assert moments and all(torch.equal(a, b) for a, b in moments)
     (run / "resume.pt").write_bytes((run / "resume.pt").read_bytes()[:1000])  # truncated
     with pytest.warns(UserWarning, match=r"resume\.pt"):
         state = checkpoint.load_resume(run)
-    assert state["step"] == 1  # resume.prev.pt, written one step earlier
+    assert state["step"] == 2  # resume.prev.pt, written one step earlier
     (run / "resume.prev.pt").write_bytes(b"not a checkpoint")
     with pytest.warns(UserWarning), pytest.raises(FileNotFoundError, match="no readable"):
         checkpoint.load_resume(run)

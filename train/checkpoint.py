@@ -7,7 +7,8 @@ A run folder ``log_dir/model_name/`` holds::
 
     opt.json                     the options (also in each weights folder)
     models/weights_{epoch}/      encoder.pth depth.pth pose_encoder.pth pose.pth
-                                 mono_encoder.pth mono_depth.pth adam.pth opt.json
+                                 mono_encoder.pth mono_depth.pth opt.json
+                                 (adam.pth with --save_optimizer)
     resume.pt, resume.prev.pt    everything needed to continue exactly
 """
 
@@ -70,7 +71,7 @@ def _split(module: torch.nn.Module) -> tuple[dict, dict]:
 def save_weights(folder, nets: Networks, options: dict, optimizer=None) -> None:
     """Writes ``nets`` to ``folder`` with ManyDepth's file names, the depth
     range and image size in ``encoder.pth`` as ManyDepth stores them, the
-    optimiser as ``adam.pth`` and the options as ``opt.json``."""
+    optimiser (when given) as ``adam.pth`` and the options as ``opt.json``."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     arch = architecture(options)

@@ -132,6 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="cost-volume rules (default: the recipe's)")  # fmt: skip
     add("--checkpoint_steps", type=int, default=None,
         help="also write weights_step_{N}/ and the resume file every N steps")  # fmt: skip
+    add("--keep_step_checkpoints", type=int, default=None,
+        help="keep only the newest K weights_step_{N}/ folders (default: all)")  # fmt: skip
+    add("--save_optimizer", action="store_true",
+        help="also write adam.pth into each weights folder, as ManyDepth does (twice the "
+        "networks' size; the resume file always holds the optimiser)")  # fmt: skip
     add("--num_val_images", type=int, default=200,
         help="val images scored each epoch (0: no validation)")  # fmt: skip
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
@@ -195,6 +200,8 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--max_steps must be >= 1, got {opt.max_steps}")
     if opt.checkpoint_steps is not None and opt.checkpoint_steps < 1:
         found.append(f"--checkpoint_steps must be >= 1, got {opt.checkpoint_steps}")
+    if opt.keep_step_checkpoints is not None and opt.keep_step_checkpoints < 1:
+        found.append(f"--keep_step_checkpoints must be >= 1, got {opt.keep_step_checkpoints}")
     if opt.num_val_images < 0:
         found.append(f"--num_val_images must be >= 0, got {opt.num_val_images}")
     if opt.depth_binning != "linear":

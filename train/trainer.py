@@ -14,6 +14,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import sys
 import time
@@ -41,6 +42,8 @@ from .networks import (
 )
 from .objectives import OBJECTIVES, StepOutputs, identity_errors, upsample_nearest
 from .options import split_folder
+
+STEP_PREFIX = "weights_step_"
 
 # --models_to_load names -> (network, which half: its body or its decoder)
 PARTS = {
@@ -378,8 +381,14 @@ class Trainer:
             return
         self.nets.min_depth_bin = self.depth_range.min_depth
         self.nets.max_depth_bin = self.depth_range.max_depth
-        folder = self.run_dir / "models" / name
-        checkpoint.save_weights(folder, self.nets, self.options, self.optimizer)
+        models = self.run_dir / "models"
+        optimizer = self.optimizer if self.opt.save_optimizer else None
+        checkpoint.save_weights(models / name, self.nets, self.options, optimizer)
+        keep = self.opt.keep_step_checkpoints
+        if keep is not None and name.startswith(STEP_PREFIX):
+            steps = sorted(int(p.name[len(STEP_PREFIX) :]) for p in models.glob(STEP_PREFIX + "*"))
+            for step in steps[:-keep]:
+                shutil.rmtree(models / f"{STEP_PREFIX}{step}", ignore_errors=True)
 
     def resume_state(self) -> dict:
         return {
@@ -561,7 +570,7 @@ class Trainer:
                 if self.step % opt.log_frequency == 0 or self.step == 1:
                     self.logger.log_scalars(self.step, last, epoch=self.epoch)
                 if opt.checkpoint_steps and self.step % opt.checkpoint_steps == 0:
-                    self.save_weights(f"weights_step_{self.step}")
+                    self.save_weights(f"{STEP_PREFIX}{self.step}")
                     self.save_resume()
                 if self.stop_signal is not None:
                     bar.close()
