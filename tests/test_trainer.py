@@ -69,7 +69,7 @@ def stage_3(data, teacher_run, module_tmp):
 def drop_resume_files(run: Path) -> None:
     """A fixture's finished run needs no resume files (0.5 GB each here)."""
     for name in (checkpoint.RESUME, checkpoint.PREVIOUS_RESUME):
-        (run / name).unlink()
+        (run / name).unlink(missing_ok=True)
 
 
 def args(data, log_dir, name, *extra):
