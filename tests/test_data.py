@@ -294,3 +294,31 @@ def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_
         two / "2011_01_01" / "2011_01_01_drive_0002_sync" / "image_02" / "data" / "0000000002.png",
         shallow=False,
     )
+
+
+def test_no_car_comes_within_the_cameras_corridor():
+    """The camera never drives into a car nor has one right at its lens (the
+    first generator put a car 0.5 m ahead of it, which dominated the
+    full-image metrics), and the cars are still there: the test rays cast
+    from the camera's centre column."""
+    kept, nearest = 0, float("inf")
+    K = synthetic.intrinsics(96, 32)
+    for index in range(12):
+        rng = np.random.default_rng([0, index])
+        scene = synthetic.Scene(rng, 60, 6, 3, index)
+        kept += len(scene.boxes)
+        for k in range(0, 60, 3):
+            _, depth, moving = scene._cast(k, K, 32, 96, 0.0, 0.0, shade=False)
+            ahead = (depth > 0) & moving  # a moving car's pixels, in the central columns
+            ahead = ahead.reshape(32, 96)[:, 40:56]
+            if ahead.any():
+                nearest = min(nearest, float(depth.reshape(32, 96)[:, 40:56][ahead].min()))
+        for box in scene.boxes:
+            assert scene.clear_of_camera(box)
+    assert kept >= 0.95 * 12 * 9  # few draws are dropped
+    assert synthetic.MIN_GAP <= nearest < 30.0  # cars ahead, none nearer than the gap
+    # And the check itself rejects a car parked on the camera's path.
+    scene = synthetic.Scene(np.random.default_rng(1), 10, 0, 0, 1)
+    blocking = synthetic.Box(np.array([0.0, synthetic.CAMERA_HEIGHT, 5.0]), np.zeros(3), 1,
+                             np.ones(3))  # fmt: skip
+    assert not scene.clear_of_camera(blocking)

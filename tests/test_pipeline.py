@@ -198,30 +198,51 @@ def test_full_preset_ablation_runs(tmp_path):
     assert "--num_epochs 1 " in argv["final"] and "--max_steps 55 " in argv["final"]
 
 
-def test_table_4_analogue_lists_the_ablation_in_order():
+def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     metrics = {p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_",
                "dynamic_")}  # fmt: skip
     metrics.update(images=4, static_images=4, dynamic_images=3)
-    report = {key: dict(metrics) for key in pipeline.EVALUATED}
+    stages = ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
+              "final_seed1", "baseline_seed1"]  # fmt: skip
+    report = {key: dict(metrics) for key in pipeline.evaluated_networks(stages)}
+    assert "final_teacher_seed1" in report and "mi_seed1" not in report
     report["baseline"]["dynamic_abs_rel"] = 0.5
+    report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
+    report["manydepth"]["dynamic_abs_rel"] = 0.6
+    report["final"]["dynamic_abs_rel"] = 0.1
+    report["final_seed1"]["dynamic_abs_rel"] = 0.2
+    report["mi"]["dynamic_abs_rel"] = 0.35
     report.update(
         preset="full", preset_definition=pipeline.PRESETS["full"], constant_depth=metrics,
         initialisation=pipeline.INITIALISATION, resumed=["mi"], report_seconds=3.0,
         mask_quality={"mi": {"precision": 0.5, "recall": 0.25, "iou": 0.2},
                       "manydepth": {"precision": 0.1, "recall": 0.9, "iou": 0.1}},
         stage_seconds={"data": 1.0, "teacher": 2.0, "mi": 4.0},
+        schedule={stage: {} for stage in stages},
     )  # fmt: skip
+    pipeline.add_ablation(report)
+    assert report["ablation"]["baseline"]["seeds"] == ["baseline", "baseline_seed1"]
+    assert report["ablation"]["mi"]["spread"]["abs_rel"] is None  # one seed
+    # 0.6 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
+    assert report["paper_order_holds"]
     text = pipeline.report_markdown(report)
     table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
     rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]
     assert [row[0].strip() for row in rows] == [
         "method", "ManyDepth", "Baseline", "Baseline + M_i", "Baseline + M_i + M_r"
     ]  # fmt: skip
-    assert rows[0][1:] == [" AbsRel ", " RMSE ", " RMSE log ", " δ<1.25 ", " δ<1.25² "]
-    assert rows[2][1].strip() == "0.500"  # dynamic AbsRel of the baseline
+    assert rows[0][2:] == [" AbsRel ", " RMSE ", " RMSE log ", " δ<1.25 ", " δ<1.25² "]
+    assert rows[2][1].strip() == "2" and rows[2][2].strip() == "0.400 ± 0.100"
+    assert rows[3][1].strip() == "1" and rows[3][2].strip() == "0.350"
+    assert "holds for the means" in text
+    assert "| baseline + M_i | " in text and "| baseline (no M_i, no M_r), seed 1 |" in text
     assert "| M_i (stage 3) | 0.500 | 0.250 | 0.200 |" in text
     assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text
     assert "short run" not in text  # the demo's note
+    report["mi"]["dynamic_abs_rel"] = 0.45  # now above the baseline's mean
+    pipeline.add_ablation(report)
+    assert not report["paper_order_holds"]
+    assert "does not hold" in pipeline.report_markdown(report)
 
 
 def test_command_line_errors(tmp_path, capsys):

@@ -163,7 +163,7 @@ def kitti_file(data_path, kind: str, entry) -> str:
     return os.path.join(data_path, folder, *kind.split("/"), camera, frame_name(frame))
 
 
-def _own_masks(data_path, entries) -> Lazy | None:
+def data_motion_masks(data_path, entries) -> Lazy | None:
     """The data's motion masks (``dynamic_mask/image_0X``), when it has them."""
     paths = [kitti_file(data_path, "dynamic_mask", e) for e in entries]
     present = [os.path.isfile(p) for p in paths]
@@ -197,7 +197,7 @@ def load_test_set(
             raise FileNotFoundError(f"--dynamic_masks: no such folder {dynamic_masks}")
         masks = Lazy(len(gts), lambda i: load_dynamic_mask(dynamic_masks, i, gts[i].shape))
     else:
-        masks = None if split == "cityscapes" else _own_masks(data_path, dataset.entries)
+        masks = None if split == "cityscapes" else data_motion_masks(data_path, dataset.entries)
     return EvalSet(split, dataset, gts, masks, CROPS[split])
 
 

@@ -139,6 +139,8 @@ def build_parser() -> argparse.ArgumentParser:
         "networks' size; the resume file always holds the optimiser)")  # fmt: skip
     add("--num_val_images", type=int, default=200,
         help="val images scored each epoch (0: no validation)")  # fmt: skip
+    add("--val_steps", type=int, default=None,
+        help="also validate every N steps (learning curves)")  # fmt: skip
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
     add("--inconsistency_masks", default=None,
         help="stage 3's masks M_i (train.make_masks --out), for --recipe final")  # fmt: skip
@@ -200,6 +202,8 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--max_steps must be >= 1, got {opt.max_steps}")
     if opt.checkpoint_steps is not None and opt.checkpoint_steps < 1:
         found.append(f"--checkpoint_steps must be >= 1, got {opt.checkpoint_steps}")
+    if opt.val_steps is not None and opt.val_steps < 1:
+        found.append(f"--val_steps must be >= 1, got {opt.val_steps}")
     if opt.keep_step_checkpoints is not None and opt.keep_step_checkpoints < 1:
         found.append(f"--keep_step_checkpoints must be >= 1, got {opt.keep_step_checkpoints}")
     if opt.num_val_images < 0:

@@ -71,7 +71,7 @@ from mfdgeo.metrics import METRIC_NAMES
 
 from . import checkpoint, make_masks, synthetic
 from .evaluate import evaluate, load_test_set, score
-from .logging import preview_panel
+from .logging import preview_panel, read_metrics
 from .networks import predict_depth
 from .train import main as train_main
 
@@ -89,6 +89,9 @@ INPUTS = {
     "mi": ("teacher", "inconsistent", "masks"),
     "manydepth": (),
 }
+# A stage named "<stage>_seed<n>" is <stage> again with seed n (the spread
+# of the ablation's rows); it reads what <stage> reads.
+SEED_SUFFIX = "_seed"
 # The networks of the report: (stage, evaluation mode).
 EVALUATED = {
     "teacher": ("teacher", "mono"),
@@ -116,6 +119,36 @@ INITIALISATION = (
     "the stage-1 teacher (frozen) and pose net; ManyDepth's recipe starts from scratch and "
     "trains for stage 1 + stage 4 steps. No stage uses ImageNet weights."
 )
+
+
+def base_stage(stage: str) -> str:
+    """``final_seed1`` -> ``final``."""
+    return stage.split(SEED_SUFFIX)[0]
+
+
+def stage_seed(stage: str, preset: dict) -> int:
+    """The seed a stage trains with: its suffix's, else the preset's."""
+    base, _, seed = stage.partition(SEED_SUFFIX)
+    return int(seed) if seed else preset["seed"]
+
+
+def evaluated_networks(stages) -> dict:
+    """{report key: (stage, evaluation mode)} of the stages that ran, in
+    EVALUATED's order, each repeat after its stage."""
+    found = {}
+    for key, (stage, mode) in EVALUATED.items():
+        for name in stages:
+            if base_stage(name) == stage:
+                suffix = name[len(stage) :]
+                found[key + suffix] = (name, mode)
+    return found
+
+
+def network_label(key: str) -> str:
+    base, _, seed = key.partition(SEED_SUFFIX)
+    return LABELS[base] + (f", seed {seed}" if seed else "")
+
+
 DEMO_NOTE = (
     "The demo is a short run at a small size: its numbers show that the pipeline works, not the "
     "paper's results. `make reproduce` (python -m train.pipeline --preset full --data_path "
@@ -155,10 +188,13 @@ PRESETS = {
                  "static": 6, "moving": 3, "seed": 0},
         "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
         "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
-        "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth"],
+        "val_steps": 50,
+        # Seed 0 of every row first, then a second seed of the three stage-4 rows.
+        "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
+                   "final_seed1", "baseline_seed1", "mi_seed1"],
         # manydepth: teacher + final steps, the updates our final teacher has had.
-        "steps": {"teacher": 900, "inconsistent": 600, "final": 550, "baseline": 550,
-                  "mi": 550, "manydepth": 1450},
+        "steps": {"teacher": 600, "inconsistent": 400, "final": 300, "baseline": 300,
+                  "mi": 300, "manydepth": 900},
         "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
     },
 }  # fmt: skip
@@ -181,7 +217,7 @@ def resolve_preset(preset, steps_scale: float = 1.0, max_steps_per_stage: int | 
         if max_steps_per_stage is not None:
             steps = min(steps, max_steps_per_stage)
         preset["steps"][stage] = steps
-    unknown = [s for s in preset["stages"] if s not in INPUTS]
+    unknown = [s for s in preset["stages"] if base_stage(s) not in INPUTS]
     if unknown or preset["stages"][:4] != ["teacher", "inconsistent", "masks", "final"]:
         raise ValueError(f"a preset's stages start with the paper's four, got {preset['stages']}")
     return preset
@@ -191,22 +227,26 @@ def stage_schedule(preset: dict, stage: str, train_lines: int) -> dict:
     """What a stage is run with, besides paths: compared on a rerun."""
     if stage == "masks":
         return {"height": preset["height"], "width": preset["width"]}
-    steps = preset["steps"][stage]
+    base = base_stage(stage)
+    steps = preset["steps"][base]
     per_epoch = max(1, train_lines // preset["batch_size"])
     epochs = max(1, math.ceil(steps / per_epoch))
     schedule = {
-        "recipe": {"baseline": "final", "mi": "final"}.get(stage, stage),
+        "recipe": {"baseline": "final", "mi": "final"}.get(base, base),
         "steps": steps,
         "num_epochs": epochs,
         "scheduler_step_size": max(1, int(preset["lr_drop_fraction"] * epochs)),
         **{k: preset[k] for k in ("height", "width", "batch_size", "num_depth_bins",
-                                  "learning_rate", "num_val_images", "log_frequency", "seed")},
+                                  "learning_rate", "num_val_images", "log_frequency")},
+        "seed": stage_seed(stage, preset),
     }  # fmt: skip
-    if stage in ("inconsistent", "manydepth"):
+    if preset.get("val_steps"):
+        schedule["val_steps"] = preset["val_steps"]
+    if base in ("inconsistent", "manydepth"):
         schedule["freeze_teacher_step"] = max(1, int(preset["freeze_fraction"] * steps))
     schedule["switches"] = {
         "baseline": ["--no_inconsistency_mask", "--no_robust_mask"], "mi": ["--no_robust_mask"]
-    }.get(stage, [])  # fmt: skip
+    }.get(base, [])  # fmt: skip
     return schedule
 
 
@@ -237,14 +277,15 @@ def train_argv(stage: str, schedule: dict, data_path, log_dir, system: dict) -> 
         argv += ["--threads", str(system["threads"])]
     if system.get("device"):
         argv += ["--device", system["device"]]
+    if "val_steps" in s:
+        argv += ["--val_steps", str(s["val_steps"])]
     if "freeze_teacher_step" in s:
         argv += ["--freeze_teacher_epoch", "-1", "--freeze_teacher_step",
                  str(s["freeze_teacher_step"])]  # fmt: skip
-    teacher = str(weights_folder(log_dir / "teacher")) if stage != "teacher" else None
-    if stage == "inconsistent":
-        argv += ["--mono_weights_folder", teacher]
+    if s["recipe"] == "inconsistent":
+        argv += ["--mono_weights_folder", str(weights_folder(log_dir / "teacher"))]
     if s["recipe"] == "final":
-        argv += ["--mono_weights_folder", teacher,
+        argv += ["--mono_weights_folder", str(weights_folder(log_dir / "teacher")),
                  "--load_weights_folder", str(weights_folder(log_dir / "inconsistent")),
                  "--models_to_load", "pose_encoder", "pose"]  # fmt: skip
         if "--no_inconsistency_mask" not in s["switches"]:
@@ -291,7 +332,7 @@ def split_digest(data_path) -> str:
 def stage_inputs(log_dir, stage: str, data_id: str) -> dict:
     """{"data": ..., input stage: its marker's id} of ``stage``."""
     inputs = {"data": data_id}
-    for name in INPUTS[stage]:
+    for name in INPUTS[base_stage(stage)]:
         marker = _read_json(Path(log_dir) / name / MARKER)
         inputs[name] = None if marker is None else marker.get("id")
     return inputs
@@ -383,7 +424,7 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
         print(f"-> {stage}: finished before ({marker['seconds']:.0f} s), skipped")
         return marker
     resume, previous_seconds = False, 0.0
-    if status == "resume" and stage in TRAINING_STAGES:
+    if status == "resume" and base_stage(stage) in TRAINING_STAGES:
         step = _resume_step(folder)
         resume = step is not None and step < schedule["steps"]
         status = "resume" if resume else "fresh"
@@ -515,7 +556,7 @@ def _table(rows: list[str], names=METRIC_NAMES, first: str = "network") -> list[
 
 def report_markdown(report: dict) -> str:
     """The paper-style tables of ``report`` (report.json's content)."""
-    networks = ["constant_depth"] + [k for k in EVALUATED if k in report]
+    networks = ["constant_depth"] + list(evaluated_networks(report["schedule"]))
     lines = [f"# mfdgeo pipeline report: preset {report['preset']}", ""]
     if report["preset"] == "demo":
         lines += [DEMO_NOTE, ""]
@@ -535,7 +576,7 @@ def report_markdown(report: dict) -> str:
     for prefix, title in regions:
         test = report["final"].get(prefix + "images")
         lines += [f"## Test split, {title} ({test} images)", ""]
-        rows = [_row(LABELS[k], report[k], prefix) for k in networks]
+        rows = [_row(network_label(k), report[k], prefix) for k in networks]
         lines += [*_table(rows), ""]
     quality = report["mask_quality"]
     lines += [
@@ -548,15 +589,22 @@ def report_markdown(report: dict) -> str:
         q = quality[key]
         lines.append(f"| {label} | {q['precision']:.3f} | {q['recall']:.3f} | {q['iou']:.3f} |")
     lines.append("")
-    if all(k in report for k in ("manydepth", "baseline", "mi")):
-        names = ("abs_rel", "rmse", "rmse_log", "a1", "a2")
-        rows = [
-            _row(label, report[key], "dynamic_", names)
-            for key, label in (("manydepth", "ManyDepth"), ("baseline", "Baseline"),
-                               ("mi", "Baseline + M_i"), ("final", "Baseline + M_i + M_r"))
-        ]  # fmt: skip
-        lines += ["## Table 4 analogue: dynamic regions of the test split", ""]
-        lines += [*_table(rows, names, "method"), ""]
+    if report.get("ablation"):
+        rows = []
+        for key, row in report["ablation"].items():
+            cells = [_mean_spread(row["mean"][n], row["spread"][n]) for n in TABLE4]
+            rows.append(f"| {TABLE4_ROWS[key]} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
+        lines += ["## Table 4 analogue: dynamic regions of the test split", "",
+                  "Mean over seeds ± half their range (one seed: no spread).", "",
+                  "| method | seeds | " + " | ".join(HEADERS[n] for n in TABLE4) + " |",
+                  "|" + "---|" * (len(TABLE4) + 2), *rows, ""]  # fmt: skip
+        holds = "holds" if report["paper_order_holds"] else "does not hold"
+        lines += [f"Order of dynamic AbsRel (lower first): {report['ablation_order']}. The "
+                  f"paper's order (ManyDepth ≥ baseline > + M_i > + M_i + M_r) {holds} for the "
+                  "means.", ""]  # fmt: skip
+    if report.get("learning_curves"):
+        lines += ["Learning curves (val split, every `val_steps`): `figures/learning_curves.png`.",
+                  ""]  # fmt: skip
     lines += ["## Stage times", "", "| stage | seconds |", "|---|---|"]
     for stage, seconds in report["stage_seconds"].items():
         resumed = " (resumed)" if stage in report["resumed"] else ""
@@ -567,15 +615,105 @@ def report_markdown(report: dict) -> str:
     return "\n".join(lines)
 
 
+TABLE4 = ("abs_rel", "rmse", "rmse_log", "a1", "a2")
+TABLE4_ROWS = {"manydepth": "ManyDepth", "baseline": "Baseline", "mi": "Baseline + M_i",
+               "final": "Baseline + M_i + M_r"}  # fmt: skip
+
+
+def _mean_spread(mean: float, spread: float | None) -> str:
+    return f"{mean:.3f}" if spread is None else f"{mean:.3f} ± {spread:.3f}"
+
+
+def ablation(report: dict) -> dict:
+    """The Table-4 rows in dynamic regions, over the seeds each ran with:
+    {row: {"seeds": [report keys], "mean": {metric: v}, "spread": {metric:
+    half range or None}}}; empty unless all four rows ran."""
+    if not all(key in report for key in TABLE4_ROWS):
+        return {}
+    rows = {}
+    for key in TABLE4_ROWS:
+        runs = [k for k in report if k == key or k.startswith(key + SEED_SUFFIX)]
+        values = {n: [report[k]["dynamic_" + n] for k in runs] for n in TABLE4}
+        rows[key] = {
+            "seeds": runs,
+            "mean": {n: float(np.mean(v)) for n, v in values.items()},
+            "spread": {n: (float(max(v) - min(v)) / 2 if len(v) > 1 else None)
+                       for n, v in values.items()},
+        }  # fmt: skip
+    return rows
+
+
+def add_ablation(report: dict) -> None:
+    """Adds ``ablation`` (:func:`ablation`) and, when it ran, its order by
+    mean dynamic AbsRel and whether that is the paper's."""
+    report["ablation"] = ablation(report)
+    if report["ablation"]:
+        means = {k: row["mean"]["abs_rel"] for k, row in report["ablation"].items()}
+        report["ablation_order"] = " < ".join(
+            f"{TABLE4_ROWS[k]} ({v:.3f})" for k, v in sorted(means.items(), key=lambda kv: kv[1])
+        )
+        # The paper: ManyDepth >= baseline > +M_i > +M_i+M_r (dynamic AbsRel, means here).
+        report["paper_order_holds"] = bool(
+            means["manydepth"] >= means["baseline"] > means["mi"] > means["final"]
+        )
+
+
+def learning_curves(log_dir, markers: dict) -> dict:
+    """{training stage: [{"step", "val/abs_rel", "val/dynamic_abs_rel", ...}]}
+    from each run's metrics.jsonl (its validation lines)."""
+    curves = {}
+    for stage in markers:
+        path = Path(log_dir) / stage / "metrics.jsonl"
+        if base_stage(stage) not in TRAINING_STAGES or not path.is_file():
+            continue
+        lines = [line for line in read_metrics(path) if "val/abs_rel" in line]
+        keep = ("val/abs_rel", "val/static_abs_rel", "val/dynamic_abs_rel", "val/a1")
+        points = [{"step": line["step"], **{k: line[k] for k in keep if k in line}}
+                  for line in lines]  # fmt: skip
+        if points:
+            curves[stage] = points
+    return curves
+
+
+def plot_learning_curves(curves: dict, log_dir) -> str:
+    """figures/learning_curves.png: val AbsRel (full image, dynamic regions)
+    against the step, one line per run."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = (("val/abs_rel", "full image"), ("val/dynamic_abs_rel", "dynamic regions"))
+    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
+    bases = list(dict.fromkeys(base_stage(stage) for stage in curves))
+    for axis, (key, title) in zip(axes, panels, strict=True):
+        for stage, points in curves.items():
+            xs = [p["step"] for p in points if key in p]
+            if xs:  # a stage's seeds share its colour, dashed
+                style = "--" if SEED_SUFFIX in stage else "-"
+                colour = f"C{bases.index(base_stage(stage)) % 10}"
+                axis.plot(xs, [p[key] for p in points if key in p], style, marker=".",
+                          color=colour, label=stage)  # fmt: skip
+        axis.set_title(f"val AbsRel, {title}")
+        axis.set_xlabel("step")
+        axis.grid(alpha=0.3)
+    axes[1].legend(fontsize=7)
+    figure.tight_layout()
+    path = Path(log_dir) / "figures" / "learning_curves.png"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, lambda handle: figure.savefig(handle, format="png", dpi=100))
+    plt.close(figure)
+    return str(path)
+
+
 def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, device) -> dict:
     log_dir = Path(log_dir)
     start = time.perf_counter()
     test_sets = {}
     report = {"preset": preset["name"]}
-    for key, (stage, mode) in EVALUATED.items():
-        if stage in markers:
-            print(f"-> evaluating {key} ({stage}, {mode}) on the test split")
-            report[key] = evaluate_stage(log_dir, data_path, stage, mode, test_sets, device)
+    for key, (stage, mode) in evaluated_networks(markers).items():
+        print(f"-> evaluating {key} ({stage}, {mode}) on the test split")
+        report[key] = evaluate_stage(log_dir, data_path, stage, mode, test_sets, device)
     report["constant_depth"] = constant_depth(next(iter(test_sets.values())))
     quality = _read_json(log_dir / "masks" / make_masks.QUALITY)
     if quality is None:
@@ -591,7 +729,11 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     report["initialisation"] = INITIALISATION
     report["weights"] = {s: m["output"] for s, m in markers.items()}
     report["data"] = data
+    add_ablation(report)
+    report["learning_curves"] = learning_curves(log_dir, markers)
     report["figures"] = write_figures(log_dir, data_path, device)
+    if report["learning_curves"]:
+        report["figures"].append(plot_learning_curves(report["learning_curves"], log_dir))
     report["report_seconds"] = time.perf_counter() - start
     _write_json(log_dir / "report.json", report)
     write_text_atomic(log_dir / "report.md", report_markdown(report))

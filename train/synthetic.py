@@ -47,6 +47,8 @@ VELO_TRANSLATION = np.array([0.0, -0.08, -0.27])  # velodyne -> camera offset, K
 LIDAR_LINES = 48
 LIDAR_RANGE = 120.0  # metres, a Velodyne HDL-64E's
 MAX_DEPTH = 200.0  # no ground truth beyond (16-bit PNGs of depth * 256 stop at 256 m)
+# The camera's own car: no other car comes nearer than this (camera coordinates, metres).
+EGO_HALF_WIDTH, EGO_REAR, MIN_GAP = 1.2, 3.0, 4.0
 
 
 @dataclass
@@ -110,31 +112,57 @@ class Scene:
             self.poses.append(T)
             position = position + R @ np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
         length = speed * frames + 60
-        self.boxes = []
-        for i in range(static):
+
+        def parked(i: int) -> Box:
             side = -1 if i % 2 == 0 else 1
             x = side * rng.uniform(2.8, 4.5)
-            self.boxes.append(
-                Box(
-                    np.array([x, CAMERA_HEIGHT, rng.uniform(6, length)]),
-                    np.zeros(3),
-                    100 + i,
-                    rng.uniform(0.6, 1.2, 3),
-                )
-            )
-        for i in range(moving):
+            centre = np.array([x, CAMERA_HEIGHT, rng.uniform(6, length)])
+            return Box(centre, np.zeros(3), 100 + i, rng.uniform(0.6, 1.2, 3))
+
+        def moving_car(i: int) -> Box:
             kind = i % 3
             if kind == 0:  # with the camera, a little faster or slower
                 centre = np.array([rng.uniform(-1.5, 1.5), CAMERA_HEIGHT, rng.uniform(8, 20)])
                 velocity = np.array([0.0, 0.0, speed * rng.uniform(0.7, 1.3)])
             elif kind == 1:  # against the camera, in the other lane
-                centre = np.array([rng.uniform(-2.5, -1.8), CAMERA_HEIGHT, rng.uniform(25, 45)])
+                centre = np.array([rng.uniform(-3.0, -2.3), CAMERA_HEIGHT, rng.uniform(25, 45)])
                 velocity = np.array([0.0, 0.0, -rng.uniform(0.5, 1.2)])
             else:  # crossing ahead
                 start = rng.choice([-1.0, 1.0]) * rng.uniform(4, 6)
                 centre = np.array([start, CAMERA_HEIGHT, rng.uniform(12, 25)])
                 velocity = np.array([-np.sign(start) * rng.uniform(0.2, 0.5), 0.0, 0.0])
-            self.boxes.append(Box(centre, velocity, 200 + i, rng.uniform(0.6, 1.2, 3)))
+            return Box(centre, velocity, 200 + i, rng.uniform(0.6, 1.2, 3))
+
+        self.boxes = []
+        for i in range(static):
+            self._add_clear(lambda i=i: parked(i))
+        for i in range(moving):
+            self._add_clear(lambda i=i: moving_car(i))
+
+    def _add_clear(self, sample, attempts: int = 50) -> None:
+        """Adds the first of ``attempts`` cars drawn by ``sample()`` that
+        never enters the camera's corridor (a car the camera would drive
+        into, or one a metre ahead of the lens, is no driving scene);
+        none if all of them do."""
+        for _ in range(attempts):
+            box = sample()
+            if self.clear_of_camera(box):
+                self.boxes.append(box)
+                return
+
+    def clear_of_camera(self, box: Box) -> bool:
+        """Whether ``box`` stays out of the camera's corridor in every frame:
+        |x| < EGO_HALF_WIDTH beside it and from EGO_REAR behind to MIN_GAP
+        ahead, in camera coordinates."""
+        for k, pose in enumerate(self.poses):
+            lo, hi = box.bounds(k)
+            corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                                for z in (lo[2], hi[2])])  # fmt: skip
+            local = (corners - pose[:3, 3]) @ pose[:3, :3]  # world -> camera, R orthonormal
+            (x0, _, z0), (x1, _, z1) = local.min(axis=0), local.max(axis=0)
+            if x0 < EGO_HALF_WIDTH and x1 > -EGO_HALF_WIDTH and z0 < MIN_GAP and z1 > -EGO_REAR:
+                return False
+        return True
 
     def render(self, frame: int, K: np.ndarray, H: int, W: int, samples: int = 2):
         """Image [H, W, 3] uint8, depth [H, W] (0 = sky), moving mask [H, W] bool."""

@@ -26,10 +26,10 @@ import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import write_text_atomic
-from mfdgeo.metrics import evaluate_dataset
 
 from . import checkpoint
 from .datasets import CityscapesTripletDataset, KITTIRawDataset, read_split
+from .evaluate import data_motion_masks, score
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
 from .make_masks import MaskStore
 from .networks import (
@@ -152,6 +152,7 @@ class Trainer:
         self.epoch, self.step, self.batch_in_epoch = 0, 0, 0
         self.pretrained_teacher = False
         self._load_initial_weights()
+        self.val_motion_masks = None
         self.train_set, self.val_set = self._datasets()
         self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
         self.logger = None  # made when training starts, after a resume has trimmed the log
@@ -222,7 +223,10 @@ class Trainer:
             )
         has_gt = self.opt.dataset != "cityscapes_preprocessed"
         val = self._dataset(folder / "val_files.txt", is_train=False, load_depth=has_gt)
-        return train, (val if has_gt and len(val) else None)
+        val = val if has_gt and len(val) else None
+        if val is not None and self.opt.dataset in ("kitti", "synthetic"):
+            self.val_motion_masks = data_motion_masks(self.opt.data_path, val.entries)
+        return train, val
 
     def loader(self, epoch: int, skip_batches: int = 0):
         self.sampler.set_epoch(epoch)
@@ -489,10 +493,12 @@ class Trainer:
         for name, net in self.nets.modules().items():
             net.train(modes[name])
         crop = "eigen" if self.opt.dataset == "kitti" else None
-        try:
-            metrics = evaluate_dataset(gts, preds, crop=crop, max_depth=80.0)
-        except ValueError:
-            return {}
+        masks = self.val_motion_masks
+        if masks is not None:  # the synthetic data's motion: static and dynamic regions too
+            masks = [masks[i] for i in range(len(gts))]
+        if not any((gt > 0).any() for gt in gts):
+            return {}  # e.g. a val split without ground truth
+        metrics = score(gts, preds, masks, crop=crop, max_depth=80.0)
         return {f"val/{k}": v for k, v in metrics.items() if isinstance(v, float)}
 
     def write_preview(self) -> None:
@@ -569,6 +575,14 @@ class Trainer:
                 }
                 if self.step % opt.log_frequency == 0 or self.step == 1:
                     self.logger.log_scalars(self.step, last, epoch=self.epoch)
+                # Every --val_steps and at the last step; an epoch's end has its own.
+                stops = opt.max_steps is not None and self.step >= opt.max_steps
+                due = opt.val_steps and (self.step % opt.val_steps == 0 or stops)
+                if due and (stops or self.batch_in_epoch < per_epoch):
+                    metrics = self.validate()
+                    if metrics:
+                        self.logger.log_scalars(self.step, metrics, epoch=self.epoch)
+                    tick = time.perf_counter()  # the next rate without the validation
                 if opt.checkpoint_steps and self.step % opt.checkpoint_steps == 0:
                     self.save_weights(f"{STEP_PREFIX}{self.step}")
                     self.save_resume()
