@@ -173,11 +173,13 @@ def test_full_preset_ablation_runs(tmp_path):
         (tmp_path / stage / "models" / "weights_3").mkdir(parents=True)
         (tmp_path / stage / "models" / "weights_12").mkdir(parents=True)
     preset = pipeline.resolve_preset("full", steps_scale=0.1, max_steps_per_stage=100)
-    assert preset["steps"]["teacher"] == 90 and preset["steps"]["manydepth"] == 100
-    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 900  # not changed in place
+    preset["steps"]["manydepth"] = 1000  # capped below
+    preset = pipeline.resolve_preset(preset, steps_scale=1.0, max_steps_per_stage=100)
+    assert preset["steps"]["teacher"] == 60 and preset["steps"]["manydepth"] == 100
+    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 600  # not changed in place
     system = {"threads": 1, "num_workers": 0, "device": None}
     argv = {}
-    for stage in ("final", "baseline", "mi", "manydepth"):
+    for stage in ("final", "baseline", "mi", "manydepth", "final_seed1", "baseline_seed1"):
         schedule = pipeline.stage_schedule(preset, stage, train_lines=580)
         argv[stage] = " ".join(pipeline.train_argv(stage, schedule, "D", tmp_path, system))
     init = (
@@ -193,9 +195,15 @@ def test_full_preset_ablation_runs(tmp_path):
     assert masks not in argv["baseline"]
     assert masks in argv["mi"] and argv["mi"].endswith("--no_robust_mask")
     assert "--recipe manydepth" in argv["manydepth"] and "weights_folder" not in argv["manydepth"]
-    assert "--freeze_teacher_step 75" in argv["manydepth"]  # 3/4 of its steps
-    # 580 lines / batch 4 = 145 steps an epoch: 55 steps are one epoch.
-    assert "--num_epochs 1 " in argv["final"] and "--max_steps 55 " in argv["final"]
+    assert "--freeze_teacher_step 75" in argv["manydepth"]  # 3/4 of its 100 steps
+    # 580 lines / batch 4 = 145 steps an epoch: 30 steps are one epoch.
+    assert "--num_epochs 1 " in argv["final"] and "--max_steps 30 " in argv["final"]
+    assert "--val_steps 50" in argv["final"] and "--pytorch_random_seed 0 " in argv["final"]
+    # A repeat is its stage with another seed, in its own folder.
+    for stage in ("final", "baseline"):
+        repeat = argv[f"{stage}_seed1"]
+        expected = argv[stage].replace(f"--model_name {stage} ", f"--model_name {stage}_seed1 ")
+        assert repeat == expected.replace("--pytorch_random_seed 0 ", "--pytorch_random_seed 1 ")
 
 
 def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
@@ -253,3 +261,23 @@ def test_command_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as error:
         pipeline.main(["--data_path", str(tmp_path), "--log_dir", str(tmp_path), "--preset", "x"])
     assert error.value.code == 2
+
+
+def test_learning_curves_are_the_runs_validation_lines(tmp_path):
+    for stage, values in (("final", [0.5, 0.4]), ("final_seed1", [0.6, 0.3])):
+        (tmp_path / stage).mkdir()
+        lines = [{"step": 1, "epoch": 0, "loss": 0.2}]  # a training line: not a point
+        lines += [{"step": 50 * (i + 1), "epoch": 0, "val/abs_rel": v, "val/dynamic_abs_rel": v / 2}
+                  for i, v in enumerate(values)]  # fmt: skip
+        text = "".join(json.dumps(line) + "\n" for line in lines)
+        (tmp_path / stage / "metrics.jsonl").write_text(text)
+    markers_ = {"teacher": {}, "masks": {}, "final": {}, "final_seed1": {}}  # teacher: no log
+    curves = pipeline.learning_curves(tmp_path, markers_)
+    assert list(curves) == ["final", "final_seed1"]
+    assert curves["final_seed1"] == [
+        {"step": 50, "val/abs_rel": 0.6, "val/dynamic_abs_rel": 0.3},
+        {"step": 100, "val/abs_rel": 0.3, "val/dynamic_abs_rel": 0.15},
+    ]
+    path = pipeline.plot_learning_curves(curves, tmp_path)
+    with Image.open(path) as image:
+        assert image.size == (1100, 400)

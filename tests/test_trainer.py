@@ -19,7 +19,7 @@ import torch
 
 from models import load_manydepth
 from train import checkpoint
-from train.evaluate import evaluate, load_test_set
+from train.evaluate import data_motion_masks, evaluate, load_test_set, score
 from train.evaluate import main as evaluate_main
 from train.logging import read_metrics
 from train.make_masks import main as make_masks_main
@@ -179,6 +179,36 @@ def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, d
     # Frozen teacher: the range is its own, not ManyDepth's 0.1 .. 10, and does not move.
     assert line["min_depth_bin"] == pytest.approx(max(0.1, 0.9 * mean(minima)), rel=1e-5)
     assert line["max_depth_bin"] == pytest.approx(1.1 * mean(maxima), rel=1e-5)
+
+
+def test_val_steps_validate_static_and_dynamic_regions_during_an_epoch(tmp_path, data):
+    main(args(data, tmp_path, "v", "--recipe", "teacher", "--max_steps", "3", "--val_steps", "2",
+              "--save_frequency", "9"))  # fmt: skip
+    lines = [line for line in read_metrics(tmp_path / "v") if "val/abs_rel" in line]
+    assert [line["step"] for line in lines] == [2, 3]  # every 2 steps, and at the last one
+    # The last one is the saved teacher on the first 2 val lines, with the data's motion masks.
+    from train.datasets import KITTIRawDataset
+
+    teacher = checkpoint.load_networks(tmp_path / "v" / "models" / "weights_0").teacher
+    val = KITTIRawDataset(data, data / "splits" / "synthetic" / "val_files.txt", 64, 96,
+                          frame_idxs=(0,), is_train=False, img_ext=".png", load_depth=True,
+                          intrinsics="calibration")  # fmt: skip
+    gts, preds = [], []
+    with torch.no_grad():
+        for i in range(2):
+            sample = val[i]
+            disp = teacher(sample[("color", 0, 0)][None])[("disp", 0)]
+            preds.append(disp_to_depth_np(disp))
+            gts.append(sample["depth_gt"][0].numpy())
+    masks = data_motion_masks(data, val.entries[:2])
+    expected = score(gts, preds, [masks[0], masks[1]], crop=None, max_depth=80.0)
+    for name in ("abs_rel", "static_abs_rel", "dynamic_abs_rel", "a1"):
+        assert lines[-1]["val/" + name] == pytest.approx(expected[name], rel=1e-6), name
+    assert lines[-1]["val/static_abs_rel"] != lines[-1]["val/dynamic_abs_rel"]
+
+
+def disp_to_depth_np(disp):
+    return disparity_to_depth(disp, (64, 96), 0.1, 100.0)[0, 0].numpy()
 
 
 def test_freezing_keeps_the_lr_schedule_and_fixes_teacher_pose_and_bins(tmp_path, data):

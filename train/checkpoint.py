@@ -96,7 +96,9 @@ def save_weights(folder, nets: Networks, options: dict, optimizer=None) -> None:
     write_text_atomic(folder / "opt.json", json.dumps(record, indent=2, default=str))
 
 
-def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> None:
+def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> dict:
+    """Loads a network's body and decoder files into ``net``; returns the
+    body file's metadata (METADATA keys it holds)."""
     body = read_state(folder / f"{files[0]}.pth")
     decoder = read_state(folder / f"{files[1]}.pth")
     state = {k: v for k, v in body.items() if k not in METADATA}
@@ -108,6 +110,7 @@ def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> No
             f"{folder / (files[0] + '.pth')} and {files[1]}.pth do not fit the network "
             f"of {folder / 'opt.json'}: {error}"
         ) from error
+    return {k: v for k, v in body.items() if k in METADATA}
 
 
 def load_networks(folder, device="cpu") -> Networks:
@@ -125,14 +128,15 @@ def load_networks(folder, device="cpu") -> Networks:
             raise ValueError(f"cannot read {folder / 'opt.json'}: {error}") from error
     if options.get("format") == "mfdgeo":
         nets = build_networks(options)
+        metadata = {}
         for name, net in list(nets.modules().items()):
             files = FILES[name]
             if (folder / f"{files[0]}.pth").is_file():
-                _load_pair(net, folder, files)
+                metadata[name] = _load_pair(net, folder, files)
             else:
                 setattr(nets, name, None)  # e.g. a teacher run has no multi-frame network
         if nets.depth is not None:
-            encoder = read_state(folder / "encoder.pth")
+            encoder = metadata["depth"]
             nets.min_depth_bin = float(encoder["min_depth_bin"])
             nets.max_depth_bin = float(encoder["max_depth_bin"])
         else:
