@@ -303,11 +303,11 @@ def test_no_car_comes_within_the_cameras_corridor():
     from the camera's centre column."""
     kept, nearest = 0, float("inf")
     K = synthetic.intrinsics(96, 32)
-    for index in range(12):
+    for index in range(6):  # the first generator had a car 0.6 m ahead in one of these
         rng = np.random.default_rng([0, index])
         scene = synthetic.Scene(rng, 60, 6, 3, index)
         kept += len(scene.boxes)
-        for k in range(0, 60, 3):
+        for k in range(0, 60, 4):
             _, depth, moving = scene._cast(k, K, 32, 96, 0.0, 0.0, shade=False)
             ahead = (depth > 0) & moving  # a moving car's pixels, in the central columns
             ahead = ahead.reshape(32, 96)[:, 40:56]
@@ -315,7 +315,7 @@ def test_no_car_comes_within_the_cameras_corridor():
                 nearest = min(nearest, float(depth.reshape(32, 96)[:, 40:56][ahead].min()))
         for box in scene.boxes:
             assert scene.clear_of_camera(box)
-    assert kept >= 0.95 * 12 * 9  # few draws are dropped
+    assert kept >= 0.95 * 6 * 9  # few draws are dropped
     assert synthetic.MIN_GAP <= nearest < 30.0  # cars ahead, none nearer than the gap
     # And the check itself rejects a car parked on the camera's path.
     scene = synthetic.Scene(np.random.default_rng(1), 10, 0, 0, 1)

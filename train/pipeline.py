@@ -603,8 +603,8 @@ def report_markdown(report: dict) -> str:
                   f"paper's order (ManyDepth ≥ baseline > + M_i > + M_i + M_r) {holds} for the "
                   "means.", ""]  # fmt: skip
     if report.get("learning_curves"):
-        lines += ["Learning curves (val split, every `val_steps`): `figures/learning_curves.png`.",
-                  ""]  # fmt: skip
+        lines += ["Learning curves (validation on the val split while training): "
+                  "`figures/learning_curves.png`.", ""]  # fmt: skip
     lines += ["## Stage times", "", "| stage | seconds |", "|---|---|"]
     for stage, seconds in report["stage_seconds"].items():
         resumed = " (resumed)" if stage in report["resumed"] else ""
