@@ -114,3 +114,42 @@ def test_training_benchmark_reports_every_recipe():
         assert record["samples_per_s"] > 0 and record["peak_mb"] > 100
         assert (record["width"], record["height"], record["batch"]) == (96, 64, 2)
     assert report["resume"] is None  # timed in the README's run, skipped here for time
+
+
+def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
+    import numpy as np
+    import torch
+
+    from train.checkpoint import save_weights
+    from train.evaluate import data_motion_masks
+    from train.networks import build_networks
+    from train.synthetic import generate
+
+    generate(str(tmp_path / "data"), sequences=2, frames=5, width=96, height=64, progress=False)
+    options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
+               "num_depth_bins": 8, "height": 64, "width": 96, "min_depth": 0.1,
+               "max_depth": 100.0, "scales": [0, 1, 2, 3], "matching": "mfdgeo",
+               "cost_volume_grad": False}  # fmt: skip
+    torch.manual_seed(0)
+    nets = build_networks(options)
+    nets.min_depth_bin, nets.max_depth_bin = 1.0, 40.0
+    save_weights(tmp_path / "w", nets, options)  # its teacher is D_c, its network D_i
+    w = str(tmp_path / "w")
+    report = json.loads(run_benchmark(
+        "mask_diagnosis.py", "--teacher_folder", w, "--inconsistent_folder", w,
+        "--data_path", str(tmp_path / "data"), "--every", "2", "--json",
+    ))  # fmt: skip
+    lines = (tmp_path / "data" / "splits" / "synthetic" / "train_files.txt").read_text().split()
+    entries = [(lines[i], int(lines[i + 1]), lines[i + 2]) for i in range(0, len(lines), 3)]
+    frames = entries[::2]
+    motion = data_motion_masks(tmp_path / "data", frames)  # 64 x 96 already
+    moving = sum(int(np.asarray(motion[i]).sum()) for i in range(len(frames)))
+    assert report["frames"] == len(frames) and report["moving_pixels"] == moving > 0
+    assert report["moving_pixels"] + report["static_pixels"] == len(frames) * 64 * 96
+    for region in ("moving", "static"):
+        part = {p: report[f"{p}_of_{region}"] for p in ("over", "under", "ground", "inconsistent")}
+        assert all(0 <= v <= 1 for v in part.values())
+        # M_i = (M_o or M_u) and M_g
+        assert part["inconsistent"] <= min(part["ground"], part["over"] + part["under"]) + 1e-12
+    quantiles = list(report["moving_ratio_quantiles"].values())
+    assert len(quantiles) == 5 and quantiles == sorted(quantiles)
