@@ -41,11 +41,12 @@ test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
 
 # The paper's four stages on synthetic data (generated if missing), with a
-# report: a short run, about 8 minutes on 2 cores.
+# report: a short run, about 9 minutes on 2 cores.
 demo: $(BUILD_STAMP)
 	$(PY) -m train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
 
-# The same with longer schedules and the ablation (Table 4): about 2 hours on 2 cores.
+# The same with longer schedules and the ablation (Table 4), two seeds of the
+# stage-4 rows: 1 h 37 min measured on 2 cores.
 reproduce: $(BUILD_STAMP)
 	$(PY) -m train.pipeline --preset full --data_path data/full --log_dir runs/full
 

@@ -162,15 +162,13 @@ DEMO_NOTE = (
 # recipes that freeze (inconsistent, manydepth); the final recipe never
 # freezes (the paper on KITTI).
 #
-# demo, measured twice on this project's 2-core machine (otherwise idle, 1
-# torch thread): 7 min 40 s and 8 min 0 s in all (`time python -m
-# train.pipeline --preset demo ...`) -- data 7-8 s, teacher 158-163 s (1.05
-# s a step), inconsistent 107-115 s (1.1), masks 11 s, final 166-170 s (1.66),
-# report and figures 9 s. A second run, which skips every stage, takes 13 s.
-# full, not measured: from the demo's step times, 1.05 T + 1.1 I + 1.66 F x 3
-# (final, baseline, mi) + 1.2 (T + F) (manydepth) = ~6100 s of training for
-# T = 900, I = 600, F = 550, plus ~3 min of data, masks, validation and
-# report: ~1 h 45 min on the same machine.
+# demo, measured on this project's 2-core machine with 1 torch thread: 8 min
+# 44 s in all with another run on the other core (data 11 s, teacher 175 s,
+# inconsistent 123 s, masks 13 s, final 185 s, report 12 s); 7 min 40 s - 8
+# min 0 s on an idle machine. A second run, which skips every stage, takes 13 s.
+# full, measured once: 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s,
+# masks 54 s, each of the six stage-4 runs 512-599 s, manydepth 1052 s,
+# report 48 s), other runs sharing the machine for about 45 minutes of it.
 PRESETS = {
     "demo": {
         "name": "demo",
