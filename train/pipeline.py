@@ -163,9 +163,9 @@ DEMO_NOTE = (
 # freezes (the paper on KITTI).
 #
 # demo, measured on this project's 2-core machine with 1 torch thread: 8 min
-# 44 s in all with another run on the other core (data 11 s, teacher 175 s,
-# inconsistent 123 s, masks 13 s, final 185 s, report 12 s); 7 min 40 s - 8
-# min 0 s on an idle machine. A second run, which skips every stage, takes 13 s.
+# 55 s in a fresh clone on an idle machine (data 9 s, teacher 177 s,
+# inconsistent 130 s, masks 12 s, final 190 s, report ~12 s); 8 min 44 s with
+# another run on the other core. A second run, which skips every stage, takes 13 s.
 # full, measured once: 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s,
 # masks 54 s, each of the six stage-4 runs 512-599 s, manydepth 1052 s,
 # report 48 s), other runs sharing the machine for about 45 minutes of it.
