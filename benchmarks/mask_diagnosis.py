@@ -32,7 +32,7 @@ from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
 from train import checkpoint  # noqa: E402
 from train.datasets import KITTIRawDataset  # noqa: E402
 from train.evaluate import data_motion_masks  # noqa: E402
-from train.networks import predict_depth  # noqa: E402
+from train.make_masks import _predict as predict_masks_inputs  # noqa: E402
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -54,10 +54,10 @@ def diagnose(teacher_folder, inconsistent_folder, data_path, split="synthetic", 
     pixels, ratios, frames = [0, 0], [], 0
     for index in range(0, len(dataset), every):
         sample = dataset[index]
-        image, K = sample[("color", 0, 0)][None], sample[("K", 0)][None]
-        d_c = predict_depth(teacher, image, K, mode="mono")["depth"]
-        d_i = predict_depth(inconsistent, image, K, {-1: sample[("color", -1, 0)][None]})["depth"]
-        masks = depth_inconsistency_mask(d_i, d_c, K[:, :3, :3], alpha, beta)
+        batch = {key: sample[key][None] for key in (("color", 0, 0), ("color", -1, 0), ("K", 0))}
+        # D_c and D_i exactly as train.make_masks predicts them
+        d_c, d_i, _, K = predict_masks_inputs(teacher, inconsistent, batch, "cpu", (h, w))
+        masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta)
         moving = torch.from_numpy(np.asarray(motion[index])).float()[None, None]
         moving = F.interpolate(moving, size=(h, w), mode="nearest")[0, 0].bool()
         pixels[0] += int(moving.sum())
