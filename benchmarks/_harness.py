@@ -21,6 +21,7 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -119,14 +120,49 @@ def _reset_peak_rss() -> bool:
         return False
 
 
-def _peak_memory_mb(case: Case, inputs: dict, backend: str) -> float | None:
-    """Peak RSS growth over the inputs during one forward + backward."""
+def peak_growth_mb(fn: Callable[[], object]) -> float | None:
+    """Peak RSS growth over the current RSS while ``fn()`` runs (None where
+    Linux's /proc cannot tell)."""
     before = _status_kb("VmRSS")
     if before is None or not _reset_peak_rss():
         return None
-    out = case.run(inputs, backend)
-    out.backward(torch.ones_like(out))
+    fn()
     return (_status_kb("VmHWM") - before) / 1024.0
+
+
+# For the processes that measure memory: glibc returns freed blocks at once,
+# so that a peak is that of the measured call, not left over from an earlier one.
+PROMPT_FREE_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "0"}
+
+
+def cpu_has_bfloat16() -> bool:
+    """AMX or AVX-512 BF16: oneDNN runs bfloat16 convolutions natively."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def compare(records: dict, fast: str, slow: str, ratio: str, value: str, higher_is_faster=False):
+    """Adds to ``records[fast]`` the speed ratio ``ratio`` of ``value`` against
+    ``records[slow]`` (> 1: faster) and ``memory_ratio`` (peak_mb, < 1: less)."""
+    if fast not in records or slow not in records:
+        return
+    a, b = records[fast], records[slow]
+    a[ratio] = a[value] / b[value] if higher_is_faster else b[value] / a[value]
+    if a.get("peak_mb") and b.get("peak_mb"):
+        a["memory_ratio"] = a["peak_mb"] / b["peak_mb"]
+
+
+def _peak_memory_mb(case: Case, inputs: dict, backend: str) -> float | None:
+    """Peak RSS growth over the inputs during one forward + backward."""
+
+    def step():
+        out = case.run(inputs, backend)
+        out.backward(torch.ones_like(out))
+
+    return peak_growth_mb(step)
 
 
 def _worker(case: Case, args, threads: list[int]) -> None:
@@ -235,8 +271,9 @@ def _ratios(rows, memory, threads) -> dict:
         ratios[f"speedup_forward_{top}t"] = ref["forward_ms"] / cpp["forward_ms"]
         ratios[f"speedup_backward_{top}t"] = ref["backward_ms"] / cpp["backward_ms"]
         ratios[f"speedup_total_{top}t"] = ref["total_ms"] / cpp["total_ms"]
-    if memory.get("reference") and memory.get("cpp"):
-        ratios["memory_cpp_over_reference"] = memory["cpp"] / memory["reference"]
+    for backend in ("cpp", "chunked"):
+        if memory.get("reference") and memory.get(backend):
+            ratios[f"memory_{backend}_over_reference"] = memory[backend] / memory["reference"]
     one = by.get(("cpp", 1))
     if one and cpp and top > 1:
         ratios[f"cpp_scaling_{top}t_over_1t"] = one["total_ms"] / cpp["total_ms"]

@@ -167,13 +167,13 @@ def assert_close_to_scale(actual, expected, rel, msg=""):
     assert error <= rel * scale, f"{msg}: max error {error:.3g} > {rel:g} * {scale:.3g}"
 
 
-def assert_backends_agree_in_gradient(loss, inputs, rtol, atol):
+def assert_backends_agree_in_gradient(loss, inputs, rtol, atol, backends=("cpp", "reference")):
     """The gradients of ``loss(*leaves, backend=...)`` with respect to fresh
     copies of ``inputs`` are non-zero and close in the two backends."""
     grads = {}
-    for backend in ("cpp", "reference"):
+    for backend in backends:
         leaves = [x.clone().requires_grad_() for x in inputs]
         grads[backend] = torch.autograd.grad(loss(*leaves, backend=backend), leaves)
-    for cpp, ref in zip(grads["cpp"], grads["reference"], strict=True):
+    for cpp, ref in zip(*(grads[b] for b in backends), strict=True):
         assert cpp.abs().sum() > 0
         torch.testing.assert_close(cpp, ref, rtol=rtol, atol=atol)

@@ -9,6 +9,7 @@ checkout) on the first call that needs them, or by :func:`backend_info`.
 """
 
 from . import _loader, reference
+from ._backend import use_backend
 from ._backproject_warp import backproject_warp
 from ._checks import COST_VOLUME_RULES
 from ._cost_volume import cost_volume, postprocess_cost_volume
@@ -33,4 +34,5 @@ __all__ = [
     "postprocess_cost_volume",
     "reference",
     "ssim",
+    "use_backend",
 ]

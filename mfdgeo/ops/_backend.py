@@ -2,12 +2,37 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
+
 import torch
 
 from . import _loader
 from ._checks import KERNEL_DTYPES
 
 BACKENDS = ("auto", "cpp", "reference")
+_auto = threading.local()  # what "auto" means in this thread (use_backend)
+
+
+@contextlib.contextmanager
+def use_backend(backend: str):
+    """Within the block, ops called with ``backend="auto"`` (the default: the
+    networks, losses and trainer) use ``backend`` instead: ``"reference"``
+    runs a whole training step as plain torch, ManyDepth's formulation
+    (benchmarks/train_step.py). Calls naming a backend are unaffected."""
+    if backend not in BACKENDS:
+        raise ValueError(f"use_backend: argument 'backend' must be one of {BACKENDS}, "
+                         f"got {backend!r}")  # fmt: skip
+    previous = getattr(_auto, "backend", "auto")
+    _auto.backend = backend
+    try:
+        yield
+    finally:
+        _auto.backend = previous
+
+
+def auto_means() -> str:
+    return getattr(_auto, "backend", "auto")
 
 
 def cpp_unsupported_reason(tensor: torch.Tensor) -> str | None:
@@ -24,6 +49,8 @@ def choose_backend(op: str, backend: str, features: torch.Tensor) -> str:
     """ "cpp" or "reference" for inputs like `features` (the op's main tensor)."""
     if backend not in BACKENDS:
         raise ValueError(f"{op}: argument 'backend' must be one of {BACKENDS}, got {backend!r}")
+    if backend == "auto":
+        backend = auto_means()
     reason = cpp_unsupported_reason(features)
     if backend == "auto":
         return "reference" if reason else "cpp"

@@ -6,8 +6,9 @@ from __future__ import annotations
 import torch
 
 from . import _checks, _registration, reference
-from ._backend import choose_backend
+from ._backend import auto_means, choose_backend, cpp_unsupported_reason
 from ._checks import COST_VOLUME_RULES as RULES
+from ._cost_volume_chunked import cost_volume_chunked
 from ._projection import projection_matrices
 
 OP = "cost_volume"
@@ -72,8 +73,9 @@ _registration.declare(
 
 
 def cost_volume(
-    target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo", backend="auto"
-):
+    target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo",
+    backend="auto", chunk_bins=None,
+):  # fmt: skip
     """Plane-sweep L1 cost volume of ``target`` against warped ``sources``.
 
     Args:
@@ -94,7 +96,12 @@ def cost_volume(
             ``sum / (count + 1e-7)``, and a view whose ``T`` is all zeros (no
             lookup frame) is skipped, so its bins are all missing.
         backend: ``"auto"`` (C++ when built and the inputs are CPU
-            float32/float64), ``"cpp"`` or ``"reference"``.
+            float32/float64, else ``"chunked"``), ``"cpp"``, ``"reference"``
+            (plain torch, every bin at once: it keeps all warped features for
+            backward) or ``"chunked"`` (the reference over ``chunk_bins`` bins
+            at a time, recomputed in backward: same values and gradients,
+            a fraction of the memory; any device).
+        chunk_bins: bins per chunk of the ``"chunked"`` path (default 8).
 
     Returns:
         cost [B, D, H, W]: mean over channels of |target - bilinear(source)|,
@@ -106,6 +113,10 @@ def cost_volume(
     """
     args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     target, sources, K, K_source, T, depth_bins, border, rules = args
+    if backend == "auto" and auto_means() == "auto" and cpp_unsupported_reason(target):
+        backend = "chunked"  # no kernel for these tensors: the memory-lean reference
+    if backend == "chunked":
+        return cost_volume_chunked(*args, chunk_bins=chunk_bins)
     if choose_backend(OP, backend, target) == "reference":
         return reference.cost_volume_validated(*args)
     projection = projection_matrices(OP, K.detach(), K_source.detach(), T.detach())
