@@ -40,6 +40,20 @@ def test_automasking_drops_pixels_better_explained_by_no_motion():
     assert losses.masked_mean(values, keep_many).item() == pytest.approx(4.0, rel=1e-6)
 
 
+def test_manydepth_automask_is_its_argmin_with_ties_and_nan():
+    g = torch.Generator().manual_seed(0)
+    reprojection = torch.randint(0, 4, (2, 2, 5, 7), generator=g).double()  # many ties
+    identity = torch.randint(0, 4, (2, 2, 5, 7), generator=g).double()
+    reprojection[0, :, 0, :3] = float("nan")
+    identity[1, :, 1, 2:5] = float("nan")
+    best = reprojection.min(dim=1, keepdim=True).values
+    best_identity = identity.min(dim=1, keepdim=True).values
+    manydepth = torch.cat([best, best_identity], 1).argmin(dim=1, keepdim=True) == 0
+    keep = losses.automask_manydepth(reprojection, identity)
+    assert torch.equal(keep, manydepth)
+    assert 0 < keep.float().mean() < 1
+
+
 def test_identity_reprojection_adds_tiny_noise_only():
     t = images(B=1)
     sources = torch.stack([t, images(B=1, seed=3)], dim=1)
