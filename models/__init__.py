@@ -3,6 +3,7 @@
 from .decoders import DepthDecoder, PoseDecoder
 from .fusion import MultiScaleFusion
 from .hrnet import HRNet18Encoder
+from .layers import use_bfloat16
 from .manydepth import load_manydepth, save_manydepth
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
@@ -20,4 +21,5 @@ __all__ = [
     "SingleFrameDepthNet",
     "load_manydepth",
     "save_manydepth",
+    "use_bfloat16",
 ]

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import Conv3x3, ConvBlock
+from .layers import Conv3x3, ConvBlock, float32_head
 
 DECODER_CHANNELS = (16, 32, 64, 128, 256)
 
@@ -43,7 +43,7 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, features[i - 1]], dim=1)
             x = self.upconv1[step](x)
             if i in self.scales:
-                outputs[("disp", i)] = torch.sigmoid(self.dispconv[str(i)](x))
+                outputs[("disp", i)] = torch.sigmoid(float32_head(self.dispconv[str(i)], x))
         return outputs
 
 
@@ -68,6 +68,6 @@ class PoseDecoder(nn.Module):
         out = self.relu(self.squeeze(features[-1]))
         out = self.relu(self.pose0(out))
         out = self.relu(self.pose1(out))
-        out = self.pose2(out).mean(dim=(2, 3))
+        out = float32_head(self.pose2, out).mean(dim=(2, 3))
         out = 0.01 * out.reshape(-1, self.num_frames, 6)
         return out[..., :3], out[..., 3:]

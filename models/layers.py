@@ -8,6 +8,28 @@ from torch import nn
 IMAGENET_MEAN, IMAGENET_STD = 0.45, 0.225  # Monodepth2's input normalisation
 
 
+def bfloat16_region(module: nn.Module, like: torch.Tensor):
+    """Autocast to bfloat16 on ``like``'s device where ``module.autocast_bfloat16``
+    is set (:func:`use_bfloat16`): the convolutions run in bfloat16, outputs that
+    leave the network (disparities, poses, cost-volume inputs) are float32."""
+    enabled = getattr(module, "autocast_bfloat16", False)
+    return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=enabled)
+
+
+def float32_head(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``layer(x)`` in float32 even inside a bfloat16 region: the last layer of
+    a head, whose output is a disparity or a pose."""
+    with torch.autocast(x.device.type, enabled=False):
+        return layer(x.float())
+
+
+def use_bfloat16(net: nn.Module, enabled: bool = True) -> nn.Module:
+    """Runs ``net`` (a network of this package) under bfloat16 autocast, its
+    heads in float32; the weights stay float32 (mixed precision)."""
+    net.autocast_bfloat16 = enabled
+    return net
+
+
 def check_size(name: str, image: torch.Tensor, multiple: int = 32) -> None:
     """Encoders halve the resolution five times: H and W must divide by 32."""
     if image.dim() != 4 or image.shape[-1] % multiple or image.shape[-2] % multiple:

@@ -11,7 +11,7 @@ from mfdgeo.geometry import scale_intrinsics
 
 from .decoders import DepthDecoder
 from .fusion import F12_CHANNELS, F32_CHANNELS, MultiScaleFusion
-from .layers import check_size
+from .layers import bfloat16_region, check_size
 from .resnet import ResNet18Encoder
 
 
@@ -103,6 +103,10 @@ class MultiFrameDepthNet(nn.Module):
         return f1, f2, (f2 if self.fusion is None else self.fusion(f1, f2))
 
     def forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume=None) -> dict:
+        with bfloat16_region(self, target):
+            return self._forward(target, sources, K, T, min_depth, max_depth, zero_cost_volume)
+
+    def _forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume) -> dict:
         check_size(type(self).__name__, target)
         if sources.dim() == 4:
             sources = sources[:, None]
@@ -113,14 +117,16 @@ class MultiFrameDepthNet(nn.Module):
                 f"{list(target.shape)}, got {list(sources.shape)}"
             )
         f1, f2, texture = self.texture_features(target)
-        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, f2)
+        # Bins, the cost volume and its post-processing in float32 (the
+        # features may be bfloat16): the kernels take float32.
+        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, f2.float())
         K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
         with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
             match_sources = self.texture_features(sources.flatten(0, 1))[2]
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
             match_target = texture if self.cost_volume_grad else texture.detach()
             cost, count = ops.cost_volume(
-                match_target, match_sources, K_quarter, T.detach(), bins,
+                match_target.float(), match_sources.float(), K_quarter, T.detach(), bins,
                 rules=self.matching, backend=self.cost_volume_backend,
             )  # fmt: skip
             filled, confidence, lowest_cost = ops.postprocess_cost_volume(

@@ -8,6 +8,7 @@ from torch import nn
 from mfdgeo.geometry import pose_vector_to_matrix
 
 from .decoders import PoseDecoder
+from .layers import bfloat16_region
 from .resnet import ResNet18Encoder
 
 
@@ -28,7 +29,9 @@ class PoseNet(nn.Module):
 
     def pose_vectors(self, first: torch.Tensor, second: torch.Tensor):
         """Axis-angle and translation [B, 3] each, for frames in temporal order."""
-        axis_angle, translation = self.decoder(self.encoder(torch.cat([first, second], dim=1)))
+        pair = torch.cat([first, second], dim=1)
+        with bfloat16_region(self, pair):
+            axis_angle, translation = self.decoder(self.encoder(pair))
         return axis_angle[:, 0], translation[:, 0]
 
     def forward(

@@ -7,6 +7,7 @@ from torch import nn
 
 from .decoders import DepthDecoder
 from .hrnet import HRNet18Encoder
+from .layers import bfloat16_region
 from .resnet import ResNet18Encoder
 
 
@@ -38,4 +39,5 @@ class SingleFrameDepthNet(nn.Module):
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, scales)
 
     def forward(self, images: torch.Tensor) -> dict:
-        return self.decoder(self.encoder(images))
+        with bfloat16_region(self, images):
+            return self.decoder(self.encoder(images))

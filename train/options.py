@@ -155,6 +155,18 @@ def build_parser() -> argparse.ArgumentParser:
     add("--device", choices=["cpu", "cuda"], default=None,
         help="default: cuda when available")  # fmt: skip
     add("--threads", type=int, default=None, help="torch threads of the main process")
+    # Speed (benchmarks/train_step.py measured each; README, Performance).
+    add("--precision", choices=["float32", "bfloat16"], default="float32",
+        help="bfloat16: the networks' convolutions under autocast (heads, poses, cost volume "
+        "and losses stay float32); fast on CPUs with AMX / AVX-512 BF16 and on GPUs")  # fmt: skip
+    add(
+        "--channels_last",
+        action="store_true",
+        help="networks in channels-last memory order (pays off with --precision bfloat16)",
+    )
+    add("--adam", choices=["fused", "foreach", "loop"], default="fused",
+        help="Adam's implementation: one fused kernel (default), foreach, or torch's per-tensor "
+        "loop (ManyDepth's); the same update up to float rounding")  # fmt: skip
     return p
 
 

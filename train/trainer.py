@@ -26,6 +26,7 @@ import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import write_text_atomic
+from models import use_bfloat16
 
 from . import checkpoint
 from .datasets import CityscapesTripletDataset, KITTIRawDataset, read_split
@@ -117,7 +118,7 @@ class Trainer:
     """``Trainer(opt).train()``: one run of a recipe, resumable, on one
     process or under ``torchrun`` (gloo on CPU, NCCL on CUDA)."""
 
-    def __init__(self, opt):
+    def __init__(self, opt, load_data: bool = True):
         self.opt = opt
         self.rank, self.world = self._init_distributed()
         if opt.threads:
@@ -136,6 +137,10 @@ class Trainer:
             for name, net in self.nets.modules().items():
                 setattr(self.nets, name, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
         self.nets.to(self.device)
+        for net in self.nets.modules().values():
+            use_bfloat16(net, opt.precision == "bfloat16")
+            if opt.channels_last:
+                net.to(memory_format=torch.channels_last)
         self.multi_frame = opt.recipe in MULTI_FRAME_RECIPES
         self.matching_ids = [-i for i in range(1, opt.num_matching_frames + 1)]
         if not self.multi_frame:
@@ -145,7 +150,8 @@ class Trainer:
         # The matching augmentation's draws and the automask's noise.
         self.generator = torch.Generator(self.device).manual_seed(self.seed)
         self.params = [p for net in self.nets.modules().values() for p in net.parameters()]
-        self.optimizer = torch.optim.Adam(self.params, opt.learning_rate)
+        adam = {"fused": {"fused": True}, "foreach": {"foreach": True}, "loop": {"foreach": False}}
+        self.optimizer = torch.optim.Adam(self.params, opt.learning_rate, **adam[opt.adam])
         self.scheduler = torch.optim.lr_scheduler.StepLR(
             self.optimizer, opt.scheduler_step_size, 0.1
         )
@@ -153,8 +159,11 @@ class Trainer:
         self.pretrained_teacher = False
         self._load_initial_weights()
         self.val_motion_masks = None
-        self.train_set, self.val_set = self._datasets()
-        self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
+        # load_data=False: networks, optimiser and step only (benchmarks/train_step.py).
+        self.train_set, self.val_set, self.sampler = None, None, None
+        if load_data:
+            self.train_set, self.val_set = self._datasets()
+            self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
         self.logger = None  # made when training starts, after a resume has trimmed the log
         self.stop_signal = None
         self.preview = None
@@ -361,17 +370,32 @@ class Trainer:
             t.copy_(flat[offset : offset + t.numel()].view_as(t))
             offset += t.numel()
 
-    def train_step(self, batch: dict) -> dict:
+    def compute_loss(self, batch: dict):
+        """The step's forward: (loss, terms, masks, outputs, teacher_trains)."""
         batch = self._to_device(batch)
         teacher_trains, pose_trains = self.apply_schedule()
-        out = self.forward(batch, teacher_trains, pose_trains)
+        # A (disabled) autocast region around the whole forward keeps autocast's
+        # cache of bfloat16 weights across the networks' own regions: one cast
+        # per network per step, not one per call (the pose net runs 3 times).
+        with torch.autocast(self.device.type, enabled=False):
+            out = self.forward(batch, teacher_trains, pose_trains)
         loss, terms, masks = OBJECTIVES[self.opt.recipe](out)
+        return loss, terms, masks, out, teacher_trains
+
+    def backward(self, loss: torch.Tensor) -> None:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self._average_across_ranks()
+
+    def optimizer_step(self, out: StepOutputs, teacher_trains: bool) -> None:
         self.optimizer.step()
         if teacher_trains:  # after the step, as ManyDepth: this step used the old range
             self.depth_range.update(out.teacher_depths[0])
+
+    def train_step(self, batch: dict) -> dict:
+        loss, terms, masks, out, teacher_trains = self.compute_loss(batch)
+        self.backward(loss)
+        self.optimizer_step(out, teacher_trains)
         self.preview = (out, masks)
         return {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
 
