@@ -2,8 +2,9 @@
 ``python -m train.train`` on generated synthetic data, and the cost of a
 resume (a run of 2N steps against N steps, then --resume for N more).
 
-    python benchmarks/training.py [--steps 6] [--threads 2] [--configs 640x192x2,416x128x4]
-                                  [--no_resume] [--json]
+    python benchmarks/training.py [--steps 6] [--threads 2] [--num_workers 1]
+                                  [--configs 640x192x2,416x128x4] [--recipes teacher,...]
+                                  [--extra="--precision bfloat16"] [--no_resume] [--json]
 
 Each (recipe, resolution) runs in its own process, so that its peak resident
 memory is its own. Samples/s is the median over the steps after the first
@@ -28,12 +29,13 @@ CONFIGS = "640x192x2,416x128x4"  # width x height x batch: KITTI's size, the syn
 RECIPES = ("teacher", "manydepth", "inconsistent")
 
 
-def train_args(data, log_dir, name, recipe, width, height, batch, steps, threads, extra=()):
+def train_args(data, log_dir, name, recipe, width, height, batch, steps, threads, extra=(),
+               workers=1):  # fmt: skip
     return [
         "--dataset", "synthetic", "--split", "synthetic", "--data_path", str(data),
         "--log_dir", str(log_dir), "--model_name", name, "--recipe", recipe,
         "--height", str(height), "--width", str(width), "--batch_size", str(batch),
-        "--num_workers", "1", "--threads", str(threads), "--log_frequency", "1",
+        "--num_workers", str(workers), "--threads", str(threads), "--log_frequency", "1",
         "--max_steps", str(steps), "--num_val_images", "0", "--num_epochs", "100", *extra,
     ]  # fmt: skip
 
@@ -67,6 +69,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--num_workers", type=int, default=1, help="loader workers")
+    parser.add_argument("--recipes", default=",".join(RECIPES))
+    parser.add_argument("--extra", default="", help="more trainer options, e.g. --precision")
     parser.add_argument("--configs", default=CONFIGS, help="WxHxB,... (the last one: resume)")
     parser.add_argument("--no_resume", action="store_true", help="skip the resume timing")
     parser.add_argument("--json", action="store_true")
@@ -84,16 +89,23 @@ def main() -> None:
             generate(str(data), sequences=4, frames=16, width=width, height=height,
                      progress=False, workers=2)  # fmt: skip
             teacher = None
-            for recipe in RECIPES:
+            recipes = args.recipes.split(",")
+            if "inconsistent" in recipes and "teacher" not in recipes:
+                recipes.insert(0, "teacher")  # its teacher
+            for recipe in recipes:
                 name = f"{recipe}_{width}"
                 extra = ["--mono_weights_folder", str(teacher)] if recipe == "inconsistent" else []
+                extra += ["--no_inconsistency_mask"] if recipe == "final" else []
+                extra += args.extra.split()
                 seconds, child_out = run(train_args(data, tmp, name, recipe, width, height, batch,
-                                                    args.steps, args.threads, extra))  # fmt: skip
+                                                    args.steps, args.threads, extra,
+                                                    args.num_workers))  # fmt: skip
                 if recipe == "teacher":
                     teacher = tmp / name / "models" / "weights_0"
                 records.append({
                     "recipe": recipe, "width": width, "height": height, "batch": batch,
-                    "threads": args.threads, "samples_per_s": samples_per_second(tmp / name),
+                    "threads": args.threads, "num_workers": args.num_workers,
+                    "samples_per_s": samples_per_second(tmp / name),
                     "peak_mb": child_out["peak_mb"], "wall_s": seconds,
                 })  # fmt: skip
         resume = None if args.no_resume else time_resume(tmp, configs[-1], args)

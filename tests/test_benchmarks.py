@@ -153,3 +153,37 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
         assert part["inconsistent"] <= min(part["ground"], part["over"] + part["under"]) + 1e-12
     quantiles = list(report["moving_ratio_quantiles"].values())
     assert len(quantiles) == 5 and quantiles == sorted(quantiles)
+
+
+@pytest.mark.requires_cpp
+def test_train_step_benchmark_reports_both_configurations_and_the_profile():
+    records = json.loads(run_benchmark(
+        "train_step.py", "--configs", "64x64x1", "--recipes", "final", "--repeats", "1",
+        "--warmup", "0", "--profile", "--json",
+    ))  # fmt: skip
+    assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style"]
+    for r in records:
+        assert (r["recipe"], r["width"], r["height"], r["batch"]) == ("final", 64, 64, 1)
+        assert r["step_ms"] >= r["forward_ms"] > 0 and r["backward_ms"] > 0
+        assert r["step_ms"] >= r["step_min_ms"] > 0
+        assert r["peak_mb"] is None or r["peak_mb"] > 0
+        assert sum(r["shares"].values()) == pytest.approx(1.0)
+        assert r["shares"]["networks"] > 0.2 and r["shares"]["optimiser"] > 0
+        # Each op's forward and backward are attributed to it, in both configurations.
+        assert r["shares"]["cost volume"] > 0 and r["shares"]["warps"] > 0
+        assert r["shares"]["photometric errors"] > 0
+    fast = records[0]
+    assert fast["speedup"] == pytest.approx(records[1]["step_ms"] / fast["step_ms"])
+
+
+@pytest.mark.requires_cpp
+def test_inference_benchmark_reports_frames_per_second_and_memory():
+    records = json.loads(run_benchmark(
+        "inference.py", "--sizes", "64x64", "--repeats", "1", "--precision", "float32",
+        "--json",
+    ))  # fmt: skip
+    assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style", "teacher"]
+    for r in records:
+        assert r["batch"] == 1 and r["fps"] == pytest.approx(1000.0 / r["ms"])
+        assert r["peak_mb"] is None or r["peak_mb"] >= 0
+    assert records[0]["fps_ratio"] == pytest.approx(records[0]["fps"] / records[1]["fps"])

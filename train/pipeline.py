@@ -275,6 +275,8 @@ def train_argv(stage: str, schedule: dict, data_path, log_dir, system: dict) -> 
         argv += ["--threads", str(system["threads"])]
     if system.get("device"):
         argv += ["--device", system["device"]]
+    if system.get("precision", "float32") != "float32":
+        argv += ["--precision", system["precision"], "--channels_last"]
     if "val_steps" in s:
         argv += ["--val_steps", str(s["val_steps"])]
     if "freeze_teacher_step" in s:
@@ -744,7 +746,7 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
 def run_pipeline(
     data_path, log_dir, preset="demo", *, steps_scale: float = 1.0,
     max_steps_per_stage: int | None = None, threads: int | None = None, num_workers: int = 0,
-    device: str | None = None,
+    device: str | None = None, precision: str = "float32",
 ) -> dict:  # fmt: skip
     """Runs the preset's stages (skipping finished ones), evaluates and
     writes the report; returns report.json's content. ``preset`` is a name
@@ -753,7 +755,8 @@ def run_pipeline(
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     threads = default_threads() if threads is None else threads
-    system = {"threads": threads, "num_workers": num_workers, "device": device}
+    system = {"threads": threads, "num_workers": num_workers, "device": device,
+              "precision": precision}  # fmt: skip
     data = ensure_data(data_path, log_dir, preset)
     markers = {}
     for stage in preset["stages"]:
@@ -786,6 +789,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--num_workers", type=int, default=0, help="data loader processes")
     p.add_argument("--device", choices=["cpu", "cuda"], default=None)
+    p.add_argument(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
+        help="the trainer's --precision (bfloat16 adds --channels_last)",
+    )
     return p
 
 
@@ -800,7 +809,7 @@ def main(argv=None) -> dict:
         report = run_pipeline(
             args.data_path, args.log_dir, args.preset, steps_scale=args.steps_scale,
             max_steps_per_stage=args.max_steps_per_stage, threads=args.threads,
-            num_workers=args.num_workers, device=args.device,
+            num_workers=args.num_workers, device=args.device, precision=args.precision,
         )  # fmt: skip
     except (RuntimeError, FileNotFoundError, ValueError) as error:
         parser.exit(1, f"{parser.prog}: error: {error}\n")

@@ -1,0 +1,352 @@
+"""One optimiser step of each recipe: the trainer's own step (networks, losses,
+warps and masks at 4 scales, Adam) on synthetic tensors, in two configurations
+measured in the same run:
+
+- ``mfdgeo``: the C++ ops, the trainer's defaults (fused Adam) and
+  ``--mfdgeo_args`` (default ``auto``: bfloat16 autocast and channels-last
+  where the CPU has bfloat16 instructions);
+- ``manydepth-style``: every op through its pure-torch reference
+  (``mfdgeo.ops.use_backend("reference")``) on plain contiguous float32 NCHW
+  tensors, float32, torch's per-tensor Adam: what a user copying ManyDepth
+  runs today.
+
+    python benchmarks/train_step.py [--configs 640x192x2,192x64x4] [--recipes final,...]
+                                    [--repeats 5] [--threads 2] [--profile] [--json]
+                                    [--mfdgeo_args="--precision float32"]
+                                    [--manydepth_args="..."]
+
+Every (recipe, size, configuration) runs in fresh processes: one for the
+timings (forward = the networks and the loss, backward, optimiser step;
+median and minimum of --repeats steps after --warmup), one for the peak
+memory (peak RSS growth of one step over the weights and Adam's state, with
+glibc returning freed blocks at once so that the peak is that of the step
+and not of an earlier one). ``--profile`` adds each part's share of one
+step from the torch profiler: forward ops by the part that called them,
+backward ops by the forward op that made them (autograd sequence numbers).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import shlex
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import torch  # noqa: E402
+from _harness import (  # noqa: E402
+    PROMPT_FREE_ENV,
+    compare,
+    cpu_has_bfloat16,
+    machine_description,
+    peak_growth_mb,
+)
+
+CONFIGS = "640x192x2,192x64x4"  # KITTI's size at B = 2; the demo's size and batch
+BINS = {(640, 192): 96, (192, 64): 32}  # ManyDepth's bins; the demo preset's
+RECIPES = ("teacher", "inconsistent", "final", "manydepth")
+MODES = ("mfdgeo", "manydepth-style")
+PARTS = ("networks", "cost volume", "warps", "photometric errors", "mask logic", "optimiser")
+SCOPE = "part: "  # record_function names of the profiled parts
+
+
+def trainer_options(recipe: str, width: int, height: int, batch: int, bins: int, extra=()):
+    from train.options import apply_recipe, build_parser
+
+    argv = [
+        "--recipe", recipe, "--width", str(width), "--height", str(height),
+        "--batch_size", str(batch), "--num_depth_bins", str(bins), "--device", "cpu",
+        "--data_path", ".", *extra,
+    ]  # fmt: skip
+    if recipe == "final":
+        argv.append("--no_inconsistency_mask")  # M_i comes with the synthetic batch
+    return apply_recipe(build_parser().parse_args(argv))
+
+
+def synthetic_batch(opt, seed: int = 0) -> dict:
+    """The loader's keys with random images, KITTI-like intrinsics, no
+    missing neighbour and an M_i covering about a tenth of the pixels."""
+    g = torch.Generator().manual_seed(seed)
+    B, H, W = opt.batch_size, opt.height, opt.width
+    frames = sorted(set(opt.frame_ids) | {-i for i in range(1, opt.num_matching_frames + 1)})
+    K = torch.eye(4).repeat(B, 1, 1)
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 0.58 * W, 1.92 * H, 0.5 * W, 0.5 * H
+    batch = {("K", 0): K}
+    for f in frames:
+        image = torch.rand(B, 3, H, W, generator=g)
+        batch[("color_aug", f, 0)] = image
+        for s in opt.scales:
+            batch[("color", f, s)] = torch.nn.functional.interpolate(
+                image, scale_factor=0.5**s, mode="area"
+            ) if s else image  # fmt: skip
+        if f < 0:
+            batch[("missing", f)] = torch.zeros(B, dtype=torch.bool)
+    batch["inconsistency_mask"] = torch.rand(B, 1, H, W, generator=g) < 0.1
+    return batch
+
+
+def make_trainer(args):
+    from train.trainer import Trainer
+
+    torch.manual_seed(0)
+    if args.worker_mode == "mfdgeo":
+        extra = shlex.split(mfdgeo_options(args.mfdgeo_args))
+    else:  # none of the speed options: torch's per-tensor Adam, float32, NCHW
+        extra = ["--adam", "loop", "--precision", "float32", *shlex.split(args.manydepth_args)]
+    opt = trainer_options(args.recipe, args.width, args.height, args.batch, args.bins, extra)
+    opt.threads = args.threads
+    return Trainer(opt, load_data=False)
+
+
+def mfdgeo_options(given: str) -> str:
+    """``auto``: bfloat16 autocast and channels-last where the CPU has
+    bfloat16 instructions (the fastest measured here), else the defaults."""
+    if given != "auto":
+        return given
+    return "--precision bfloat16 --channels_last" if cpu_has_bfloat16() else ""
+
+
+def backend_scope(mode: str):
+    import mfdgeo.ops
+
+    return contextlib.nullcontext() if mode == "mfdgeo" else mfdgeo.ops.use_backend("reference")
+
+
+def one_step(trainer, batch, timings: list | None = None, annotate=contextlib.nullcontext):
+    start = time.perf_counter()
+    loss, _, _, out, teacher_trains = trainer.compute_loss(batch)
+    forward = time.perf_counter()
+    trainer.backward(loss)
+    backward = time.perf_counter()
+    with annotate():
+        trainer.optimizer_step(out, teacher_trains)
+    end = time.perf_counter()
+    if timings is not None:
+        timings.append({
+            "forward_ms": (forward - start) * 1e3, "backward_ms": (backward - forward) * 1e3,
+            "optimiser_ms": (end - backward) * 1e3, "step_ms": (end - start) * 1e3,
+        })  # fmt: skip
+
+
+def timing_worker(args) -> dict:
+    trainer = make_trainer(args)
+    batch = synthetic_batch(trainer.opt)
+    timings = []
+    with backend_scope(args.worker_mode):
+        for i in range(args.warmup + args.repeats):
+            one_step(trainer, batch, timings if i >= args.warmup else None)
+        shares = profile_step(trainer, batch) if args.profile else None
+    record = {}
+    for key in timings[0]:
+        values = [t[key] for t in timings]
+        record[key] = statistics.median(values)
+        record[key.replace("_ms", "_min_ms")] = min(values)
+    record["shares"] = shares
+    return record
+
+
+def memory_worker(args) -> dict:
+    trainer = make_trainer(args)
+    batch = synthetic_batch(trainer.opt)
+    with backend_scope(args.worker_mode):
+        one_step(trainer, batch)  # Adam's state and one-time set-up are not the step's
+        return {"peak_mb": peak_growth_mb(lambda: one_step(trainer, batch))}
+
+
+# --- the profile's breakdown ---------------------------------------------------------
+
+
+def _scoped(fn, part: str):
+    def wrapped(*a, **k):
+        with torch.profiler.record_function(SCOPE + part):
+            return fn(*a, **k)
+
+    return wrapped
+
+
+@contextlib.contextmanager
+def annotated_parts(trainer):
+    """Wraps the step's callees in profiler scopes: each network's forward,
+    the ops (looked up on mfdgeo.ops at call time), the objectives' mask
+    functions. Undone on exit."""
+    import mfdgeo.ops
+    import train.objectives as objectives
+
+    patches = [(mfdgeo.ops, "cost_volume", "cost volume"),
+               (mfdgeo.ops, "backproject_warp", "warps"),
+               (mfdgeo.ops, "photometric_error", "photometric errors")]  # fmt: skip
+    for name in ("automask_manydepth", "automask_monodepth2", "manydepth_consistency_mask",
+                 "robust_mask", "min_reprojection", "upsample_nearest"):  # fmt: skip
+        patches.append((objectives, name, "mask logic"))
+    for net in trainer.nets.modules().values():
+        patches.append((net, "forward", "networks"))
+    originals = [(obj, name, getattr(obj, name)) for obj, name, _ in patches]
+    try:
+        for obj, name, part in patches:
+            setattr(obj, name, _scoped(getattr(obj, name), part))
+        yield
+    finally:
+        for obj, name, original in originals:
+            if name == "forward":
+                del obj.forward  # back to the class's method
+            else:
+                setattr(obj, name, original)
+
+
+def _scope_of(event) -> str | None:
+    while event is not None:
+        if event.name.startswith(SCOPE):
+            return event.name[len(SCOPE) :]
+        event = event.cpu_parent
+    return None
+
+
+def profile_step(trainer, batch) -> dict:
+    """{part: share of the step's self CPU time}. A backward op takes the part
+    of the forward op with its autograd sequence number; what no part claims
+    (losses, upsampling, glue) is "other"."""
+    from torch.profiler import ProfilerActivity, profile
+
+    def optimiser_scope():
+        return torch.profiler.record_function(SCOPE + "optimiser")
+
+    with annotated_parts(trainer), profile(activities=[ProfilerActivity.CPU]) as prof:
+        one_step(trainer, batch, annotate=optimiser_scope)
+    events = list(prof.events())
+    forward_part = {}
+    for e in events:  # the outermost forward op of each autograd node
+        if e.sequence_nr >= 0 and not e.name.startswith("autograd::") and e.fwd_thread == 0:
+            if e.sequence_nr not in forward_part:
+                forward_part[e.sequence_nr] = _scope_of(e)
+    totals = dict.fromkeys((*PARTS, "other"), 0.0)
+    for e in events:
+        if e.name.startswith(SCOPE):
+            continue  # the scopes' own time is the profiler's overhead
+        part, node = _scope_of(e), e
+        while part is None and node is not None:
+            if node.name.startswith("autograd::engine::evaluate_function"):
+                part = forward_part.get(node.sequence_nr)
+                break
+            node = node.cpu_parent
+        totals[part or "other"] += e.self_cpu_time_total
+    whole = sum(totals.values()) or 1.0
+    return {k: v / whole for k, v in totals.items()}
+
+
+# --- the driver -----------------------------------------------------------------------
+
+
+def run_worker(kind: str, mode: str, recipe: str, size, args) -> dict:
+    width, height, batch = size
+    argv = [
+        sys.executable, __file__, "--worker", kind, "--worker_mode", mode, "--recipe", recipe,
+        "--width", str(width), "--height", str(height), "--batch", str(batch),
+        "--bins", str(BINS.get((width, height), 96)), "--threads", str(args.threads),
+        "--repeats", str(args.repeats), "--warmup", str(args.warmup),
+        f"--mfdgeo_args={args.mfdgeo_args}", f"--manydepth_args={args.manydepth_args}",
+    ]  # fmt: skip
+    if args.profile:
+        argv.append("--profile")
+    env = {**os.environ, **(PROMPT_FREE_ENV if kind == "memory" else {})}
+    done = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=ROOT)
+    if done.returncode:
+        raise RuntimeError(f"{kind} worker ({recipe}, {mode}) failed:\n{done.stderr[-4000:]}")
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def format_table(records: list[dict]) -> str:
+    lines = [
+        f"{'recipe':>12} {'size':>9} {'B':>2} {'config':>15} {'fwd ms':>8} {'bwd ms':>8} "
+        f"{'opt ms':>7} {'step ms':>8} {'min ms':>8} {'peak MB':>8} {'speed-up':>8} {'memory':>7}"
+    ]
+    for r in records:
+        ratio = r.get("speedup")
+        ratio = "" if ratio is None else f"{ratio:.2f}x"
+        mem = r.get("memory_ratio")
+        mem = "" if mem is None else f"{mem:.2f}x"
+        peak = "-" if r["peak_mb"] is None else f"{r['peak_mb']:.0f}"
+        lines.append(
+            f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['batch']:>2} "
+            f"{r['config']:>15} {r['forward_ms']:8.0f} {r['backward_ms']:8.0f} "
+            f"{r['optimiser_ms']:7.0f} {r['step_ms']:8.0f} {r['step_min_ms']:8.0f} {peak:>8} "
+            f"{ratio:>8} {mem:>7}"
+        )
+    shares = [r for r in records if r.get("shares")]
+    if shares:
+        lines += ["", "share of the step's CPU time (torch profiler, one step):",
+                  f"{'recipe':>12} {'size':>9} {'config':>15} "
+                  + " ".join(f"{p[:11]:>11}" for p in (*PARTS, "other"))]  # fmt: skip
+        for r in shares:
+            lines.append(
+                f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['config']:>15} "
+                + " ".join(f"{100 * r['shares'][p]:10.1f}%" for p in (*PARTS, "other"))
+            )
+    return "\n".join(lines)
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--configs", default=CONFIGS, help="WxHxB,... (default %(default)s)")
+    p.add_argument("--recipes", default=",".join(RECIPES))
+    p.add_argument("--modes", default=",".join(MODES))
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--profile", action="store_true", help="each part's share of the step")
+    p.add_argument("--no_memory", action="store_true", help="skip the peak-memory processes")
+    p.add_argument("--mfdgeo_args", default="auto",
+                   help="trainer options of the mfdgeo run (auto: --precision bfloat16 "
+                   "--channels_last where the CPU has bfloat16, else none)")  # fmt: skip
+    p.add_argument("--manydepth_args", default="", help="extra trainer options of the other")
+    p.add_argument("--json", action="store_true")
+    # One worker's arguments (internal).
+    p.add_argument("--worker", choices=["timing", "memory"], help=argparse.SUPPRESS)
+    p.add_argument("--worker_mode", choices=MODES, help=argparse.SUPPRESS)
+    p.add_argument("--recipe", help=argparse.SUPPRESS)
+    for name in ("width", "height", "batch", "bins"):
+        p.add_argument(f"--{name}", type=int, help=argparse.SUPPRESS)
+    return p
+
+
+def main(argv=None) -> list[dict]:
+    args = parser().parse_args(argv)
+    if args.worker:
+        torch.set_num_threads(args.threads)
+        work = timing_worker if args.worker == "timing" else memory_worker
+        print(json.dumps(work(args)))
+        return []
+    sizes = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
+    records = []
+    for size in sizes:
+        for recipe in args.recipes.split(","):
+            pair = {}
+            for mode in args.modes.split(","):
+                record = {"recipe": recipe, "config": mode, "width": size[0],
+                          "height": size[1], "batch": size[2], "threads": args.threads,
+                          "bins": BINS.get(size[:2], 96)}  # fmt: skip
+                record.update(run_worker("timing", mode, recipe, size, args))
+                record["peak_mb"] = None
+                if not args.no_memory:
+                    record.update(run_worker("memory", mode, recipe, size, args))
+                pair[mode] = record
+                records.append(record)
+            compare(pair, "mfdgeo", "manydepth-style", "speedup", "step_ms")
+    if args.json:
+        print(json.dumps(records, indent=2))
+    else:
+        print(f"{machine_description()}; {args.threads} threads, median of {args.repeats} steps")
+        print(format_table(records))
+    return records
+
+
+if __name__ == "__main__":
+    main()
