@@ -42,6 +42,7 @@ from _harness import (  # noqa: E402
     machine_description,
     peak_growth_mb,
 )
+from tqdm import tqdm  # noqa: E402
 
 SIZES = "640x192,1024x320"
 MODES = ("mfdgeo", "manydepth-style", "teacher")
@@ -117,6 +118,7 @@ def main(argv=None) -> list[dict]:
         default="auto",
         help="the mfdgeo networks' precision (auto: bfloat16 where the CPU has it)",
     )
+    p.add_argument("--no_memory", action="store_true", help="skip the peak-memory processes")
     p.add_argument("--json", action="store_true")
     p.add_argument("--worker_mode", choices=MODES, help=argparse.SUPPRESS)
     p.add_argument("--width", type=int, help=argparse.SUPPRESS)
@@ -129,19 +131,26 @@ def main(argv=None) -> list[dict]:
     if args.worker_mode:
         print(json.dumps(worker(args)))
         return []
+    sizes = [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]
+    modes = args.modes.split(",")
+    bar = tqdm(total=len(sizes) * len(modes), desc="inference", unit="run")
     records = []
-    for size in [tuple(int(x) for x in s.split("x")) for s in args.sizes.split(",")]:
+    for size in sizes:
         by_mode = {}
-        for mode in args.modes.split(","):
+        for mode in modes:
             record = {"config": mode, "width": size[0], "height": size[1], "batch": 1,
                       "threads": args.threads,
                       "precision": "float32" if mode == "manydepth-style"
                       else args.resolved_precision}  # fmt: skip
             record.update(run_worker(mode, size, args, memory=False))
-            record.update(run_worker(mode, size, args, memory=True))
+            record["peak_mb"] = None
+            if not args.no_memory:
+                record.update(run_worker(mode, size, args, memory=True))
             by_mode[mode] = record
             records.append(record)
+            bar.update(1)
         compare(by_mode, "mfdgeo", "manydepth-style", "fps_ratio", "fps", higher_is_faster=True)
+    bar.close()
     if args.json:
         print(json.dumps(records, indent=2))
         return records

@@ -50,6 +50,7 @@ from _harness import (  # noqa: E402
     machine_description,
     peak_growth_mb,
 )
+from tqdm import tqdm  # noqa: E402
 
 CONFIGS = "640x192x2,192x64x4"  # KITTI's size at B = 2; the demo's size and batch
 BINS = {(640, 192): 96, (192, 64): 32}  # ManyDepth's bins; the demo preset's
@@ -325,11 +326,14 @@ def main(argv=None) -> list[dict]:
         print(json.dumps(work(args)))
         return []
     sizes = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
+    recipes, modes = args.recipes.split(","), args.modes.split(",")
+    bar = tqdm(total=len(sizes) * len(recipes) * len(modes), desc="train_step", unit="run")
     records = []
     for size in sizes:
-        for recipe in args.recipes.split(","):
+        for recipe in recipes:
             pair = {}
-            for mode in args.modes.split(","):
+            for mode in modes:
+                bar.set_postfix_str(f"{recipe} {size[0]}x{size[1]} {mode}")
                 record = {"recipe": recipe, "config": mode, "width": size[0],
                           "height": size[1], "batch": size[2], "threads": args.threads,
                           "bins": BINS.get(size[:2], 96)}  # fmt: skip
@@ -339,7 +343,9 @@ def main(argv=None) -> list[dict]:
                     record.update(run_worker("memory", mode, recipe, size, args))
                 pair[mode] = record
                 records.append(record)
+                bar.update(1)
             compare(pair, "mfdgeo", "manydepth-style", "speedup", "step_ms")
+    bar.close()
     if args.json:
         print(json.dumps(records, indent=2))
     else:

@@ -156,34 +156,54 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
 
 
 @pytest.mark.requires_cpp
-def test_train_step_benchmark_reports_both_configurations_and_the_profile():
+def test_train_step_benchmark_reports_both_configurations():
     records = json.loads(run_benchmark(
-        "train_step.py", "--configs", "64x64x1", "--recipes", "final", "--repeats", "1",
-        "--warmup", "0", "--profile", "--json",
+        "train_step.py", "--configs", "64x64x1", "--recipes", "teacher", "--repeats", "1",
+        "--warmup", "0", "--no_memory", "--json",
     ))  # fmt: skip
     assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style"]
     for r in records:
-        assert (r["recipe"], r["width"], r["height"], r["batch"]) == ("final", 64, 64, 1)
+        assert (r["recipe"], r["width"], r["height"], r["batch"]) == ("teacher", 64, 64, 1)
         assert r["step_ms"] >= r["forward_ms"] > 0 and r["backward_ms"] > 0
         assert r["step_ms"] >= r["step_min_ms"] > 0
-        assert r["peak_mb"] is None or r["peak_mb"] > 0
-        assert sum(r["shares"].values()) == pytest.approx(1.0)
-        assert r["shares"]["networks"] > 0.2 and r["shares"]["optimiser"] > 0
-        # Each op's forward and backward are attributed to it, in both configurations.
-        assert r["shares"]["cost volume"] > 0 and r["shares"]["warps"] > 0
-        assert r["shares"]["photometric errors"] > 0
-    fast = records[0]
-    assert fast["speedup"] == pytest.approx(records[1]["step_ms"] / fast["step_ms"])
+        assert r["peak_mb"] is None  # --no_memory (the memory path: the op benchmarks' tests)
+    fast, slow = records
+    assert fast["speedup"] == pytest.approx(slow["step_ms"] / fast["step_ms"])
 
 
 @pytest.mark.requires_cpp
-def test_inference_benchmark_reports_frames_per_second_and_memory():
+def test_train_step_profile_attributes_forward_and_backward_to_each_part():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import train_step
+
+    import mfdgeo.ops
+    from train.trainer import Trainer
+
+    opt = train_step.trainer_options("final", 64, 64, 1, 8)
+    opt.threads = None
+    trainer = Trainer(opt, load_data=False)
+    batch = train_step.synthetic_batch(opt)
+    for backend in ("auto", "reference"):  # the C++ ops, then their references
+        with mfdgeo.ops.use_backend(backend):
+            shares = train_step.profile_step(trainer, batch)
+        assert set(shares) == {*train_step.PARTS, "other"}
+        assert sum(shares.values()) == pytest.approx(1.0)
+        assert shares["networks"] > 0.2 and shares["optimiser"] > 0
+        for part in ("cost volume", "warps", "photometric errors", "mask logic"):
+            assert shares[part] > 0, (backend, part)
+    # The wrappers are gone afterwards.
+    assert "forward" not in vars(trainer.nets.depth)
+    assert mfdgeo.ops.cost_volume.__module__ == "mfdgeo.ops._cost_volume"
+
+
+@pytest.mark.requires_cpp
+def test_inference_benchmark_reports_frames_per_second():
     records = json.loads(run_benchmark(
         "inference.py", "--sizes", "64x64", "--repeats", "1", "--precision", "float32",
-        "--json",
+        "--no_memory", "--json",
     ))  # fmt: skip
     assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style", "teacher"]
     for r in records:
         assert r["batch"] == 1 and r["fps"] == pytest.approx(1000.0 / r["ms"])
-        assert r["peak_mb"] is None or r["peak_mb"] >= 0
+        assert r["ms"] >= r["min_ms"] > 0
     assert records[0]["fps_ratio"] == pytest.approx(records[0]["fps"] / records[1]["fps"])

@@ -46,7 +46,7 @@ def test_defaults_are_manydepths(data):
         "learning_rate": 1e-4, "num_epochs": 20, "scheduler_step_size": 15,
         "freeze_teacher_epoch": 15, "freeze_teacher_step": -1, "num_depth_bins": 96,
         "depth_binning": "linear", "num_matching_frames": 1, "pytorch_random_seed": None,
-        "num_workers": 12, "log_frequency": 250, "save_frequency": 1,
+        "log_frequency": 250, "save_frequency": 1,
         "models_to_load": ["encoder", "depth", "pose_encoder", "pose"],
         "min_depth": 0.1, "max_depth": 100.0, "scales": [0, 1, 2, 3], "frame_ids": [0, -1, 1],
         "disparity_smoothness": 1e-3, "png": False, "disable_automasking": False,
@@ -54,6 +54,12 @@ def test_defaults_are_manydepths(data):
     }  # fmt: skip
     assert {k: getattr(opt, k) for k in expected} == expected
     assert options.build_parser().parse_args([]).split == "eigen_zhou"
+
+
+def test_loader_workers_default_to_manydepths_12_without_oversubscribing(data):
+    assert [options.default_num_workers(c) for c in (1, 2, 4, 8, 14, 64)] == [0, 0, 2, 6, 12, 12]
+    assert parse(data).num_workers == options.default_num_workers()
+    assert parse(data, "--num_workers", "3").num_workers == 3
 
 
 def test_recipes_are_presets_and_the_command_line_wins(data):

@@ -112,7 +112,9 @@ def build_parser() -> argparse.ArgumentParser:
     add("--freeze_teacher_step", type=int, default=-1, help="or at this step (-1: never)")
     add("--pytorch_random_seed", type=int, default=None)
     # System, loading, logging (ManyDepth's).
-    add("--num_workers", type=int, default=12)
+    add("--num_workers", type=int, default=None,
+        help="loader processes (default: ManyDepth's 12, but at most the cores less 2, so "
+        "that workers and the step's threads do not compete for the cores)")  # fmt: skip
     add("--load_weights_folder", default=None, help="start from these weights")
     add("--models_to_load", nargs="+", default=["encoder", "depth", "pose_encoder", "pose"],
         choices=MODELS)  # fmt: skip
@@ -170,6 +172,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def default_num_workers(cores: int | None = None) -> int:
+    """ManyDepth's 12 loader processes where the machine has 14 cores or more,
+    else the cores less 2 (0 on 2 cores). Measured on 2 cores (the final
+    recipe at 192 x 64, B = 4, bfloat16, 2 threads): 4.9 samples/s with the
+    loading in the main process, 3.9 with 1 or 2 workers, 4.5 with 12."""
+    if cores is None:
+        cores = os.cpu_count() or 1
+    return max(0, min(12, cores - 2))
+
+
 def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     """Options left unset (None) take their recipe's value, then the
     project's defaults; the device defaults to CUDA when there is one."""
@@ -178,6 +190,8 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
         if getattr(opt, name) is None:
             setattr(opt, name, preset.get(name))
     opt.teacher = opt.teacher or "hrnet18"
+    if opt.num_workers is None:
+        opt.num_workers = default_num_workers()
     opt.no_fusion = bool(opt.no_fusion)
     opt.matching = opt.matching or "mfdgeo"
     if opt.freeze_teacher_epoch is None:
