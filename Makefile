@@ -13,7 +13,7 @@ READ_REQUIREMENTS := import tomllib; p = tomllib.load(open("pyproject.toml", "rb
 	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev") \
 	for r in p["optional-dependencies"][k]]))
 
-.PHONY: all setup build test demo reproduce bench lint format clean
+.PHONY: all setup build test demo reproduce bench bench-train lint format clean
 
 all: test
 
@@ -41,7 +41,7 @@ test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
 
 # The paper's four stages on synthetic data (generated if missing), with a
-# report: a short run, about 9 minutes on 2 cores.
+# report: a short run, about 8 minutes on 2 cores.
 demo: $(BUILD_STAMP)
 	$(PY) -m train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
 
@@ -55,6 +55,12 @@ bench: $(BUILD_STAMP)
 	$(PY) benchmarks/backproject_warp.py
 	$(PY) benchmarks/ssim.py
 	$(PY) benchmarks/photometric_error.py
+
+# A training step of each recipe and B = 1 inference against ManyDepth's
+# formulation, with the profile: about 12 minutes on 2 cores.
+bench-train: $(BUILD_STAMP)
+	$(PY) benchmarks/train_step.py --profile
+	$(PY) benchmarks/inference.py
 
 lint: $(DEPS_STAMP)
 	$(PY) -m ruff check .
