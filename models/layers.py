@@ -16,11 +16,17 @@ def bfloat16_region(module: nn.Module, like: torch.Tensor):
     return torch.autocast(like.device.type, dtype=torch.bfloat16, enabled=enabled)
 
 
+def at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """bfloat16 / float16 -> float32; float32 and float64 as they are."""
+    return x.to(torch.promote_types(x.dtype, torch.float32))
+
+
 def float32_head(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """``layer(x)`` in float32 even inside a bfloat16 region: the last layer of
-    a head, whose output is a disparity or a pose."""
+    """``layer(x)`` in float32 (or float64, for a float64 network) even inside
+    a bfloat16 region: the last layer of a head, whose output is a disparity
+    or a pose."""
     with torch.autocast(x.device.type, enabled=False):
-        return layer(x.float())
+        return layer(at_least_float32(x))
 
 
 def use_bfloat16(net: nn.Module, enabled: bool = True) -> nn.Module:

@@ -11,7 +11,7 @@ from mfdgeo.geometry import scale_intrinsics
 
 from .decoders import DepthDecoder
 from .fusion import F12_CHANNELS, F32_CHANNELS, MultiScaleFusion
-from .layers import bfloat16_region, check_size
+from .layers import at_least_float32, bfloat16_region, check_size
 from .resnet import ResNet18Encoder
 
 
@@ -117,16 +117,17 @@ class MultiFrameDepthNet(nn.Module):
                 f"{list(target.shape)}, got {list(sources.shape)}"
             )
         f1, f2, texture = self.texture_features(target)
-        # Bins, the cost volume and its post-processing in float32 (the
-        # features may be bfloat16): the kernels take float32.
-        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, f2.float())
+        # Bins, the cost volume and its post-processing in float32 at least
+        # (the features may be bfloat16): the kernels take float32 / float64.
+        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, at_least_float32(f2))
         K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
         with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
             match_sources = self.texture_features(sources.flatten(0, 1))[2]
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
             match_target = texture if self.cost_volume_grad else texture.detach()
             cost, count = ops.cost_volume(
-                match_target.float(), match_sources.float(), K_quarter, T.detach(), bins,
+                at_least_float32(match_target), at_least_float32(match_sources), K_quarter,
+                T.detach(), bins,
                 rules=self.matching, backend=self.cost_volume_backend,
             )  # fmt: skip
             filled, confidence, lowest_cost = ops.postprocess_cost_volume(

@@ -133,3 +133,20 @@ def test_fused_and_foreach_adam_are_the_loop_up_to_rounding(plain):
     assert (updated["loop"] - start).abs().max() > 1e-4  # two steps of lr 1e-4 moved it
     for adam in ("fused", "foreach"):
         torch.testing.assert_close(updated[adam], updated["loop"], rtol=1e-6, atol=1e-9)
+
+
+def test_float64_networks_stay_float64():
+    """The float32 heads and cost-volume casts are "at least float32": a
+    float64 network (e.g. for gradcheck) computes in float64 throughout."""
+    from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
+
+    torch.manual_seed(0)
+    x = torch.rand(1, 3, 64, 64, dtype=torch.float64)
+    K = torch.tensor([[[40.0, 0, 32], [0, 40, 32], [0, 0, 1]]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64)[None, None].clone()
+    T[..., 2, 3] = 0.5
+    depth = MultiFrameDepthNet(num_depth_bins=4).double()(x, x[:, None], K, T, 1.0, 10.0)
+    assert depth[("disp", 0)].dtype == depth["lowest_cost"].dtype == torch.float64
+    assert PoseNet().double()(x, x, -1).dtype == torch.float64
+    teacher = SingleFrameDepthNet("resnet18", scales=(0,)).double()
+    assert teacher(x)[("disp", 0)].dtype == torch.float64
