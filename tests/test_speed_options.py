@@ -17,8 +17,8 @@ from train.trainer import Trainer  # noqa: E402
 pytestmark = pytest.mark.requires_cpp
 
 
-def make(*extra, recipe="final"):
-    opt = trainer_options(recipe, 64, 64, 2, 8, ["--adam", "loop", *extra])
+def make(*extra, recipe="final", size=64):
+    opt = trainer_options(recipe, size, size, 2, 8, ["--adam", "loop", *extra])
     opt.threads = None
     return Trainer(opt, load_data=False)
 
@@ -86,10 +86,8 @@ def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
         ("perturbed", [], 0.004),
         ("bfloat16", ["--precision", "bfloat16", "--channels_last"], 0.0),
     ):
-        opt = trainer_options("final", 128, 128, 2, 8, ["--adam", "loop", *extra])
-        opt.threads = None
-        trainer = Trainer(opt, load_data=False)
-        batch = synthetic_batch(opt)
+        trainer = make(*extra, size=128)
+        batch = synthetic_batch(trainer.opt)
         loss, out = forward(trainer, perturbed(batch, noise) if noise else batch)
         trainer.backward(loss)
         runs[name] = (float(loss.detach()), out, network_grads(trainer))
@@ -107,8 +105,8 @@ def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
     for f, T in other.poses.items():
         torch.testing.assert_close(T, out.poses[f], rtol=0, atol=2e-3)
     noisy_grads = runs["perturbed"][2]
+    cos = torch.nn.functional.cosine_similarity
     for name in grads:
-        cos = torch.nn.functional.cosine_similarity
         bf16 = cos(other_grads[name], grads[name], dim=0)
         noise = cos(noisy_grads[name], grads[name], dim=0)
         assert bf16 > noise - 0.05, name
