@@ -19,14 +19,57 @@ from .geometry import camera_rays
 from .io import write_atomic
 
 
-def median_align(depth: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
-    """``depth`` scaled per image so that its median equals ``reference``'s
-    (the D_i* of the paper). [B, 1, H, W] each."""
-    B = depth.shape[0]
-    ratio = (
-        reference.reshape(B, -1).median(dim=1).values / depth.reshape(B, -1).median(dim=1).values
-    )
-    return depth * ratio.reshape(B, 1, 1, 1)
+ALIGNMENTS = ("mode", "median")
+
+
+def _log_ratio_mode(log_ratio: torch.Tensor, bin_width: float, window: float) -> torch.Tensor:
+    """The mode of 1-D ``log_ratio`` (finite values): the peak of its histogram
+    (``bin_width`` bins, smoothed over 5), refined by moving it to the median
+    of the values within ``window`` of it until it settles (a windowed
+    median is unbiased only once centred on a symmetric peak)."""
+    lo, hi = torch.quantile(log_ratio, torch.tensor([0.01, 0.99], dtype=log_ratio.dtype))
+    bins = max(1, int(math.ceil(float(hi - lo) / bin_width)))
+    counts = torch.histc(log_ratio, bins=bins, min=float(lo), max=float(lo) + bins * bin_width)
+    smooth = torch.nn.functional.avg_pool1d(counts[None, None], 5, 1, 2, count_include_pad=False)
+    peak = lo + (int(smooth.reshape(-1).argmax()) + 0.5) * bin_width
+    for _ in range(20):
+        near = log_ratio[(log_ratio - peak).abs() <= window]
+        if not near.numel():
+            break
+        moved, peak = float((near.median() - peak).abs()), near.median()
+        if moved < 1e-4:
+            break
+    return peak
+
+
+def scale_align(
+    depth: torch.Tensor, reference: torch.Tensor, mode: str = "mode", *,
+    bin_width: float = 0.01, window: float = 0.1,
+) -> torch.Tensor:  # fmt: skip
+    """``depth`` scaled per image onto ``reference`` (the D_i* of the paper),
+    [B, 1, H, W] each, over the pixels where both are positive and finite.
+
+    ``"median"`` is the paper's "median value aligning": the ratio of the two
+    medians. It breaks when many pixels move (a road full of traffic): their
+    D_i is far off D_c, and the medians follow them (on the traffic layout
+    the scale fell to 0.60 of the true one). ``"mode"`` (the default, a
+    deviation from the paper) takes the scale where most pixels agree: the
+    mode of log(reference / depth), as :func:`_log_ratio_mode` finds it, so
+    the static majority, or even the largest static plurality, sets it."""
+    if mode not in ALIGNMENTS:
+        raise ValueError(f"scale_align: 'mode' must be one of {ALIGNMENTS}, got {mode!r}")
+    ratios = []
+    for d, r in zip(depth.reshape(depth.shape[0], -1), reference.reshape(depth.shape[0], -1),
+                    strict=True):  # fmt: skip
+        valid = (d > 0) & (r > 0) & torch.isfinite(d) & torch.isfinite(r)
+        if not valid.any():
+            ratios.append(d.new_tensor(1.0))
+        elif mode == "median":
+            ratios.append(r[valid].median() / d[valid].median())
+        else:
+            log_ratio = (r[valid].double().log() - d[valid].double().log())
+            ratios.append(_log_ratio_mode(log_ratio, bin_width, window).exp().to(d.dtype))
+    return depth * torch.stack(ratios).reshape(-1, *([1] * (depth.dim() - 1)))
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -221,25 +264,27 @@ class InconsistencyMasks:
     over: torch.Tensor  # M_o = [D_i* > alpha D_c]
     under: torch.Tensor  # M_u = [D_i* < beta D_c]
     ground: torch.Tensor  # M_g
-    aligned: torch.Tensor  # D_i*, D_i median-aligned to D_c
+    aligned: torch.Tensor  # D_i*, D_i scale-aligned to D_c
     planes: list
 
 
 def depth_inconsistency_mask(
     inconsistent_depth, consistent_depth, K, alpha: float = 2.0, beta: float = 0.85, planes=None,
-    margin: float = 0.0, fallback=None,
+    margin: float = 0.0, fallback=None, alignment: str = "mode",
 ) -> InconsistencyMasks:  # fmt: skip
-    """Sec. 3.3.2: where the multi-frame depth D_i, median-aligned to the
-    single-frame depth D_c, over-estimates (> alpha D_c) or under-estimates
-    (< beta D_c) it, kept only near the ground (M_g, from a road plane fitted
-    to D_c; pass ``planes`` to reuse fits, ``fallback`` for frames without a
-    plausible road, ``margin`` as in :func:`ground_mask`). All [B, 1, H, W]."""
+    """Sec. 3.3.2: where the multi-frame depth D_i, scale-aligned to the
+    single-frame depth D_c (:func:`scale_align`: ``alignment`` "mode", the
+    default, or the paper's "median"), over-estimates (> alpha D_c) or
+    under-estimates (< beta D_c) it, kept only near the ground (M_g, from a
+    road plane fitted to D_c; pass ``planes`` to reuse fits, ``fallback`` for
+    frames without a plausible road, ``margin`` as in :func:`ground_mask`).
+    All [B, 1, H, W]."""
     if inconsistent_depth.shape != consistent_depth.shape or inconsistent_depth.dim() != 4:
         raise ValueError(
             "depth_inconsistency_mask: 'inconsistent_depth' and 'consistent_depth' must both be "
             f"[B, 1, H, W], got {list(inconsistent_depth.shape)} and {list(consistent_depth.shape)}"
         )
-    aligned = median_align(inconsistent_depth.detach(), consistent_depth.detach())
+    aligned = scale_align(inconsistent_depth.detach(), consistent_depth.detach(), alignment)
     over = aligned > alpha * consistent_depth
     under = aligned < beta * consistent_depth
     ground, planes = ground_mask(consistent_depth.detach(), K, planes, margin, fallback)

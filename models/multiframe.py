@@ -15,15 +15,27 @@ from .layers import at_least_float32, bfloat16_region, check_size
 from .resnet import ResNet18Encoder
 
 
-def linear_bins(
-    min_depth, max_depth, num_bins: int, batch: int, like: torch.Tensor
+BINNINGS = ("linear", "inverse")
+
+
+def cost_volume_bins(
+    min_depth, max_depth, num_bins: int, batch: int, like: torch.Tensor, mode: str = "linear"
 ) -> torch.Tensor:
-    """[B, D] bins ``min + i (max - min) / (D - 1)`` (the paper's Eq. 6), from
-    floats or [B] tensors."""
+    """[B, D] ascending depth bins from floats or [B] tensors: ``"linear"``,
+    ``min + i (max - min) / (D - 1)`` (the paper's Eq. 6), or ``"inverse"``,
+    uniform in 1 / depth from 1 / max to 1 / min (ManyDepth's
+    ``--depth_binning inverse``; a plane sweep's image motion is linear in
+    1 / depth, so a far maximum costs few bins)."""
     lo = torch.as_tensor(min_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
     hi = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
     steps = torch.linspace(0, 1, num_bins, dtype=like.dtype, device=like.device)
-    return (lo + (hi - lo) * steps).expand(batch, num_bins)
+    if mode == "linear":
+        bins = lo + (hi - lo) * steps
+    elif mode == "inverse":
+        bins = 1 / (1 / hi + (1 / lo - 1 / hi) * steps.flip(0))
+    else:
+        raise ValueError(f"cost_volume_bins: 'mode' must be one of {BINNINGS}, got {mode!r}")
+    return bins.expand(batch, num_bins)
 
 
 class MultiFrameDepthNet(nn.Module):
@@ -51,6 +63,11 @@ class MultiFrameDepthNet(nn.Module):
         matching: ``"mfdgeo"`` (the project's rules) or ``"manydepth"``
             (ManyDepth's ``match_features``, to reproduce its checkpoints):
             ``rules`` of :func:`mfdgeo.ops.cost_volume`.
+        binning: ``"linear"`` (Eq. 6) or ``"inverse"`` bins (:func:`cost_volume_bins`).
+        max_bin_scale: the farthest bin is ``max_bin_scale * max_depth``, so
+            that a cost volume whose range follows a teacher's depth can still
+            say "much farther than the teacher thinks" (cars driving with the
+            camera match at depths several times their true one).
 
     forward(target [B, 3, H, W], sources [B, S, 3, H, W] (or [B, 3, H, W]),
     K [B, 3, 3] at full resolution, T [B, S, 4, 4] target -> source (treated
@@ -71,8 +88,16 @@ class MultiFrameDepthNet(nn.Module):
         fusion_channels: tuple[int, int] = (F12_CHANNELS, F32_CHANNELS),
         scales=(0, 1, 2, 3),
         weights=None,
+        binning: str = "linear",
+        max_bin_scale: float = 1.0,
     ):
         super().__init__()
+        if binning not in BINNINGS or not max_bin_scale >= 1:
+            raise ValueError(
+                f"MultiFrameDepthNet: 'binning' must be one of {BINNINGS} and 'max_bin_scale' "
+                f">= 1, got {binning!r} and {max_bin_scale!r}"
+            )
+        self.binning, self.max_bin_scale = binning, float(max_bin_scale)
         if matching not in ops.COST_VOLUME_RULES:
             raise ValueError(
                 f"MultiFrameDepthNet: argument 'matching' must be one of "
@@ -119,7 +144,11 @@ class MultiFrameDepthNet(nn.Module):
         f1, f2, texture = self.texture_features(target)
         # Bins, the cost volume and its post-processing in float32 at least
         # (the features may be bfloat16): the kernels take float32 / float64.
-        bins = linear_bins(min_depth, max_depth, self.num_depth_bins, B, at_least_float32(f2))
+        like = at_least_float32(f2)
+        max_depth = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device)
+        bins = cost_volume_bins(
+            min_depth, max_depth * self.max_bin_scale, self.num_depth_bins, B, like, self.binning
+        )
         K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
         with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
             match_sources = self.texture_features(sources.flatten(0, 1))[2]

@@ -14,7 +14,7 @@ import pytest
 import torch
 from PIL import Image
 
-from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluate_depth
 from models import save_manydepth
 from train import evaluate as ev
 from train.checkpoint import save_weights
@@ -100,20 +100,40 @@ def reference_depths(nets, root, mode="multi", offset=-1, static=False, zero=Fal
     return out["depth"][:, 0].numpy()
 
 
+def image_scaled(gts, depths, masks, crop=None) -> dict:
+    """Region metrics with each image's full-image median scale: the ratio
+    from evaluate_depth on the whole image, then the region alone (ground
+    truth zeroed elsewhere) at that fixed scale."""
+    per_image = []
+    for gt, depth, mask in zip(gts, depths, masks, strict=True):
+        _, ratio = evaluate_depth(gt, depth, crop=crop)
+        errors, _ = evaluate_depth(np.where(mask, gt, 0), depth, crop=crop,
+                                   median_scaling=False, fixed_scale=ratio)  # fmt: skip
+        if errors is not None:
+            per_image.append(errors)
+    out = {name: float(np.mean([e[name] for e in per_image])) for name in METRIC_NAMES}
+    return {**out, "images": len(per_image)}
+
+
 def expected(root, depths, crop=None, gts=None) -> dict:
-    """Full-image, dynamic and static metrics by evaluate_dataset, the
-    regions given by zeroing the ground truth elsewhere."""
+    """Full-image, dynamic and static metrics: each region scaled on its own
+    by evaluate_dataset (the ground truth zeroed elsewhere), and with the
+    image's scale by :func:`image_scaled`."""
     if gts is None:
         gts = [read_png(root, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
     masks = [read_png(root, "dynamic_mask", f) > 0 for f in FRAMES]
     out = {}
-    for prefix, keep in (("", None), ("dynamic_", True), ("static_", False)):
+    for prefix, keep in (("", None), ("dynamic_region_scaled_", True),
+                         ("static_region_scaled_", False)):  # fmt: skip
         region = gts
         if keep is not None:
             region = [np.where(m == keep, g, 0) for g, m in zip(gts, masks, strict=True)]
         found = evaluate_dataset(region, list(depths), crop=crop)
         out.update({prefix + name: found[name] for name in METRIC_NAMES})
         out[prefix + "images"] = found["images"]
+    for prefix, keep in (("dynamic_", True), ("static_", False)):
+        found = image_scaled(gts, list(depths), [m == keep for m in masks], crop)
+        out.update({prefix + name: found[name] for name in (*METRIC_NAMES, "images")})
     return out
 
 
@@ -132,7 +152,7 @@ def test_synthetic_metrics_match_an_independent_computation(data, fused, default
     folder = shutil.copytree(fused[1], tmp_path / "weights")
     result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(data),
                  "--eval_split", "synthetic", "--save_pred_disps")  # fmt: skip
-    regions = [p + name for p in ("", "dynamic_", "static_") for name in METRIC_NAMES]
+    regions = [p + name for p in ev.REGIONS for name in METRIC_NAMES]
     assert set(regions) <= set(result)
     assert_metrics(result, default[1])
     assert result["images"] == result["dynamic_images"] == len(FRAMES)
@@ -142,7 +162,9 @@ def test_synthetic_metrics_match_an_independent_computation(data, fused, default
     header = lines.index("  " + "".join(f"{name:>8} | " for name in METRIC_NAMES))
     row = [float(v) for v in lines[header + 1].rstrip("\\").split("&")[1:]]
     assert row == pytest.approx([result[name] for name in METRIC_NAMES], abs=5e-4)
-    assert "dynamic regions" in lines[header + 2] and "static regions" in lines[header + 4]
+    assert "dynamic regions, image-scaled" in lines[header + 2]
+    assert "static regions, image-scaled" in lines[header + 4]
+    assert "dynamic regions, each scaled on its own" in lines[header + 6]
     # --save_pred_disps: ManyDepth's disparities (1 / depth) beside the weights.
     disps = np.load(folder / "multi_synthetic_split.npy")
     assert disps.shape == (len(FRAMES), H, W)
@@ -262,8 +284,30 @@ def test_a_dynamic_masks_folder_replaces_the_datas_masks(data, tmp_path):
     gts = [read_png(data, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
     regions = [np.where(m, g, 0) for g, m in zip(gts, masks, strict=True)]
     dynamic = evaluate_dataset(regions, list(depths), crop=None)
-    assert result["dynamic_images"] == 3
-    assert_metrics(result, {"dynamic_" + name: dynamic[name] for name in METRIC_NAMES})
+    assert result["dynamic_images"] == result["dynamic_region_scaled_images"] == 3
+    wanted = {"dynamic_region_scaled_" + name: dynamic[name] for name in METRIC_NAMES}
+    scaled = image_scaled(gts, list(depths), masks)
+    wanted.update({"dynamic_" + name: scaled[name] for name in METRIC_NAMES})
+    assert_metrics(result, wanted)
+
+
+def test_dynamic_regions_take_the_images_scale_a_hand_computed_case():
+    # Three static pixels at 10 m, a car at 20 m; the prediction is 5 m
+    # everywhere. The image's median scale is 10 / 5 = 2: the car comes out
+    # at 10 m, AbsRel |20 - 10| / 20 = 0.5, RMSE 10. Scaled on its own
+    # (20 / 5 = 4) the car would score 0, as would the constant map anywhere.
+    gt = np.array([[10.0, 10.0, 10.0, 20.0]])
+    mask = np.array([[False, False, False, True]])
+    result = ev.score([gt], [np.full((1, 4), 5.0)], [mask], crop=None)
+    assert result["dynamic_abs_rel"] == pytest.approx(0.5)
+    assert result["dynamic_rmse"] == pytest.approx(10.0)
+    assert result["dynamic_a1"] == 0.0
+    assert result["static_abs_rel"] == 0.0
+    assert result["dynamic_region_scaled_abs_rel"] == pytest.approx(0.0, abs=1e-12)
+    assert result["static_region_scaled_abs_rel"] == pytest.approx(0.0, abs=1e-12)
+    # The full image is scaled over all its pixels: pixels at 10 m come out at
+    # 10, the car at 10: AbsRel (0 + 0 + 0 + 0.5) / 4.
+    assert result["abs_rel"] == pytest.approx(0.125)
 
 
 def fails(capsys, *argv) -> tuple[int, str]:

@@ -220,10 +220,36 @@ def test_inconsistency_mask_flags_over_and_under_estimation_only():
     assert m[outside].float().mean() < 0.001
 
 
-def test_median_alignment_removes_a_global_scale():
+@pytest.mark.parametrize("mode", ["mode", "median"])
+def test_alignment_removes_a_global_scale(mode):
     consistent, _ = scene()
-    aligned = masks.median_align(consistent * 7.0, consistent)
+    aligned = masks.scale_align(consistent * 7.0, consistent, mode)
     torch.testing.assert_close(aligned, consistent)
+
+
+def test_mode_alignment_survives_a_large_moving_share_where_the_median_does_not():
+    # 45 % of the pixels move and D_i puts them 3x too far; the rest is the
+    # true depth at an unknown scale 0.37 with 5 % log-normal noise.
+    g = torch.Generator().manual_seed(0)
+    consistent = 2 + 30 * torch.rand(2, 1, 40, 60, generator=g)
+    noise = torch.exp(0.05 * torch.randn(consistent.shape, generator=g))
+    inconsistent = consistent * noise / 0.37
+    moving = torch.rand(consistent.shape, generator=g) < 0.45
+    inconsistent[moving] *= 3.0
+    ratio = {m: float((masks.scale_align(inconsistent, consistent, m) / inconsistent).mean())
+             for m in masks.ALIGNMENTS}  # fmt: skip
+    assert ratio["mode"] == pytest.approx(0.37, rel=0.01)
+    assert abs(ratio["median"] / 0.37 - 1) > 0.2  # the median follows the moving pixels
+    # Pixels without depth (zeros, e.g. the sky) do not count; an image
+    # without any keeps its scale.
+    holes = inconsistent.clone()
+    holes[:, :, :10] = 0
+    aligned = masks.scale_align(holes, consistent)
+    assert float(aligned[0, 0, 20, 30] / holes[0, 0, 20, 30]) == pytest.approx(0.37, rel=0.01)
+    empty = torch.zeros(1, 1, 4, 4)
+    torch.testing.assert_close(masks.scale_align(empty + 2, empty), empty + 2)
+    with pytest.raises(ValueError, match="'mode' must be one of"):
+        masks.scale_align(consistent, consistent, "mean")
 
 
 def test_robust_and_manydepth_masks():

@@ -6,12 +6,14 @@ from __future__ import annotations
 import pytest
 import torch
 
+from mfdgeo.losses import min_reprojection
 from train.objectives import (
     StepOutputs,
     final_objective,
     identity_errors,
     inconsistent_objective,
     manydepth_objective,
+    reprojections,
     teacher_objective,
 )
 from train.trainer import matching_augmentation
@@ -51,8 +53,49 @@ def outputs(augmented=(False, False), student_offset=(0.0, 0.0), teacher_trains=
 def test_an_augmented_sample_is_distilled_on_every_pixel(objective):
     # Sample 1 augmented and 1 m off the teacher, sample 0 exactly on it:
     # L_c = mean over both samples' pixels = half the pixels x 1 m, at each scale.
-    _, terms, _ = objective(outputs(augmented=(False, True), student_offset=(0.0, 1.0)))
+    # (Stage 2 does so only with ManyDepth's choice, --stage2_augmented distill.)
+    step = outputs(augmented=(False, True), student_offset=(0.0, 1.0))
+    step.stage2_augmented = "distill"
+    _, terms, _ = objective(step)
     assert float(terms["distillation"]) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_stage_2_trains_augmented_samples_photometrically_by_default():
+    """The paper's stage 2 has no regularisation: an augmented sample gets
+    the plain photometric loss on every pixel and no distillation."""
+    step = outputs(augmented=(False, True), student_offset=(0.0, 1.0))
+    assert step.stage2_augmented == "photometric"
+    _, terms, _ = inconsistent_objective(step)
+    assert float(terms["distillation"]) == 0.0
+    # The photometric term is the minimum reprojection over both samples' pixels.
+    detached = {f: T.detach() for f, T in step.poses.items()}
+    with torch.no_grad():
+        everywhere = [
+            min_reprojection(reprojections(step.target, step.sources, step.depths[s], step.K,
+                                           detached)).mean()
+            for s in range(4)
+        ]  # fmt: skip
+    assert float(terms["photometric"]) == pytest.approx(float(torch.stack(everywhere).mean()))
+    step.stage2_augmented = "distill"  # ManyDepth's: the augmented sample leaves the term
+    _, distilled, _ = inconsistent_objective(step)
+    assert float(distilled["photometric"]) != pytest.approx(float(terms["photometric"]))
+
+
+@pytest.mark.parametrize("objective", [manydepth_objective, inconsistent_objective,
+                                       final_objective])  # fmt: skip
+def test_the_multi_frame_loss_is_not_automasked_unless_asked(objective):
+    """ManyDepth's compute_losses sets the multi-frame network's mask to ones:
+    pixels that the unwarped frames explain better (e.g. cars driving with the
+    camera) still count. --multi_frame_automask restores the automask."""
+    step = outputs(pose_trains=True)
+    step.identity = torch.zeros(B, 2, H, W)  # the identity wins on every pixel
+    _, terms, _ = objective(step)
+    assert float(terms["photometric"]) > 0.01  # every pixel counted
+    step.multi_frame_automask = True
+    _, masked, _ = objective(step)
+    assert float(masked["photometric"]) == 0.0  # no pixel left
+    # The teacher's own loss is automasked either way (ManyDepth's, Monodepth2's).
+    assert float(masked["teacher_photometric"]) == float(terms["teacher_photometric"]) == 0.0
 
 
 def test_stage_2_does_not_distil_normal_samples_but_manydepth_does_where_inconsistent():

@@ -92,7 +92,7 @@ def test_split_files_come_from_the_data_before_the_repository(data):
         (["--frame_ids", "-1", "1"], "--frame_ids must include 0"),
         (["--scales", "1", "2"], "--scales must include 0"),
         (["--recipe", "manydepth", "--num_matching_frames", "0"], "needs at least one frame"),
-        (["--depth_binning", "inverse"], "--depth_binning inverse"),
+        (["--max_depth_bin_scale", "0.5"], "--max_depth_bin_scale must be >= 1, got 0.5"),
         (["--num_val_images", "-1"], "--num_val_images must be >= 0"),
         (["--sync_bn", "--device", "cpu"], "--sync_bn needs --device cuda"),
         (["--recipe", "inconsistent"], "--mono_weights_folder is required"),

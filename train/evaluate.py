@@ -234,6 +234,11 @@ def predict(
     return np.concatenate(depths), incomplete
 
 
+# Score prefixes: the full image, its regions with the image's scale, and
+# each region scaled on its own (see score()).
+REGIONS = ("", "dynamic_", "static_", "dynamic_region_scaled_", "static_region_scaled_")
+
+
 def score(
     gt_depths, pred_depths, dynamic_masks=None, *, crop: str | None = "eigen",
     min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH, median_scaling: bool = True,
@@ -243,12 +248,23 @@ def score(
     image by :func:`mfdgeo.metrics.evaluate_depth`: the seven metric names,
     ``images``, ``ratio_median``, ``ratio_std`` (of ratios / median) and, with
     ``dynamic_masks`` ([H, W] bool per image), the same metrics and
-    ``images`` prefixed ``dynamic_`` (inside the masks) and ``static_``
-    (outside). Images without a pixel in a region are left out of that
-    region's mean; a region no image has gets None metrics."""
+    ``images`` for its regions:
+
+    - ``dynamic_`` (inside the masks) and ``static_`` (outside), with the
+      *image's* scale: the prediction is median-scaled over the whole
+      evaluated image, as the Eigen protocol scales it, then scored inside
+      the region. A network that puts a moving car at the wrong depth
+      relative to the road around it is penalised there (Table 4's metric).
+    - ``dynamic_region_scaled_`` and ``static_region_scaled_``: each region
+      median-scaled on its own. That cancels a per-object scale error, the
+      very error M_i exists for: a constant depth map scores well there.
+
+    Without median scaling every region uses ``scale_factor``. Images without
+    a pixel in a region are left out of that region's mean; a region no image
+    has gets None metrics."""
     if len(gt_depths) != len(pred_depths):
         raise ValueError(f"{len(gt_depths)} ground-truth maps for {len(pred_depths)} predictions")
-    regions = ("", "dynamic_", "static_") if dynamic_masks is not None else ("",)
+    regions = REGIONS if dynamic_masks is not None else ("",)
     found = {prefix: ([], []) for prefix in regions}
     for i in range(len(gt_depths)):
         gt, mask = gt_depths[i], None
@@ -259,13 +275,19 @@ def score(
                     f"dynamic mask {i} is {mask.shape[0]}x{mask.shape[1]}, its ground truth "
                     f"{gt.shape[0]}x{gt.shape[1]}"
                 )
-        region = {"": None, "dynamic_": mask, "static_": None if mask is None else ~mask}
+        image_ratio = None
         for prefix in regions:
+            region = None if prefix == "" else mask if prefix.startswith("dynamic") else ~mask
+            image_scaled = median_scaling and prefix in ("dynamic_", "static_")
+            if image_scaled and image_ratio is None:
+                break  # no pixel in the image: none in its regions
             errors, ratio = evaluate_depth(
                 gt, pred_depths[i], min_depth=min_depth, max_depth=max_depth, crop=crop,
-                median_scaling=median_scaling, fixed_scale=scale_factor,
-                region_mask=region[prefix],
+                median_scaling=median_scaling and not image_scaled,
+                fixed_scale=image_ratio if image_scaled else scale_factor, region_mask=region,
             )  # fmt: skip
+            if prefix == "":
+                image_ratio = ratio
             if errors is not None:
                 found[prefix][0].append(errors)
                 found[prefix][1].append(ratio)
@@ -318,7 +340,11 @@ def report(results: dict, median_scaling: bool = True) -> str:
             f"std: {results['ratio_std']:0.3f}"
         )
     lines += ["", "  " + "".join(f"{name:>8} | " for name in METRIC_NAMES), metrics_row(results)]
-    for prefix, label in (("dynamic_", "dynamic regions"), ("static_", "static regions")):
+    for prefix, label in (
+        ("dynamic_", "dynamic regions, image-scaled"), ("static_", "static regions, image-scaled"),
+        ("dynamic_region_scaled_", "dynamic regions, each scaled on its own"),
+        ("static_region_scaled_", "static regions, each scaled on its own"),
+    ):  # fmt: skip
         if prefix + "images" not in results:
             continue
         images = results[prefix + "images"]

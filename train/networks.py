@@ -15,7 +15,8 @@ from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
 # Options that fix the architecture: opt.json keeps them, loading rebuilds from them.
 ARCHITECTURE = (
     "recipe", "teacher", "no_fusion", "num_depth_bins", "matching", "height", "width",
-    "min_depth", "max_depth", "scales", "cost_volume_grad",
+    "min_depth", "max_depth", "scales", "cost_volume_grad", "depth_binning",
+    "max_depth_bin_scale",
 )  # fmt: skip
 MULTI_FRAME_RECIPES = ("manydepth", "inconsistent", "final")
 
@@ -72,6 +73,8 @@ def build_networks(opt) -> Networks:
             cost_volume_grad=arch.get("cost_volume_grad", True),
             matching=arch.get("matching", "mfdgeo"),
             scales=scales,
+            binning=arch.get("depth_binning", "linear"),
+            max_bin_scale=arch.get("max_depth_bin_scale", 1.0),
         )
     teacher_scales = scales if arch["teacher"] == "resnet18" else (0,)
     return Networks(

@@ -60,6 +60,10 @@ class StepOutputs:
     smoothness_weight: float = 1e-3  # --disparity_smoothness
     inconsistency_mask: torch.Tensor | None = None  # stage 3's M_i [B, 1, H, W] bool
     robust_mask: bool = True  # the final recipe's M_r (False: --no_robust_mask)
+    # ManyDepth applies no automask to the multi-frame loss; True: --multi_frame_automask.
+    multi_frame_automask: bool = False
+    # Stage 2's augmented samples: "photometric" (the paper) or "distill" (ManyDepth's L_c).
+    stage2_augmented: str = "photometric"
 
 
 def identity_errors(target, sources: dict, generator=None):
@@ -108,10 +112,15 @@ def _teacher_target(out: StepOutputs, scale: int) -> torch.Tensor:
 def _student_errors(out: StepOutputs, scale: int):
     """(L_ph [B, 1, H, W], automask [B, 1, H, W] bool or None) of the
     multi-frame network; its warps use the detached poses (ManyDepth: the
-    pose net learns from the teacher's loss only)."""
+    pose net learns from the teacher's loss only). The automask is None
+    unless ``multi_frame_automask``: ManyDepth's ``compute_losses`` replaces
+    it by ones for the multi-frame network, so that pixels which look static
+    (e.g. cars driving with the camera) still pull the depth."""
     detached = {f: T.detach() for f, T in out.poses.items()}
     errors = reprojections(out.target, out.sources, out.depths[scale], out.K, detached)
-    automask = None if out.identity is None else automask_manydepth(errors, out.identity)
+    automask = None
+    if out.multi_frame_automask and out.identity is not None:
+        automask = automask_manydepth(errors, out.identity)
     return min_reprojection(errors), automask
 
 
@@ -158,10 +167,14 @@ def manydepth_objective(out: StepOutputs):
 
 
 def inconsistent_objective(out: StepOutputs):
-    """Stage 2: the multi-frame network without regularisation of dynamic
-    regions. Normal samples get the plain (automasked) photometric loss;
-    augmented samples are distilled from the frozen teacher on every pixel."""
-    augmented = out.augmented.reshape(-1, 1, 1, 1)
+    """Stage 2: the multi-frame network "without any regularization on the
+    dynamic regions" (Sec. 3.3). Every sample gets the plain photometric loss
+    on every pixel, augmented ones included (``stage2_augmented ==
+    "photometric"``, the default); ``"distill"`` is ManyDepth's choice, which
+    the paper calls regularization (Sec. 3.4): augmented samples get no
+    photometric loss and are distilled from the frozen teacher on every pixel."""
+    distill = out.stage2_augmented == "distill"
+    augmented = out.augmented.reshape(-1, 1, 1, 1) & distill
     entries = []
     for scale in sorted(out.depths):
         photometric, automask = _student_errors(out, scale)

@@ -35,8 +35,9 @@ RECIPES = {
         "matching": "manydepth",
     },  # fmt: skip
     # Stage 2: the multi-frame network with fusion, both matching
-    # augmentations, no regularisation of dynamic regions; augmented samples
-    # are distilled from a frozen stage-1 teacher (--mono_weights_folder).
+    # augmentations, no regularisation of dynamic regions: every sample,
+    # augmented or not, gets the plain photometric loss (--stage2_augmented);
+    # the teacher is a frozen stage-1 teacher (--mono_weights_folder).
     "inconsistent": {"teacher": "hrnet18"},
     # Stage 4: the paper's Eq. 17 with the stage-3 masks; the teacher trains
     # jointly and, as on KITTI in the paper, is never frozen.
@@ -96,7 +97,11 @@ def build_parser() -> argparse.ArgumentParser:
     add("--disparity_smoothness", type=float, default=1e-3)
     # Cost volume (ManyDepth's).
     add("--num_depth_bins", type=int, default=96)
-    add("--depth_binning", default="linear", choices=["linear", "inverse"])
+    add("--depth_binning", default="linear", choices=["linear", "inverse"],
+        help="cost-volume bins uniform in depth (the paper's Eq. 6) or in inverse depth")  # fmt: skip
+    add("--max_depth_bin_scale", type=float, default=1.0,
+        help="the farthest bin at this many times the adaptive range's maximum (>= 1; "
+        "ManyDepth: 1)")  # fmt: skip
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
     add("--no_matching_augmentation", action="store_true",
         help="no static-camera or zero-cost-volume augmentation")  # fmt: skip
@@ -150,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="final recipe without M_i (the ablation's baseline)")  # fmt: skip
     add("--no_robust_mask", action="store_true",
         help="final recipe without M_r: distil augmented samples outside M_i")  # fmt: skip
+    add("--multi_frame_automask", action="store_true",
+        help="also automask the multi-frame network's photometric loss (this project's "
+        "behaviour before 0.2; ManyDepth's trainer does not, and neither does the default)")  # fmt: skip
+    add("--stage2_augmented", choices=["photometric", "distill"], default="photometric",
+        help="--recipe inconsistent: augmented samples get the plain photometric loss (the "
+        "paper's stage 2, no regularisation) or are distilled from the teacher on every "
+        "pixel (ManyDepth's choice)")  # fmt: skip
     add("--unfreeze_teacher_epoch", type=int, default=None,
         help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
     add("--max_steps", type=int, default=None, help="stop after this many steps")
@@ -234,11 +246,8 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--keep_step_checkpoints must be >= 1, got {opt.keep_step_checkpoints}")
     if opt.num_val_images < 0:
         found.append(f"--num_val_images must be >= 0, got {opt.num_val_images}")
-    if opt.depth_binning != "linear":
-        found.append(
-            "--depth_binning inverse: the multi-frame network uses linear bins (the paper's "
-            "Eq. 6); only 'linear' is supported"
-        )
+    if not opt.max_depth_bin_scale >= 1:
+        found.append(f"--max_depth_bin_scale must be >= 1, got {opt.max_depth_bin_scale}")
     if opt.sync_bn and opt.device != "cuda":
         found.append("--sync_bn needs --device cuda (torch's SyncBatchNorm has no CPU kernel)")
     if opt.dataset == "cityscapes_preprocessed" and (

@@ -3,19 +3,34 @@ KITTI raw layout: `python -m train.synthetic --out DIR`.
 
 Scenes are ray cast analytically (no external renderer): a road 1.65 m
 below the camera, building facades on both sides, parked cars (boxes) and
-moving cars: some drive with the camera, some against it, some cross. Every
-surface carries a multi-scale procedural texture fixed to it (moving cars
-carry theirs), simple Lambert shading and 2 x 2 supersampling. The sky has
-no ground truth, as in KITTI. The camera drives 0.5-1.5 m per frame with
-small yaw changes. Output, for date D and drive n:
+moving cars. Every surface carries a multi-scale procedural texture fixed to
+it (moving cars carry theirs), simple Lambert shading and 2 x 2
+supersampling. The sky has no ground truth, as in KITTI. The camera drives
+0.5-1.5 m per frame with small yaw changes. Two layouts (``--layout``):
+
+- ``traffic`` (the default): a road with two lanes in the camera's direction
+  beside its own and one oncoming lane; cars following in the adjacent lanes
+  5-15 m ahead at 0.9-1.1x the camera's speed (nearly static in the image,
+  so multi-frame matching puts them far too far away), one in the camera's
+  lane further ahead, oncoming cars, cars crossing ahead and parked cars.
+- ``sparse`` (this generator's first layout): one car with the camera in its
+  lane 8-20 m ahead, one oncoming, one crossing, parked cars beside a
+  narrower road; the car ahead moves about a pixel at 192 wide, a quarter of
+  a cost-volume pixel, so matching barely sees it.
+
+Output, for date D and drive n:
 
   D/calib_cam_to_cam.txt, D/calib_velo_to_cam.txt
   D/D_drive_000n_sync/image_02/data/0000000000.png ...        images
   D/D_drive_000n_sync/velodyne_points/data/0000000000.bin ... lidar scan lines
   D/D_drive_000n_sync/proj_depth/groundtruth/image_02/*.png   dense depth * 256 (uint16)
   D/D_drive_000n_sync/dynamic_mask/image_02/*.png             moving objects (0/255)
+  D/D_drive_000n_sync/instance_mask/image_02/*.png            car index + 1 per pixel (0: none)
+  D/D_drive_000n_sync/objects.json                            the cars: kind, size, motion
+  D/D_drive_000n_sync/motion.json                             the drive's motion statistics
   D/D_drive_000n_sync/poses.txt                               camera-to-world, 12 numbers a line
   splits/synthetic/{train,val,test}_files.txt                 ManyDepth's "folder frame side"
+  motion.json                                                 motion statistics of all drives
 
 Deterministic for a seed, whatever the number of worker processes. An
 interrupted run, started again with the same arguments, skips the drives it
@@ -25,11 +40,12 @@ finished (each gets a `.complete` marker) and redoes the one it was in.
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -49,6 +65,13 @@ LIDAR_RANGE = 120.0  # metres, a Velodyne HDL-64E's
 MAX_DEPTH = 200.0  # no ground truth beyond (16-bit PNGs of depth * 256 stop at 256 m)
 # The camera's own car: no other car comes nearer than this (camera coordinates, metres).
 EGO_HALF_WIDTH, EGO_REAR, MIN_GAP = 1.2, 3.0, 4.0
+LAYOUTS = ("traffic", "sparse")
+DEFAULT_MOVING = {"traffic": 8, "sparse": 3}  # moving cars per drive
+# Kinds of car, as the motion statistics and benchmarks/mask_oracle.py group them.
+KINDS = ("same_direction", "oncoming", "crossing", "parked")
+LANE = 3.4  # metres between lane centres (traffic layout)
+# Relative speed histogram edges, metres per frame.
+SPEED_EDGES = tuple(round(0.25 * i, 2) for i in range(13))
 
 
 @dataclass
@@ -57,10 +80,12 @@ class Box:
     velocity: np.ndarray  # metres per frame
     texture_seed: int
     tint: np.ndarray
+    kind: str = "parked"
+    size: tuple = field(default=CAR_SIZE)  # extent along x, y, z
 
     def bounds(self, frame: int):
         c = self.centre + frame * self.velocity
-        w, h, length = CAR_SIZE
+        w, h, length = self.size
         lo = np.array([c[0] - w / 2, c[1] - h, c[2] - length / 2])
         hi = np.array([c[0] + w / 2, c[1], c[2] + length / 2])
         return lo, hi
@@ -92,9 +117,17 @@ def texture(a: torch.Tensor, b: torch.Tensor, seed: int) -> torch.Tensor:
 class Scene:
     """One sequence: static layout, cars and the camera trajectory."""
 
-    def __init__(self, rng: np.random.Generator, frames: int, static: int, moving: int, seed: int):
-        self.seed = seed
-        self.left, self.right = -rng.uniform(6.5, 9.0), rng.uniform(6.5, 9.0)
+    def __init__(
+        self, rng: np.random.Generator, frames: int, static: int, moving: int, seed: int,
+        layout: str = "traffic",
+    ):  # fmt: skip
+        if layout not in LAYOUTS:
+            raise ValueError(f"Scene: 'layout' must be one of {LAYOUTS}, got {layout!r}")
+        self.seed, self.layout = seed, layout
+        if layout == "sparse":
+            self.left, self.right = -rng.uniform(6.5, 9.0), rng.uniform(6.5, 9.0)
+        else:  # a lane either side of the camera's, an oncoming one, a parking lane each side
+            self.left, self.right = -rng.uniform(11.0, 12.0), rng.uniform(9.0, 10.5)
         speed = rng.uniform(0.5, 1.5)
         yaw = np.cumsum(rng.normal(0.0, 0.004, frames))
         self.poses = []  # camera-to-world 4x4 per frame
@@ -115,9 +148,36 @@ class Scene:
 
         def parked(i: int) -> Box:
             side = -1 if i % 2 == 0 else 1
-            x = side * rng.uniform(2.8, 4.5)
+            if layout == "sparse":
+                x = side * rng.uniform(2.8, 4.5)
+            else:
+                x = rng.uniform(6.4, 7.4) if side > 0 else -rng.uniform(9.6, 10.2)
             centre = np.array([x, CAMERA_HEIGHT, rng.uniform(6, length)])
             return Box(centre, np.zeros(3), 100 + i, rng.uniform(0.6, 1.2, 3))
+
+        def traffic_car(i: int) -> Box:
+            kind = ("left", "right", "oncoming", "crossing", "left", "right", "oncoming",
+                    "ahead")[i % 8]  # fmt: skip
+            tint, seed = rng.uniform(0.5, 1.3, 3), 200 + i
+            if kind in ("left", "right"):  # followers in the adjacent lanes
+                x = (-LANE if kind == "left" else LANE) + rng.normal(0.0, 0.2)
+                centre = np.array([x, CAMERA_HEIGHT, rng.uniform(5, 15)])
+                velocity = np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
+                return Box(centre, velocity, seed, tint, "same_direction")
+            if kind == "ahead":  # in the camera's lane, further ahead
+                centre = np.array([rng.normal(0.0, 0.2), CAMERA_HEIGHT, rng.uniform(12, 25)])
+                velocity = np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
+                return Box(centre, velocity, seed, tint, "same_direction")
+            if kind == "oncoming":
+                centre = np.array([-2 * LANE + rng.normal(0.0, 0.2), CAMERA_HEIGHT,
+                                   rng.uniform(15, 60)])  # fmt: skip
+                velocity = np.array([0.0, 0.0, -rng.uniform(0.5, 1.5)])
+                return Box(centre, velocity, seed, tint, "oncoming")
+            start = rng.choice([-1.0, 1.0]) * rng.uniform(6, 9)  # crossing, turned sideways
+            centre = np.array([start, CAMERA_HEIGHT, rng.uniform(15, 30)])
+            velocity = np.array([-np.sign(start) * rng.uniform(0.3, 0.8), 0.0, 0.0])
+            size = (CAR_SIZE[2], CAR_SIZE[1], CAR_SIZE[0])
+            return Box(centre, velocity, seed, tint, "crossing", size)
 
         def moving_car(i: int) -> Box:
             kind = i % 3
@@ -131,13 +191,15 @@ class Scene:
                 start = rng.choice([-1.0, 1.0]) * rng.uniform(4, 6)
                 centre = np.array([start, CAMERA_HEIGHT, rng.uniform(12, 25)])
                 velocity = np.array([-np.sign(start) * rng.uniform(0.2, 0.5), 0.0, 0.0])
-            return Box(centre, velocity, 200 + i, rng.uniform(0.6, 1.2, 3))
+            kind_name = ("same_direction", "oncoming", "crossing")[kind]
+            return Box(centre, velocity, 200 + i, rng.uniform(0.6, 1.2, 3), kind_name)
 
         self.boxes = []
         for i in range(static):
             self._add_clear(lambda i=i: parked(i))
         for i in range(moving):
-            self._add_clear(lambda i=i: moving_car(i))
+            sample = moving_car if layout == "sparse" else traffic_car
+            self._add_clear(lambda i=i, sample=sample: sample(i))
 
     def _add_clear(self, sample, attempts: int = 50) -> None:
         """Adds the first of ``attempts`` cars drawn by ``sample()`` that
@@ -165,20 +227,23 @@ class Scene:
         return True
 
     def render(self, frame: int, K: np.ndarray, H: int, W: int, samples: int = 2):
-        """Image [H, W, 3] uint8, depth [H, W] (0 = sky), moving mask [H, W] bool."""
+        """Image [H, W, 3] uint8, depth [H, W] (0 = sky), moving mask [H, W]
+        bool and car index + 1 [H, W] (0 where no car is seen)."""
         offsets = (torch.arange(samples, dtype=torch.float64) + 0.5) / samples - 0.5
         colour = torch.zeros(H * W, 3, dtype=torch.float64)
         for dy in offsets:
             for dx in offsets:
                 colour += self._cast(frame, K, H, W, float(dx), float(dy))[0]
         colour /= samples * samples
-        _, depth, moving = self._cast(frame, K, H, W, 0.0, 0.0, shade=False)
+        _, depth, moving, cars = self._cast(frame, K, H, W, 0.0, 0.0, shade=False)
         image = (colour.clamp(0, 1) * 255).round().to(torch.uint8).reshape(H, W, 3).numpy()
-        return image, depth.reshape(H, W).numpy(), moving.reshape(H, W).numpy()
+        return (image, depth.reshape(H, W).numpy(), moving.reshape(H, W).numpy(),
+                cars.reshape(H, W).numpy())  # fmt: skip
 
     def _cast(self, frame, K, H, W, dx, dy, shade=True):
-        """Colour [N, 3] (None unless shade), depth [N] and moving mask [N]
-        of the rays through pixel centres offset by (dx, dy)."""
+        """Colour [N, 3] (None unless shade), depth [N], moving mask [N] and
+        car index + 1 [N] (0: no car) of the rays through pixel centres
+        offset by (dx, dy)."""
         pixels = pixel_grid(H, W, torch.float64, "cpu")
         pixels[0] += dx
         pixels[1] += dy
@@ -220,8 +285,9 @@ class Scene:
         for index, box in enumerate(self.boxes):
             if box.moving:
                 moving |= best_id == 3 + index
+        cars = torch.where(best_id >= 3, best_id - 2, 0)
         if not shade:
-            return None, depth, moving
+            return None, depth, moving, cars
         colour = self._sky(d)
         light = torch.tensor([0.3, -0.8, -0.5], dtype=torch.float64)
         light = light / light.norm()
@@ -257,7 +323,22 @@ class Scene:
             colour[sel] = (
                 texture(a.float(), b.float(), self.seed * 1000 + seed).double() * tint * shade
             )
-        return colour, depth, moving
+        return colour, depth, moving, cars
+
+    def objects(self) -> list[dict]:
+        """The cars as objects.json lists them (index = instance id - 1)."""
+        return [
+            {"index": i, "kind": b.kind, "moving": b.moving, "size": list(b.size),
+             "centre": b.centre.tolist(), "velocity": b.velocity.tolist()}
+            for i, b in enumerate(self.boxes)
+        ]  # fmt: skip
+
+    def relative_speed(self, box: Box, frame: int) -> float:
+        """|car velocity - camera velocity| (metres per frame) from ``frame`` - 1
+        to ``frame`` (frame 0: towards frame 1)."""
+        k = max(frame, 1)
+        camera = self.poses[k][:3, 3] - self.poses[k - 1][:3, 3]
+        return float(np.linalg.norm(box.velocity - camera))
 
     @staticmethod
     def _sky(d: torch.Tensor) -> torch.Tensor:
@@ -328,35 +409,101 @@ def render_sequence(job: dict) -> int:
         "velo": os.path.join(root, "velodyne_points", "data"),
         "depth": os.path.join(root, "proj_depth", "groundtruth", "image_02"),
         "mask": os.path.join(root, "dynamic_mask", "image_02"),
+        "instances": os.path.join(root, "instance_mask", "image_02"),
     }
     for path in dirs.values():
         os.makedirs(path, exist_ok=True)
     # Each drive has its own random stream: the output does not depend on
     # how drives are spread over workers or on what was resumed.
     rng = np.random.default_rng([job["seed"], job["index"]])
-    scene = Scene(rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"])
+    scene = Scene(rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"],
+                  job["layout"])  # fmt: skip
+    if len(scene.boxes) > 255:
+        raise ValueError(f"at most 255 cars per drive (8-bit instance masks), got {len(scene.boxes)}")
     with open(os.path.join(root, "poses.txt"), "w") as handle:
         for pose in scene.poses:
             handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
+    with open(os.path.join(root, "objects.json"), "w") as handle:
+        json.dump({"layout": scene.layout, "cars": scene.objects()}, handle, indent=1)
+    motion = {"frames": [], "cars": empty_car_stats()}
     for k in range(frames):
-        image, depth, moving_mask = scene.render(k, K, job["height"], job["width"])
+        image, depth, moving_mask, cars = scene.render(k, K, job["height"], job["width"])
         Image.fromarray(image).save(os.path.join(dirs["image"], frame_name(k)))
         depth_png = np.clip(depth * 256.0, 0, 65535).round().astype(np.uint16)
         Image.fromarray(depth_png).save(os.path.join(dirs["depth"], frame_name(k)))
         mask_png = (moving_mask * 255).astype(np.uint8)
         Image.fromarray(mask_png).save(os.path.join(dirs["mask"], frame_name(k)))
+        Image.fromarray(cars.astype(np.uint8)).save(os.path.join(dirs["instances"], frame_name(k)))
         lidar_points(depth, K).tofile(os.path.join(dirs["velo"], frame_name(k, ".bin")))
+        motion["frames"].append({"frame": k, "moving_share": float(moving_mask.mean())})
+        ids, counts = np.unique(cars[cars > 0], return_counts=True)
+        for ident, pixels in zip(ids.tolist(), counts.tolist(), strict=True):
+            box = scene.boxes[ident - 1]
+            add_car_frame(motion["cars"][box.kind], scene.relative_speed(box, k), pixels)
+    with open(os.path.join(root, "motion.json"), "w") as handle:
+        json.dump(motion, handle, indent=1)
     open(marker, "w").close()
     return frames
 
 
+def empty_car_stats() -> dict:
+    """Per kind: car-frames in which the car is seen, its pixels, and a
+    histogram of its speed relative to the camera over SPEED_EDGES (the last
+    bin holds everything faster)."""
+    return {kind: {"car_frames": 0, "pixels": 0, "speed_histogram": [0] * len(SPEED_EDGES)}
+            for kind in KINDS}  # fmt: skip
+
+
+def add_car_frame(stats: dict, speed: float, pixels: int) -> None:
+    stats["car_frames"] += 1
+    stats["pixels"] += int(pixels)
+    stats["speed_histogram"][int(np.searchsorted(SPEED_EDGES, speed, side="right")) - 1] += 1
+
+
+def motion_statistics(drive_roots) -> dict:
+    """The motion statistics of drives (their motion.json files): the share
+    of moving pixels per frame (summary and histogram) and, per kind of car,
+    how often it is seen, its pixels and the histogram of its speed relative
+    to the camera (metres per frame; the camera drives 0.5-1.5)."""
+    shares, cars = [], empty_car_stats()
+    for root in drive_roots:
+        with open(os.path.join(root, "motion.json")) as handle:
+            drive = json.load(handle)
+        shares += [f["moving_share"] for f in drive["frames"]]
+        for kind, stats in drive["cars"].items():
+            total = cars[kind]
+            total["car_frames"] += stats["car_frames"]
+            total["pixels"] += stats["pixels"]
+            total["speed_histogram"] = [a + b for a, b in zip(total["speed_histogram"],
+                                                              stats["speed_histogram"])]  # fmt: skip
+    share_edges = [0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
+    shares = np.asarray(shares, dtype=np.float64)
+    return {
+        "frames": int(shares.size),
+        "moving_share": {
+            "mean": float(shares.mean()), "median": float(np.median(shares)),
+            "p90": float(np.quantile(shares, 0.9)), "max": float(shares.max()),
+            "frames_without_motion": int((shares == 0).sum()),
+            "histogram_edges": share_edges,
+            "histogram": np.histogram(shares, bins=share_edges)[0].tolist(),
+        },
+        "speed_edges_m_per_frame": list(SPEED_EDGES),
+        "cars": cars,
+    }  # fmt: skip
+
+
 def generate(
     out: str, sequences: int = 3, frames: int = 40, width: int = 416, height: int = 128,
-    static: int = 6, moving: int = 3, seed: int = 0, date: str = "2011_01_01", progress=True,
-    workers: int = 1,
+    static: int = 6, moving: int | None = None, seed: int = 0, date: str = "2011_01_01",
+    progress=True, workers: int = 1, layout: str = "traffic",
 ) -> dict:  # fmt: skip
     """Writes the dataset with ``workers`` processes (one thread each; a
-    drive per task); returns {"frames": n, "seconds": t, "split_dir": path}."""
+    drive per task); ``moving`` defaults to the layout's (DEFAULT_MOVING).
+    Returns {"frames": n, "seconds": t, "split_dir": path, "motion":
+    :func:`motion_statistics`} (also written to ``out/motion.json``)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"generate: 'layout' must be one of {LAYOUTS}, got {layout!r}")
+    moving = DEFAULT_MOVING[layout] if moving is None else moving
     K = intrinsics(width, height)
     date_dir = os.path.join(out, date)
     os.makedirs(date_dir, exist_ok=True)
@@ -365,7 +512,7 @@ def generate(
     jobs = [
         {"root": os.path.join(date_dir, drive), "frames": frames, "K": K, "width": width,
          "height": height, "static": static, "moving": moving, "seed": seed, "index": s,
-         "threads": 1 if workers > 1 else torch.get_num_threads()}
+         "layout": layout, "threads": 1 if workers > 1 else torch.get_num_threads()}
         for s, drive in enumerate(drives)
     ]  # fmt: skip
     start = time.perf_counter()
@@ -388,28 +535,37 @@ def generate(
     for name, part in (("train", train), ("val", val), ("test", test)):
         with open(os.path.join(split_dir, f"{name}_files.txt"), "w") as handle:
             handle.write("".join(line + "\n" for seq in part for line in seq))
+    motion = {"layout": layout, **motion_statistics([job["root"] for job in jobs])}
+    with open(os.path.join(out, "motion.json"), "w") as handle:
+        json.dump(motion, handle, indent=1)
     return {
         "frames": sequences * frames,
         "seconds": time.perf_counter() - start,
         "split_dir": split_dir,
+        "motion": motion,
     }
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m train.synthetic",
+                                     description=__doc__.split("\n\n")[0].replace("\n", " "))  # fmt: skip
     parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
     parser.add_argument("--sequences", type=int, default=3)
     parser.add_argument("--frames", type=int, default=40, help="frames per sequence")
     parser.add_argument("--width", type=int, default=416)
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
-    parser.add_argument("--moving", type=int, default=3, help="moving cars per sequence")
+    parser.add_argument("--moving", type=int, default=None,
+                        help="moving cars per sequence (default: the layout's, "
+                        + ", ".join(f"{k} {v}" for k, v in DEFAULT_MOVING.items()) + ")")
+    parser.add_argument("--layout", choices=LAYOUTS, default="traffic",
+                        help="traffic (default) or sparse, the first generator's")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
     args = parser.parse_args(argv)
     result = generate(
         args.out, args.sequences, args.frames, args.width, args.height, args.static,
-        args.moving, args.seed, workers=args.workers,
+        args.moving, args.seed, workers=args.workers, layout=args.layout,
     )  # fmt: skip
     rate = result["frames"] / result["seconds"]
     print(f"wrote {result['frames']} frames in {result['seconds']:.1f} s ({rate:.1f} frames/s)")

@@ -311,6 +311,8 @@ class Trainer:
             smoothness_weight=opt.disparity_smoothness,
             inconsistency_mask=batch.get("inconsistency_mask"),
             robust_mask=not opt.no_robust_mask,
+            multi_frame_automask=opt.multi_frame_automask,
+            stage2_augmented=opt.stage2_augmented,
         )  # fmt: skip
         if not opt.disable_automasking:
             out.identity = identity_errors(out.target, out.sources, self.generator)
