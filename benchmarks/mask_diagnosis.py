@@ -32,7 +32,7 @@ from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
 from train import checkpoint  # noqa: E402
 from train.datasets import KITTIRawDataset  # noqa: E402
 from train.evaluate import data_motion_masks  # noqa: E402
-from train.make_masks import _predict as predict_masks_inputs  # noqa: E402
+from train.make_masks import predict_mask_inputs as predict_masks_inputs  # noqa: E402
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)

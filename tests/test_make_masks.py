@@ -22,6 +22,7 @@ from mfdgeo.masks import (
 from train.checkpoint import load_networks, save_weights
 from train.datasets.kitti import load_image, read_split
 from train.datasets.transforms import resize
+from train.motion_truth import MOVING_KINDS, STATIC, kind_map
 from train.networks import build_networks, predict_depth
 from train.synthetic import generate, intrinsics
 
@@ -141,6 +142,36 @@ def test_written_masks_are_the_inconsistency_masks_of_the_networks_depths(setup,
     assert summary["frames"] == len(entries) and summary["computed"] == 1
 
 
+def test_lowest_cost_depth_and_median_alignment_are_options(setup, nets):
+    """--inconsistent_depth lowest_cost: D_i is the cost volume's lowest-cost
+    depth where it is confident, D_c elsewhere; --alignment median is the
+    paper's; masks.json records both."""
+    out = setup["root"] / "lowest_cost"
+    mm.main(_argv(setup, out, "--inconsistent_depth", "lowest_cost", "--alignment", "median"))
+    teacher, inconsistent = nets
+    entries = setup["train"]
+    target, previous, K = _frames(setup, entries)
+    d_c = predict_depth(teacher, target, K, mode="mono")["depth"]
+    multi = predict_depth(inconsistent, target, K, previous={-1: previous}, mode="multi")
+    lowest = F.interpolate(multi["lowest_cost"], size=(H, W), mode="nearest")
+    confident = F.interpolate(multi["confidence"].float(), size=(H, W)) > 0.5
+    d_i = torch.where(confident, lowest, d_c)
+    store, fitted, differs = mm.MaskStore(out), None, 0
+    for j, (folder, frame, side) in enumerate(entries):
+        one = slice(j, j + 1)
+        expected = depth_inconsistency_mask(d_i[one], d_c[one], K[one], alignment="median",
+                                            fallback=fitted)  # fmt: skip
+        if expected.planes[0].source == "fit":
+            fitted = expected.planes[0]
+        assert torch.equal(store[folder, side, frame], expected.inconsistent[0, 0])
+        network = depth_inconsistency_mask(multi["depth"][one], d_c[one], K[one],
+                                           alignment="median", fallback=fitted)  # fmt: skip
+        differs += int((network.inconsistent != expected.inconsistent).sum())
+    assert differs > 0  # the option changes the masks
+    info = json.loads((out / "masks.json").read_text())
+    assert (info["alignment"], info["inconsistent_depth"]) == ("median", "lowest_cost")
+
+
 def test_rerun_skips_finished_drives_and_redoes_a_deleted_one(setup, nets, monkeypatch):
     out = setup["root"] / "resume"
     predicted = []
@@ -199,6 +230,8 @@ def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
     store = mm.MaskStore(out)
     manydepth = PackedMasks(mm.manydepth_mask_path(out, setup["train"][0][0]))
     counts = {"mi": np.zeros(3), "manydepth": np.zeros(3)}
+    by_kind = {name: {k: np.zeros(2) for k in MOVING_KINDS} for name in counts}  # tp, fn
+    static_fp = {name: 0 for name in counts}
     assert len(quality["frames"]) == len(setup["train"])
     for (folder, frame, side), row in zip(setup["train"], quality["frames"], strict=True):
         assert (row["folder"], row["frame"], row["side"]) == (folder, frame, side)
@@ -207,7 +240,17 @@ def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
                            ("manydepth", manydepth[folder, side, frame])):  # fmt: skip
             assert row[name] == pytest.approx(mask_quality(pred, truth))
             counts[name] += [(pred & truth).sum(), (pred & ~truth).sum(), (~pred & truth).sum()]
+            kinds = torch.from_numpy(kind_map(setup["data"], folder, side, frame, H, W))
+            static_fp[name] += int((pred & (kinds == STATIC)).sum())
+            for code, kind in enumerate(MOVING_KINDS):
+                by_kind[name][kind] += [(pred & (kinds == code)).sum(),
+                                        (~pred & (kinds == code)).sum()]  # fmt: skip
     assert counts["mi"].sum() > 0
+    for name, kinds in by_kind.items():
+        for kind, (tp, fn) in kinds.items():
+            row = quality[name]["by_kind"][kind]
+            assert row["pixels"] == tp + fn and row["fp"] == static_fp[name]
+            assert row["recall"] == pytest.approx(tp / (tp + fn) if tp + fn else 1.0)
     for name, (tp, fp, fn) in counts.items():
         overall = quality[name]
         assert overall["precision"] == pytest.approx(tp / (tp + fp))

@@ -59,6 +59,7 @@ from tqdm import tqdm
 
 from mfdgeo.io import write_text_atomic
 from mfdgeo.masks import (
+    ALIGNMENTS,
     PackedMasks,
     depth_inconsistency_mask,
     manydepth_consistency_mask,
@@ -69,6 +70,7 @@ from mfdgeo.masks import (
 from .checkpoint import load_networks
 from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, read_split
 from .kitti_format import frame_name
+from .motion_truth import PooledQuality, has_instances, kind_map
 from .networks import Networks, predict_depth
 from .options import REPOSITORY, OneLineParser, one_line, split_folder
 
@@ -77,7 +79,10 @@ SUMMARY, QUALITY = "masks.json", "mask_quality.json"
 MANYDEPTH_DIR, SEQUENCES_DIR = "manydepth", "sequences"
 # masks.json entries that must match for a rerun to reuse a folder's masks.
 SETTINGS = ("height", "width", "alpha", "beta", "intrinsics", "teacher_folder",
-            "inconsistent_folder")  # fmt: skip
+            "inconsistent_folder", "alignment", "inconsistent_depth")  # fmt: skip
+# Where D_i comes from: the stage-2 network's depth, or its cost volume's
+# lowest-cost depth on confident pixels (D_c elsewhere, i.e. consistent).
+INCONSISTENT_DEPTHS = ("network", "lowest_cost")
 
 
 # --- file layout -------------------------------------------------------------
@@ -289,48 +294,36 @@ def storage_report(summary: dict) -> str:
 # --- quality -----------------------------------------------------------------
 
 
-def _scores(tp: int, fp: int, fn: int) -> dict:
-    """Precision, recall, IoU of summed counts, with mask_quality's rules for empty cases."""
-    return {
-        "precision": tp / (tp + fp) if tp + fp else 1.0,
-        "recall": tp / (tp + fn) if tp + fn else 1.0,
-        "iou": tp / (tp + fp + fn) if tp + fp + fn else 1.0,
-        "tp": tp, "fp": fp, "fn": fn,
-    }  # fmt: skip
-
-
-def _counts(pred: torch.Tensor, truth: torch.Tensor) -> np.ndarray:
-    return np.array(
-        [int((pred & truth).sum()), int((pred & ~truth).sum()), int((~pred & truth).sum())]
-    )
-
-
-def measure_quality(out_dir, entries, truth_paths, height: int, width: int) -> dict:
+def measure_quality(out_dir, data_path, entries, truth_paths, height: int, width: int) -> dict:
     """M_i and ManyDepth's mask against the data's motion masks: per frame
     (``mask_quality``) and overall, pooled over all pixels of all frames
-    (true / false positives and false negatives summed, then the scores)."""
+    (true / false positives and false negatives summed, then the scores),
+    with ``by_kind`` of motion where the data has instance masks
+    (train.motion_truth.PooledQuality)."""
     mi_store = MaskStore(out_dir)
     md_store = {}
-    totals = {"mi": np.zeros(3, dtype=np.int64), "manydepth": np.zeros(3, dtype=np.int64)}
+    totals = {"mi": PooledQuality(), "manydepth": PooledQuality()}
     frames = []
     for (folder, frame, side), path in zip(entries, truth_paths, strict=True):
         if folder not in md_store:
             md_store[folder] = PackedMasks(manydepth_mask_path(out_dir, folder))
         truth = read_motion_mask(path, height, width)
+        kinds = None
+        if has_instances(data_path, folder):
+            kinds = kind_map(data_path, folder, side, frame, height, width)
         row = {"folder": folder, "frame": frame, "side": side}
         for name, pred in (
             ("mi", mi_store[folder, side, frame]),
             ("manydepth", md_store[folder][folder, side, frame]),
         ):
             row[name] = mask_quality(pred, truth)
-            totals[name] += _counts(pred, truth)
+            totals[name].add(pred.numpy(), truth.numpy(), kinds)
         frames.append(row)
     return {
         "pooled": "overall scores from true / false positive and false negative counts "
         "summed over all pixels of all frames",
         "frames_scored": len(frames),
-        "mi": _scores(*(int(x) for x in totals["mi"])),
-        "manydepth": _scores(*(int(x) for x in totals["manydepth"])),
+        **{name: total.result() for name, total in totals.items()},
         "frames": frames,
     }
 
@@ -338,14 +331,16 @@ def measure_quality(out_dir, entries, truth_paths, height: int, width: int) -> d
 # --- the stage -----------------------------------------------------------------
 
 
-def _settings(height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder):
+def _settings(height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder,
+              alignment="mode", inconsistent_depth="network"):  # fmt: skip
     def folder(path):
         return None if path is None else str(Path(path).resolve())
 
     return {
         "height": height, "width": width, "alpha": alpha, "beta": beta,
         "intrinsics": intrinsics, "teacher_folder": folder(teacher_folder),
-        "inconsistent_folder": folder(inconsistent_folder),
+        "inconsistent_folder": folder(inconsistent_folder), "alignment": alignment,
+        "inconsistent_depth": inconsistent_depth,
     }  # fmt: skip
 
 
@@ -375,8 +370,10 @@ class _Drive:
         self.keys, self.inconsistent, self.manydepth, self.frames = [], [], [], []
         self.fitted = {}
 
-    def add(self, side, frame, d_i, d_c, K, manydepth, previous_missing, alpha, beta):
-        masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta, fallback=self.fitted.get(side))
+    def add(self, side, frame, d_i, d_c, K, manydepth, previous_missing, alpha, beta,
+            alignment="mode"):  # fmt: skip
+        masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta, fallback=self.fitted.get(side),
+                                         alignment=alignment)  # fmt: skip
         plane = masks.planes[0]
         if plane.source == "fit":
             self.fitted[side] = plane
@@ -408,8 +405,12 @@ class _Drive:
         save_packed_masks(mask_path(out_dir, self.folder), torch.from_numpy(mi), self.keys)
 
 
-def _predict(teacher_nets, inconsistent_nets, batch, device, size):
-    """(D_c, D_i, ManyDepth's inconsistency mask, K) of a batch, on the CPU."""
+def predict_mask_inputs(teacher_nets, inconsistent_nets, batch, device, size,
+                        inconsistent_depth="network"):  # fmt: skip
+    """(D_c, D_i, ManyDepth's inconsistency mask, K) of a batch, on the CPU.
+    ``inconsistent_depth``: D_i is the network's depth, or ("lowest_cost")
+    the cost volume's lowest-cost depth where it is confident and D_c
+    elsewhere."""
     target = batch[("color", 0, 0)].to(device)
     K = batch[("K", 0)].to(device)
     previous = {-1: batch[("color", -1, 0)].to(device)}
@@ -418,7 +419,10 @@ def _predict(teacher_nets, inconsistent_nets, batch, device, size):
     lowest = F.interpolate(multi["lowest_cost"], size=size, mode="nearest")
     confidence = F.interpolate(multi["confidence"].float(), size=size, mode="nearest") > 0.5
     manydepth = ~manydepth_consistency_mask(lowest, d_c, confidence)
-    return d_c.cpu(), multi["depth"].cpu(), manydepth.cpu(), K[:, :3, :3].cpu()
+    d_i = multi["depth"]
+    if inconsistent_depth == "lowest_cost":
+        d_i = torch.where(confidence, lowest, d_c)
+    return d_c.cpu(), d_i.cpu(), manydepth.cpu(), K[:, :3, :3].cpu()
 
 
 def _summary(out_dir, entries, folders, settings) -> dict:
@@ -454,7 +458,8 @@ def make_masks(
     height: int | None = None, width: int | None = None, alpha: float = 2.0,
     beta: float = 0.85, intrinsics: str = "calibration", img_ext: str = ".png",
     batch_size: int = 4, num_workers: int = 0, device="cpu", teacher_folder=None,
-    inconsistent_folder=None, progress: bool = True,
+    inconsistent_folder=None, progress: bool = True, alignment: str = "mode",
+    inconsistent_depth: str = "network",
 ) -> dict:  # fmt: skip
     """Writes the masks of ``entries`` ((folder, frame, side) split lines)
     to ``out_dir`` (layout in the module's docstring) and returns the
@@ -466,7 +471,8 @@ def make_masks(
     size; ``intrinsics`` is KITTIRawDataset's (``"manydepth"`` for KITTI,
     as the trainer); ``teacher_folder`` / ``inconsistent_folder`` are
     recorded (and compared on a rerun). The networks are put in eval mode
-    on ``device``."""
+    on ``device``. ``alignment`` is depth_inconsistency_mask's,
+    ``inconsistent_depth`` predict_mask_inputs'."""
     start = time.perf_counter()
     check_networks(teacher_nets, inconsistent_nets)
     height = int(height or inconsistent_nets.height)
@@ -477,7 +483,8 @@ def make_masks(
     check_entries(data_path, entries, img_ext)
     truth_paths = _motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
-    args = (height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder)
+    args = (height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder,
+            alignment, inconsistent_depth)  # fmt: skip
     settings = _settings(*args)
     check_out_dir(out_dir, settings)
     for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
@@ -506,8 +513,8 @@ def make_masks(
     with tqdm(total=len(entries), initial=len(entries) - len(pending), unit="frame",
               desc="masks", disable=not progress) as bar:  # fmt: skip
         for batch in loader:
-            d_c, d_i, manydepth, K = _predict(
-                teacher_nets, inconsistent_nets, batch, device, (height, width)
+            d_c, d_i, manydepth, K = predict_mask_inputs(
+                teacher_nets, inconsistent_nets, batch, device, (height, width), inconsistent_depth
             )
             for j in range(d_c.shape[0]):
                 folder, frame, side = next(lines)
@@ -518,7 +525,7 @@ def make_masks(
                 one = slice(j, j + 1)
                 missing = bool(batch[("missing", -1)][j])
                 drive.add(side, frame, d_i[one], d_c[one], K[one], manydepth[one], missing,
-                          alpha, beta)  # fmt: skip
+                          alpha, beta, alignment)  # fmt: skip
                 bar.update(1)
         if drive is not None:
             drive.write(out_dir)
@@ -527,7 +534,7 @@ def make_masks(
     write_text_atomic(out_dir / SUMMARY, json.dumps(summary, indent=2) + "\n")
     result = {**summary, "computed": len(by_folder) - len(done), "skipped": len(done)}
     if truth_paths is not None:
-        quality = measure_quality(out_dir, entries, truth_paths, height, width)
+        quality = measure_quality(out_dir, data_path, entries, truth_paths, height, width)
         write_text_atomic(out_dir / QUALITY, json.dumps(quality, indent=1) + "\n")
         result["quality"] = {k: quality[k] for k in ("mi", "manydepth")}
     result["seconds"] = time.perf_counter() - start
@@ -564,6 +571,12 @@ def build_parser() -> OneLineParser:
     add("--width", type=int, default=None, help="default: the inconsistent run's")
     add("--alpha", type=float, default=2.0, help="M_o: D_i* > alpha D_c")
     add("--beta", type=float, default=0.85, help="M_u: D_i* < beta D_c")
+    add("--alignment", choices=ALIGNMENTS, default="mode",
+        help="D_i scaled onto D_c by the mode of their log ratio (robust to many moving "
+        "pixels; default) or by the medians (the paper's)")  # fmt: skip
+    add("--inconsistent_depth", choices=INCONSISTENT_DEPTHS, default="network",
+        help="D_i: the stage-2 network's depth, or its cost volume's lowest-cost depth on "
+        "confident pixels (D_c elsewhere)")  # fmt: skip
     add("--batch_size", type=int, default=4)
     add("--num_workers", type=int, default=2)
     add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")
@@ -628,6 +641,8 @@ def main(argv=None) -> dict:
                 intrinsics,
                 args.teacher_folder,
                 args.inconsistent_folder,
+                args.alignment,
+                args.inconsistent_depth,
             ),
         )
     except (FileNotFoundError, ValueError, OSError) as error:
@@ -655,6 +670,8 @@ def main(argv=None) -> dict:
             teacher_folder=args.teacher_folder,
             inconsistent_folder=args.inconsistent_folder,
             progress=not args.no_progress,
+            alignment=args.alignment,
+            inconsistent_depth=args.inconsistent_depth,
         )
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.exit(1, f"{PROG}: error: {one_line(error)}\n")

@@ -173,7 +173,7 @@ PRESETS = {
     "demo": {
         "name": "demo",
         "data": {"sequences": 6, "frames": 30, "width": 192, "height": 64,
-                 "static": 6, "moving": 3, "seed": 0},
+                 "static": 6, "moving": 8, "seed": 0, "layout": "traffic"},
         "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
         "learning_rate": 1e-4, "num_val_images": 8, "log_frequency": 10, "seed": 0,
         "stages": ["teacher", "inconsistent", "masks", "final"],
@@ -183,7 +183,7 @@ PRESETS = {
     "full": {
         "name": "full",
         "data": {"sequences": 12, "frames": 60, "width": 192, "height": 64,
-                 "static": 6, "moving": 3, "seed": 0},
+                 "static": 6, "moving": 8, "seed": 0, "layout": "traffic"},
         "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
         "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
         "val_steps": 50,
@@ -382,6 +382,7 @@ def ensure_data(data_path, log_dir, preset: dict) -> dict:
         synthetic.generate(
             str(data_path), d["sequences"], d["frames"], d["width"], d["height"], d["static"],
             d["moving"], d["seed"], workers=max(1, min(2, os.cpu_count() or 1)),
+            layout=d.get("layout", "traffic"),
         )  # fmt: skip
         seconds, generated = time.perf_counter() - start, True
     data_id = split_digest(data_path)
