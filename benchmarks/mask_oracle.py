@@ -33,8 +33,9 @@ from train.datasets.kitti import read_split  # noqa: E402
 from train.motion_truth import MOVING_KINDS, has_instances, oracle_quality  # noqa: E402
 
 
-def run(data_path, split="synthetic", lines="train", every=1, alignment="mode",
-        progress=True) -> dict:  # fmt: skip
+def run(
+    data_path, split="synthetic", lines="train", every=1, alignment="mode", progress=True
+) -> dict:
     path = Path(data_path) / "splits" / split / f"{lines}_files.txt"
     if not path.is_file():
         raise FileNotFoundError(f"--data_path: no split file {path}")
@@ -49,38 +50,65 @@ def run(data_path, split="synthetic", lines="train", every=1, alignment="mode",
     result = oracle_quality(data_path, entries, (alignment, *others), progress=progress)
     chosen = result[alignment]
     return {
-        "data_path": str(data_path), "lines": lines, "frames": result["frames"],
+        "data_path": str(data_path),
+        "lines": lines,
+        "frames": result["frames"],
         "alignment": alignment,
-        **{k: chosen[k] for k in ("precision", "recall", "iou", "by_kind", "without_ground",
-                                  "ground_recall_loss")},
+        **{
+            k: chosen[k]
+            for k in (
+                "precision",
+                "recall",
+                "iou",
+                "by_kind",
+                "without_ground",
+                "ground_recall_loss",
+            )
+        },
         "alignments": {a: result[a] for a in (alignment, *others)},
-    }  # fmt: skip
+    }
 
 
 def table(report: dict) -> str:
-    rows = [f"M_i of ideal D_i against the true depth, {report['frames']} {report['lines']} "
-            "frames, pooled over pixels", "",
-            "| alignment | part | precision | recall | IoU |", "|---|---|---|---|---|"]  # fmt: skip
+    rows = [
+        f"M_i of ideal D_i against the true depth, {report['frames']} {report['lines']} "
+        "frames, pooled over pixels",
+        "",
+        "| alignment | part | precision | recall | IoU |",
+        "|---|---|---|---|---|",
+    ]
     for alignment, r in report["alignments"].items():
-        rows.append(f"| {alignment} | all moving | {r['precision']:.3f} | {r['recall']:.3f} | "
-                    f"{r['iou']:.3f} |")  # fmt: skip
+        rows.append(
+            f"| {alignment} | all moving | {r['precision']:.3f} | {r['recall']:.3f} | "
+            f"{r['iou']:.3f} |"
+        )
         for kind in MOVING_KINDS:
             k = r["by_kind"][kind]
-            rows.append(f"| {alignment} | {kind} ({k['pixels']} px) | {k['precision']:.3f} | "
-                        f"{k['recall']:.3f} | {k['iou']:.3f} |")  # fmt: skip
+            rows.append(
+                f"| {alignment} | {kind} ({k['pixels']} px) | {k['precision']:.3f} | "
+                f"{k['recall']:.3f} | {k['iou']:.3f} |"
+            )
         w = r["without_ground"]
-        rows.append(f"| {alignment} | without M_g | {w['precision']:.3f} | {w['recall']:.3f} | "
-                    f"{w['iou']:.3f} |")  # fmt: skip
+        rows.append(
+            f"| {alignment} | without M_g | {w['precision']:.3f} | {w['recall']:.3f} | "
+            f"{w['iou']:.3f} |"
+        )
     return "\n".join(rows)
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(prog="python benchmarks/mask_oracle.py",
-                                description="M_i of ideal depths: the mask's ceiling")  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog="python benchmarks/mask_oracle.py",
+        description="M_i of ideal depths: the mask's ceiling",
+    )
     p.add_argument("--data_path", required=True, help="synthetic data (train.synthetic)")
     p.add_argument("--split", default="synthetic")
-    p.add_argument("--lines", choices=["train", "val", "test"], default="train",
-                   help="which split file's frames (default: train, those M_i is made for)")
+    p.add_argument(
+        "--lines",
+        choices=["train", "val", "test"],
+        default="train",
+        help="which split file's frames (default: train, those M_i is made for)",
+    )
     p.add_argument("--every", type=int, default=1, help="every N-th line")
     p.add_argument("--alignment", choices=ALIGNMENTS, default="mode")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -88,8 +116,14 @@ def main(argv=None) -> dict:
     if args.every < 1:
         p.error(f"--every must be >= 1, got {args.every}")
     try:
-        report = run(args.data_path, args.split, args.lines, args.every, args.alignment,
-                     progress=not args.json)  # fmt: skip
+        report = run(
+            args.data_path,
+            args.split,
+            args.lines,
+            args.every,
+            args.alignment,
+            progress=not args.json,
+        )
     except (FileNotFoundError, ValueError) as error:
         p.exit(2, f"{p.prog}: error: {error}\n")
     print(json.dumps(report, indent=1) if args.json else table(report))

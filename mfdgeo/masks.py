@@ -18,7 +18,6 @@ import torch
 from .geometry import camera_rays
 from .io import write_atomic
 
-
 ALIGNMENTS = ("mode", "median")
 
 
@@ -43,9 +42,13 @@ def _log_ratio_mode(log_ratio: torch.Tensor, bin_width: float, window: float) ->
 
 
 def scale_align(
-    depth: torch.Tensor, reference: torch.Tensor, mode: str = "mode", *,
-    bin_width: float = 0.01, window: float = 0.1,
-) -> torch.Tensor:  # fmt: skip
+    depth: torch.Tensor,
+    reference: torch.Tensor,
+    mode: str = "mode",
+    *,
+    bin_width: float = 0.01,
+    window: float = 0.1,
+) -> torch.Tensor:
     """``depth`` scaled per image onto ``reference`` (the D_i* of the paper),
     [B, 1, H, W] each, over the pixels where both are positive and finite.
 
@@ -59,15 +62,16 @@ def scale_align(
     if mode not in ALIGNMENTS:
         raise ValueError(f"scale_align: 'mode' must be one of {ALIGNMENTS}, got {mode!r}")
     ratios = []
-    for d, r in zip(depth.reshape(depth.shape[0], -1), reference.reshape(depth.shape[0], -1),
-                    strict=True):  # fmt: skip
+    for d, r in zip(
+        depth.reshape(depth.shape[0], -1), reference.reshape(depth.shape[0], -1), strict=True
+    ):
         valid = (d > 0) & (r > 0) & torch.isfinite(d) & torch.isfinite(r)
         if not valid.any():
             ratios.append(d.new_tensor(1.0))
         elif mode == "median":
             ratios.append(r[valid].median() / d[valid].median())
         else:
-            log_ratio = (r[valid].double().log() - d[valid].double().log())
+            log_ratio = r[valid].double().log() - d[valid].double().log()
             ratios.append(_log_ratio_mode(log_ratio, bin_width, window).exp().to(d.dtype))
     return depth * torch.stack(ratios).reshape(-1, *([1] * (depth.dim() - 1)))
 

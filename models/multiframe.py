@@ -14,7 +14,6 @@ from .fusion import F12_CHANNELS, F32_CHANNELS, MultiScaleFusion
 from .layers import at_least_float32, bfloat16_region, check_size
 from .resnet import ResNet18Encoder
 
-
 BINNINGS = ("linear", "inverse")
 
 

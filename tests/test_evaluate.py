@@ -107,8 +107,9 @@ def image_scaled(gts, depths, masks, crop=None) -> dict:
     per_image = []
     for gt, depth, mask in zip(gts, depths, masks, strict=True):
         _, ratio = evaluate_depth(gt, depth, crop=crop)
-        errors, _ = evaluate_depth(np.where(mask, gt, 0), depth, crop=crop,
-                                   median_scaling=False, fixed_scale=ratio)  # fmt: skip
+        errors, _ = evaluate_depth(
+            np.where(mask, gt, 0), depth, crop=crop, median_scaling=False, fixed_scale=ratio
+        )
         if errors is not None:
             per_image.append(errors)
     out = {name: float(np.mean([e[name] for e in per_image])) for name in METRIC_NAMES}
@@ -123,8 +124,11 @@ def expected(root, depths, crop=None, gts=None) -> dict:
         gts = [read_png(root, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
     masks = [read_png(root, "dynamic_mask", f) > 0 for f in FRAMES]
     out = {}
-    for prefix, keep in (("", None), ("dynamic_region_scaled_", True),
-                         ("static_region_scaled_", False)):  # fmt: skip
+    for prefix, keep in (
+        ("", None),
+        ("dynamic_region_scaled_", True),
+        ("static_region_scaled_", False),
+    ):
         region = gts
         if keep is not None:
             region = [np.where(m == keep, g, 0) for g, m in zip(gts, masks, strict=True)]

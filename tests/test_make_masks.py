@@ -159,13 +159,15 @@ def test_lowest_cost_depth_and_median_alignment_are_options(setup, nets):
     store, fitted, differs = mm.MaskStore(out), None, 0
     for j, (folder, frame, side) in enumerate(entries):
         one = slice(j, j + 1)
-        expected = depth_inconsistency_mask(d_i[one], d_c[one], K[one], alignment="median",
-                                            fallback=fitted)  # fmt: skip
+        expected = depth_inconsistency_mask(
+            d_i[one], d_c[one], K[one], alignment="median", fallback=fitted
+        )
         if expected.planes[0].source == "fit":
             fitted = expected.planes[0]
         assert torch.equal(store[folder, side, frame], expected.inconsistent[0, 0])
-        network = depth_inconsistency_mask(multi["depth"][one], d_c[one], K[one],
-                                           alignment="median", fallback=fitted)  # fmt: skip
+        network = depth_inconsistency_mask(
+            multi["depth"][one], d_c[one], K[one], alignment="median", fallback=fitted
+        )
         differs += int((network.inconsistent != expected.inconsistent).sum())
     assert differs > 0  # the option changes the masks
     info = json.loads((out / "masks.json").read_text())
@@ -243,8 +245,10 @@ def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
             kinds = torch.from_numpy(kind_map(setup["data"], folder, side, frame, H, W))
             static_fp[name] += int((pred & (kinds == STATIC)).sum())
             for code, kind in enumerate(MOVING_KINDS):
-                by_kind[name][kind] += [(pred & (kinds == code)).sum(),
-                                        (~pred & (kinds == code)).sum()]  # fmt: skip
+                by_kind[name][kind] += [
+                    (pred & (kinds == code)).sum(),
+                    (~pred & (kinds == code)).sum(),
+                ]
     assert counts["mi"].sum() > 0
     for name, kinds in by_kind.items():
         for kind, (tp, fn) in kinds.items():

@@ -236,8 +236,10 @@ def test_mode_alignment_survives_a_large_moving_share_where_the_median_does_not(
     inconsistent = consistent * noise / 0.37
     moving = torch.rand(consistent.shape, generator=g) < 0.45
     inconsistent[moving] *= 3.0
-    ratio = {m: float((masks.scale_align(inconsistent, consistent, m) / inconsistent).mean())
-             for m in masks.ALIGNMENTS}  # fmt: skip
+    ratio = {
+        m: float((masks.scale_align(inconsistent, consistent, m) / inconsistent).mean())
+        for m in masks.ALIGNMENTS
+    }
     assert ratio["mode"] == pytest.approx(0.37, rel=0.01)
     assert abs(ratio["median"] / 0.37 - 1) > 0.2  # the median follows the moving pixels
     # Pixels without depth (zeros, e.g. the sky) do not count; an image

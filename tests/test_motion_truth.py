@@ -45,8 +45,9 @@ def test_a_car_keeping_pace_matches_at_the_farthest_depth():
 @pytest.fixture(scope="module")
 def traffic(module_tmp):
     root = module_tmp("traffic")
-    synthetic.generate(str(root), sequences=3, frames=5, width=96, height=32, seed=2,
-                       progress=False)  # fmt: skip
+    synthetic.generate(
+        str(root), sequences=3, frames=5, width=96, height=32, seed=2, progress=False
+    )
     return root
 
 
@@ -84,8 +85,11 @@ def test_each_layout_keeps_its_cars_and_kinds(layout):
     assert kinds.count("parked") >= 5
     assert {"same_direction", "oncoming"} <= set(kinds)
     if layout == "traffic":  # followers in the adjacent lanes, 5-15 m ahead at frame 0
-        beside = [b for b in scene.boxes if b.kind == "same_direction"
-                  and abs(abs(b.centre[0]) - synthetic.LANE) < 1.0]  # fmt: skip
+        beside = [
+            b
+            for b in scene.boxes
+            if b.kind == "same_direction" and abs(abs(b.centre[0]) - synthetic.LANE) < 1.0
+        ]
         assert len(beside) >= 2 and all(5 <= b.centre[2] <= 15 for b in beside)
     with pytest.raises(ValueError, match="'layout' must be one of"):
         synthetic.Scene(rng, 4, 0, 0, 1, "grid")

@@ -71,18 +71,20 @@ def test_stage_2_trains_augmented_samples_photometrically_by_default():
     detached = {f: T.detach() for f, T in step.poses.items()}
     with torch.no_grad():
         everywhere = [
-            min_reprojection(reprojections(step.target, step.sources, step.depths[s], step.K,
-                                           detached)).mean()
+            min_reprojection(
+                reprojections(step.target, step.sources, step.depths[s], step.K, detached)
+            ).mean()
             for s in range(4)
-        ]  # fmt: skip
+        ]
     assert float(terms["photometric"]) == pytest.approx(float(torch.stack(everywhere).mean()))
     step.stage2_augmented = "distill"  # ManyDepth's: the augmented sample leaves the term
     _, distilled, _ = inconsistent_objective(step)
     assert float(distilled["photometric"]) != pytest.approx(float(terms["photometric"]))
 
 
-@pytest.mark.parametrize("objective", [manydepth_objective, inconsistent_objective,
-                                       final_objective])  # fmt: skip
+@pytest.mark.parametrize(
+    "objective", [manydepth_objective, inconsistent_objective, final_objective]
+)
 def test_the_multi_frame_loss_is_not_automasked_unless_asked(objective):
     """ManyDepth's compute_losses sets the multi-frame network's mask to ones:
     pixels that the unwarped frames explain better (e.g. cars driving with the

@@ -341,10 +341,11 @@ def report(results: dict, median_scaling: bool = True) -> str:
         )
     lines += ["", "  " + "".join(f"{name:>8} | " for name in METRIC_NAMES), metrics_row(results)]
     for prefix, label in (
-        ("dynamic_", "dynamic regions, image-scaled"), ("static_", "static regions, image-scaled"),
+        ("dynamic_", "dynamic regions, image-scaled"),
+        ("static_", "static regions, image-scaled"),
         ("dynamic_region_scaled_", "dynamic regions, each scaled on its own"),
         ("static_region_scaled_", "static regions, each scaled on its own"),
-    ):  # fmt: skip
+    ):
         if prefix + "images" not in results:
             continue
         images = results[prefix + "images"]

@@ -78,8 +78,17 @@ PROG = "python -m train.make_masks"
 SUMMARY, QUALITY = "masks.json", "mask_quality.json"
 MANYDEPTH_DIR, SEQUENCES_DIR = "manydepth", "sequences"
 # masks.json entries that must match for a rerun to reuse a folder's masks.
-SETTINGS = ("height", "width", "alpha", "beta", "intrinsics", "teacher_folder",
-            "inconsistent_folder", "alignment", "inconsistent_depth")  # fmt: skip
+SETTINGS = (
+    "height",
+    "width",
+    "alpha",
+    "beta",
+    "intrinsics",
+    "teacher_folder",
+    "inconsistent_folder",
+    "alignment",
+    "inconsistent_depth",
+)
 # Where D_i comes from: the stage-2 network's depth, or its cost volume's
 # lowest-cost depth on confident pixels (D_c elsewhere, i.e. consistent).
 INCONSISTENT_DEPTHS = ("network", "lowest_cost")
@@ -331,8 +340,17 @@ def measure_quality(out_dir, data_path, entries, truth_paths, height: int, width
 # --- the stage -----------------------------------------------------------------
 
 
-def _settings(height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder,
-              alignment="mode", inconsistent_depth="network"):  # fmt: skip
+def _settings(
+    height,
+    width,
+    alpha,
+    beta,
+    intrinsics,
+    teacher_folder,
+    inconsistent_folder,
+    alignment="mode",
+    inconsistent_depth="network",
+):
     def folder(path):
         return None if path is None else str(Path(path).resolve())
 
@@ -370,10 +388,12 @@ class _Drive:
         self.keys, self.inconsistent, self.manydepth, self.frames = [], [], [], []
         self.fitted = {}
 
-    def add(self, side, frame, d_i, d_c, K, manydepth, previous_missing, alpha, beta,
-            alignment="mode"):  # fmt: skip
-        masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta, fallback=self.fitted.get(side),
-                                         alignment=alignment)  # fmt: skip
+    def add(
+        self, side, frame, d_i, d_c, K, manydepth, previous_missing, alpha, beta, alignment="mode"
+    ):
+        masks = depth_inconsistency_mask(
+            d_i, d_c, K, alpha, beta, fallback=self.fitted.get(side), alignment=alignment
+        )
         plane = masks.planes[0]
         if plane.source == "fit":
             self.fitted[side] = plane
@@ -405,8 +425,9 @@ class _Drive:
         save_packed_masks(mask_path(out_dir, self.folder), torch.from_numpy(mi), self.keys)
 
 
-def predict_mask_inputs(teacher_nets, inconsistent_nets, batch, device, size,
-                        inconsistent_depth="network"):  # fmt: skip
+def predict_mask_inputs(
+    teacher_nets, inconsistent_nets, batch, device, size, inconsistent_depth="network"
+):
     """(D_c, D_i, ManyDepth's inconsistency mask, K) of a batch, on the CPU.
     ``inconsistent_depth``: D_i is the network's depth, or ("lowest_cost")
     the cost volume's lowest-cost depth where it is confident and D_c
@@ -483,8 +504,17 @@ def make_masks(
     check_entries(data_path, entries, img_ext)
     truth_paths = _motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
-    args = (height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder,
-            alignment, inconsistent_depth)  # fmt: skip
+    args = (
+        height,
+        width,
+        alpha,
+        beta,
+        intrinsics,
+        teacher_folder,
+        inconsistent_folder,
+        alignment,
+        inconsistent_depth,
+    )
     settings = _settings(*args)
     check_out_dir(out_dir, settings)
     for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
@@ -524,8 +554,18 @@ def make_masks(
                     drive = _Drive(folder)
                 one = slice(j, j + 1)
                 missing = bool(batch[("missing", -1)][j])
-                drive.add(side, frame, d_i[one], d_c[one], K[one], manydepth[one], missing,
-                          alpha, beta, alignment)  # fmt: skip
+                drive.add(
+                    side,
+                    frame,
+                    d_i[one],
+                    d_c[one],
+                    K[one],
+                    manydepth[one],
+                    missing,
+                    alpha,
+                    beta,
+                    alignment,
+                )
                 bar.update(1)
         if drive is not None:
             drive.write(out_dir)
@@ -571,12 +611,20 @@ def build_parser() -> OneLineParser:
     add("--width", type=int, default=None, help="default: the inconsistent run's")
     add("--alpha", type=float, default=2.0, help="M_o: D_i* > alpha D_c")
     add("--beta", type=float, default=0.85, help="M_u: D_i* < beta D_c")
-    add("--alignment", choices=ALIGNMENTS, default="mode",
+    add(
+        "--alignment",
+        choices=ALIGNMENTS,
+        default="mode",
         help="D_i scaled onto D_c by the mode of their log ratio (robust to many moving "
-        "pixels; default) or by the medians (the paper's)")  # fmt: skip
-    add("--inconsistent_depth", choices=INCONSISTENT_DEPTHS, default="network",
+        "pixels; default) or by the medians (the paper's)",
+    )
+    add(
+        "--inconsistent_depth",
+        choices=INCONSISTENT_DEPTHS,
+        default="network",
         help="D_i: the stage-2 network's depth, or its cost volume's lowest-cost depth on "
-        "confident pixels (D_c elsewhere)")  # fmt: skip
+        "confident pixels (D_c elsewhere)",
+    )
     add("--batch_size", type=int, default=4)
     add("--num_workers", type=int, default=2)
     add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")

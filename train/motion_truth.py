@@ -67,8 +67,11 @@ def kind_map(data_path, folder: str, side: str, frame: int, height=None, width=N
             codes[car["index"] + 1] = MOVING_KINDS.index(car["kind"])
     kinds = codes[instances]
     if height is not None and (height, width) != kinds.shape:
-        resized = F.interpolate(torch.from_numpy(kinds.astype(np.float32))[None, None],
-                                size=(height, width), mode="nearest")  # fmt: skip
+        resized = F.interpolate(
+            torch.from_numpy(kinds.astype(np.float32))[None, None],
+            size=(height, width),
+            mode="nearest",
+        )
         kinds = resized[0, 0].numpy().astype(np.int8)
     return kinds
 
@@ -80,8 +83,10 @@ def scores(tp: int, fp: int, fn: int) -> dict:
         "precision": tp / (tp + fp) if tp + fp else 1.0,
         "recall": tp / (tp + fn) if tp + fn else 1.0,
         "iou": tp / (tp + fp + fn) if tp + fp + fn else 1.0,
-        "tp": tp, "fp": fp, "fn": fn,
-    }  # fmt: skip
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+    }
 
 
 class PooledQuality:
@@ -102,8 +107,11 @@ class PooledQuality:
         """``predicted`` and ``truth`` bool [H, W]; ``kinds`` kind_map() or None."""
         predicted = np.asarray(predicted, dtype=bool)
         truth = np.asarray(truth, dtype=bool)
-        self.counts += [(predicted & truth).sum(), (predicted & ~truth).sum(),
-                        (~predicted & truth).sum()]  # fmt: skip
+        self.counts += [
+            (predicted & truth).sum(),
+            (predicted & ~truth).sum(),
+            (~predicted & truth).sum(),
+        ]
         if kinds is None:
             self.with_kinds = False
             return
@@ -202,8 +210,9 @@ def oracle_quality(data_path, entries, alignments=("mode", "median"), progress=F
 
     pooled = {a: (PooledQuality(), PooledQuality()) for a in alignments}
     frames, calibration, poses, fallback = 0, {}, {}, {}
-    for folder, frame, side in tqdm(list(entries), desc="oracle", unit="frame",
-                                    disable=not progress):  # fmt: skip
+    for folder, frame, side in tqdm(
+        list(entries), desc="oracle", unit="frame", disable=not progress
+    ):
         if frame < 1:
             continue
         date = folder.split("/")[0]
@@ -217,20 +226,26 @@ def oracle_quality(data_path, entries, alignments=("mode", "median"), progress=F
         if folder not in poses:
             poses[folder] = read_poses(data_path, folder)
         camera = f"image_0{SIDE_TO_CAMERA[side]}"
-        depth = load_dense_depth(os.path.join(data_path, folder, "proj_depth", "groundtruth",
-                                              camera, frame_name(frame))).astype(np.float64)  # fmt: skip
+        depth = load_dense_depth(
+            os.path.join(data_path, folder, "proj_depth", "groundtruth", camera, frame_name(frame))
+        ).astype(np.float64)
         cars = read_instances(data_path, folder, side, frame)
         objects = load_objects(data_path, folder)
-        ideal = ideal_inconsistent_depth(depth, cars, objects, poses[folder][frame],
-                                         poses[folder][frame - 1], K)  # fmt: skip
+        ideal = ideal_inconsistent_depth(
+            depth, cars, objects, poses[folder][frame], poses[folder][frame - 1], K
+        )
         kinds = kind_map(data_path, folder, side, frame)
         truth = kinds != STATIC
         d_c = torch.from_numpy(depth)[None, None]
         for alignment, (with_ground, without) in pooled.items():
             key = (folder, side, alignment)
-            masks = depth_inconsistency_mask(torch.from_numpy(ideal)[None, None], d_c,
-                                             torch.from_numpy(K), alignment=alignment,
-                                             fallback=fallback.get(key))  # fmt: skip
+            masks = depth_inconsistency_mask(
+                torch.from_numpy(ideal)[None, None],
+                d_c,
+                torch.from_numpy(K),
+                alignment=alignment,
+                fallback=fallback.get(key),
+            )
             if masks.planes[0].source == "fit":
                 fallback[key] = masks.planes[0]
             with_ground.add(masks.inconsistent[0, 0].numpy(), truth, kinds)

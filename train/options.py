@@ -97,11 +97,19 @@ def build_parser() -> argparse.ArgumentParser:
     add("--disparity_smoothness", type=float, default=1e-3)
     # Cost volume (ManyDepth's).
     add("--num_depth_bins", type=int, default=96)
-    add("--depth_binning", default="linear", choices=["linear", "inverse"],
-        help="cost-volume bins uniform in depth (the paper's Eq. 6) or in inverse depth")  # fmt: skip
-    add("--max_depth_bin_scale", type=float, default=1.0,
+    add(
+        "--depth_binning",
+        default="linear",
+        choices=["linear", "inverse"],
+        help="cost-volume bins uniform in depth (the paper's Eq. 6) or in inverse depth",
+    )
+    add(
+        "--max_depth_bin_scale",
+        type=float,
+        default=1.0,
         help="the farthest bin at this many times the adaptive range's maximum (>= 1; "
-        "ManyDepth: 1)")  # fmt: skip
+        "ManyDepth: 1)",
+    )
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
     add("--no_matching_augmentation", action="store_true",
         help="no static-camera or zero-cost-volume augmentation")  # fmt: skip
@@ -155,13 +163,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="final recipe without M_i (the ablation's baseline)")  # fmt: skip
     add("--no_robust_mask", action="store_true",
         help="final recipe without M_r: distil augmented samples outside M_i")  # fmt: skip
-    add("--multi_frame_automask", action="store_true",
-        help="also automask the multi-frame network's photometric loss (this project's "
-        "behaviour before 0.2; ManyDepth's trainer does not, and neither does the default)")  # fmt: skip
-    add("--stage2_augmented", choices=["photometric", "distill"], default="photometric",
+    add(
+        "--multi_frame_automask",
+        action="store_true",
+        help="also automask the multi-frame network's photometric loss (this project's earlier "
+        "behaviour; ManyDepth's trainer does not, and neither does the default)",
+    )
+    add(
+        "--stage2_augmented",
+        choices=["photometric", "distill"],
+        default="photometric",
         help="--recipe inconsistent: augmented samples get the plain photometric loss (the "
         "paper's stage 2, no regularisation) or are distilled from the teacher on every "
-        "pixel (ManyDepth's choice)")  # fmt: skip
+        "pixel (ManyDepth's choice)",
+    )
     add("--unfreeze_teacher_epoch", type=int, default=None,
         help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
     add("--max_steps", type=int, default=None, help="stop after this many steps")

@@ -118,9 +118,14 @@ class Scene:
     """One sequence: static layout, cars and the camera trajectory."""
 
     def __init__(
-        self, rng: np.random.Generator, frames: int, static: int, moving: int, seed: int,
+        self,
+        rng: np.random.Generator,
+        frames: int,
+        static: int,
+        moving: int,
+        seed: int,
         layout: str = "traffic",
-    ):  # fmt: skip
+    ):
         if layout not in LAYOUTS:
             raise ValueError(f"Scene: 'layout' must be one of {LAYOUTS}, got {layout!r}")
         self.seed, self.layout = seed, layout
@@ -156,8 +161,9 @@ class Scene:
             return Box(centre, np.zeros(3), 100 + i, rng.uniform(0.6, 1.2, 3))
 
         def traffic_car(i: int) -> Box:
-            kind = ("left", "right", "oncoming", "crossing", "left", "right", "oncoming",
-                    "ahead")[i % 8]  # fmt: skip
+            kind = ("left", "right", "oncoming", "crossing", "left", "right", "oncoming", "ahead")[
+                i % 8
+            ]
             tint, seed = rng.uniform(0.5, 1.3, 3), 200 + i
             if kind in ("left", "right"):  # followers in the adjacent lanes
                 x = (-LANE if kind == "left" else LANE) + rng.normal(0.0, 0.2)
@@ -169,8 +175,9 @@ class Scene:
                 velocity = np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
                 return Box(centre, velocity, seed, tint, "same_direction")
             if kind == "oncoming":
-                centre = np.array([-2 * LANE + rng.normal(0.0, 0.2), CAMERA_HEIGHT,
-                                   rng.uniform(15, 60)])  # fmt: skip
+                centre = np.array(
+                    [-2 * LANE + rng.normal(0.0, 0.2), CAMERA_HEIGHT, rng.uniform(15, 60)]
+                )
                 velocity = np.array([0.0, 0.0, -rng.uniform(0.5, 1.5)])
                 return Box(centre, velocity, seed, tint, "oncoming")
             start = rng.choice([-1.0, 1.0]) * rng.uniform(6, 9)  # crossing, turned sideways
@@ -237,8 +244,12 @@ class Scene:
         colour /= samples * samples
         _, depth, moving, cars = self._cast(frame, K, H, W, 0.0, 0.0, shade=False)
         image = (colour.clamp(0, 1) * 255).round().to(torch.uint8).reshape(H, W, 3).numpy()
-        return (image, depth.reshape(H, W).numpy(), moving.reshape(H, W).numpy(),
-                cars.reshape(H, W).numpy())  # fmt: skip
+        return (
+            image,
+            depth.reshape(H, W).numpy(),
+            moving.reshape(H, W).numpy(),
+            cars.reshape(H, W).numpy(),
+        )
 
     def _cast(self, frame, K, H, W, dx, dy, shade=True):
         """Colour [N, 3] (None unless shade), depth [N], moving mask [N] and
@@ -328,10 +339,16 @@ class Scene:
     def objects(self) -> list[dict]:
         """The cars as objects.json lists them (index = instance id - 1)."""
         return [
-            {"index": i, "kind": b.kind, "moving": b.moving, "size": list(b.size),
-             "centre": b.centre.tolist(), "velocity": b.velocity.tolist()}
+            {
+                "index": i,
+                "kind": b.kind,
+                "moving": b.moving,
+                "size": list(b.size),
+                "centre": b.centre.tolist(),
+                "velocity": b.velocity.tolist(),
+            }
             for i, b in enumerate(self.boxes)
-        ]  # fmt: skip
+        ]
 
     def relative_speed(self, box: Box, frame: int) -> float:
         """|car velocity - camera velocity| (metres per frame) from ``frame`` - 1
@@ -416,10 +433,13 @@ def render_sequence(job: dict) -> int:
     # Each drive has its own random stream: the output does not depend on
     # how drives are spread over workers or on what was resumed.
     rng = np.random.default_rng([job["seed"], job["index"]])
-    scene = Scene(rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"],
-                  job["layout"])  # fmt: skip
+    scene = Scene(
+        rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"], job["layout"]
+    )
     if len(scene.boxes) > 255:
-        raise ValueError(f"at most 255 cars per drive (8-bit instance masks), got {len(scene.boxes)}")
+        raise ValueError(
+            f"at most 255 cars per drive (8-bit instance masks), got {len(scene.boxes)}"
+        )
     with open(os.path.join(root, "poses.txt"), "w") as handle:
         for pose in scene.poses:
             handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
@@ -450,8 +470,10 @@ def empty_car_stats() -> dict:
     """Per kind: car-frames in which the car is seen, its pixels, and a
     histogram of its speed relative to the camera over SPEED_EDGES (the last
     bin holds everything faster)."""
-    return {kind: {"car_frames": 0, "pixels": 0, "speed_histogram": [0] * len(SPEED_EDGES)}
-            for kind in KINDS}  # fmt: skip
+    return {
+        kind: {"car_frames": 0, "pixels": 0, "speed_histogram": [0] * len(SPEED_EDGES)}
+        for kind in KINDS
+    }
 
 
 def add_car_frame(stats: dict, speed: float, pixels: int) -> None:
@@ -474,22 +496,24 @@ def motion_statistics(drive_roots) -> dict:
             total = cars[kind]
             total["car_frames"] += stats["car_frames"]
             total["pixels"] += stats["pixels"]
-            total["speed_histogram"] = [a + b for a, b in zip(total["speed_histogram"],
-                                                              stats["speed_histogram"])]  # fmt: skip
+            histogram = zip(total["speed_histogram"], stats["speed_histogram"], strict=True)
+            total["speed_histogram"] = [a + b for a, b in histogram]
     share_edges = [0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0]
     shares = np.asarray(shares, dtype=np.float64)
     return {
         "frames": int(shares.size),
         "moving_share": {
-            "mean": float(shares.mean()), "median": float(np.median(shares)),
-            "p90": float(np.quantile(shares, 0.9)), "max": float(shares.max()),
+            "mean": float(shares.mean()),
+            "median": float(np.median(shares)),
+            "p90": float(np.quantile(shares, 0.9)),
+            "max": float(shares.max()),
             "frames_without_motion": int((shares == 0).sum()),
             "histogram_edges": share_edges,
             "histogram": np.histogram(shares, bins=share_edges)[0].tolist(),
         },
         "speed_edges_m_per_frame": list(SPEED_EDGES),
         "cars": cars,
-    }  # fmt: skip
+    }
 
 
 def generate(
@@ -547,19 +571,29 @@ def generate(
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m train.synthetic",
-                                     description=__doc__.split("\n\n")[0].replace("\n", " "))  # fmt: skip
+    parser = argparse.ArgumentParser(
+        prog="python -m train.synthetic", description=__doc__.split("\n\n")[0].replace("\n", " ")
+    )
     parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
     parser.add_argument("--sequences", type=int, default=3)
     parser.add_argument("--frames", type=int, default=40, help="frames per sequence")
     parser.add_argument("--width", type=int, default=416)
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
-    parser.add_argument("--moving", type=int, default=None,
-                        help="moving cars per sequence (default: the layout's, "
-                        + ", ".join(f"{k} {v}" for k, v in DEFAULT_MOVING.items()) + ")")
-    parser.add_argument("--layout", choices=LAYOUTS, default="traffic",
-                        help="traffic (default) or sparse, the first generator's")
+    parser.add_argument(
+        "--moving",
+        type=int,
+        default=None,
+        help="moving cars per sequence (default: the layout's, "
+        + ", ".join(f"{k} {v}" for k, v in DEFAULT_MOVING.items())
+        + ")",
+    )
+    parser.add_argument(
+        "--layout",
+        choices=LAYOUTS,
+        default="traffic",
+        help="traffic (default) or sparse, the first generator's",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
     args = parser.parse_args(argv)
