@@ -84,13 +84,14 @@ def test_each_layout_keeps_its_cars_and_kinds(layout):
     kinds = [b.kind for b in scene.boxes]
     assert kinds.count("parked") >= 5
     assert {"same_direction", "oncoming"} <= set(kinds)
-    if layout == "traffic":  # followers in the adjacent lanes, 5-15 m ahead at frame 0
+    if layout == "traffic":  # followers in the adjacent lanes, rears 5-15 m ahead at frame 0
         beside = [
             b
             for b in scene.boxes
             if b.kind == "same_direction" and abs(abs(b.centre[0]) - synthetic.LANE) < 1.0
         ]
-        assert len(beside) >= 2 and all(5 <= b.centre[2] <= 15 for b in beside)
+        rears = [b.bounds(0)[0][2] for b in beside]
+        assert len(beside) >= 2 and sum(5 <= z <= 15 for z in rears) >= 2
     with pytest.raises(ValueError, match="'layout' must be one of"):
         synthetic.Scene(rng, 4, 0, 0, 1, "grid")
 

@@ -161,13 +161,15 @@ class Scene:
             return Box(centre, np.zeros(3), 100 + i, rng.uniform(0.6, 1.2, 3))
 
         def traffic_car(i: int) -> Box:
-            kind = ("left", "right", "oncoming", "crossing", "left", "right", "oncoming", "ahead")[
-                i % 8
-            ]
+            # A lane's second follower keeps its distance: rear 18-30 m ahead.
+            kinds = ("left", "right", "oncoming", "crossing", "left 2", "right 2", "oncoming",
+                     "ahead")  # fmt: skip
+            kind = kinds[i % len(kinds)]
             tint, seed = rng.uniform(0.5, 1.3, 3), 200 + i
-            if kind in ("left", "right"):  # followers in the adjacent lanes
-                x = (-LANE if kind == "left" else LANE) + rng.normal(0.0, 0.2)
-                centre = np.array([x, CAMERA_HEIGHT, rng.uniform(5, 15)])
+            if kind.startswith(("left", "right")):  # followers in the adjacent lanes
+                x = (-LANE if kind.startswith("left") else LANE) + rng.normal(0.0, 0.2)
+                rear = rng.uniform(18, 30) if kind.endswith("2") else rng.uniform(5, 15)
+                centre = np.array([x, CAMERA_HEIGHT, rear + CAR_SIZE[2] / 2])
                 velocity = np.array([0.0, 0.0, speed * rng.uniform(0.9, 1.1)])
                 return Box(centre, velocity, seed, tint, "same_direction")
             if kind == "ahead":  # in the camera's lane, further ahead
