@@ -19,7 +19,9 @@ from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 from train import pipeline
 from train.checkpoint import load_networks
 from train.evaluate import evaluate, load_test_set
+from train.datasets.kitti import read_split
 from train.logging import read_metrics
+from train.motion_truth import oracle_quality
 
 # 3 drives of 6 frames: 4 train, 4 val and 4 test lines; 2 steps an epoch.
 TINY = {
@@ -64,11 +66,23 @@ def test_report_holds_every_stage_and_table(run):
             values = [saved[key][prefix + name] for name in METRIC_NAMES]
             assert all(isinstance(v, float) and np.isfinite(v) for v in values), (key, prefix)
             assert saved[key][prefix + "images"] == 4
-    for name in ("mi", "manydepth"):
-        assert set(saved["mask_quality"][name]) == {"precision", "recall", "iou"}
-        assert all(0 <= v <= 1 for v in saved["mask_quality"][name].values())
     quality = json.loads((log_dir / "masks" / "mask_quality.json").read_text())
+    for name in ("mi", "manydepth"):
+        assert set(saved["mask_quality"][name]) == {"precision", "recall", "iou", "by_kind"}
+        assert all(0 <= saved["mask_quality"][name][k] <= 1 for k in ("precision", "recall", "iou"))
+        assert saved["mask_quality"][name]["by_kind"] == quality[name]["by_kind"]
     assert saved["mask_quality"]["mi"]["iou"] == quality["mi"]["iou"]
+    # The ceiling: M_i of ideal depths on the training frames, both alignments.
+    entries = read_split(data / "splits" / "synthetic" / "train_files.txt")
+    oracle = oracle_quality(data, entries)
+    assert saved["oracle"]["frames"] == oracle["frames"] == len(entries)
+    for alignment in ("mode", "median"):
+        assert saved["oracle"][alignment]["iou"] == pytest.approx(oracle[alignment]["iou"])
+    assert saved["oracle"]["mode"]["iou"] > 0.8
+    # How much each multi-frame stage uses its cost volume.
+    assert set(saved["cost_volume_use"]) == {"inconsistent", "final", "baseline"}
+    for use in saved["cost_volume_use"].values():
+        assert use["static_median"] >= 0 and np.isfinite(use["static_mean"])
     assert list(saved["stage_seconds"]) == ["data", *STAGES]
     assert all(saved["stage_seconds"][s] > 0 for s in STAGES)
     assert saved["preset"] == "tiny" and saved["schedule"]["final"]["steps"] == 2
@@ -77,9 +91,11 @@ def test_report_holds_every_stage_and_table(run):
         assert steps_logged(log_dir / stage) == [1, 2]
         assert not (log_dir / stage / "resume.pt").exists()
     text = (log_dir / "report.md").read_text()
-    for title in ("full image", "static regions", "dynamic regions", "Mask quality", "Stage times"):
+    for title in ("full image", "static regions (image-scaled)", "dynamic regions (image-scaled",
+                  "dynamic regions, each scaled on its own", "Mask quality", "ceiling: M_i of ideal",
+                  "Use of the cost volume", "Stage times"):  # fmt: skip
         assert title in text
-    assert "Table 4" not in text  # only with the whole ablation
+    assert "Table 4 analogue" not in text  # only with the whole ablation
     opt = json.loads((pipeline.weights_folder(log_dir / "baseline") / "opt.json").read_text())
     assert opt["no_inconsistency_mask"] and opt["no_robust_mask"] and opt["recipe"] == "final"
     assert opt["inconsistency_masks"] is None and opt["mono_weights_folder"].endswith("weights_0")
@@ -114,8 +130,9 @@ def test_one_figure_per_test_sequence(run):
     assert [f.stem for f in figures] == sequences
     assert sorted(report["figures"]) == [str(f) for f in figures]
     with Image.open(figures[0]) as image:
-        # six tiles (image, truth, teacher, final, M_i, motion) of 2 x 64 rows
-        assert image.size == (192, 6 * 128)
+        # eight tiles (image; teacher, truth, D_i*, final; M_i, ManyDepth's mask, motion)
+        # of 2 x 64 rows
+        assert image.size == (192, 8 * 128)
 
 
 def test_reruns_skip_redo_and_resume(run, monkeypatch):
@@ -233,8 +250,18 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     assert report["ablation"]["mi"]["spread"]["abs_rel"] is None  # one seed
     # 0.6 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
     assert report["paper_order_holds"]
+    # ... but baseline -> + M_i gains 0.05, within the baseline's seed spread of 0.1.
+    effects = [(e["from"], e["to"], round(e["improvement"], 6), round(e["spread"], 6),
+                e["beyond_spread"]) for e in report["ablation_effects"]]  # fmt: skip
+    assert effects == [
+        ("manydepth", "baseline", 0.2, 0.1, True),
+        ("baseline", "mi", 0.05, 0.1, False),
+        ("mi", "final", 0.2, 0.05, True),
+    ]
+    assert not report["paper_order_beyond_spread"]
     text = pipeline.report_markdown(report)
     table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
+    table = table[: next(i for i, line in enumerate(table) if line.startswith("| step |"))]
     rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]
     assert [row[0].strip() for row in rows] == [
         "method", "ManyDepth", "Baseline", "Baseline + M_i", "Baseline + M_i + M_r"
@@ -243,6 +270,7 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     assert rows[2][1].strip() == "2" and rows[2][2].strip() == "0.400 ± 0.100"
     assert rows[3][1].strip() == "1" and rows[3][2].strip() == "0.350"
     assert "holds for the means" in text
+    assert "| Baseline → Baseline + M_i | +0.050 | 0.100 | no |" in text
     assert "| baseline + M_i | " in text and "| baseline (no M_i, no M_r), seed 1 |" in text
     assert "| M_i (stage 3) | 0.500 | 0.250 | 0.200 |" in text
     assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text

@@ -56,14 +56,26 @@ def _squeeze_to(x: np.ndarray, ndim: int, name: str) -> np.ndarray:
     return x
 
 
-def colorize_depth(depth, cmap: str = "magma") -> np.ndarray:
+def disparity_range(depth) -> tuple[float, float] | None:
+    """(vmin, vmax) of :func:`colorize_depth`: the disparity's minimum and
+    95th percentile over the valid pixels of ``depth``; None without any."""
+    depth = _squeeze_to(_to_numpy(depth).astype(np.float64), 2, "disparity_range: 'depth'")
+    valid = np.isfinite(depth) & (depth > 0)
+    if not valid.any():
+        return None
+    disp = 1.0 / depth[valid]
+    return float(disp.min()), float(np.percentile(disp, 95))
+
+
+def colorize_depth(depth, cmap: str = "magma", scale: tuple[float, float] | None = None):
     """Depth [H, W] (tensor or array, leading size-1 dimensions allowed; metres;
     0, negative or non-finite = no depth) -> uint8 [H, W, 3].
 
     As Monodepth2 shows it: the disparity 1 / depth normalised with vmin its
     minimum and vmax its 95th percentile (nearer pixels saturate), through
-    matplotlib's colormap ``cmap``. Pixels without depth are black; an image
-    without any depth is all black.
+    matplotlib's colormap ``cmap``; ``scale`` (vmin, vmax) gives several maps
+    one colour scale. Pixels without depth are black; an image without any
+    depth is all black.
     """
     from matplotlib import colormaps  # imported here: only previews need it
 
@@ -73,7 +85,7 @@ def colorize_depth(depth, cmap: str = "magma") -> np.ndarray:
     if not valid.any():
         return out
     disp = 1.0 / depth[valid]
-    vmin, vmax = disp.min(), np.percentile(disp, 95)
+    vmin, vmax = scale if scale is not None else disparity_range(depth)
     if vmax > vmin:
         normalised = np.clip((disp - vmin) / (vmax - vmin), 0.0, 1.0)
     else:  # one depth everywhere: the middle of the colour map
@@ -122,19 +134,22 @@ def _draw_title(tile: np.ndarray, title: str) -> np.ndarray:
     return np.asarray(picture)
 
 
-def preview_panel(image, depths: dict, masks: dict | None = None) -> np.ndarray:
+def preview_panel(image, depths: dict, masks: dict | None = None, shared_scale=False):
     """One picture of a sample: uint8 [rows * H, W, 3], its tiles stacked top
     to bottom in this order: ``image`` [3, H, W] (float in [0, 1]), each of
-    ``depths`` {title: [H, W] or [1, H, W]} coloured by ``colorize_depth``,
-    each of ``masks`` {title: bool [H, W] or [1, H, W]} white on black.
+    ``depths`` {title: [H, W] or [1, H, W]} coloured by ``colorize_depth``
+    (``shared_scale``: all with the first depth's colour scale), each of
+    ``masks`` {title: bool [H, W] or [1, H, W]} white on black.
     Depths and masks of another resolution are resized (nearest) to H, W.
     Each tile but the image carries its title in its top-left corner when
     it is at least 48 pixels tall."""
     first = _image_tile(image)
     H, W = first.shape[:2]
     tiles = [first]
+    scale = disparity_range(next(iter(depths.values()))) if shared_scale and depths else None
     for title, depth in depths.items():
-        tiles.append(_draw_title(_resize_nearest(colorize_depth(depth), H, W), title))
+        tile = colorize_depth(depth, scale=scale)
+        tiles.append(_draw_title(_resize_nearest(tile, H, W), title))
     for title, mask in (masks or {}).items():
         tiles.append(_draw_title(_resize_nearest(colorize_mask(mask), H, W), title))
     return np.concatenate(tiles, axis=0)

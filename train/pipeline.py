@@ -5,7 +5,7 @@ Stages, each the output folder under ``L`` it finishes::
 
     data          D (train.synthetic) unless D already holds the synthetic split
     teacher       L/teacher       stage 1: single-frame HRNet-18 teacher + pose net
-    inconsistent  L/inconsistent  stage 2: multi-frame network, distilled from stage 1
+    inconsistent  L/inconsistent  stage 2: multi-frame network beside the frozen stage-1 teacher
     masks         L/masks         stage 3: M_i of every training frame (train.make_masks)
     final         L/final         stage 4: Eq. 17 with the stage-3 masks
     (--preset full only, the ablation from the same stages 1-3)
@@ -38,8 +38,12 @@ deleted. ``L/data.json`` records the data's generation (seconds, settings)
 and the sha256 of its split files, which every stage's marker names.
 
 Every run then evaluates each stage's networks on the test split (full image,
-static and dynamic regions from the synthetic data's motion masks), and
-writes ``L/report.json``, ``L/report.md`` and ``L/figures/<sequence>.png``.
+static and dynamic regions from the synthetic data's motion masks, with the
+image's median scale and each region scaled on its own), measures M_i's
+ceiling on the training frames (benchmarks/mask_oracle.py's ideal D_i), how
+much the multi-frame networks use their cost volume (the change of their
+static depth when it is zeroed), and writes ``L/report.json``,
+``L/report.md``, ``L/figures/<sequence>.png`` and ``L/figures/masks_<sequence>.png``.
 
 ``--steps_scale`` / ``--max_steps_per_stage`` shorten the schedules (tests,
 smoke runs); ``--threads`` defaults to the cores but one (see
@@ -66,11 +70,12 @@ import torch.nn.functional as F
 from PIL import Image
 
 from mfdgeo.io import write_atomic, write_text_atomic
-from mfdgeo.masks import depth_inconsistency_mask
+from mfdgeo.masks import depth_inconsistency_mask, manydepth_consistency_mask, scale_align
 from mfdgeo.metrics import METRIC_NAMES
 
-from . import checkpoint, make_masks, synthetic
-from .evaluate import evaluate, load_test_set, score
+from . import checkpoint, make_masks, motion_truth, synthetic
+from .datasets.kitti import read_split
+from .evaluate import evaluate, load_test_set, predict, score
 from .logging import preview_panel, read_metrics
 from .networks import predict_depth
 from .train import main as train_main
@@ -224,7 +229,7 @@ def resolve_preset(preset, steps_scale: float = 1.0, max_steps_per_stage: int | 
 def stage_schedule(preset: dict, stage: str, train_lines: int) -> dict:
     """What a stage is run with, besides paths: compared on a rerun."""
     if stage == "masks":
-        return {"height": preset["height"], "width": preset["width"]}
+        return {"height": preset["height"], "width": preset["width"], **preset.get("masks", {})}
     base = base_stage(stage)
     steps = preset["steps"][base]
     per_epoch = max(1, train_lines // preset["batch_size"])
@@ -245,6 +250,10 @@ def stage_schedule(preset: dict, stage: str, train_lines: int) -> dict:
     schedule["switches"] = {
         "baseline": ["--no_inconsistency_mask", "--no_robust_mask"], "mi": ["--no_robust_mask"]
     }.get(base, [])  # fmt: skip
+    # Stage 2's own options (its bins: D_i must be able to say "much farther").
+    if base == "inconsistent":
+        for name, value in preset.get("stage2", {}).items():
+            schedule["switches"] = [*schedule["switches"], f"--{name}", str(value)]
     return schedule
 
 
@@ -302,6 +311,9 @@ def masks_argv(schedule: dict, data_path, log_dir, system: dict) -> list[str]:
         "--out", str(log_dir / "masks"), "--height", str(schedule["height"]),
         "--width", str(schedule["width"]), "--num_workers", str(system["num_workers"]),
     ]  # fmt: skip
+    for name in ("alignment", "inconsistent_depth"):
+        if name in schedule:
+            argv += [f"--{name}", str(schedule[name])]
     if system.get("device"):
         argv += ["--device", system["device"]]
     return argv
@@ -395,6 +407,8 @@ def ensure_data(data_path, log_dir, preset: dict) -> dict:
         "generated": generated,
         "data_path": str(data_path),
         "generator": preset["data"] if generated else None,
+        # The generator's motion statistics (moving share per frame, speeds by kind).
+        "motion": _read_json(data_path / "motion.json"),
     }
     if not generated:
         print(f"-> data: using {data_path / 'splits' / SPLIT}")
@@ -504,10 +518,13 @@ def _middle_frames(entries) -> dict:
 
 
 @torch.no_grad()
-def write_figures(log_dir, data_path, device) -> list[str]:
-    """One PNG per test sequence (its middle frame): the image, the ground
-    truth, the teacher's (stage 1) and the final network's (stage 4) depth,
-    M_i of stages 2 and 1 on this frame, and the true motion mask."""
+def write_figures(log_dir, data_path, device, alignment: str = "mode") -> list[str]:
+    """One PNG per test sequence (its middle frame), every depth in the
+    teacher's colour scale: the image; the ground truth, the teacher's depth
+    D_c (stage 1), the stage-2 depth D_i* and the final network's (stage 4),
+    each scaled onto D_c (``alignment``, as stage 3 aligns D_i); M_i of
+    stages 2 and 1 on this frame, ManyDepth's inconsistency mask of the
+    stage-2 cost volume against D_c, and the true motion mask."""
     log_dir = Path(log_dir)
     nets = {s: checkpoint.load_networks(weights_folder(log_dir / s), device)
             for s in ("teacher", "inconsistent", "final")}  # fmt: skip
@@ -521,23 +538,66 @@ def write_figures(log_dir, data_path, device) -> list[str]:
         image = sample[("color", 0, 0)][None].to(device)
         K = sample[("K", 0)][None].to(device)
         previous = {-1: sample[("color", -1, 0)][None].to(device)}
-        d_c = predict_depth(nets["teacher"], image, K, mode="mono")["depth"]
-        d_i = predict_depth(nets["inconsistent"], image, K, previous)["depth"]
-        d_f = predict_depth(nets["final"], image, K, previous)["depth"]
-        m_i = depth_inconsistency_mask(d_i.cpu(), d_c.cpu(), K[:, :3, :3].cpu()).inconsistent
-        gt = test_set.gt_depths[index]
-        scale = max(1, math.ceil(max(gt.shape[0], 128) / h))
+        d_c = predict_depth(nets["teacher"], image, K, mode="mono")["depth"].cpu()
+        multi = predict_depth(nets["inconsistent"], image, K, previous)
+        d_f = predict_depth(nets["final"], image, K, previous)["depth"].cpu()
+        masks = depth_inconsistency_mask(multi["depth"].cpu(), d_c, K[:, :3, :3].cpu(),
+                                         alignment=alignment)  # fmt: skip
+        lowest = F.interpolate(multi["lowest_cost"].cpu(), size=(h, w), mode="nearest")
+        confident = F.interpolate(multi["confidence"].float().cpu(), size=(h, w)) > 0.5
+        manydepth = ~manydepth_consistency_mask(lowest, d_c, confident)
+        gt = torch.as_tensor(test_set.gt_depths[index], dtype=torch.float64)
+        gt = F.interpolate(gt[None, None], size=(h, w), mode="nearest")
+        scale = max(1, math.ceil(128 / h))
         shown = F.interpolate(image.cpu(), scale_factor=scale, mode="bilinear", align_corners=False)
-        depths = {"ground truth": gt, "teacher (stage 1)": d_c[0, 0].cpu(),
-                  "final (stage 4)": d_f[0, 0].cpu()}  # fmt: skip
-        masks = {"M_i (stages 2, 1)": m_i[0, 0]}
+        depths = {"teacher D_c (stage 1)": d_c[0, 0],
+                  "ground truth": scale_align(gt, d_c.double(), "median")[0, 0],
+                  "D_i* (stage 2)": masks.aligned[0, 0],
+                  "final (stage 4)": scale_align(d_f, d_c, alignment)[0, 0]}  # fmt: skip
+        tiles = {"M_i (stages 2, 1)": masks.inconsistent[0, 0],
+                 "ManyDepth's mask (stage 2)": manydepth[0, 0]}  # fmt: skip
         if test_set.dynamic_masks is not None:
-            masks["motion (ground truth)"] = test_set.dynamic_masks[index]
-        panel = preview_panel(shown[0], depths, masks)
+            motion = torch.as_tensor(np.asarray(test_set.dynamic_masks[index]))
+            tiles["motion (ground truth)"] = motion
+        panel = preview_panel(shown[0], depths, tiles, shared_scale=True)
         path = folder / f"{Path(sequence).name}.png"
         write_atomic(path, lambda handle, p=panel: Image.fromarray(p).save(handle, format="PNG"))
         written.append(str(path))
     return written
+
+
+@torch.no_grad()
+def cost_volume_use(log_dir, data_path, stage: str, test_sets: dict, device) -> dict:
+    """How much a multi-frame network's depth rests on its cost volume: the
+    relative change |D_zeroed / D - 1| of its depth on the test split when
+    the volume is zeroed (ManyDepth's --zero_cost_volume), median and mean
+    over the static and over the dynamic pixels with ground truth. A network
+    that ignores its cost volume changes by ~0."""
+    nets = checkpoint.load_networks(weights_folder(Path(log_dir) / stage), device)
+    key = (nets.height, nets.width)
+    if key not in test_sets:
+        test_sets[key] = load_test_set(data_path, SPLIT, *key, frames=(0, -1))
+    test_set = test_sets[key]
+    depth, _ = predict(nets, test_set.dataset, device=device, progress=False)
+    zeroed, _ = predict(nets, test_set.dataset, zero_cost_volume=True, device=device,
+                        progress=False)  # fmt: skip
+    change = np.abs(zeroed / depth - 1)
+    regions = {"static": [], "dynamic": []}
+    for i in range(len(change)):
+        gt = torch.as_tensor(np.asarray(test_set.gt_depths[i], dtype=np.float32))
+        valid = F.interpolate(gt[None, None], size=key, mode="nearest")[0, 0].numpy() > 0
+        moving = np.zeros_like(valid)
+        if test_set.dynamic_masks is not None:
+            m = torch.as_tensor(np.asarray(test_set.dynamic_masks[i])).float()
+            moving = F.interpolate(m[None, None], size=key, mode="nearest")[0, 0].numpy() > 0.5
+        regions["static"].append(change[i][valid & ~moving])
+        regions["dynamic"].append(change[i][valid & moving])
+    out = {}
+    for name, parts in regions.items():
+        values = np.concatenate(parts)
+        out[name + "_median"] = float(np.median(values)) if values.size else None
+        out[name + "_mean"] = float(values.mean()) if values.size else None
+    return out
 
 
 def _row(label: str, results: dict, prefix: str, names=METRIC_NAMES) -> str:
@@ -569,27 +629,33 @@ def report_markdown(report: dict) -> str:
         "",
         f"Initialisation: {report['initialisation']}",
         "",
-        "Constant depth: a map of ones, median-scaled like every network (per image and "
-        "region): what a network must beat.",
+        "Constant depth: a map of ones, median-scaled like every network: what a network "
+        "must beat. Every network is median-scaled over the whole image (the Eigen protocol); "
+        "static and dynamic regions are then scored with that scale, so a moving car put at "
+        "the wrong depth relative to its surroundings counts (Table 4's metric). The last table "
+        "scales each dynamic region on its own, which cancels exactly that error.",
         "",
     ]
-    regions = (("", "full image"), ("static_", "static regions"), ("dynamic_", "dynamic regions"))
-    for prefix, title in regions:
+    for prefix, title in REPORT_REGIONS:
         test = report["final"].get(prefix + "images")
+        if test is None:
+            continue
         lines += [f"## Test split, {title} ({test} images)", ""]
         rows = [_row(network_label(k), report[k], prefix) for k in networks]
         lines += [*_table(rows), ""]
-    quality = report["mask_quality"]
-    lines += [
-        "## Mask quality on the training frames (pooled over pixels, against the motion masks)",
-        "",
-        "| mask | precision | recall | IoU |",
-        "|---|---|---|---|",
-    ]
-    for key, label in (("mi", "M_i (stage 3)"), ("manydepth", "ManyDepth's inconsistency mask")):
-        q = quality[key]
-        lines.append(f"| {label} | {q['precision']:.3f} | {q['recall']:.3f} | {q['iou']:.3f} |")
-    lines.append("")
+    lines += mask_quality_lines(report)
+    use = report.get("cost_volume_use") or {}
+    if use:
+        lines += ["## Use of the cost volume (test split)", "",
+                  "Relative change of a multi-frame network's depth when its cost volume is "
+                  "zeroed, |D_zeroed / D - 1| over pixels: ~0 means the network ignores it.", "",
+                  "| stage | static, median | static, mean | dynamic, median | dynamic, mean |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for stage, u in use.items():
+            cells = [u[k] for k in ("static_median", "static_mean", "dynamic_median",
+                                    "dynamic_mean")]  # fmt: skip
+            lines.append(f"| {stage} | " + " | ".join(_percent(v) for v in cells) + " |")
+        lines.append("")
     if report.get("ablation"):
         rows = []
         for key, row in report["ablation"].items():
@@ -603,6 +669,13 @@ def report_markdown(report: dict) -> str:
         lines += [f"Order of dynamic AbsRel (lower first): {report['ablation_order']}. The "
                   f"paper's order (ManyDepth ≥ baseline > + M_i > + M_i + M_r) {holds} for the "
                   "means.", ""]  # fmt: skip
+        lines += ["| step | AbsRel gained | seed spread (sum of half ranges) | beyond it |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for e in report.get("ablation_effects", []):
+            lines.append(f"| {TABLE4_ROWS[e['from']]} → {TABLE4_ROWS[e['to']]} | "
+                         f"{e['improvement']:+.3f} | {e['spread']:.3f} | "
+                         f"{'yes' if e['beyond_spread'] else 'no'} |")  # fmt: skip
+        lines.append("")
     if report.get("learning_curves"):
         lines += ["Learning curves (validation on the val split while training): "
                   "`figures/learning_curves.png`.", ""]  # fmt: skip
@@ -614,6 +687,57 @@ def report_markdown(report: dict) -> str:
     lines += [f"| total | {total:.0f} |", "",
               f"Report and figures: {report['report_seconds']:.0f} s.", ""]  # fmt: skip
     return "\n".join(lines)
+
+
+REPORT_REGIONS = (
+    ("", "full image"),
+    ("static_", "static regions (image-scaled)"),
+    ("dynamic_", "dynamic regions (image-scaled, Table 4's metric)"),
+    ("dynamic_region_scaled_", "dynamic regions, each scaled on its own"),
+)
+
+
+def _percent(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f} %"
+
+
+def mask_quality_lines(report: dict) -> list[str]:
+    """Markdown of M_i's and ManyDepth's mask quality on the training frames,
+    by kind of motion, beside the oracle ceiling."""
+    quality, oracle = report["mask_quality"], report.get("oracle")
+    lines = ["## Mask quality on the training frames (pooled over pixels, against the true "
+             "motion)", ""]  # fmt: skip
+    rows = [
+        ("M_i (stage 3)", quality["mi"]),
+        ("ManyDepth's inconsistency mask", quality["manydepth"]),
+    ]
+    if oracle:
+        alignment = next(k for k in oracle if k != "frames")
+        rows.append((f"ceiling: M_i of ideal depths ({alignment} alignment)", oracle[alignment]))
+        for other in (k for k in oracle if k not in ("frames", alignment)):
+            rows.append((f"ceiling with the {other} alignment", oracle[other]))
+    kinds = motion_truth.MOVING_KINDS
+    by_kind = all("by_kind" in q for _, q in rows)
+    header = "| mask | precision | recall | IoU |"
+    if by_kind:
+        header += "".join(f" {k} recall | {k} IoU |" for k in kinds)
+    lines += [header, "|" + "---|" * (header.count("|") - 1)]
+    for label, q in rows:
+        cells = [q["precision"], q["recall"], q["iou"]]
+        if by_kind:
+            cells += [q["by_kind"][k][m] for k in kinds for m in ("recall", "iou")]
+        lines.append(f"| {label} | " + " | ".join(f"{v:.3f}" for v in cells) + " |")
+    lines.append("")
+    if by_kind:
+        pixels = ", ".join(f"{k} {quality['mi']['by_kind'][k]['pixels']}" for k in kinds)
+        lines += [f"Moving pixels by kind: {pixels}. A kind's precision and IoU count the "
+                  "false positives of all static pixels.", ""]  # fmt: skip
+    if oracle:
+        a = next(k for k in oracle if k != "frames")
+        lines += [f"The ceiling applies this project's M_i to the ideal matcher's D_i against "
+                  f"the true depth on {oracle['frames']} frames; M_g costs it "
+                  f"{oracle[a]['ground_recall_loss']:.3f} of recall.", ""]  # fmt: skip
+    return lines
 
 
 TABLE4 = ("abs_rel", "rmse", "rmse_log", "a1", "a2")
@@ -657,6 +781,27 @@ def add_ablation(report: dict) -> None:
         report["paper_order_holds"] = bool(
             means["manydepth"] >= means["baseline"] > means["mi"] > means["final"]
         )
+        report["ablation_effects"] = ablation_effects(report["ablation"])
+        report["paper_order_beyond_spread"] = bool(
+            report["paper_order_holds"]
+            and all(e["beyond_spread"] for e in report["ablation_effects"])
+        )
+
+
+def ablation_effects(rows: dict) -> list[dict]:
+    """Each step of the paper's order (ManyDepth -> baseline -> + M_i ->
+    + M_i + M_r) in dynamic AbsRel: the improvement (the earlier row's mean
+    less the later's), the two rows' seed spreads (half ranges, 0 with one
+    seed) and whether the improvement exceeds their sum, i.e. the rows'
+    ranges do not overlap."""
+    order = ("manydepth", "baseline", "mi", "final")
+    effects = []
+    for before, after in zip(order, order[1:], strict=False):
+        gain = rows[before]["mean"]["abs_rel"] - rows[after]["mean"]["abs_rel"]
+        spread = sum(rows[k]["spread"]["abs_rel"] or 0.0 for k in (before, after))
+        effects.append({"from": before, "to": after, "improvement": gain, "spread": spread,
+                        "beyond_spread": bool(gain > spread)})  # fmt: skip
+    return effects
 
 
 def learning_curves(log_dir, markers: dict) -> dict:
@@ -707,6 +852,20 @@ def plot_learning_curves(curves: dict, log_dir) -> str:
     return str(path)
 
 
+def oracle_ceiling(data_path, alignment: str = "mode") -> dict | None:
+    """M_i of ideal depths on the training frames (benchmarks/mask_oracle.py):
+    {alignment: pooled quality, by kind, without M_g}, the chosen alignment
+    first; None for data without instance masks."""
+    entries = read_split(Path(data_path) / "splits" / SPLIT / "train_files.txt")
+    if not entries or not all(motion_truth.has_instances(data_path, f) for f, _, _ in entries):
+        return None
+    print("-> the mask's ceiling: M_i of ideal depths on the training frames")
+    order = (alignment, *(a for a in ("mode", "median") if a != alignment))
+    result = motion_truth.oracle_quality(data_path, entries, order)
+    keep = ("precision", "recall", "iou", "by_kind", "without_ground", "ground_recall_loss")
+    return {"frames": result["frames"], **{a: {k: result[a][k] for k in keep} for a in order}}
+
+
 def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, device) -> dict:
     log_dir = Path(log_dir)
     start = time.perf_counter()
@@ -719,8 +878,16 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     quality = _read_json(log_dir / "masks" / make_masks.QUALITY)
     if quality is None:
         raise FileNotFoundError(f"missing {log_dir / 'masks' / make_masks.QUALITY}")
+    keep = ("precision", "recall", "iou", "by_kind")
     report["mask_quality"] = {
-        k: {m: quality[k][m] for m in ("precision", "recall", "iou")} for k in ("mi", "manydepth")
+        k: {m: quality[k][m] for m in keep if m in quality[k]} for k in ("mi", "manydepth")
+    }
+    alignment = preset.get("masks", {}).get("alignment", "mode")
+    report["oracle"] = oracle_ceiling(data_path, alignment)
+    report["cost_volume_use"] = {
+        stage: cost_volume_use(log_dir, data_path, stage, test_sets, device)
+        for stage in markers
+        if base_stage(stage) in TRAINING_STAGES and base_stage(stage) != "teacher"
     }
     report["stage_seconds"] = {"data": data["seconds"]}
     report["stage_seconds"].update({s: m["seconds"] for s, m in markers.items()})
@@ -732,7 +899,7 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     report["data"] = data
     add_ablation(report)
     report["learning_curves"] = learning_curves(log_dir, markers)
-    report["figures"] = write_figures(log_dir, data_path, device)
+    report["figures"] = write_figures(log_dir, data_path, device, alignment)
     if report["learning_curves"]:
         report["figures"].append(plot_learning_curves(report["learning_curves"], log_dir))
     report["report_seconds"] = time.perf_counter() - start
