@@ -18,8 +18,8 @@ from PIL import Image
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 from train import pipeline
 from train.checkpoint import load_networks
-from train.evaluate import evaluate, load_test_set
 from train.datasets.kitti import read_split
+from train.evaluate import evaluate, load_test_set
 from train.logging import read_metrics
 from train.motion_truth import oracle_quality
 
@@ -91,9 +91,10 @@ def test_report_holds_every_stage_and_table(run):
         assert steps_logged(log_dir / stage) == [1, 2]
         assert not (log_dir / stage / "resume.pt").exists()
     text = (log_dir / "report.md").read_text()
-    for title in ("full image", "static regions (image-scaled)", "dynamic regions (image-scaled",
-                  "dynamic regions, each scaled on its own", "Mask quality", "ceiling: M_i of ideal",
-                  "Use of the cost volume", "Stage times"):  # fmt: skip
+    titles = ("full image", "static regions (image-scaled)", "dynamic regions (image-scaled",
+              "dynamic regions, each scaled on its own", "Mask quality", "ceiling: M_i of ideal",
+              "Use of the cost volume", "Stage times")  # fmt: skip
+    for title in titles:
         assert title in text
     assert "Table 4 analogue" not in text  # only with the whole ablation
     opt = json.loads((pipeline.weights_folder(log_dir / "baseline") / "opt.json").read_text())
