@@ -111,6 +111,12 @@ def test_ground_truth_geometry_explains_static_pixels_but_not_moving_ones(datase
         error = ops.photometric_error(x[("color", 0, 0)][None], warped)
         has = (depth > 0) & valid
         dynamic = x["dynamic_mask"][None]
+        # A static pixel hidden by a moving car in frame -1 is no test of the geometry.
+        source = KITTIRawDataset(dataset_root, [(folder, frame - 1, side)], H, W, num_scales=1,
+                                 load_dynamic_mask=True)[0]["dynamic_mask"]  # fmt: skip
+        hidden, _ = ops.backproject_warp(source[None].float(), depth.clamp(min=1e-3),
+                                         x[("K", 0)][None], T, padding="zeros")  # fmt: skip
+        has &= hidden == 0
         static_errors.append(error[has & ~dynamic])
         moving_errors.append(error[has & dynamic])
     static, moving = torch.cat(static_errors).mean(), torch.cat(moving_errors)
@@ -296,7 +302,8 @@ def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_
     )
 
 
-def test_no_car_comes_within_the_cameras_corridor():
+@pytest.mark.parametrize("layout", synthetic.LAYOUTS)
+def test_no_car_comes_within_the_cameras_corridor(layout):
     """The camera never drives into a car nor has one right at its lens (the
     first generator put a car 0.5 m ahead of it, which dominated the
     full-image metrics), and the cars are still there: the test rays cast
@@ -305,17 +312,17 @@ def test_no_car_comes_within_the_cameras_corridor():
     K = synthetic.intrinsics(96, 32)
     for index in range(6):  # the first generator had a car 0.6 m ahead in one of these
         rng = np.random.default_rng([0, index])
-        scene = synthetic.Scene(rng, 60, 6, 3, index)
+        scene = synthetic.Scene(rng, 60, 6, synthetic.DEFAULT_MOVING[layout], index, layout)
         kept += len(scene.boxes)
         for k in range(0, 60, 4):
-            _, depth, moving = scene._cast(k, K, 32, 96, 0.0, 0.0, shade=False)
+            _, depth, moving, _ = scene._cast(k, K, 32, 96, 0.0, 0.0, shade=False)
             ahead = (depth > 0) & moving  # a moving car's pixels, in the central columns
             ahead = ahead.reshape(32, 96)[:, 40:56]
             if ahead.any():
                 nearest = min(nearest, float(depth.reshape(32, 96)[:, 40:56][ahead].min()))
         for box in scene.boxes:
             assert scene.clear_of_camera(box)
-    assert kept >= 0.95 * 6 * 9  # few draws are dropped
+    assert kept >= 0.95 * 6 * (6 + synthetic.DEFAULT_MOVING[layout])  # few draws are dropped
     assert synthetic.MIN_GAP <= nearest < 30.0  # cars ahead, none nearer than the gap
     # And the check itself rejects a car parked on the camera's path.
     scene = synthetic.Scene(np.random.default_rng(1), 10, 0, 0, 1)
