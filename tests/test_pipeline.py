@@ -217,6 +217,14 @@ def test_full_preset_ablation_runs(tmp_path):
     # 580 lines / batch 4 = 145 steps an epoch: 30 steps are one epoch.
     assert "--num_epochs 1 " in argv["final"] and "--max_steps 30 " in argv["final"]
     assert "--val_steps 50" in argv["final"] and "--pytorch_random_seed 0 " in argv["final"]
+    # Stage 2's bins and stage 3's settings come from the preset.
+    stage2 = pipeline.stage_schedule(preset, "inconsistent", train_lines=580)
+    stage2_argv = pipeline.train_argv("inconsistent", stage2, "D", tmp_path, system)
+    assert stage2_argv[-2:] == ["--max_depth_bin_scale", "4"]
+    masks_argv = pipeline.masks_argv(pipeline.stage_schedule(preset, "masks", 580), "D",
+                                     tmp_path, system)  # fmt: skip
+    assert " --alignment mode --inconsistent_depth lowest_cost" in " ".join(masks_argv)
+    assert "--max_depth_bin_scale" not in argv["final"]  # stage 2's own
     # A repeat is its stage with another seed, in its own folder.
     for stage in ("final", "baseline"):
         repeat = argv[f"{stage}_seed1"]

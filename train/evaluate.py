@@ -19,9 +19,11 @@ resolution, and prints ManyDepth's table. Ground truth and protocol per split:
 The multi-frame network is evaluated unless ``--eval_teacher``; as in
 ManyDepth, ``--eval_mono`` names the monocular protocol (median scaling, the
 default) and does not select the teacher. A missing earlier frame is matched
-as a black frame, as ManyDepth loads it, and counted. Region metrics
-(``dynamic_`` / ``static_``) come from ``--dynamic_masks`` or, for
-KITTI-layout data, the data's own ``dynamic_mask/image_0X`` masks. Errors are
+as a black frame, as ManyDepth loads it, and counted. Region metrics come
+from ``--dynamic_masks`` or, for KITTI-layout data, the data's own
+``dynamic_mask/image_0X`` masks: ``dynamic_`` / ``static_`` with the whole
+image's median scale, ``dynamic_region_scaled_`` / ``static_region_scaled_``
+with each region's own (see :func:`score`). Errors are
 one line: bad flags and missing inputs exit with code 2, a file that cannot
 be read during evaluation with code 1.
 """

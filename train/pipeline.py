@@ -174,6 +174,15 @@ DEMO_NOTE = (
 # full, measured once: 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s,
 # masks 54 s, each of the six stage-4 runs 512-599 s, manydepth 1052 s,
 # report 48 s), other runs sharing the machine for about 45 minutes of it.
+# Stage 2's bins reach 4x the frozen teacher's largest depth (linear, Eq. 6's
+# spacing), so that the cost volume can say "much farther" for a car keeping
+# pace with the camera; stage 3 takes D_i from the cost volume's lowest-cost
+# depth where it is confident. Chosen on the demo's data and networks (M_i
+# IoU on the training frames against the true motion, 100 stage-2 steps):
+# bins to 1x / 4x / 8x the range (linear) and 4x (inverse), D_i from the
+# network or the lowest cost; README, "How the settings were chosen".
+STAGE2 = {"max_depth_bin_scale": 4}
+MASKS = {"alignment": "mode", "inconsistent_depth": "lowest_cost"}
 PRESETS = {
     "demo": {
         "name": "demo",
@@ -184,6 +193,7 @@ PRESETS = {
         "stages": ["teacher", "inconsistent", "masks", "final"],
         "steps": {"teacher": 150, "inconsistent": 100, "final": 100},
         "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
+        "stage2": STAGE2, "masks": MASKS,
     },
     "full": {
         "name": "full",
@@ -199,6 +209,7 @@ PRESETS = {
         "steps": {"teacher": 600, "inconsistent": 400, "final": 300, "baseline": 300,
                   "mi": 300, "manydepth": 900},
         "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
+        "stage2": STAGE2, "masks": MASKS,
     },
 }  # fmt: skip
 
