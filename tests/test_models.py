@@ -294,3 +294,51 @@ def test_teacher_and_pose_parameters_all_get_gradients():
     for net in (teacher, pose):
         for name, param in net.named_parameters():
             assert param.grad is not None and param.grad.abs().sum() > 0, name
+
+
+def test_cost_volume_bins_linear_inverse_and_a_farther_last_bin():
+    from models.multiframe import cost_volume_bins
+
+    like = torch.zeros(1, dtype=torch.float64)
+    linear = cost_volume_bins(1.0, 5.0, 5, 2, like)
+    torch.testing.assert_close(linear, torch.tensor([[1.0, 2.0, 3.0, 4.0, 5.0]] * 2).double())
+    # Uniform in 1 / depth from 1 / 4 to 1 / 1, ascending in depth (ManyDepth's inverse bins).
+    inverse = cost_volume_bins(1.0, 4.0, 4, 1, like, "inverse")
+    torch.testing.assert_close(1 / inverse, torch.tensor([[1.0, 0.75, 0.5, 0.25]]).double())
+    per_image = cost_volume_bins(torch.tensor([1.0, 2.0]), torch.tensor([3.0, 6.0]), 3, 2, like)
+    torch.testing.assert_close(per_image, torch.tensor([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0]]).double())
+    with pytest.raises(ValueError, match="'mode' must be one of"):
+        cost_volume_bins(1.0, 2.0, 3, 1, like, "log")
+    # The network's farthest bin is max_bin_scale x max_depth: the lowest-cost
+    # depth of a volume can reach beyond the range it is given.
+    torch.manual_seed(0)
+    target, sources, K, T = small_inputs()
+    seen = {}
+    for scale in (1.0, 4.0):
+        net = MultiFrameDepthNet(num_depth_bins=8, max_bin_scale=scale, binning="inverse").eval()
+        with torch.no_grad():
+            seen[scale] = net(target, sources, K, T, 0.5, 2.0)["lowest_cost"]
+        assert seen[scale].min() >= 0.5 - 1e-6 and seen[scale].max() <= 2.0 * scale + 1e-5
+    assert seen[4.0].max() > 2.0 + 1e-3
+    with pytest.raises(ValueError, match="'max_bin_scale'"):
+        MultiFrameDepthNet(num_depth_bins=8, max_bin_scale=0.5)
+
+
+def test_the_bins_options_reach_the_network_and_its_checkpoint(tmp_path):
+    from train.checkpoint import load_networks, save_weights
+    from train.networks import build_networks
+
+    options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
+               "num_depth_bins": 8, "matching": "mfdgeo", "height": 64, "width": 96,
+               "depth_binning": "inverse", "max_depth_bin_scale": 4.0}  # fmt: skip
+    nets = build_networks(options)
+    assert (nets.depth.binning, nets.depth.max_bin_scale) == ("inverse", 4.0)
+    save_weights(tmp_path / "w", nets, options)
+    loaded = load_networks(tmp_path / "w")
+    assert (loaded.depth.binning, loaded.depth.max_bin_scale) == ("inverse", 4.0)
+    # A run from before the option (no such keys) keeps ManyDepth's bins.
+    old = {k: v for k, v in options.items() if k not in ("depth_binning", "max_depth_bin_scale")}
+    assert (build_networks(old).depth.binning, build_networks(old).depth.max_bin_scale) == (
+        "linear",
+        1.0,
+    )

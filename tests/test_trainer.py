@@ -36,7 +36,10 @@ TINY = ["--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--w
 @pytest.fixture(scope="module")
 def data(module_tmp):
     root = module_tmp("synthetic")
-    generate(str(root), sequences=3, frames=8, width=128, height=64, progress=False)
+    # The sparse layout: few moving pixels, so that a few steps of every recipe
+    # visibly lower the loss (the traffic layout is the pipeline tests' data).
+    generate(str(root), sequences=3, frames=8, width=128, height=64, progress=False,
+             layout="sparse")  # fmt: skip
     return root  # 6 training lines: 3 batches of 2 per epoch
 
 

@@ -202,9 +202,9 @@ PRESETS = {
         "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
         "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
         "val_steps": 50,
-        # Seed 0 of every row first, then a second seed of the three stage-4 rows.
+        # Seed 0 of every row first, then a second seed of each Table-4 row.
         "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
-                   "final_seed1", "baseline_seed1", "mi_seed1"],
+                   "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1"],
         # manydepth: teacher + final steps, the updates our final teacher has had.
         "steps": {"teacher": 600, "inconsistent": 400, "final": 300, "baseline": 300,
                   "mi": 300, "manydepth": 900},
