@@ -70,7 +70,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from mfdgeo.io import write_atomic, write_text_atomic
-from mfdgeo.masks import depth_inconsistency_mask, manydepth_consistency_mask, scale_align
+from mfdgeo.masks import depth_inconsistency_mask, scale_align
 from mfdgeo.metrics import METRIC_NAMES
 
 from . import checkpoint, make_masks, motion_truth, synthetic
@@ -529,13 +529,15 @@ def _middle_frames(entries) -> dict:
 
 
 @torch.no_grad()
-def write_figures(log_dir, data_path, device, alignment: str = "mode") -> list[str]:
+def write_figures(log_dir, data_path, device, masks_settings: dict | None = None) -> list[str]:
     """One PNG per test sequence (its middle frame), every depth in the
     teacher's colour scale: the image; the ground truth, the teacher's depth
-    D_c (stage 1), the stage-2 depth D_i* and the final network's (stage 4),
-    each scaled onto D_c (``alignment``, as stage 3 aligns D_i); M_i of
-    stages 2 and 1 on this frame, ManyDepth's inconsistency mask of the
-    stage-2 cost volume against D_c, and the true motion mask."""
+    D_c (stage 1), D_i* of stage 2 and the final network's depth (stage 4),
+    each scaled onto D_c; M_i of stages 2 and 1 on this frame, ManyDepth's
+    inconsistency mask of the stage-2 cost volume against D_c, and the true
+    motion mask. D_i and M_i are made as stage 3 makes them
+    (``masks_settings``: the preset's ``alignment`` and ``inconsistent_depth``)."""
+    settings = {"alignment": "mode", "inconsistent_depth": "network", **(masks_settings or {})}
     log_dir = Path(log_dir)
     nets = {s: checkpoint.load_networks(weights_folder(log_dir / s), device)
             for s in ("teacher", "inconsistent", "final")}  # fmt: skip
@@ -549,24 +551,27 @@ def write_figures(log_dir, data_path, device, alignment: str = "mode") -> list[s
         image = sample[("color", 0, 0)][None].to(device)
         K = sample[("K", 0)][None].to(device)
         previous = {-1: sample[("color", -1, 0)][None].to(device)}
-        d_c = predict_depth(nets["teacher"], image, K, mode="mono")["depth"].cpu()
-        multi = predict_depth(nets["inconsistent"], image, K, previous)
+        batch = {("color", 0, 0): image, ("K", 0): K, ("color", -1, 0): previous[-1]}
+        d_c, d_i, manydepth, K3 = make_masks.predict_mask_inputs(
+            nets["teacher"], nets["inconsistent"], batch, device, (h, w),
+            settings["inconsistent_depth"],
+        )  # fmt: skip
+        masks = depth_inconsistency_mask(d_i, d_c, K3, alignment=settings["alignment"])
         d_f = predict_depth(nets["final"], image, K, previous)["depth"].cpu()
-        masks = depth_inconsistency_mask(multi["depth"].cpu(), d_c, K[:, :3, :3].cpu(),
-                                         alignment=alignment)  # fmt: skip
-        lowest = F.interpolate(multi["lowest_cost"].cpu(), size=(h, w), mode="nearest")
-        confident = F.interpolate(multi["confidence"].float().cpu(), size=(h, w)) > 0.5
-        manydepth = ~manydepth_consistency_mask(lowest, d_c, confident)
         gt = torch.as_tensor(test_set.gt_depths[index], dtype=torch.float64)
         gt = F.interpolate(gt[None, None], size=(h, w), mode="nearest")
         scale = max(1, math.ceil(128 / h))
         shown = F.interpolate(image.cpu(), scale_factor=scale, mode="bilinear", align_corners=False)
-        depths = {"teacher D_c (stage 1)": d_c[0, 0],
-                  "ground truth": scale_align(gt, d_c.double(), "median")[0, 0],
-                  "D_i* (stage 2)": masks.aligned[0, 0],
-                  "final (stage 4)": scale_align(d_f, d_c, alignment)[0, 0]}  # fmt: skip
-        tiles = {"M_i (stages 2, 1)": masks.inconsistent[0, 0],
-                 "ManyDepth's mask (stage 2)": manydepth[0, 0]}  # fmt: skip
+        depths = {
+            "teacher D_c (stage 1)": d_c[0, 0],
+            "ground truth": scale_align(gt, d_c.double(), "median")[0, 0],
+            "D_i* (stage 2)": masks.aligned[0, 0],
+            "final (stage 4)": scale_align(d_f, d_c, settings["alignment"])[0, 0],
+        }
+        tiles = {
+            "M_i (stages 2, 1)": masks.inconsistent[0, 0],
+            "ManyDepth's mask (stage 2)": manydepth[0, 0],
+        }
         if test_set.dynamic_masks is not None:
             motion = torch.as_tensor(np.asarray(test_set.dynamic_masks[index]))
             tiles["motion (ground truth)"] = motion
@@ -910,7 +915,7 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     report["data"] = data
     add_ablation(report)
     report["learning_curves"] = learning_curves(log_dir, markers)
-    report["figures"] = write_figures(log_dir, data_path, device, alignment)
+    report["figures"] = write_figures(log_dir, data_path, device, preset.get("masks"))
     if report["learning_curves"]:
         report["figures"].append(plot_learning_curves(report["learning_curves"], log_dir))
     report["report_seconds"] = time.perf_counter() - start
