@@ -167,13 +167,17 @@ DEMO_NOTE = (
 # recipes that freeze (inconsistent, manydepth); the final recipe never
 # freezes (the paper on KITTI).
 #
-# demo, measured on this project's 2-core machine with 1 torch thread: 8 min
-# 55 s in a fresh clone on an idle machine (data 9 s, teacher 177 s,
-# inconsistent 130 s, masks 12 s, final 190 s, report ~12 s); 8 min 44 s with
-# another run on the other core. A second run, which skips every stage, takes 13 s.
-# full, measured once: 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s,
-# masks 54 s, each of the six stage-4 runs 512-599 s, manydepth 1052 s,
-# report 48 s), other runs sharing the machine for about 45 minutes of it.
+# demo, measured with 1 torch thread in a fresh clone on an idle machine: on
+# an AMD EPYC without AVX-512 (2 cores), traffic layout, 16 min 25 s (data
+# 22 s, teacher 309 s, inconsistent 228 s, masks 26 s, final 352 s, report
+# 46 s); on the Intel Xeon with AMX of earlier sessions, sparse layout, 8 min
+# 55 s (teacher 177 s, inconsistent 130 s, final 190 s). A second run, which
+# skips every stage, takes 13 s (Xeon).
+# full (the previous version, one seed of manydepth, Xeon), measured once:
+# 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s, masks 54 s, each of the
+# six stage-4 runs 512-599 s, manydepth 1052 s, report 48 s), other runs
+# sharing the machine for about 45 minutes of it.
+#
 # Stage 2's bins reach 4x the frozen teacher's largest depth (linear, Eq. 6's
 # spacing), so that the cost volume can say "much farther" for a car keeping
 # pace with the camera; stage 3 takes D_i from the cost volume's lowest-cost
