@@ -205,30 +205,25 @@ def oracle_quality(data_path, entries, alignments=("mode", "median"), progress=F
 
     from mfdgeo.masks import depth_inconsistency_mask
 
-    from .datasets.kitti import load_dense_depth
-    from .kitti_format import camera_calibration
+    from .datasets.kitti import KITTIRawDataset, load_dense_depth
 
     pooled = {a: (PooledQuality(), PooledQuality()) for a in alignments}
-    frames, calibration, poses, fallback = 0, {}, {}, {}
+    frames, poses, fallback = 0, {}, {}
+    calibration = KITTIRawDataset(data_path, [], 32, 32)  # its reading of calib_cam_to_cam.txt
     for folder, frame, side in tqdm(
         list(entries), desc="oracle", unit="frame", disable=not progress
     ):
         if frame < 1:
             continue
-        date = folder.split("/")[0]
-        if (date, side) not in calibration:
-            P, _, _ = camera_calibration(os.path.join(data_path, date), SIDE_TO_CAMERA[side])
-            K = P[:, :3].copy()
-            K[0, 2] -= 1  # KITTI's 1-based principal point
-            K[1, 2] -= 1
-            calibration[date, side] = K
-        K = calibration[date, side]
         if folder not in poses:
             poses[folder] = read_poses(data_path, folder)
         camera = f"image_0{SIDE_TO_CAMERA[side]}"
         depth = load_dense_depth(
             os.path.join(data_path, folder, "proj_depth", "groundtruth", camera, frame_name(frame))
         ).astype(np.float64)
+        H, W = depth.shape
+        K = calibration.normalized_intrinsics(folder, side).astype(np.float64)
+        K = K * np.array([[W], [H], [1.0]])
         cars = read_instances(data_path, folder, side, frame)
         objects = load_objects(data_path, folder)
         ideal = ideal_inconsistent_depth(
