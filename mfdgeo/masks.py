@@ -54,8 +54,8 @@ def scale_align(
 
     ``"median"`` is the paper's "median value aligning": the ratio of the two
     medians. It breaks when many pixels move (a road full of traffic): their
-    D_i is far off D_c, and the medians follow them (on the traffic layout
-    the scale fell to 0.60 of the true one). ``"mode"`` (the default, a
+    D_i is far off D_c, and the medians follow them (with ideal depths on the
+    demo's traffic data, M_i's IoU fell from 0.993 to 0.698). ``"mode"`` (the default, a
     deviation from the paper) takes the scale where most pixels agree: the
     mode of log(reference / depth), as :func:`_log_ratio_mode` finds it, so
     the static majority, or even the largest static plurality, sets it."""

@@ -504,18 +504,8 @@ def make_masks(
     check_entries(data_path, entries, img_ext)
     truth_paths = _motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
-    args = (
-        height,
-        width,
-        alpha,
-        beta,
-        intrinsics,
-        teacher_folder,
-        inconsistent_folder,
-        alignment,
-        inconsistent_depth,
-    )
-    settings = _settings(*args)
+    settings = _settings(height, width, alpha, beta, intrinsics, teacher_folder,
+                         inconsistent_folder, alignment, inconsistent_depth)  # fmt: skip
     check_out_dir(out_dir, settings)
     for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
