@@ -190,11 +190,11 @@ def test_full_preset_ablation_runs(tmp_path):
     for stage in ("teacher", "inconsistent"):
         (tmp_path / stage / "models" / "weights_3").mkdir(parents=True)
         (tmp_path / stage / "models" / "weights_12").mkdir(parents=True)
-    preset = pipeline.resolve_preset("full", steps_scale=0.2, max_steps_per_stage=100)
+    preset = pipeline.resolve_preset("full", steps_scale=0.15, max_steps_per_stage=100)
     preset["steps"]["manydepth"] = 1000  # capped below
     preset = pipeline.resolve_preset(preset, steps_scale=1.0, max_steps_per_stage=100)
     assert preset["steps"]["teacher"] == 60 and preset["steps"]["manydepth"] == 100
-    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 300  # not changed in place
+    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 400  # not changed in place
     system = {"threads": 1, "num_workers": 0, "device": None}
     argv = {}
     for stage in ("final", "baseline", "mi", "manydepth", "final_seed1", "baseline_seed1"):

@@ -210,8 +210,8 @@ PRESETS = {
         "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
                    "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1"],
         # manydepth: teacher + final steps, the updates our final teacher has had.
-        "steps": {"teacher": 300, "inconsistent": 200, "final": 150, "baseline": 150,
-                  "mi": 150, "manydepth": 450},
+        "steps": {"teacher": 400, "inconsistent": 260, "final": 200, "baseline": 200,
+                  "mi": 200, "manydepth": 600},
         "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
         "stage2": STAGE2, "masks": MASKS,
     },
