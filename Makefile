@@ -41,13 +41,13 @@ test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
 
 # The paper's four stages on synthetic data (generated if missing), with a
-# report: a short run, 8 minutes (Intel Xeon with AMX) to 16 minutes (AMD
-# EPYC without AVX-512) on 2 cores.
+# report: a short run, 5 to 9 minutes on 2 cores (measured on one machine,
+# estimated from the step times of a slower one).
 demo: $(BUILD_STAMP)
 	$(PY) -m train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
 
 # The same with longer schedules and the ablation (Table 4), two seeds of
-# every row (the previous version, one seed of ManyDepth's: 1 h 37 min on the Xeon).
+# every row (measured without ManyDepth's second seed: 1 h 37 min; about 2 h with it).
 reproduce: $(BUILD_STAMP)
 	$(PY) -m train.pipeline --preset full --data_path data/full --log_dir runs/full
 

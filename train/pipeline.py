@@ -167,16 +167,15 @@ DEMO_NOTE = (
 # recipes that freeze (inconsistent, manydepth); the final recipe never
 # freezes (the paper on KITTI).
 #
-# demo, measured with 1 torch thread in a fresh clone on an idle machine: on
-# an AMD EPYC without AVX-512 (2 cores), traffic layout, 16 min 25 s (data
-# 22 s, teacher 309 s, inconsistent 228 s, masks 26 s, final 352 s, report
-# 46 s); on the Intel Xeon with AMX of earlier sessions, sparse layout, 8 min
-# 55 s (teacher 177 s, inconsistent 130 s, final 190 s). A second run, which
-# skips every stage, takes 13 s (Xeon).
-# full (the previous version, one seed of manydepth, Xeon), measured once:
-# 1 h 36 min 39 s (teacher 741 s, inconsistent 498 s, masks 54 s, each of the
-# six stage-4 runs 512-599 s, manydepth 1052 s, report 48 s), other runs
-# sharing the machine for about 45 minutes of it.
+# demo, measured with 1 torch thread in a fresh clone on an idle machine (an
+# AMD EPYC, 2 cores, traffic layout): 5 min 26 s (data 12 s, teacher 103 s,
+# inconsistent 65 s, masks 15 s, final 98 s, report 28 s). Another machine
+# sold under the same name took 1.5x its step times, which twice these
+# steps pushed to 16 min 25 s; halved, they fit 10 minutes on both.
+# full, measured once (same machine, the test suite sharing it for 50 min):
+# 1 h 36 min 43 s without ManyDepth's second seed (data 61 s, teacher 520 s,
+# inconsistent 324 s, masks 64 s, stage-4 runs 366-700 s, manydepth 1295 s,
+# report 79 s); with it about 2 h.
 #
 # Stage 2's bins reach 4x the frozen teacher's largest depth (linear, Eq. 6's
 # spacing), so that the cost volume can say "much farther" for a car keeping
