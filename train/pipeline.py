@@ -171,7 +171,8 @@ DEMO_NOTE = (
 # AMD EPYC, 2 cores, traffic layout): 5 min 26 s (data 12 s, teacher 103 s,
 # inconsistent 65 s, masks 15 s, final 98 s, report 28 s). Another machine
 # sold under the same name took 1.5x its step times, which twice these
-# steps pushed to 16 min 25 s; halved, they fit 10 minutes on both.
+# steps pushed to 16 min 25 s; halved, they should take about 9 minutes
+# there (estimated from its step times, not measured).
 # full, measured once (same machine, the test suite sharing it for 50 min):
 # 1 h 36 min 43 s without ManyDepth's second seed (data 61 s, teacher 520 s,
 # inconsistent 324 s, masks 64 s, stage-4 runs 366-700 s, manydepth 1295 s,
