@@ -33,9 +33,9 @@ import torch
 from PIL import Image
 
 from mfdgeo import masks
-from train.datasets.kitti import KITTIRawDataset, load_dense_depth
-from train.kitti_format import frame_name
-from train.synthetic import CAMERA_HEIGHT, MAX_DEPTH, generate
+from mfdgeo.train.datasets.kitti import KITTIRawDataset, load_dense_depth
+from mfdgeo.train.kitti_format import frame_name
+from mfdgeo.train.synthetic import CAMERA_HEIGHT, MAX_DEPTH, generate
 
 
 def components(mask: torch.Tensor) -> torch.Tensor:

@@ -3,7 +3,7 @@ trained networks, against the data's ground-truth motion masks.
 
 For every ``--every``-th line of the training split, D_c is the teacher's
 depth (stage 1) and D_i the multi-frame network's (stage 2, matching frame
--1), as ``train.make_masks`` computes them. Reported over all those frames:
+-1), as ``mfdgeo.train.make_masks`` computes them. Reported over all those frames:
 the share of moving and of static pixels in M_o (over-estimated), M_u
 (under-estimated), M_g (near the ground) and M_i, and the quantiles of the
 median-aligned ratio D_i* / D_c on moving pixels. M_o needs a ratio above
@@ -29,10 +29,10 @@ import torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
-from train import checkpoint  # noqa: E402
-from train.datasets import KITTIRawDataset  # noqa: E402
-from train.evaluate import data_motion_masks  # noqa: E402
-from train.make_masks import predict_mask_inputs as predict_masks_inputs  # noqa: E402
+from mfdgeo.train import checkpoint  # noqa: E402
+from mfdgeo.train.datasets import KITTIRawDataset  # noqa: E402
+from mfdgeo.train.evaluate import data_motion_masks  # noqa: E402
+from mfdgeo.train.make_masks import predict_mask_inputs as predict_masks_inputs  # noqa: E402
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -55,7 +55,7 @@ def diagnose(teacher_folder, inconsistent_folder, data_path, split="synthetic", 
     for index in range(0, len(dataset), every):
         sample = dataset[index]
         batch = {key: sample[key][None] for key in (("color", 0, 0), ("color", -1, 0), ("K", 0))}
-        # D_c and D_i exactly as train.make_masks predicts them
+        # D_c and D_i exactly as mfdgeo.train.make_masks predicts them
         d_c, d_i, _, K = predict_masks_inputs(teacher, inconsistent, batch, "cpu", (h, w))
         masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta)
         moving = torch.from_numpy(np.asarray(motion[index])).float()[None, None]

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from _harness import Case, add_shape_arguments, base_parser, main
 
-from models import MultiFrameDepthNet
+from mfdgeo.models import MultiFrameDepthNet
 
 CONFIGS = {
     "grad_on": {"cost_volume_grad": True},

@@ -61,7 +61,7 @@ SCOPE = "part: "  # record_function names of the profiled parts
 
 
 def trainer_options(recipe: str, width: int, height: int, batch: int, bins: int, extra=()):
-    from train.options import apply_recipe, build_parser
+    from mfdgeo.train.options import apply_recipe, build_parser
 
     argv = [
         "--recipe", recipe, "--width", str(width), "--height", str(height),
@@ -96,7 +96,7 @@ def synthetic_batch(opt, seed: int = 0) -> dict:
 
 
 def make_trainer(args):
-    from train.trainer import Trainer
+    from mfdgeo.train.trainer import Trainer
 
     torch.manual_seed(0)
     if args.worker_mode == "mfdgeo":
@@ -180,7 +180,7 @@ def annotated_parts(trainer):
     the ops (looked up on mfdgeo.ops at call time), the objectives' mask
     functions. Undone on exit."""
     import mfdgeo.ops
-    import train.objectives as objectives
+    import mfdgeo.train.objectives as objectives
 
     patches = [(mfdgeo.ops, "cost_volume", "cost volume"),
                (mfdgeo.ops, "backproject_warp", "warps"),

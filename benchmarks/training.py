@@ -1,5 +1,5 @@
 """Training throughput of each recipe: samples per second and peak memory of
-``python -m train.train`` on generated synthetic data, and the cost of a
+``python -m mfdgeo.train.train`` on generated synthetic data, and the cost of a
 resume (a run of 2N steps against N steps, then --resume for N more).
 
     python benchmarks/training.py [--steps 6] [--threads 2] [--num_workers 1]
@@ -43,7 +43,7 @@ def train_args(data, log_dir, name, recipe, width, height, batch, steps, threads
 def child(argv) -> None:
     """Runs the trainer in this process and prints its peak memory."""
     sys.path.insert(0, str(ROOT))
-    from train.train import main
+    from mfdgeo.train.train import main
 
     main(argv)
     print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -78,7 +78,7 @@ def main() -> None:
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     sys.path.insert(0, str(ROOT))
-    from train.synthetic import generate
+    from mfdgeo.train.synthetic import generate
 
     records = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -3,7 +3,7 @@ from reading ManyDepth's behaviour (not its code): its plane sweep
 (ResnetEncoderMatching.match_features and the post-processing of its
 forward), and functional forwards of its ResNet-18 encoders and Monodepth2's
 depth and pose decoders that read ManyDepth-named state dicts directly, so
-that a key-mapping mistake in models.load_manydepth cannot cancel out."""
+that a key-mapping mistake in mfdgeo.models.load_manydepth cannot cancel out."""
 
 import torch
 import torch.nn.functional as F

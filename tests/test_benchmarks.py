@@ -120,10 +120,10 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
     import numpy as np
     import torch
 
-    from train.checkpoint import save_weights
-    from train.evaluate import data_motion_masks
-    from train.networks import build_networks
-    from train.synthetic import generate
+    from mfdgeo.train.checkpoint import save_weights
+    from mfdgeo.train.evaluate import data_motion_masks
+    from mfdgeo.train.networks import build_networks
+    from mfdgeo.train.synthetic import generate
 
     generate(str(tmp_path / "data"), sequences=2, frames=5, width=96, height=64, progress=False)
     options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
@@ -177,7 +177,7 @@ def test_train_step_profile_attributes_forward_and_backward_to_each_part():
     import train_step
 
     import mfdgeo.ops
-    from train.trainer import Trainer
+    from mfdgeo.train.trainer import Trainer
 
     opt = train_step.trainer_options("final", 64, 64, 1, 8)
     opt.threads = None

@@ -8,9 +8,9 @@ import torch
 from PIL import Image
 
 from mfdgeo import metrics
-from train.datasets import CityscapesEvalDataset, CityscapesTripletDataset, load_cityscapes_gt
-from train.datasets.cityscapes import load_dynamic_mask, read_city_split
-from train.datasets.transforms import resize
+from mfdgeo.train.datasets import CityscapesEvalDataset, CityscapesTripletDataset, load_cityscapes_gt
+from mfdgeo.train.datasets.cityscapes import load_dynamic_mask, read_city_split
+from mfdgeo.train.datasets.transforms import resize
 
 
 def frames(h, w, count, seed=0):

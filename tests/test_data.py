@@ -10,11 +10,11 @@ import pytest
 import torch
 
 import mfdgeo.ops as ops
-from train import export_gt, synthetic
-from train.datasets import KITTIRawDataset, read_split
-from train.datasets.kitti import load_dense_depth
-from train.datasets.transforms import color_jitter, flip_intrinsics
-from train.kitti_format import generate_depth_map, write_calib_file
+from mfdgeo.train import export_gt, synthetic
+from mfdgeo.train.datasets import KITTIRawDataset, read_split
+from mfdgeo.train.datasets.kitti import load_dense_depth
+from mfdgeo.train.datasets.transforms import color_jitter, flip_intrinsics
+from mfdgeo.train.kitti_format import generate_depth_map, write_calib_file
 
 H, W = 64, 208
 

@@ -4,7 +4,7 @@ projection conventions end to end against an independent renderer."""
 
 import torch
 
-from train import demo
+from mfdgeo.train import demo
 
 
 def test_demo_recovers_rendered_depth():

@@ -1,4 +1,4 @@
-"""train.evaluate: its numbers against an independent path through the data
+"""mfdgeo.train.evaluate: its numbers against an independent path through the data
 (images, ground truth and masks read here with PIL, depth from
 predict_depth, metrics from mfdgeo.metrics.evaluate_dataset), its flags, the
 Eigen layout and crop, ManyDepth folders, and one-line errors."""
@@ -15,20 +15,20 @@ import torch
 from PIL import Image
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluate_depth
-from models import save_manydepth
-from train import evaluate as ev
-from train.checkpoint import save_weights
-from train.datasets.cityscapes import CityscapesEvalDataset
-from train.export_gt import export
-from train.networks import build_networks, predict_depth
-from train.synthetic import generate
+from mfdgeo.models import save_manydepth
+from mfdgeo.train import evaluate as ev
+from mfdgeo.train.checkpoint import save_weights
+from mfdgeo.train.datasets.cityscapes import CityscapesEvalDataset
+from mfdgeo.train.export_gt import export
+from mfdgeo.train.networks import build_networks, predict_depth
+from mfdgeo.train.synthetic import generate
 
 W, H = 128, 64
 DATE = "2011_01_01"
 DRIVE = f"{DATE}/{DATE}_drive_0001_sync"
 FRAMES = [1, 2, 3, 4]  # the test lines: frames 0 and 5 lack a neighbour on one side
 BATCH = "4"  # one batch, as the reference: float32 convolutions differ slightly across batch sizes
-CAMERA = torch.tensor([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])  # train.synthetic's K / size
+CAMERA = torch.tensor([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])  # mfdgeo.train.synthetic's K / size
 
 
 def network_options(**changes) -> dict:

@@ -1,4 +1,4 @@
-"""train.logging: the depth colouring, metrics.jsonl, TensorBoard events,
+"""mfdgeo.train.logging: the depth colouring, metrics.jsonl, TensorBoard events,
 previews, the disabled logger of the ranks that do not log, and a run
 without TensorBoard or matplotlib."""
 
@@ -13,7 +13,7 @@ import torch
 from matplotlib import colormaps
 from PIL import Image
 
-from train.logging import RunLogger, colorize_depth, colorize_mask, preview_panel, read_metrics
+from mfdgeo.train.logging import RunLogger, colorize_depth, colorize_mask, preview_panel, read_metrics
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""Stage 3, ``python -m train.make_masks``: the written masks are the
+"""Stage 3, ``python -m mfdgeo.train.make_masks``: the written masks are the
 library's masks of the networks' depths, a rerun skips finished drives and
 redoes unfinished ones, storage and quality summaries are what the files and
 the ground truth say, and bad inputs end with one line."""
@@ -12,19 +12,19 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
-import train.make_masks as mm
+import mfdgeo.train.make_masks as mm
 from mfdgeo.masks import (
     PackedMasks,
     depth_inconsistency_mask,
     manydepth_consistency_mask,
     mask_quality,
 )
-from train.checkpoint import load_networks, save_weights
-from train.datasets.kitti import load_image, read_split
-from train.datasets.transforms import resize
-from train.motion_truth import MOVING_KINDS, STATIC, kind_map
-from train.networks import build_networks, predict_depth
-from train.synthetic import generate, intrinsics
+from mfdgeo.train.checkpoint import load_networks, save_weights
+from mfdgeo.train.datasets.kitti import load_image, read_split
+from mfdgeo.train.datasets.transforms import resize
+from mfdgeo.train.motion_truth import MOVING_KINDS, STATIC, kind_map
+from mfdgeo.train.networks import build_networks, predict_depth
+from mfdgeo.train.synthetic import generate, intrinsics
 
 H, W = 64, 96
 RAW_W, RAW_H = 128, 64

@@ -1,4 +1,4 @@
-"""models.load_manydepth / save_manydepth: ManyDepth's weight folders.
+"""mfdgeo.models.load_manydepth / save_manydepth: ManyDepth's weight folders.
 
 The fixture below lists ManyDepth's key names and shapes as facts read from
 its networks (ResnetEncoderMatching, Monodepth2's ResnetEncoder on torchvision's
@@ -19,7 +19,7 @@ from manydepth_reference import (
     transformation_from_parameters,
 )
 
-from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet, load_manydepth, save_manydepth
+from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet, load_manydepth, save_manydepth
 
 HEIGHT, WIDTH, BINS = 64, 96, 96
 DEC_CHANNELS = (16, 32, 64, 128, 256)

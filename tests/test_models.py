@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from models import (
+from mfdgeo.models import (
     DepthDecoder,
     HRNet18Encoder,
     MultiFrameDepthNet,
@@ -297,7 +297,7 @@ def test_teacher_and_pose_parameters_all_get_gradients():
 
 
 def test_cost_volume_bins_linear_inverse_and_a_farther_last_bin():
-    from models.multiframe import cost_volume_bins
+    from mfdgeo.models.multiframe import cost_volume_bins
 
     like = torch.zeros(1, dtype=torch.float64)
     linear = cost_volume_bins(1.0, 5.0, 5, 2, like)
@@ -325,8 +325,8 @@ def test_cost_volume_bins_linear_inverse_and_a_farther_last_bin():
 
 
 def test_the_bins_options_reach_the_network_and_its_checkpoint(tmp_path):
-    from train.checkpoint import load_networks, save_weights
-    from train.networks import build_networks
+    from mfdgeo.train.checkpoint import load_networks, save_weights
+    from mfdgeo.train.networks import build_networks
 
     options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
                "num_depth_bins": 8, "matching": "mfdgeo", "height": 64, "width": 96,

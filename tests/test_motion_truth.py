@@ -1,13 +1,13 @@
 """The synthetic data's motion ground truth and the ideal-matcher ceiling
-of M_i (train.motion_truth, benchmarks/mask_oracle.py)."""
+of M_i (mfdgeo.train.motion_truth, benchmarks/mask_oracle.py)."""
 
 import json
 
 import numpy as np
 import pytest
 
-from train import motion_truth, synthetic
-from train.datasets.kitti import read_split
+from mfdgeo.train import motion_truth, synthetic
+from mfdgeo.train.datasets.kitti import read_split
 
 K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from mfdgeo.losses import min_reprojection
-from train.objectives import (
+from mfdgeo.train.objectives import (
     StepOutputs,
     final_objective,
     identity_errors,
@@ -16,7 +16,7 @@ from train.objectives import (
     reprojections,
     teacher_objective,
 )
-from train.trainer import matching_augmentation
+from mfdgeo.train.trainer import matching_augmentation
 
 B, H, W = 2, 32, 48
 

@@ -1,4 +1,4 @@
-"""train.options: ManyDepth's option names and defaults, the recipes, and one
+"""mfdgeo.train.options: ManyDepth's option names and defaults, the recipes, and one
 clear line with exit code 2 for every bad option, before training starts."""
 
 import subprocess
@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from train import options
+from mfdgeo.train import options
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -107,7 +107,7 @@ def test_split_files_come_from_the_data_before_the_repository(data):
 )
 def test_bad_options_give_one_line_and_exit_2(capsys, data, argv, names):
     line = error_of(capsys, data, *argv)
-    assert line.startswith("python -m train.train: error: ")
+    assert line.startswith("python -m mfdgeo.train.train: error: ")
     assert names in line
 
 
@@ -129,10 +129,10 @@ def test_cuda_without_a_device_is_refused(capsys, data, monkeypatch):
 
 def test_the_command_line_reports_a_bad_option_in_one_line():
     result = subprocess.run(
-        [sys.executable, "-c", "from train import options; options.parse_options()", "--height",
+        [sys.executable, "-c", "from mfdgeo.train import options; options.parse_options()", "--height",
          "100"], capture_output=True, text=True, cwd=ROOT,
     )  # fmt: skip
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
-        "python -m train.train: error: --height must be a positive multiple of 32, got 100"
+        "python -m mfdgeo.train.train: error: --height must be a positive multiple of 32, got 100"
     ]

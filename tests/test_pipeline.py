@@ -1,5 +1,5 @@
-"""``python -m train.pipeline`` end to end at a tiny size: the four stages on
-generated data, report.json equal to ``train.evaluate`` of the stage folders,
+"""``python -m mfdgeo.train.pipeline`` end to end at a tiny size: the four stages on
+generated data, report.json equal to ``mfdgeo.train.evaluate`` of the stage folders,
 one figure per test sequence; a second run skips every stage, a deleted
 marker redoes only its stage, an interrupted stage resumes; the full preset's
 ablation runs get their switches and initialisation, and its Table-4
@@ -16,12 +16,12 @@ import pytest
 from PIL import Image
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
-from train import pipeline
-from train.checkpoint import load_networks
-from train.datasets.kitti import read_split
-from train.evaluate import evaluate, load_test_set
-from train.logging import read_metrics
-from train.motion_truth import oracle_quality
+from mfdgeo.train import pipeline
+from mfdgeo.train.checkpoint import load_networks
+from mfdgeo.train.datasets.kitti import read_split
+from mfdgeo.train.evaluate import evaluate, load_test_set
+from mfdgeo.train.logging import read_metrics
+from mfdgeo.train.motion_truth import oracle_quality
 
 # 3 drives of 6 frames: 4 train, 4 val and 4 test lines; 2 steps an epoch.
 TINY = {

@@ -1,4 +1,4 @@
-"""train.predict (ManyDepth's test_simple): real photographs (the Middlebury
+"""mfdgeo.train.predict (ManyDepth's test_simple): real photographs (the Middlebury
 motorcycle pair that scikit-image ships) and synthetic frames, through
 random-weight networks saved as this project's checkpoints and as a ManyDepth
 folder; the files written, the inputs the networks get, and bad input."""
@@ -13,11 +13,11 @@ import pytest
 import torch
 from PIL import Image
 
-from models import save_manydepth
-from train import predict
-from train.checkpoint import load_networks, save_weights
-from train.networks import build_networks
-from train.synthetic import generate
+from mfdgeo.models import save_manydepth
+from mfdgeo.train import predict
+from mfdgeo.train.checkpoint import load_networks, save_weights
+from mfdgeo.train.networks import build_networks
+from mfdgeo.train.synthetic import generate
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 OPTIONS = {
@@ -240,14 +240,14 @@ def test_bad_input_is_one_line_and_exit_code_2(case, bad_inputs, capsys):
         predict.main(argv)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and err.startswith("python -m train.predict: error: ")
+    assert err.count("\n") == 1 and err.startswith("python -m mfdgeo.train.predict: error: ")
     for name in names:
         assert name.format(**bad_inputs) in err
 
 
 def test_command_line(folders, motorcycle, tmp_path):
-    """``python -m train.predict`` as a user runs it."""
-    command = [sys.executable, "-m", "train.predict", "--mode", "mono", "--output_dir"]
+    """``python -m mfdgeo.train.predict`` as a user runs it."""
+    command = [sys.executable, "-m", "mfdgeo.train.predict", "--mode", "mono", "--output_dir"]
     command += [str(tmp_path), TARGET, str(motorcycle["target"]), MODEL, str(folders["manydepth"])]
     done = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

@@ -12,7 +12,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from train_step import synthetic_batch, trainer_options  # noqa: E402
 
-from train.trainer import Trainer  # noqa: E402
+from mfdgeo.train.trainer import Trainer  # noqa: E402
 
 pytestmark = pytest.mark.requires_cpp
 
@@ -136,7 +136,7 @@ def test_fused_and_foreach_adam_are_the_loop_up_to_rounding(plain):
 def test_float64_networks_stay_float64():
     """The float32 heads and cost-volume casts are "at least float32": a
     float64 network (e.g. for gradcheck) computes in float64 throughout."""
-    from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
+    from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
 
     torch.manual_seed(0)
     x = torch.rand(1, 3, 64, 64, dtype=torch.float64)

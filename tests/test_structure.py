@@ -1,5 +1,6 @@
-"""The package's shape, read from its source: imports run one way (DESIGN.md:
-train -> models -> mfdgeo -> mfdgeo.ops -> mfdgeo._C) and mfdgeo has no cycle."""
+"""The package's shape, read from its source: imports run one way
+(docs/design.md: mfdgeo.train -> mfdgeo.models -> mfdgeo's core -> mfdgeo.ops
+-> mfdgeo._C) and the core has no cycle."""
 
 import ast
 from pathlib import Path
@@ -7,9 +8,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MODULES = {
     ".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__"): p
-    for package in ("mfdgeo", "models", "train")
-    for p in sorted((ROOT / package).rglob("*.py"))
+    for p in sorted((ROOT / "mfdgeo").rglob("*.py"))
 }
+
+# The networks and the training wing sit above the core (geometry, losses,
+# masks, metrics, ops).
+WINGS = ("mfdgeo.models", "mfdgeo.train")
 
 
 def imports_of(name: str) -> set[str]:
@@ -35,7 +39,7 @@ def imports_of(name: str) -> set[str]:
 
 
 def test_mfdgeo_has_no_import_cycle():
-    edges = {name: imports_of(name) for name in MODULES if name.startswith("mfdgeo")}
+    edges = {name: imports_of(name) for name in MODULES if not name.startswith(WINGS)}
     state = {}
 
     def visit(node, path):
@@ -54,10 +58,10 @@ def test_mfdgeo_has_no_import_cycle():
 def test_dependencies_run_one_way():
     for name in MODULES:
         deps = imports_of(name)
-        if name.startswith("mfdgeo"):
-            assert not any(d.startswith(("models", "train")) for d in deps), name
-        if name.startswith("models"):
-            assert not any(d.startswith("train") for d in deps), name
+        if not name.startswith(WINGS):
+            assert not any(d.startswith(WINGS) for d in deps), name
+        if name.startswith("mfdgeo.models"):
+            assert not any(d.startswith("mfdgeo.train") for d in deps), name
     # The leaves of mfdgeo.ops: the checks import nothing of the project, the
     # projection helpers only the checks, the reference only leaves.
     assert imports_of("mfdgeo.ops._checks") == set()
@@ -66,6 +70,6 @@ def test_dependencies_run_one_way():
     assert imports_of("mfdgeo.ops.reference") <= leaves
     # Geometry, masks, metrics and the data code never reach mfdgeo.ops.
     pure = ["mfdgeo.geometry", "mfdgeo.masks", "mfdgeo.metrics"]
-    pure += [name for name in MODULES if name.startswith("train.datasets")]
+    pure += [name for name in MODULES if name.startswith("mfdgeo.train.datasets")]
     for name in pure:
         assert not any(d.startswith("mfdgeo.ops") for d in imports_of(name)), name

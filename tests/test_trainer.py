@@ -17,15 +17,15 @@ from pathlib import Path
 import pytest
 import torch
 
-from models import load_manydepth
-from train import checkpoint
-from train.evaluate import data_motion_masks, evaluate, load_test_set, score
-from train.evaluate import main as evaluate_main
-from train.logging import read_metrics
-from train.make_masks import main as make_masks_main
-from train.networks import build_networks, disparity_to_depth
-from train.synthetic import generate
-from train.train import main
+from mfdgeo.models import load_manydepth
+from mfdgeo.train import checkpoint
+from mfdgeo.train.evaluate import data_motion_masks, evaluate, load_test_set, score
+from mfdgeo.train.evaluate import main as evaluate_main
+from mfdgeo.train.logging import read_metrics
+from mfdgeo.train.make_masks import main as make_masks_main
+from mfdgeo.train.networks import build_networks, disparity_to_depth
+from mfdgeo.train.synthetic import generate
+from mfdgeo.train.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
@@ -131,7 +131,7 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3
     validation = [line for line in read_metrics(run / "metrics.jsonl") if "val/abs_rel" in line]
     assert len(validation) == 4 and all(0 < line["val/abs_rel"] < 10 for line in validation)
     assert (run / "resume.pt").is_file() and (run / "opt.json").is_file()
-    # train.evaluate of the saved folder gives the numbers of the trained networks
+    # mfdgeo.train.evaluate of the saved folder gives the numbers of the trained networks
     # themselves (the resume file's states, the tracker's bins), evaluated in memory.
     report = tmp_path / "eval.json"
     mode = ["--eval_teacher"] if recipe == "teacher" else []
@@ -167,7 +167,7 @@ def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, d
     main(args(data, tmp_path, "i", "--recipe", "inconsistent", "--max_steps", "1",
               "--mono_weights_folder", str(teacher_run)))  # fmt: skip
     teacher = checkpoint.load_networks(teacher_run).teacher
-    from train.datasets import KITTIRawDataset
+    from mfdgeo.train.datasets import KITTIRawDataset
 
     lines = data / "splits" / "synthetic" / "train_files.txt"
     dataset = KITTIRawDataset(data, lines, 64, 96, frame_idxs=(0,))
@@ -190,7 +190,7 @@ def test_val_steps_validate_static_and_dynamic_regions_during_an_epoch(tmp_path,
     lines = [line for line in read_metrics(tmp_path / "v") if "val/abs_rel" in line]
     assert [line["step"] for line in lines] == [2, 3]  # every 2 steps, and at the last one
     # The last one is the saved teacher on the first 2 val lines, with the data's motion masks.
-    from train.datasets import KITTIRawDataset
+    from mfdgeo.train.datasets import KITTIRawDataset
 
     teacher = checkpoint.load_networks(tmp_path / "v" / "models" / "weights_0").teacher
     val = KITTIRawDataset(data, data / "splits" / "synthetic" / "val_files.txt", 64, 96,
@@ -235,7 +235,7 @@ def test_freezing_keeps_the_lr_schedule_and_fixes_teacher_pose_and_bins(tmp_path
 
 
 def run_in_subprocess(argv):
-    return subprocess.Popen([sys.executable, "-m", "train.train", *argv], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "mfdgeo.train.train", *argv], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
 
 
@@ -320,7 +320,7 @@ def test_too_small_a_split_is_one_line_before_training(tmp_path, data, capsys):
 def torchrun(data, log_dir, name, port, *extra):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-               "--master_port", str(port), "-m", "train.train",
+               "--master_port", str(port), "-m", "mfdgeo.train.train",
                *args(data, log_dir, name, "--recipe", "manydepth", "--num_epochs", "6",
                      "--save_frequency", "6", "--no_matching_augmentation", *extra)]  # fmt: skip
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)

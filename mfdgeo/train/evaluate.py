@@ -1,19 +1,19 @@
 """Depth evaluation of a weights folder by ManyDepth's protocol:
-`python -m train.evaluate --load_weights_folder DIR [--eval_split eigen] ...`.
+`python -m mfdgeo.train.evaluate --load_weights_folder DIR [--eval_split eigen] ...`.
 
 Reads this project's weights folders and ManyDepth's own, predicts depth for
 every line of ``splits/<eval_split>/test_files.txt`` (under ``--data_path``
 first, else the repository's, ManyDepth's place) at the checkpoint's
 resolution, and prints ManyDepth's table. Ground truth and protocol per split:
 
-- eigen: ``gt_depths.npz`` beside the split file (``train.export_gt``), the
+- eigen: ``gt_depths.npz`` beside the split file (``mfdgeo.train.export_gt``), the
   Garg / Eigen crop, depths in (1e-3, 80), ManyDepth's fixed intrinsics.
 - eigen_benchmark: the same with the improved (dense) ground truth and no
   crop, as ManyDepth (which keeps ground truth beyond 80 m; here it is left
   out, as on every split).
 - cityscapes: ``gt_depths/<index:03d>_depth.npy`` beside the split file (or
   in ``--data_path``), bottom quarter removed, ManyDepth's crop.
-- synthetic: the dense ground truth of ``train.synthetic`` per line, its
+- synthetic: the dense ground truth of ``mfdgeo.train.synthetic`` per line, its
   calibration, no crop.
 
 The multi-frame network is evaluated unless ``--eval_teacher``; as in
@@ -50,12 +50,12 @@ from .datasets.cityscapes import CityscapesEvalDataset, load_cityscapes_gt, load
 from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, load_dense_depth
 from .kitti_format import frame_name
 from .networks import Networks, predict_depth
-from .options import REPOSITORY, OneLineParser, one_line
+from .options import DEFAULT_DATA_PATH, SPLITS_ROOT, OneLineParser, one_line
 
 SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
 CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
 MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0
-PROG = "python -m train.evaluate"
+PROG = "python -m mfdgeo.train.evaluate"
 
 
 class Lazy(Sequence):
@@ -92,7 +92,7 @@ class EvalSet:
 def find_split_folder(data_path, split: str) -> Path:
     """``<data_path>/splits/<split>`` if it has test_files.txt, else the
     repository's ``splits/<split>`` (ManyDepth's place)."""
-    candidates = [Path(data_path) / "splits" / split, REPOSITORY / "splits" / split]
+    candidates = [Path(data_path) / "splits" / split, SPLITS_ROOT / split]
     for folder in candidates:
         if (folder / "test_files.txt").is_file():
             return folder
@@ -109,7 +109,7 @@ def matching_frames(mode: str, source_offset: int) -> list[int]:
 
 def _read_gt_npz(path: Path, count: int) -> np.ndarray:
     if not path.is_file():
-        raise FileNotFoundError(f"missing ground truth {path} (write it with train.export_gt)")
+        raise FileNotFoundError(f"missing ground truth {path} (write it with mfdgeo.train.export_gt)")
     try:
         # KITTI's images differ in size: ManyDepth's file holds an object array.
         data = np.load(path, fix_imports=True, encoding="latin1", allow_pickle=True)["data"]
@@ -360,7 +360,7 @@ def build_parser() -> OneLineParser:
     p = OneLineParser(prog=PROG, description="Evaluate depth by ManyDepth's protocol.")
     add = p.add_argument
     add("--load_weights_folder", required=True, help="this project's or ManyDepth's weights")
-    add("--data_path", default=str(REPOSITORY / "kitti_data"), help="the test data")
+    add("--data_path", default=DEFAULT_DATA_PATH, help="the test data")
     add("--eval_split", default="eigen", choices=SPLITS)
     add("--eval_teacher", action="store_true", help="evaluate the single-frame teacher")
     add("--eval_mono", action="store_true",
@@ -418,7 +418,7 @@ def problems(args) -> list[str]:
             if args.eval_split.startswith("eigen") and not (folder / "gt_depths.npz").is_file():
                 found.append(
                     f"missing ground truth {folder / 'gt_depths.npz'} (write it with "
-                    "train.export_gt)"
+                    "mfdgeo.train.export_gt)"
                 )
     return found
 

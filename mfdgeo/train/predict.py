@@ -1,12 +1,12 @@
 """Depth of your own frames with trained weights: ManyDepth's ``test_simple.py``
 with this project's networks.
 
-    python -m train.predict --target_image_path frame_t.png \\
+    python -m mfdgeo.train.predict --target_image_path frame_t.png \\
         --source_image_path frame_t-1.png --intrinsics_json_path K.json \\
         --model_path log/model/models/weights_19 [--mode multi|mono|teacher] \\
         [--device cpu|cuda] [--output_dir DIR]
 
-``--model_path`` is a weights folder of this project (``train.checkpoint``)
+``--model_path`` is a weights folder of this project (``mfdgeo.train.checkpoint``)
 or of ManyDepth. As in ManyDepth, both frames are resized to the resolution
 the network was trained at (``encoder.pth``'s ``height`` and ``width``),
 here bilinearly with antialiasing, and the intrinsics JSON holds ManyDepth's
@@ -123,7 +123,7 @@ def predict_frames(nets: Networks, target_image, source_image, K_normalized, mod
     """Depth of ``target_image`` at its own size, float32 [H, W] numpy.
 
     Args:
-        nets: networks in eval mode (``train.checkpoint.load_networks``);
+        nets: networks in eval mode (``mfdgeo.train.checkpoint.load_networks``);
             the images go to their device.
         target_image, source_image: paths, PIL images, uint8 [H, W, 3]
             arrays or float [3, H, W] tensors in [0, 1]; the source is the
@@ -173,7 +173,7 @@ def predict_frames(nets: Networks, target_image, source_image, K_normalized, mod
 
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineParser(
-        prog="python -m train.predict",
+        prog="python -m mfdgeo.train.predict",
         description="Depth of your own frames with trained weights (ManyDepth's test_simple).",
     )
     add = parser.add_argument

@@ -1,12 +1,12 @@
 """The paper's four stages in order, then the report:
-``python -m train.pipeline --data_path D --log_dir L --preset {demo,full}``.
+``python -m mfdgeo.train.pipeline --data_path D --log_dir L --preset {demo,full}``.
 
 Stages, each the output folder under ``L`` it finishes::
 
-    data          D (train.synthetic) unless D already holds the synthetic split
+    data          D (mfdgeo.train.synthetic) unless D already holds the synthetic split
     teacher       L/teacher       stage 1: single-frame HRNet-18 teacher + pose net
     inconsistent  L/inconsistent  stage 2: multi-frame network beside the frozen stage-1 teacher
-    masks         L/masks         stage 3: M_i of every training frame (train.make_masks)
+    masks         L/masks         stage 3: M_i of every training frame (mfdgeo.train.make_masks)
     final         L/final         stage 4: Eq. 17 with the stage-3 masks
     (--preset full only, the ablation from the same stages 1-3)
     baseline      L/baseline      final without M_i and M_r
@@ -24,7 +24,7 @@ A stage is finished when ``L/<stage>/.complete`` exists and was written with
 the same schedule and from the same inputs (the markers of the stages it
 reads); a finished stage is skipped. A stage that was interrupted resumes
 (``--resume`` for a training stage with a resume file short of its steps;
-``train.make_masks`` skips the drives it finished); its time counts the
+``mfdgeo.train.make_masks`` skips the drives it finished); its time counts the
 earlier attempt up to its last save. A stage made from an input stage that
 was redone, or whose marker is gone although it had ended, starts again from
 an empty folder: delete ``L/<stage>/.complete`` to redo a stage, and the
@@ -156,7 +156,7 @@ def network_label(key: str) -> str:
 
 DEMO_NOTE = (
     "The demo is a short run at a small size: its numbers show that the pipeline works, not the "
-    "paper's results. `make reproduce` (python -m train.pipeline --preset full --data_path "
+    "paper's results. `make reproduce` (python -m mfdgeo.train.pipeline --preset full --data_path "
     "data/full --log_dir runs/full) trains longer and adds the ablation (the Table-4 analogue)."
 )
 
@@ -281,7 +281,7 @@ def weights_folder(run_dir) -> Path:
 
 
 def train_argv(stage: str, schedule: dict, data_path, log_dir, system: dict) -> list[str]:
-    """The ``python -m train.train`` command line of a training stage."""
+    """The ``python -m mfdgeo.train.train`` command line of a training stage."""
     log_dir = Path(log_dir)
     s = schedule
     argv = [
@@ -395,7 +395,7 @@ def _resume_step(run_dir: Path) -> int | None:
 
 def ensure_data(data_path, log_dir, preset: dict) -> dict:
     """Generates the synthetic data unless ``data_path`` holds its split
-    (train.synthetic resumes an interrupted generation); returns the data
+    (mfdgeo.train.synthetic resumes an interrupted generation); returns the data
     record ``L/data.json`` keeps (its seconds are those of the generation)."""
     data_path, log_dir = Path(data_path), Path(log_dir)
     record_path = log_dir / "data.json"
@@ -476,14 +476,14 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
                                    "previous_seconds": previous_seconds})  # fmt: skip
     if stage == "masks":
         argv = masks_argv(schedule, data_path, log_dir, system)
-        print(f"-> {stage}: python -m train.make_masks {' '.join(argv)}")
+        print(f"-> {stage}: python -m mfdgeo.train.make_masks {' '.join(argv)}")
         start = time.perf_counter()
         make_masks.main(argv)
     else:
         argv = train_argv(stage, schedule, data_path, log_dir, system)
         if resume:
             argv.append("--resume")
-        print(f"-> {stage}: python -m train.train {' '.join(argv)}")
+        print(f"-> {stage}: python -m mfdgeo.train.train {' '.join(argv)}")
         start = time.perf_counter()
         train_main(argv)
     seconds = previous_seconds + time.perf_counter() - start
@@ -508,7 +508,7 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
 
 
 def evaluate_stage(log_dir, data_path, stage: str, mode: str, test_sets: dict, device) -> dict:
-    """``train.evaluate.evaluate`` of a stage's last weights folder on the
+    """``mfdgeo.train.evaluate.evaluate`` of a stage's last weights folder on the
     test split (``test_sets`` caches one per resolution)."""
     nets = checkpoint.load_networks(weights_folder(Path(log_dir) / stage), device)
     key = (nets.height, nets.width)
@@ -963,7 +963,7 @@ def default_threads() -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m train.pipeline",
+        prog="python -m mfdgeo.train.pipeline",
         description="The paper's four stages (and, with --preset full, the ablation), then "
         "the report.",
     )

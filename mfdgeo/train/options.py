@@ -1,4 +1,4 @@
-"""Options of ``python -m train.train``: ManyDepth's names and defaults where
+"""Options of ``python -m mfdgeo.train.train``: ManyDepth's names and defaults where
 ManyDepth has the option, this project's additions beside them, and the
 recipes (``--recipe``), which are named presets of the options.
 
@@ -15,7 +15,10 @@ from pathlib import Path
 
 import torch
 
-REPOSITORY = Path(__file__).resolve().parents[1]
+# Relative to the working directory, as ManyDepth runs from its clone: its
+# `splits/` and `kitti_data/`. Never the installed package's folder.
+SPLITS_ROOT = Path("splits")
+DEFAULT_DATA_PATH = "kitti_data"
 DATASETS = ("kitti", "cityscapes_preprocessed", "synthetic")
 TEACHERS = ("hrnet18", "resnet18")
 MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth")
@@ -74,12 +77,12 @@ def one_line(error: Exception) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
-        prog="python -m train.train",
+        prog="python -m mfdgeo.train.train",
         description="Train a stage of the paper's method (or ManyDepth's recipe).",
     )
     add = p.add_argument
     # Paths (ManyDepth's).
-    add("--data_path", default=str(REPOSITORY / "kitti_data"), help="the training data")
+    add("--data_path", default=DEFAULT_DATA_PATH, help="the training data")
     add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
     add("--model_name", default="mdp", help="the run's folder under --log_dir")
     add("--split", default="eigen_zhou", help="split files: <data_path>/splits/<split>/ or "
@@ -158,7 +161,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also validate every N steps (learning curves)")  # fmt: skip
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
     add("--inconsistency_masks", default=None,
-        help="stage 3's masks M_i (train.make_masks --out), for --recipe final")  # fmt: skip
+        help="stage 3's masks M_i (mfdgeo.train.make_masks --out), for --recipe final")  # fmt: skip
     add("--no_inconsistency_mask", action="store_true",
         help="final recipe without M_i (the ablation's baseline)")  # fmt: skip
     add("--no_robust_mask", action="store_true",
@@ -233,7 +236,7 @@ def split_folder(opt: argparse.Namespace) -> Path | None:
     """Where the split files are: ``<data_path>/splits/<split>/`` (the
     synthetic generator writes them there) before the repository's
     ``splits/<split>/`` (ManyDepth's place); None when neither has them."""
-    for root in (Path(opt.data_path) / "splits", REPOSITORY / "splits"):
+    for root in (Path(opt.data_path) / "splits", SPLITS_ROOT):
         if (root / opt.split / SPLIT_FILES[0]).is_file():
             return root / opt.split
     return None
@@ -328,7 +331,7 @@ def problems(opt: argparse.Namespace) -> list[str]:
             found.append(
                 f"--split {opt.split}: no {SPLIT_FILES[0]} in "
                 f"{Path(opt.data_path) / 'splits' / opt.split} or "
-                f"{REPOSITORY / 'splits' / opt.split}"
+                f"{SPLITS_ROOT / opt.split}"
             )
         else:
             found += [

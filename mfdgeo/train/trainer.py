@@ -4,7 +4,7 @@ optimiser, checkpoints, resume, distributed data parallelism and logging.
 What a step computes is ManyDepth's (see DESIGN.md, Training): loss poses
 from the colour-augmented frames, the cost volume's poses from a second pose
 pass without gradients, per-sample matching augmentation, the teacher's depth
-for the adaptive depth range, and the recipe's loss (``train.objectives``).
+for the adaptive depth range, and the recipe's loss (``mfdgeo.train.objectives``).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import write_text_atomic
-from models import use_bfloat16
+from mfdgeo.models import use_bfloat16
 
 from . import checkpoint
 from .datasets import CityscapesTripletDataset, KITTIRawDataset, read_split
@@ -208,7 +208,7 @@ class Trainer:
             if missing:
                 raise ValueError(
                     f"--inconsistency_masks {opt.inconsistency_masks}: no mask for {len(missing)} "
-                    f"of {len(keys)} training frames, e.g. {missing[0]} (run train.make_masks "
+                    f"of {len(keys)} training frames, e.g. {missing[0]} (run mfdgeo.train.make_masks "
                     "on this split)"
                 )
         frames = sorted(set(opt.frame_ids) | set(self.matching_ids), reverse=True)

@@ -1,5 +1,5 @@
 """Synthetic dynamic driving sequences with exact ground truth, written in the
-KITTI raw layout: `python -m train.synthetic --out DIR`.
+KITTI raw layout: `python -m mfdgeo.train.synthetic --out DIR`.
 
 Scenes are ray cast analytically (no external renderer): a road 1.65 m
 below the camera, building facades on both sides, parked cars (boxes) and
@@ -574,7 +574,7 @@ def generate(
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(
-        prog="python -m train.synthetic", description=__doc__.split("\n\n")[0].replace("\n", " ")
+        prog="python -m mfdgeo.train.synthetic", description=__doc__.split("\n\n")[0].replace("\n", " ")
     )
     parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
     parser.add_argument("--sequences", type=int, default=3)

@@ -3,7 +3,7 @@ car each pixel shows (``instance_mask/image_02``), what kind of car it is and
 how it moves (``objects.json``), and mask quality pooled over frames, by
 kind of motion.
 
-Kinds (train.synthetic): ``same_direction``, ``oncoming``, ``crossing`` move;
+Kinds (mfdgeo.train.synthetic): ``same_direction``, ``oncoming``, ``crossing`` move;
 ``parked`` cars and everything else are static.
 """
 

@@ -1,4 +1,4 @@
-"""Ground truth of a test split: `python -m train.export_gt --data_path DIR --split NAME`.
+"""Ground truth of a test split: `python -m mfdgeo.train.export_gt --data_path DIR --split NAME`.
 
 Writes `splits/NAME/gt_depths.npz` (key "data", one [H, W] map per test line)
 computed from the velodyne points exactly as Monodepth2's export_gt_depth.py,

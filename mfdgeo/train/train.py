@@ -1,6 +1,6 @@
-"""``python -m train.train``: trains one stage of the paper's method (or
-ManyDepth's recipe); ``torchrun --nproc_per_node N -m train.train ...`` for
-data parallelism. See ``train/options.py`` for the options."""
+"""``python -m mfdgeo.train.train``: trains one stage of the paper's method (or
+ManyDepth's recipe); ``torchrun --nproc_per_node N -m mfdgeo.train.train ...`` for
+data parallelism. See ``mfdgeo/train/options.py`` for the options."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ def main(argv=None) -> dict:
         trainer = Trainer(opt)
     except (FileNotFoundError, ValueError) as error:
         # Data or weights that do not fit: one line, before any training.
-        print(f"python -m train.train: error: {error}", file=sys.stderr)
+        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     return trainer.train()
 

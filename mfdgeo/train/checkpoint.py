@@ -22,7 +22,7 @@ from pathlib import Path
 import torch
 
 from mfdgeo.io import save_atomic, write_text_atomic
-from models import load_manydepth, save_manydepth
+from mfdgeo.models import load_manydepth, save_manydepth
 
 from .networks import Networks, architecture, build_networks
 
@@ -115,7 +115,7 @@ def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> di
 
 def load_networks(folder, device="cpu") -> Networks:
     """The networks of a weights folder, in eval mode: this project's folders
-    (read by their ``opt.json``) and ManyDepth's (``models.load_manydepth``,
+    (read by their ``opt.json``) and ManyDepth's (``mfdgeo.models.load_manydepth``,
     with ManyDepth's matching rules)."""
     folder = Path(folder)
     if not folder.is_dir():

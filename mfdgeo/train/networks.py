@@ -1,5 +1,5 @@
 """The networks of a run, built from its options, and depth inference with
-them: shared by the trainer, ``train.evaluate``, ``train.predict`` and the
+them: shared by the trainer, ``mfdgeo.train.evaluate``, ``mfdgeo.train.predict`` and the
 mask generation, so that all of them compute depth the same way."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from mfdgeo.geometry import disp_to_depth
-from models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
+from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
 
 # Options that fix the architecture: opt.json keeps them, loading rebuilds from them.
 ARCHITECTURE = (

@@ -1,6 +1,6 @@
 """Stage 3 of the paper: the depth inconsistency masks M_i of every training
 frame, stored at 1 bit per pixel:
-`python -m train.make_masks --teacher_folder T --inconsistent_folder I --data_path D
+`python -m mfdgeo.train.make_masks --teacher_folder T --inconsistent_folder I --data_path D
 --split S --out DIR`.
 
 For each line of ``<split>/train_files.txt`` (``<data_path>/splits/<split>/``
@@ -72,9 +72,9 @@ from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, read_split
 from .kitti_format import frame_name
 from .motion_truth import PooledQuality, has_instances, kind_map
 from .networks import Networks, predict_depth
-from .options import REPOSITORY, OneLineParser, one_line, split_folder
+from .options import DEFAULT_DATA_PATH, SPLITS_ROOT, OneLineParser, one_line, split_folder
 
-PROG = "python -m train.make_masks"
+PROG = "python -m mfdgeo.train.make_masks"
 SUMMARY, QUALITY = "masks.json", "mask_quality.json"
 MANYDEPTH_DIR, SEQUENCES_DIR = "manydepth", "sequences"
 # masks.json entries that must match for a rerun to reuse a folder's masks.
@@ -308,7 +308,7 @@ def measure_quality(out_dir, data_path, entries, truth_paths, height: int, width
     (``mask_quality``) and overall, pooled over all pixels of all frames
     (true / false positives and false negatives summed, then the scores),
     with ``by_kind`` of motion where the data has instance masks
-    (train.motion_truth.PooledQuality)."""
+    (mfdgeo.train.motion_truth.PooledQuality)."""
     mi_store = MaskStore(out_dir)
     md_store = {}
     totals = {"mi": PooledQuality(), "manydepth": PooledQuality()}
@@ -583,7 +583,7 @@ def build_parser() -> OneLineParser:
         required=True,
         help="weights of the stage-2 inconsistent run (D_i, with its pose net)",
     )
-    add("--data_path", default=str(REPOSITORY / "kitti_data"), help="the training data")
+    add("--data_path", default=DEFAULT_DATA_PATH, help="the training data")
     add(
         "--split",
         default="eigen_zhou",
@@ -647,7 +647,7 @@ def problems(args) -> list[str]:
         found.append(
             f"--split {args.split}: no train_files.txt in "
             f"{Path(args.data_path) / 'splits' / args.split} or "
-            f"{REPOSITORY / 'splits' / args.split}"
+            f"{SPLITS_ROOT / args.split}"
         )
     return found
 

@@ -1,1 +1,0 @@
-"""Datasets, training, evaluation and command-line entry points (`python -m train.<name>`)."""
