@@ -131,25 +131,42 @@ def intrinsics_pyramid(K_normalized: torch.Tensor, width: int, height: int, num_
     return out
 
 
-def depth_bins(min_depth: float, max_depth: float, num_bins: int = 96, mode: str = "linear"):
-    """[num_bins] depth hypotheses from ``min_depth`` to ``max_depth``.
+BINNINGS = ("linear", "inverse")
+
+
+def depth_bins(min_depth, max_depth, num_bins: int = 96, mode: str = "linear", *, like=None):
+    """Depth hypotheses from ``min_depth`` to ``max_depth``, ascending.
 
     ``"linear"`` (the paper's Eq. 6, ``d_i = d_min + i (d_max - d_min) / (D - 1)``;
-    ManyDepth's default) spaces depths evenly;
-    ``"inverse"`` spaces inverse depths evenly (ManyDepth's option), denser
-    near the camera. Both are increasing.
+    ManyDepth's default) spaces depths evenly; ``"inverse"`` spaces inverse
+    depths evenly from 1 / d_max to 1 / d_min (ManyDepth's
+    ``--depth_binning inverse``), denser near the camera: a plane sweep's
+    image motion is linear in 1 / depth, so a far maximum costs few bins.
+
+    ``min_depth`` and ``max_depth`` are numbers or tensors (0-d, or [B]: one
+    range per image); numbers are checked (0 < min < max), tensors are not
+    (a check would synchronise with the GPU). Computed in ``like``'s dtype
+    and on its device (default: torch's default dtype, CPU). Returns
+    [num_bins], or [B, num_bins] when a range is [B].
     """
-    if not 0 < min_depth < max_depth:
-        raise ValueError(
-            f"depth_bins: need 0 < min_depth < max_depth, got {min_depth!r} and {max_depth!r}"
-        )
+    if not torch.is_tensor(min_depth) and not torch.is_tensor(max_depth):
+        if not 0 < min_depth < max_depth:
+            raise ValueError(
+                f"depth_bins: need 0 < min_depth < max_depth, got {min_depth!r} and {max_depth!r}"
+            )
     if num_bins < 1:
         raise ValueError(f"depth_bins: argument 'num_bins' must be >= 1, got {num_bins!r}")
+    if mode not in BINNINGS:
+        raise ValueError(f"depth_bins: argument 'mode' must be one of {BINNINGS}, got {mode!r}")
+    dtype = torch.get_default_dtype() if like is None else like.dtype
+    device = None if like is None else like.device
+    lo, hi = (torch.as_tensor(d, dtype=dtype, device=device) for d in (min_depth, max_depth))
+    if lo.dim() or hi.dim():  # per image: [B, 1] against the [D] steps
+        lo, hi = lo.reshape(-1, 1), hi.reshape(-1, 1)
+    steps = torch.linspace(0, 1, num_bins, dtype=dtype, device=device)
     if mode == "linear":
-        return torch.linspace(min_depth, max_depth, num_bins)
-    if mode == "inverse":
-        return 1 / torch.linspace(1 / max_depth, 1 / min_depth, num_bins).flip(0)
-    raise ValueError(f"depth_bins: argument 'mode' must be 'linear' or 'inverse', got {mode!r}")
+        return lo + (hi - lo) * steps
+    return 1 / (1 / hi + (1 / lo - 1 / hi) * steps.flip(0))
 
 
 def _default_all_reduce(stats: torch.Tensor):

@@ -130,22 +130,33 @@ def smoothness_term(disp, image, scale: int, weight: float = SMOOTHNESS_WEIGHT) 
     return weight * smoothness_loss(disp, image) / (2**scale)
 
 
-def distillation_loss(depth, teacher_depth, inconsistency_mask) -> torch.Tensor:
-    """L_c = mean(M_i |D_t - D_t,s|) (paper Eq. 14): the student's depth pulled
-    towards the teacher's in the dynamic regions M_i. The teacher is a
+def distillation_loss(depth, teacher_depth, mask) -> torch.Tensor:
+    """L_c = mean(M |D_t - D_t,s|) (paper Eq. 14 with M = M_i): the student's
+    depth pulled towards the teacher's where ``mask`` holds. The teacher is a
     target, never trained by this loss (detached). The paper writes a sum;
     like ManyDepth it is averaged over all pixels here, so that its weight
-    does not depend on the image size. All [B, 1, H, W]."""
-    weight = inconsistency_mask.to(depth.dtype)
-    return (weight * (depth - teacher_depth.detach()).abs()).mean()
+    does not depend on the image size. depth, teacher_depth [B, 1, H, W];
+    mask bool of their shape or broadcastable to it ([B, 1, 1, 1]: whole
+    samples). The recipes' other distillations (ManyDepth's, stage 2's
+    augmented samples, Eq. 16) are this loss with another mask."""
+    gap = (depth - teacher_depth.detach()).abs()
+    return (mask.to(gap.dtype) * gap).mean()
 
 
-def robust_distillation_loss(depth, teacher_depth, robust_mask, inconsistency_mask) -> torch.Tensor:
+def robust_distillation_loss(
+    depth, teacher_depth, robust_mask, inconsistency_mask, augmented=None
+) -> torch.Tensor:
     """L_c for augmented samples (paper Eq. 16): mean((M_r and not M_i) |D_t - D_t,s|),
     distilling only where the teacher reconstructs better (M_r) outside the
-    dynamic regions. Teacher detached. All [B, 1, H, W]."""
-    weight = (robust_mask & ~inconsistency_mask).to(depth.dtype)
-    return (weight * (depth - teacher_depth.detach()).abs()).mean()
+    dynamic regions. Teacher detached. Maps [B, 1, H, W], masks bool.
+
+    ``augmented`` [B] bool: the final recipe's L_c of a batch mixing both
+    kinds, one mean over all its pixels: Eq. 16's mask for the augmented
+    samples, Eq. 14's M_i for the others. None: every sample is augmented."""
+    weight = robust_mask & ~inconsistency_mask
+    if augmented is not None:
+        weight = torch.where(augmented.reshape(-1, 1, 1, 1), weight, inconsistency_mask)
+    return distillation_loss(depth, teacher_depth, weight)
 
 
 TERM_NAMES = (
@@ -204,15 +215,10 @@ def _loss_terms(
     valid,
     teacher_valid,
     smoothness_weight,
-    like=None,
+    like,
 ) -> dict:
     """The five terms of :func:`total_loss`, not detached; None where absent.
-    Numbers become tensors of ``like``'s dtype and device (default: the
-    first tensor given)."""
-    if like is None:
-        like = _reference_tensor(
-            where, (photometric, teacher_photometric, smoothness, teacher_smoothness, distillation)
-        )
+    Numbers become tensors of ``like``'s dtype and device."""
     # Photometric maps and masks share one shape, that of the first map given.
     shape = next((m.shape for m in (photometric, teacher_photometric) if m is not None), None)
     for name, value in (
@@ -285,25 +291,24 @@ def total_loss(
             by automasking; the photometric terms are masked means over
             ``valid and not M_i`` (plain means when both are None).
 
+    Computed by :func:`multi_scale_total`, the recipes' loss, with this one
+    scale: numbers take the dtype and device of the first tensor in the
+    order of :data:`SCALE_KEYS`.
+
     Returns:
         (total, terms): the 0-d loss and a dict of its five terms
         (:data:`TERM_NAMES`), 0-d, detached, for logging; absent terms are 0.
     """
-    terms = _loss_terms(
-        "total_loss",
-        photometric,
-        smoothness,
-        teacher_photometric,
-        teacher_smoothness,
-        distillation,
-        inconsistency_mask,
-        valid,
-        teacher_valid,
-        smoothness_weight,
+    entry = dict(
+        photometric=photometric,
+        valid=valid,
+        smoothness=smoothness,
+        distillation=distillation,
+        teacher_photometric=teacher_photometric,
+        teacher_valid=teacher_valid,
+        teacher_smoothness=teacher_smoothness,
     )
-    present = [value for value in terms.values() if value is not None]
-    total = sum(present[1:], present[0])
-    return total, _detached_terms(terms, total)
+    return _multi_scale_total("total_loss", [entry], inconsistency_mask, smoothness_weight)
 
 
 SCALE_KEYS = (
@@ -370,7 +375,11 @@ def multi_scale_total(
         each averaged over the scales where present, 0-d, detached, for
         logging (0 where absent at every scale).
     """
-    where = "multi_scale_total"
+    return _multi_scale_total("multi_scale_total", per_scale, inconsistency_mask, smoothness_weight)
+
+
+def _multi_scale_total(where, per_scale, inconsistency_mask, smoothness_weight):
+    """:func:`multi_scale_total`, its errors naming ``where``."""
     if len(per_scale) == 0:
         raise ValueError(f"{where}: argument 'per_scale' must hold at least one scale, got 0")
     for scale, entry in enumerate(per_scale):

@@ -7,34 +7,20 @@ import torch
 from torch import nn
 
 import mfdgeo.ops as ops
-from mfdgeo.geometry import scale_intrinsics
+from mfdgeo.geometry import BINNINGS, depth_bins, scale_intrinsics
 
 from .decoders import DepthDecoder
 from .fusion import F12_CHANNELS, F32_CHANNELS, MultiScaleFusion
 from .layers import at_least_float32, bfloat16_region, check_size
 from .resnet import ResNet18Encoder
 
-BINNINGS = ("linear", "inverse")
-
 
 def cost_volume_bins(
     min_depth, max_depth, num_bins: int, batch: int, like: torch.Tensor, mode: str = "linear"
 ) -> torch.Tensor:
-    """[B, D] ascending depth bins from floats or [B] tensors: ``"linear"``,
-    ``min + i (max - min) / (D - 1)`` (the paper's Eq. 6), or ``"inverse"``,
-    uniform in 1 / depth from 1 / max to 1 / min (ManyDepth's
-    ``--depth_binning inverse``; a plane sweep's image motion is linear in
-    1 / depth, so a far maximum costs few bins)."""
-    lo = torch.as_tensor(min_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
-    hi = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device).reshape(-1, 1)
-    steps = torch.linspace(0, 1, num_bins, dtype=like.dtype, device=like.device)
-    if mode == "linear":
-        bins = lo + (hi - lo) * steps
-    elif mode == "inverse":
-        bins = 1 / (1 / hi + (1 / lo - 1 / hi) * steps.flip(0))
-    else:
-        raise ValueError(f"cost_volume_bins: 'mode' must be one of {BINNINGS}, got {mode!r}")
-    return bins.expand(batch, num_bins)
+    """[B, D] bins of :func:`mfdgeo.geometry.depth_bins` (Eq. 6, or inverse)
+    in ``like``'s dtype and device, from floats or [B] tensors."""
+    return depth_bins(min_depth, max_depth, num_bins, mode, like=like).expand(batch, num_bins)
 
 
 class MultiFrameDepthNet(nn.Module):
@@ -62,7 +48,7 @@ class MultiFrameDepthNet(nn.Module):
         matching: ``"mfdgeo"`` (the project's rules) or ``"manydepth"``
             (ManyDepth's ``match_features``, to reproduce its checkpoints):
             ``rules`` of :func:`mfdgeo.ops.cost_volume`.
-        binning: ``"linear"`` (Eq. 6) or ``"inverse"`` bins (:func:`cost_volume_bins`).
+        binning: ``"linear"`` (Eq. 6) or ``"inverse"`` bins (:func:`mfdgeo.geometry.depth_bins`).
         max_bin_scale: the farthest bin is ``max_bin_scale * max_depth``, so
             that a cost volume whose range follows a teacher's depth can still
             say "much farther than the teacher thinks" (cars driving with the

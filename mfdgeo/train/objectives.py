@@ -18,10 +18,12 @@ import mfdgeo.ops as ops
 from mfdgeo.losses import (
     automask_manydepth,
     automask_monodepth2,
+    distillation_loss,
     identity_reprojection,
     min_reprojection,
     multi_scale_total,
     reprojection_error,
+    robust_distillation_loss,
     smoothness_loss,
 )
 from mfdgeo.masks import manydepth_consistency_mask, robust_mask
@@ -105,8 +107,8 @@ def teacher_terms(out: StepOutputs, scale: int, monodepth2: bool) -> dict:
 def _teacher_target(out: StepOutputs, scale: int) -> torch.Tensor:
     """The distillation target at a student scale: the teacher's depth at
     that scale where it has one (ResNet-18, ManyDepth), else its full-resolution
-    depth (the single-scale HRNet teacher)."""
-    return out.teacher_depths.get(scale, out.teacher_depths[0]).detach()
+    depth (the single-scale HRNet teacher). The losses detach it."""
+    return out.teacher_depths.get(scale, out.teacher_depths[0])
 
 
 def _student_errors(out: StepOutputs, scale: int):
@@ -154,10 +156,9 @@ def manydepth_objective(out: StepOutputs):
         photometric, automask = _student_errors(out, scale)
         valid = consistent & normal
         valid = valid if automask is None else valid & automask
-        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), ~valid)
         entries.append({
-            "photometric": photometric, "valid": valid,
-            "distillation": ((~valid).to(gap.dtype) * gap).mean(),
+            "photometric": photometric, "valid": valid, "distillation": distillation,
             "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
         })  # fmt: skip
     total, terms = multi_scale_total(
@@ -180,10 +181,9 @@ def inconsistent_objective(out: StepOutputs):
         photometric, automask = _student_errors(out, scale)
         valid = ~augmented.expand_as(photometric)
         valid = valid if automask is None else valid & automask
-        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), augmented)
         entries.append({
-            "photometric": photometric, "valid": valid,
-            "distillation": (augmented.to(gap.dtype) * gap).mean(),
+            "photometric": photometric, "valid": valid, "distillation": distillation,
             "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
         })  # fmt: skip
     total, terms = multi_scale_total(
@@ -199,7 +199,8 @@ def final_objective(out: StepOutputs):
     L_c distils the student towards the (detached) teacher: for normal
     samples in the dynamic regions M_i (Eq. 14); for augmented samples, whose
     cost volume is empty or static, where the teacher reconstructs better,
-    M_r = [L_ph,s < L_ph], outside M_i (Eq. 16). M_r compares the two
+    M_r = [L_ph,s < L_ph], outside M_i (Eq. 16); both in one mean over the
+    batch (:func:`mfdgeo.losses.robust_distillation_loss`). M_r compares the two
     networks' full-resolution errors of scale 0 and serves every scale.
     Augmented samples get no multi-frame photometric loss (as in ManyDepth).
     No M_i (``inconsistency_mask`` None, the ablation) masks nothing and
@@ -225,11 +226,11 @@ def final_objective(out: StepOutputs):
                 reliable = robust_mask(teacher, photometric)
         valid = normal.expand_as(photometric)
         valid = valid if automask is None else valid & automask
-        weight = torch.where(normal, dynamic, reliable & ~dynamic)
-        gap = (out.depths[scale] - _teacher_target(out, scale)).abs()
+        distillation = robust_distillation_loss(
+            out.depths[scale], _teacher_target(out, scale), reliable, dynamic, out.augmented
+        )
         entries[scale].update({
-            "photometric": photometric, "valid": valid,
-            "distillation": (weight.to(gap.dtype) * gap).mean(),
+            "photometric": photometric, "valid": valid, "distillation": distillation,
             "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
         })  # fmt: skip
     total, terms = multi_scale_total(
