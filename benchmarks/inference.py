@@ -75,7 +75,7 @@ def worker(args) -> dict:
     K = torch.tensor([[[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1.0]]])
     backend = mfdgeo.ops.use_backend("reference") if args.worker_mode == "manydepth-style" \
         else contextlib.nullcontext()  # fmt: skip
-    mode = "mono" if args.worker_mode == "teacher" else "multi"
+    mode = "teacher" if args.worker_mode == "teacher" else "multi_frame"
 
     def call():
         return predict_depth(nets, target, K, {-1: previous}, mode=mode)["depth"]

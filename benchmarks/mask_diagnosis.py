@@ -3,7 +3,7 @@ trained networks, against the data's ground-truth motion masks.
 
 For every ``--every``-th line of the training split, D_c is the teacher's
 depth (stage 1) and D_i the multi-frame network's (stage 2, matching frame
--1), as ``mfdgeo.train.make_masks`` computes them. Reported over all those frames:
+-1), as stage 3 (``mfdgeo.train.inconsistency``) computes them. Reported over all those frames:
 the share of moving and of static pixels in M_o (over-estimated), M_u
 (under-estimated), M_g (near the ground) and M_i, and the quantiles of the
 median-aligned ratio D_i* / D_c on moving pixels. M_o needs a ratio above
@@ -30,9 +30,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
 from mfdgeo.train import checkpoint  # noqa: E402
-from mfdgeo.train.datasets import KITTIRawDataset  # noqa: E402
-from mfdgeo.train.evaluate import data_motion_masks  # noqa: E402
-from mfdgeo.train.make_masks import predict_mask_inputs as predict_masks_inputs  # noqa: E402
+from mfdgeo.train.data import build_dataset, data_motion_masks  # noqa: E402
+from mfdgeo.train.inconsistency import mask_inputs  # noqa: E402
+from mfdgeo.train.networks import iter_depth  # noqa: E402
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -45,18 +45,20 @@ def diagnose(teacher_folder, inconsistent_folder, data_path, split="synthetic", 
     inconsistent = checkpoint.load_networks(inconsistent_folder)
     h, w = inconsistent.height, inconsistent.width
     lines = Path(data_path) / "splits" / split / "train_files.txt"
-    dataset = KITTIRawDataset(data_path, lines, h, w, frame_idxs=(0, -1), num_scales=1,
-                              img_ext=".png", intrinsics="calibration")  # fmt: skip
+    dataset = build_dataset("synthetic", data_path, lines, h, w, frames=(0, -1), num_scales=1)
     motion = data_motion_masks(data_path, dataset.entries)
     if motion is None:
         raise FileNotFoundError(f"{data_path} has no dynamic_mask folders (ground-truth motion)")
     counts = {part: [0, 0] for part in PARTS}  # [moving, static] pixels in the part
     pixels, ratios, frames = [0, 0], [], 0
-    for index in range(0, len(dataset), every):
-        sample = dataset[index]
-        batch = {key: sample[key][None] for key in (("color", 0, 0), ("color", -1, 0), ("K", 0))}
-        # D_c and D_i exactly as mfdgeo.train.make_masks predicts them
-        d_c, d_i, _, K = predict_masks_inputs(teacher, inconsistent, batch, "cpu", (h, w))
+    indices = range(0, len(dataset), every)
+    samples = (dataset[index] for index in indices)
+    keys = (("color", 0, 0), ("color", -1, 0), ("K", 0))
+    batches = ({key: sample[key][None] for key in keys} for sample in samples)
+    predicted = iter_depth(inconsistent, batches, device="cpu")
+    for index, (batch, multi) in zip(indices, predicted, strict=True):
+        # D_c and D_i exactly as stage 3 predicts them
+        d_c, d_i, _, K = mask_inputs(teacher, batch, multi, device="cpu")
         masks = depth_inconsistency_mask(d_i, d_c, K, alpha, beta)
         moving = torch.from_numpy(np.asarray(motion[index])).float()[None, None]
         moving = F.interpolate(moving, size=(h, w), mode="nearest")[0, 0].bool()

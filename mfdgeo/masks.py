@@ -1,6 +1,7 @@
 """Masks of the paper (Sec. 3.3.2 and 3.4): the depth inconsistency mask with
 its ground-plane test, the robust distillation mask, ManyDepth's consistency
-mask for comparison, compact storage, and mask quality.
+mask for comparison, and mask quality (their storage:
+``mfdgeo.train.mask_store``).
 
 Shapes: depth maps [B, 1, H, W], masks bool [B, 1, H, W], intrinsics [B, 3, 3]
 (or [3, 3], or 4 x 4 with the top-left 3 x 3 used). Camera frame: x right,
@@ -12,11 +13,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from .geometry import camera_rays
-from .io import write_atomic
 
 ALIGNMENTS = ("mode", "median")
 
@@ -322,79 +321,3 @@ def mask_quality(predicted: torch.Tensor, truth: torch.Tensor) -> dict:
         "recall": tp / (tp + fn) if tp + fn else 1.0,
         "iou": tp / (tp + fp + fn) if tp + fp + fn else 1.0,
     }
-
-
-# --- compact storage: the paper names mask storage as its limitation -------
-
-SIDES = ("l", "r")  # ManyDepth's split files: l = image_02, r = image_03
-
-
-def _mask_key(key, name: str) -> tuple[str, str, int]:
-    """(folder, side, frame) checked and normalised; ValueError naming ``name``."""
-    try:
-        folder, side, frame = key
-        frame = int(frame) if isinstance(frame, np.integer) else frame
-        ok = isinstance(folder, str) and side in SIDES and type(frame) is int
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(
-            f"{name} must be a (folder: str, side: 'l' | 'r', frame: int) tuple, got {key!r}"
-        )
-    return folder, side, frame
-
-
-def save_packed_masks(path, masks, keys) -> None:
-    """Writes bool masks to ``path`` (.npz) at 1 bit per pixel: masks
-    [N, H, W] (or [N, 1, H, W]), ``keys`` N distinct (folder, side, frame)
-    tuples as in ManyDepth's split files (side 'l' or 'r'), so that both
-    cameras of a drive share one file. The file holds only numeric and
-    unicode arrays (no pickle); it appears under its name only when complete."""
-    masks = torch.as_tensor(masks).bool()
-    if masks.dim() == 4 and masks.shape[1] == 1:
-        masks = masks[:, 0]
-    keys = [_mask_key(k, f"save_packed_masks: 'keys'[{i}]") for i, k in enumerate(keys)]
-    if masks.dim() != 3 or masks.shape[0] != len(keys):
-        raise ValueError(
-            f"save_packed_masks: 'masks' must be [N, H, W] with N = len(keys) = "
-            f"{len(keys)}, got {list(masks.shape)}"
-        )
-    if len(set(keys)) != len(keys):
-        raise ValueError("save_packed_masks: 'keys' must be distinct, got repeated keys")
-    N, H, W = masks.shape
-    bits = np.packbits(masks.reshape(N, H * W).cpu().numpy(), axis=1)
-    folders, sides, frames = zip(*keys, strict=True) if keys else ((), (), ())
-    arrays = {
-        "bits": bits, "shape": np.array([H, W]), "folders": np.array(folders, dtype=str),
-        "sides": np.array(sides, dtype=str), "frames": np.array(frames, dtype=np.int64),
-    }  # fmt: skip
-    write_atomic(path, lambda handle: np.savez_compressed(handle, **arrays))
-
-
-class PackedMasks:
-    """Masks written by :func:`save_packed_masks`: ``masks[folder, side,
-    frame]`` is a bool [H, W] tensor, unpacked on access; ``keys()`` lists
-    the (folder, side, frame) tuples in file order."""
-
-    def __init__(self, path):
-        with np.load(path, allow_pickle=False) as data:
-            self._bits = data["bits"]
-            self.height, self.width = (int(x) for x in data["shape"])
-            keys = zip(data["folders"], data["sides"], data["frames"], strict=True)
-            self._index = {(str(f), str(s), int(k)): i for i, (f, s, k) in enumerate(keys)}
-
-    def keys(self) -> list[tuple[str, str, int]]:
-        return list(self._index)
-
-    def __len__(self) -> int:
-        return len(self._index)
-
-    def __contains__(self, key) -> bool:
-        return _mask_key(key, "PackedMasks: key") in self._index
-
-    def __getitem__(self, key) -> torch.Tensor:
-        key = _mask_key(key, "PackedMasks: key")
-        if key not in self._index:
-            raise KeyError(f"no mask for {key}")
-        flat = np.unpackbits(self._bits[self._index[key]], count=self.height * self.width)
-        return torch.from_numpy(flat.reshape(self.height, self.width).astype(bool))

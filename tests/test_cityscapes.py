@@ -8,7 +8,11 @@ import torch
 from PIL import Image
 
 from mfdgeo import metrics
-from mfdgeo.train.datasets import CityscapesEvalDataset, CityscapesTripletDataset, load_cityscapes_gt
+from mfdgeo.train.datasets import (
+    CityscapesEvalDataset,
+    CityscapesTripletDataset,
+    load_cityscapes_gt,
+)
 from mfdgeo.train.datasets.cityscapes import load_dynamic_mask, read_city_split
 from mfdgeo.train.datasets.transforms import resize
 

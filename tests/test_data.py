@@ -8,10 +8,16 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 import mfdgeo.ops as ops
-from mfdgeo.train import export_gt, synthetic
-from mfdgeo.train.datasets import KITTIRawDataset, read_split
+from mfdgeo.train import data, export_gt, synthetic
+from mfdgeo.train.datasets import (
+    CityscapesEvalDataset,
+    CityscapesTripletDataset,
+    KITTIRawDataset,
+    read_split,
+)
 from mfdgeo.train.datasets.kitti import load_dense_depth
 from mfdgeo.train.datasets.transforms import color_jitter, flip_intrinsics
 from mfdgeo.train.kitti_format import generate_depth_map, write_calib_file
@@ -329,3 +335,91 @@ def test_no_car_comes_within_the_cameras_corridor(layout):
     blocking = synthetic.Box(np.array([0.0, synthetic.CAMERA_HEIGHT, 5.0]), np.zeros(3), 1,
                              np.ones(3))  # fmt: skip
     assert not scene.clear_of_camera(blocking)
+
+
+# --- mfdgeo.train.data: the one place the tools get their data from ---------------
+
+
+@pytest.mark.parametrize(
+    "kind, png, img_ext, intrinsics",
+    [
+        ("kitti", False, ".jpg", "manydepth"),
+        ("kitti", True, ".png", "manydepth"),
+        ("synthetic", False, ".png", "calibration"),
+        ("synthetic", True, ".png", "calibration"),
+    ],
+)
+def test_the_dataset_factory_sets_extension_intrinsics_and_options(
+    dataset_root, kind, png, img_ext, intrinsics
+):
+    masks = {("folder", "l", 1): torch.zeros(H, W, dtype=torch.bool)}
+    lines = split(dataset_root)
+    dataset = data.build_dataset(
+        kind, dataset_root, lines, H, W, frames=(0, -1), is_train=True, load_depth=True,
+        png=png, seed=5, inconsistency_masks=masks, num_scales=2,
+    )  # fmt: skip
+    assert type(dataset) is KITTIRawDataset
+    assert data.image_format(kind, png) == (img_ext, intrinsics)
+    found = (dataset.img_ext, dataset.intrinsics, dataset.frame_idxs, dataset.is_train,
+             dataset.load_depth, dataset.seed, dataset.num_scales)  # fmt: skip
+    assert found == (img_ext, intrinsics, (0, -1), True, True, 5, 2)
+    assert dataset.inconsistency_masks is masks and dataset.entries == read_split(lines)
+    plain = data.build_dataset(kind, dataset_root, lines, H, W)
+    found = (plain.num_scales, plain.frame_idxs, plain.is_train, plain.seed, plain.load_depth)
+    assert found == (4, (0, -1, 1), False, 0, False)
+
+
+def test_the_dataset_factory_builds_cityscapes_and_refuses_unknown_kinds(tmp_path):
+    lines = [("berlin", "berlin_000123_000019")]
+    triplets = data.build_dataset("cityscapes_preprocessed", tmp_path, lines, 192, 512,
+                                  is_train=True, seed=2)  # fmt: skip
+    assert type(triplets) is CityscapesTripletDataset
+    assert (triplets.is_train, triplets.seed, triplets.num_scales) == (True, 2, 4)
+    test_set = data.build_dataset("cityscapes", tmp_path, lines, 192, 512)
+    assert type(test_set) is CityscapesEvalDataset and test_set.num_scales == 1
+    with pytest.raises(ValueError, match="'kind' must be one of"):
+        data.build_dataset("nuscenes", tmp_path, lines, 192, 512)
+    with pytest.raises(ValueError, match="no inconsistency-mask loader"):
+        data.build_dataset("cityscapes_preprocessed", tmp_path, lines, 192, 512,
+                           inconsistency_masks={})  # fmt: skip
+
+
+def test_split_folders_are_found_under_the_data_before_the_repository(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the repository's splits/ are relative to the working directory
+    for root in (tmp_path / "data" / "splits" / "s", tmp_path / "splits" / "s"):
+        root.mkdir(parents=True)
+    (tmp_path / "splits" / "s" / "train_files.txt").write_text("")
+    (tmp_path / "splits" / "s" / "test_files.txt").write_text("")
+    assert data.find_split_folder(tmp_path / "data", "s") == data.SPLITS_ROOT / "s"
+    (tmp_path / "data" / "splits" / "s" / "train_files.txt").write_text("")
+    assert data.find_split_folder(tmp_path / "data", "s") == tmp_path / "data" / "splits" / "s"
+    test_folder = data.find_split_folder(tmp_path / "data", "s", "test_files.txt")
+    assert test_folder == data.SPLITS_ROOT / "s"
+    assert data.find_split_folder(tmp_path / "data", "other") is None
+    assert data.split_candidates(tmp_path / "data", "s") == (
+        tmp_path / "data" / "splits" / "s", data.SPLITS_ROOT / "s",
+    )  # fmt: skip
+
+
+def test_missing_images_and_partial_motion_masks_are_named(dataset_root, tmp_path):
+    entries = read_split(split(dataset_root))
+    data.check_images(dataset_root, entries, ".png")
+    with pytest.raises(FileNotFoundError, match=r"missing image .*\.jpg of lines.txt$"):
+        data.check_images(dataset_root, entries, ".jpg", "lines.txt")
+    masks = data.data_motion_masks(dataset_root, entries)
+    folder, frame, side = entries[0]
+    path = data.kitti_file(dataset_root, "dynamic_mask", entries[0])
+    camera = {"l": "image_02", "r": "image_03"}[side]
+    assert path == os.path.join(dataset_root, folder, "dynamic_mask", camera, f"{frame:010d}.png")
+    assert masks[0].dtype == bool and masks[0].shape == (H, W)
+    resized = data.read_motion_mask(path, H // 2, W // 2)
+    expected = torch.from_numpy(masks[0])[None, None].float()
+    assert torch.equal(resized, F.interpolate(expected, size=(H // 2, W // 2))[0, 0] > 0.5)
+    assert data.motion_mask_paths(tmp_path, entries) is None  # data without motion masks
+    date = folder.split("/")[0]
+    shutil.copytree(dataset_root / date, tmp_path / date)
+    os.remove(data.kitti_file(tmp_path, "dynamic_mask", entries[1]))  # one frame without its mask
+    with pytest.raises(FileNotFoundError, match="missing dynamic mask"):
+        data.data_motion_masks(tmp_path, entries)
+    with pytest.raises(FileNotFoundError, match="missing motion mask"):
+        data.motion_mask_paths(tmp_path, entries)

@@ -1,5 +1,5 @@
-"""mfdgeo.train.evaluate: its numbers against an independent path through the data
-(images, ground truth and masks read here with PIL, depth from
+"""mfdgeo.train.evaluate and its library mfdgeo.train.evaluation: its numbers against an
+independent path through the data (images, ground truth and masks read here with PIL, depth from
 predict_depth, metrics from mfdgeo.metrics.evaluate_dataset), its flags, the
 Eigen layout and crop, ManyDepth folders, and one-line errors."""
 
@@ -12,15 +12,17 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from PIL import Image
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluate_depth
 from mfdgeo.models import save_manydepth
 from mfdgeo.train import evaluate as ev
+from mfdgeo.train import evaluation, networks
 from mfdgeo.train.checkpoint import save_weights
 from mfdgeo.train.datasets.cityscapes import CityscapesEvalDataset
 from mfdgeo.train.export_gt import export
-from mfdgeo.train.networks import build_networks, predict_depth
+from mfdgeo.train.networks import batch_depth, build_networks, iter_depth, predict_depth
 from mfdgeo.train.synthetic import generate
 
 W, H = 128, 64
@@ -28,7 +30,9 @@ DATE = "2011_01_01"
 DRIVE = f"{DATE}/{DATE}_drive_0001_sync"
 FRAMES = [1, 2, 3, 4]  # the test lines: frames 0 and 5 lack a neighbour on one side
 BATCH = "4"  # one batch, as the reference: float32 convolutions differ slightly across batch sizes
-CAMERA = torch.tensor([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])  # mfdgeo.train.synthetic's K / size
+CAMERA = torch.tensor(
+    [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
+)  # mfdgeo.train.synthetic's K / size
 
 
 def network_options(**changes) -> dict:
@@ -87,16 +91,17 @@ def read_png(root, kind: str, frame: int) -> np.ndarray:
     return np.asarray(Image.open(root / DRIVE / kind / "image_02" / f"{frame:010d}.png"))
 
 
-def reference_depths(nets, root, mode="multi", offset=-1, static=False, zero=False) -> np.ndarray:
+def reference_depths(nets, root, mode="multi_frame", offset=-1) -> np.ndarray:
     """[N, H, W] depth of the test frames, computed here."""
     target = torch.stack([read_image(root, f) for f in FRAMES])
+    static = mode == "static_camera"
     previous = {
         o: target if static else torch.stack([read_image(root, f + o) for f in FRAMES])
         for o in range(-1, offset - 1, -1)
     }
     K = torch.eye(4).repeat(len(FRAMES), 1, 1)
     K[:, :3, :3] = CAMERA * torch.tensor([[W], [H], [1.0]])
-    out = predict_depth(nets, target, K, previous, mode, zero, static, offsets=[offset])
+    out = predict_depth(nets, target, K, previous, mode, offsets=[offset])
     return out["depth"][:, 0].numpy()
 
 
@@ -156,7 +161,7 @@ def test_synthetic_metrics_match_an_independent_computation(data, fused, default
     folder = shutil.copytree(fused[1], tmp_path / "weights")
     result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(data),
                  "--eval_split", "synthetic", "--save_pred_disps")  # fmt: skip
-    regions = [p + name for p in ev.REGIONS for name in METRIC_NAMES]
+    regions = [p + name for p in evaluation.REGIONS for name in METRIC_NAMES]
     assert set(regions) <= set(result)
     assert_metrics(result, default[1])
     assert result["images"] == result["dynamic_images"] == len(FRAMES)
@@ -178,17 +183,18 @@ def test_synthetic_metrics_match_an_independent_computation(data, fused, default
 @pytest.mark.parametrize(
     "flags, reference",
     [
-        ({"mode": "mono"}, {"mode": "mono"}),
-        ({"zero_cost_volume": True}, {"zero": True}),
-        ({"static_camera": True}, {"static": True}),  # ManyDepth: poses between copies too
+        ({"mode": "teacher"}, {"mode": "teacher"}),
+        ({"mode": "zero_cost_volume"}, {"mode": "zero_cost_volume"}),
+        # ManyDepth: poses between copies too
+        ({"mode": "static_camera"}, {"mode": "static_camera"}),
         ({"source_offset": -2}, {"offset": -2}),
         ({"source_offset": -3}, {"offset": -3}),
     ],
 )
 def test_flags_change_what_is_evaluated(data, fused, default, flags, reference):
     nets, _ = fused
-    test_set = ev.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2, -3))
-    result = ev.evaluate(nets, test_set, batch_size=int(BATCH), **flags)
+    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2, -3))
+    result = evaluation.evaluate(nets, test_set, batch_size=int(BATCH), **flags)
     wanted = expected(data, reference_depths(nets, data, **reference))
     assert_metrics(result, wanted)
     assert max(abs(wanted[k] - default[1][k]) for k in wanted if k[-6:] != "images") > 1e-6
@@ -208,7 +214,7 @@ def test_a_manydepth_folder_gives_the_numbers_of_its_network(data, tmp_path):
     assert_metrics(cli(tmp_path, *args), expected(data, reference_depths(nets, data)))
     teacher = cli(tmp_path, *args, "--eval_teacher", "--save_pred_disps")
     assert teacher["mode"] == "mono"
-    assert_metrics(teacher, expected(data, reference_depths(nets, data, mode="mono")))
+    assert_metrics(teacher, expected(data, reference_depths(nets, data, mode="teacher")))
     assert np.load(folder / "teacher_synthetic_split.npy").shape == (len(FRAMES), H, W)
 
 
@@ -227,8 +233,8 @@ def test_eigen_layout_applies_the_crop(data, fused, default, tmp_path):
 
     def abs_rel(changed) -> float:  # the split's ground truth and crop, as the CLI loads them
         np.savez_compressed(npz, data=changed)
-        test_set = ev.load_test_set(root, "eigen", H, W, png=True)
-        return ev.score(test_set.gt_depths, default[0], crop=test_set.crop)["abs_rel"]
+        test_set = evaluation.load_test_set(root, "eigen", H, W, png=True)
+        return evaluation.score(test_set.gt_depths, default[0], crop=test_set.crop)["abs_rel"]
 
     # A far-off value above the crop (row 2 of 64; the crop starts at row 26)
     # changes nothing, though it would without the crop; inside, it does.
@@ -282,9 +288,11 @@ def test_a_dynamic_masks_folder_replaces_the_datas_masks(data, tmp_path):
     masks[3][:, ::3] = True  # masks[0] has no dynamic pixel: left out of the dynamic mean
     for i, mask in enumerate(masks):
         Image.fromarray(mask.astype(np.uint8) * 255).save(tmp_path / f"{i:03d}_mask.png")
-    test_set = ev.load_test_set(data, "synthetic", H, W, frames=(0,), dynamic_masks=tmp_path)
+    test_set = evaluation.load_test_set(
+        data, "synthetic", H, W, frames=(0,), dynamic_masks=tmp_path
+    )
     depths = np.random.default_rng(0).uniform(1, 30, (len(FRAMES), H // 2, W // 2))
-    result = ev.score(test_set.gt_depths, depths, test_set.dynamic_masks, crop=None)
+    result = evaluation.score(test_set.gt_depths, depths, test_set.dynamic_masks, crop=None)
     gts = [read_png(data, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
     regions = [np.where(m, g, 0) for g, m in zip(gts, masks, strict=True)]
     dynamic = evaluate_dataset(regions, list(depths), crop=None)
@@ -302,7 +310,7 @@ def test_dynamic_regions_take_the_images_scale_a_hand_computed_case():
     # (20 / 5 = 4) the car would score 0, as would the constant map anywhere.
     gt = np.array([[10.0, 10.0, 10.0, 20.0]])
     mask = np.array([[False, False, False, True]])
-    result = ev.score([gt], [np.full((1, 4), 5.0)], [mask], crop=None)
+    result = evaluation.score([gt], [np.full((1, 4), 5.0)], [mask], crop=None)
     assert result["dynamic_abs_rel"] == pytest.approx(0.5)
     assert result["dynamic_rmse"] == pytest.approx(10.0)
     assert result["dynamic_a1"] == 0.0
@@ -343,3 +351,75 @@ def test_bad_input_gives_one_line_naming_the_file(data, fused, tmp_path, capsys)
     code, err = fails(capsys, "--load_weights_folder", str(broken), "--data_path", str(data),
                       "--eval_split", "synthetic")  # fmt: skip
     assert code == 1 and str(broken / "encoder.pth") in err
+
+
+# --- the one inference path (mfdgeo.train.networks) that evaluation runs on ------------
+
+
+def test_iter_depth_yields_each_batch_with_its_predict_depth(data, fused):
+    nets, _ = fused
+    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2))
+    loader = torch.utils.data.DataLoader(test_set.dataset, batch_size=3)
+    nets.teacher.train()  # unused here: iter_depth leaves the networks' modes alone
+    found = list(iter_depth(nets, loader, "multi_frame", device="cpu", offsets=(-2,)))
+    assert nets.teacher.training and not nets.depth.training
+    nets.teacher.eval()
+    assert [batch[("color", 0, 0)].shape[0] for batch, _ in found] == [3, 1]
+    for batch, out in found:
+        previous = {f: batch[("color", f, 0)] for f in (-1, -2)}
+        expected = predict_depth(nets, batch[("color", 0, 0)], batch[("K", 0)], previous,
+                                 "multi_frame", offsets=[-2])  # fmt: skip
+        assert set(out) == {"depth", "lowest_cost", "confidence", "poses"}
+        for key, value in expected.items():
+            assert torch.equal(out[key], value), key
+    batch = next(iter(loader))
+    teacher = batch_depth(nets, batch, "teacher", device="cpu")
+    assert set(teacher) == {"depth"} and teacher["depth"].shape == (3, 1, H, W)
+    with pytest.raises(ValueError, match="iter_depth: argument 'mode'"):
+        iter_depth(nets, loader, "mono_depth", device="cpu")  # refused before any batch
+
+
+def test_static_camera_matches_the_target_against_itself_and_modes_combine(data, fused):
+    nets, _ = fused
+    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=(0, -1))
+    batch = next(iter(torch.utils.data.DataLoader(test_set.dataset, batch_size=4)))
+    target, K, real = batch[("color", 0, 0)], batch[("K", 0)], {-1: batch[("color", -1, 0)]}
+
+    def depth(previous, mode):
+        return predict_depth(nets, target, K, previous, mode)["depth"]
+
+    # ManyDepth's --static_camera: the earlier frames become the target before the poses.
+    copies = depth({-1: target}, "multi_frame")
+    assert torch.equal(depth(real, "static_camera"), copies)
+    assert torch.equal(depth(None, "static_camera"), copies)
+    both = depth(real, "zero_cost_volume+static_camera")
+    assert torch.equal(both, depth(real, "static_camera+zero_cost_volume"))
+    assert torch.equal(both, depth({-1: target}, "zero_cost_volume"))
+    assert not torch.equal(both, copies)
+    multi = predict_depth(nets, target, K, real, "multi_frame")
+    lowest = predict_depth(nets, target, K, real, "lowest_cost")
+    assert torch.equal(lowest["depth"], F.interpolate(multi["lowest_cost"], (H, W)))
+    assert torch.equal(lowest["lowest_cost"], multi["lowest_cost"])
+    for bad in ("teacher+zero_cost_volume", "multi_frame+static_camera", "", "bogus",
+                "static_camera+static_camera"):  # fmt: skip
+        with pytest.raises(ValueError, match="predict_depth: argument 'mode' must be one of"):
+            predict_depth(nets, target, K, real, bad)
+
+
+def test_manydepths_flag_names_map_to_the_library_modes_in_one_place():
+    assert networks.evaluation_mode() == "multi_frame"
+    assert networks.evaluation_mode(eval_teacher=True, zero_cost_volume=True) == "teacher"
+    assert networks.evaluation_mode(zero_cost_volume=True) == "zero_cost_volume"
+    assert networks.evaluation_mode(static_camera=True) == "static_camera"
+    both = networks.evaluation_mode(zero_cost_volume=True, static_camera=True)
+    assert networks.mode_flags(both) == {"zero_cost_volume", "static_camera"}
+    # predict --mode mono is ManyDepth's empty cost volume, not the teacher
+    assert networks.PREDICT_MODES == {
+        "multi": "multi_frame", "mono": "zero_cost_volume", "teacher": "teacher",
+    }  # fmt: skip
+    assert set(networks.MODES) == {"teacher", "multi_frame", *networks.VARIANTS}
+    assert networks.resolve_device("cpu") == "cpu"
+    assert networks.resolve_device(None) == ("cuda" if torch.cuda.is_available() else "cpu")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="--device cuda was requested"):
+            networks.resolve_device("cuda")

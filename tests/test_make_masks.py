@@ -14,14 +14,15 @@ from PIL import Image
 
 import mfdgeo.train.make_masks as mm
 from mfdgeo.masks import (
-    PackedMasks,
     depth_inconsistency_mask,
     manydepth_consistency_mask,
     mask_quality,
 )
+from mfdgeo.train import inconsistency, mask_store, networks
 from mfdgeo.train.checkpoint import load_networks, save_weights
 from mfdgeo.train.datasets.kitti import load_image, read_split
 from mfdgeo.train.datasets.transforms import resize
+from mfdgeo.train.mask_store import PackedMasks
 from mfdgeo.train.motion_truth import MOVING_KINDS, STATIC, kind_map
 from mfdgeo.train.networks import build_networks, predict_depth
 from mfdgeo.train.synthetic import generate, intrinsics
@@ -120,10 +121,10 @@ def test_written_masks_are_the_inconsistency_masks_of_the_networks_depths(setup,
     teacher, inconsistent = nets
     entries = setup["train"]
     target, previous, K = _frames(setup, entries)
-    d_c = predict_depth(teacher, target, K, mode="mono")["depth"]
-    multi = predict_depth(inconsistent, target, K, previous={-1: previous}, mode="multi")
-    store = mm.MaskStore(out)
-    manydepth_file = PackedMasks(mm.manydepth_mask_path(out, entries[0][0]))
+    d_c = predict_depth(teacher, target, K, mode="teacher")["depth"]
+    multi = predict_depth(inconsistent, target, K, previous={-1: previous}, mode="multi_frame")
+    store = mask_store.MaskStore(out)
+    manydepth_file = PackedMasks(mask_store.manydepth_mask_path(out, entries[0][0]))
     expected_all, fitted = [], None
     for j, (folder, frame, side) in enumerate(entries):  # one drive, frames in order
         expected = depth_inconsistency_mask(
@@ -151,12 +152,12 @@ def test_lowest_cost_depth_and_median_alignment_are_options(setup, nets):
     teacher, inconsistent = nets
     entries = setup["train"]
     target, previous, K = _frames(setup, entries)
-    d_c = predict_depth(teacher, target, K, mode="mono")["depth"]
-    multi = predict_depth(inconsistent, target, K, previous={-1: previous}, mode="multi")
+    d_c = predict_depth(teacher, target, K, mode="teacher")["depth"]
+    multi = predict_depth(inconsistent, target, K, previous={-1: previous}, mode="multi_frame")
     lowest = F.interpolate(multi["lowest_cost"], size=(H, W), mode="nearest")
     confident = F.interpolate(multi["confidence"].float(), size=(H, W)) > 0.5
     d_i = torch.where(confident, lowest, d_c)
-    store, fitted, differs = mm.MaskStore(out), None, 0
+    store, fitted, differs = mask_store.MaskStore(out), None, 0
     for j, (folder, frame, side) in enumerate(entries):
         one = slice(j, j + 1)
         expected = depth_inconsistency_mask(
@@ -179,26 +180,26 @@ def test_rerun_skips_finished_drives_and_redoes_a_deleted_one(setup, nets, monke
     predicted = []
 
     def counting(nets, target, *args, **kwargs):
-        if kwargs.get("mode") == "mono":
+        if kwargs.get("mode") == "teacher":
             predicted.append(target.shape[0])
         return predict_depth(nets, target, *args, **kwargs)
 
-    monkeypatch.setattr(mm, "predict_depth", counting)
+    monkeypatch.setattr(networks, "predict_depth", counting)
     run = dict(batch_size=4, progress=False)
-    first = mm.make_masks(*nets, setup["data"], setup["both"], out, **run)
+    first = inconsistency.make_masks(*nets, setup["data"], setup["both"], out, **run)
     folders = sorted({e[0] for e in setup["both"]})
     assert first["computed"] == 2 and sum(predicted) == 8
-    files = [mm.mask_path(out, f) for f in folders]
+    files = [mask_store.mask_path(out, f) for f in folders]
     stamps = [p.stat().st_mtime_ns for p in files]
     before = [PackedMasks(p) for p in files]
 
     predicted.clear()
-    again = mm.make_masks(*nets, setup["data"], setup["both"], out, **run)
+    again = inconsistency.make_masks(*nets, setup["data"], setup["both"], out, **run)
     assert predicted == [] and again["skipped"] == 2 and again["computed"] == 0
     assert [p.stat().st_mtime_ns for p in files] == stamps
 
     files[1].unlink()  # a run killed inside the second drive leaves no M_i file for it
-    third = mm.make_masks(*nets, setup["data"], setup["both"], out, **run)
+    third = inconsistency.make_masks(*nets, setup["data"], setup["both"], out, **run)
     assert sum(predicted) == 4 and third["computed"] == 1 and third["skipped"] == 1
     assert files[0].stat().st_mtime_ns == stamps[0]
     redone = PackedMasks(files[1])
@@ -211,12 +212,12 @@ def test_masks_json_sizes_and_one_bit_storage_beats_png(setup, cli_run, tmp_path
     out, summary = cli_run
     info = json.loads((out / "masks.json").read_text())
     folders = sorted({e[0] for e in setup["train"]})
-    assert info["bytes"] == sum(os.path.getsize(mm.mask_path(out, f)) for f in folders)
+    assert info["bytes"] == sum(os.path.getsize(mask_store.mask_path(out, f)) for f in folders)
     assert (info["height"], info["width"], info["frames"]) == (H, W, len(setup["train"]))
     assert (info["alpha"], info["beta"]) == (2.0, 0.85)
     assert info["teacher_folder"] == str(setup["teacher"].resolve())
     # The measured PNG size is that of files PIL writes.
-    store = mm.MaskStore(out)
+    store = mask_store.MaskStore(out)
     written = 0
     for i, (folder, frame, side) in enumerate(setup["train"]):
         mask = store[folder, side, frame].numpy().astype(np.uint8) * 255
@@ -229,8 +230,8 @@ def test_masks_json_sizes_and_one_bit_storage_beats_png(setup, cli_run, tmp_path
 def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
     out, _ = cli_run
     quality = json.loads((out / "mask_quality.json").read_text())
-    store = mm.MaskStore(out)
-    manydepth = PackedMasks(mm.manydepth_mask_path(out, setup["train"][0][0]))
+    store = mask_store.MaskStore(out)
+    manydepth = PackedMasks(mask_store.manydepth_mask_path(out, setup["train"][0][0]))
     counts = {"mi": np.zeros(3), "manydepth": np.zeros(3)}
     by_kind = {name: {k: np.zeros(2) for k in MOVING_KINDS} for name in counts}  # tp, fn
     static_fp = {name: 0 for name in counts}
@@ -267,7 +268,7 @@ def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
 
 def test_mask_store_gives_every_training_key_and_names_unknown_keys(setup, cli_run):
     out, _ = cli_run
-    store = mm.MaskStore(out)
+    store = mask_store.MaskStore(out)
     assert (store.height, store.width) == (H, W)
     for folder, frame, side in setup["train"]:
         assert (folder, side, frame) in store
@@ -281,7 +282,24 @@ def test_mask_store_gives_every_training_key_and_names_unknown_keys(setup, cli_r
         with pytest.raises(KeyError, match=str(unknown[2])) as error:
             store[unknown]
         assert repr(unknown) in str(error.value)
-    assert mm.mask_path(out, folder) == out / (folder.replace("/", "__") + ".npz")
+    assert mask_store.mask_path(out, folder) == out / (folder.replace("/", "__") + ".npz")
+
+
+def test_a_training_split_opens_its_store_or_names_the_first_frame_without_a_mask(setup, cli_run):
+    out, _ = cli_run
+    store = mask_store.open_for_split(out, setup["train"])
+    folder, frame, side = setup["train"][0]
+    assert torch.equal(store[folder, side, frame], mask_store.MaskStore(out)[folder, side, frame])
+    others = [e for e in setup["both"] if e not in setup["train"]]
+    first = (others[0][0], others[0][2], others[0][1])
+    with pytest.raises(ValueError) as error:
+        mask_store.open_for_split(out, setup["both"])
+    assert str(error.value) == (
+        f"--inconsistency_masks {out}: no mask for {len(others)} of {len(setup['both'])} "
+        f"training frames, e.g. {first} (run mfdgeo.train.make_masks on this split)"
+    )
+    with pytest.raises(FileNotFoundError, match="no mask folder"):
+        mask_store.open_for_split(out / "nowhere", setup["train"])
 
 
 def test_a_frame_without_a_road_takes_the_last_fitted_plane_of_its_drive(setup, monkeypatch):
@@ -289,8 +307,8 @@ def test_a_frame_without_a_road_takes_the_last_fitted_plane_of_its_drive(setup, 
     (a wall): that frame's plane is the first frame's, the others are fits."""
     out = setup["root"] / "planes"
 
-    def road(nets, target, K, *args, mode="multi", **kwargs):
-        if mode != "mono":
+    def road(nets, target, K, *args, mode="multi_frame", **kwargs):
+        if mode != "teacher":
             return predict_depth(nets, target, K, *args, mode=mode, **kwargs)
         B = target.shape[0]
         v = torch.arange(H, dtype=torch.float32).reshape(1, 1, H, 1)
@@ -300,11 +318,11 @@ def test_a_frame_without_a_road_takes_the_last_fitted_plane_of_its_drive(setup, 
         depth[1] = 5.0
         return {"depth": depth}
 
-    monkeypatch.setattr(mm, "predict_depth", road)
+    monkeypatch.setattr(networks, "predict_depth", road)
     teacher, inconsistent = load_networks(setup["teacher"]), load_networks(setup["inconsistent"])
-    mm.make_masks(teacher, inconsistent, setup["data"], setup["train"], out, batch_size=4,
-                  progress=False)  # fmt: skip
-    record = json.loads(mm.sequence_record_path(out, setup["train"][0][0]).read_text())
+    inconsistency.make_masks(teacher, inconsistent, setup["data"], setup["train"], out,
+                             batch_size=4, progress=False)  # fmt: skip
+    record = json.loads(mask_store.sequence_record_path(out, setup["train"][0][0]).read_text())
     planes = [row["plane"] for row in record["frames"]]
     assert [p["source"] for p in planes] == ["fit", "fallback", "fit", "fit"]
     assert planes[0]["height"] == pytest.approx(1.65, rel=0.02)

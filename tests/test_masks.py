@@ -1,5 +1,5 @@
 """mfdgeo.masks: ground plane, inconsistency mask, robust and ManyDepth masks,
-packed storage, mask quality."""
+mask quality; their packed storage (mfdgeo.train.mask_store)."""
 
 import math
 
@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from mfdgeo import masks
+from mfdgeo.train import mask_store
 
 H, W = 96, 320
 K = torch.tensor([[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1]], dtype=torch.float64)
@@ -276,9 +277,9 @@ def test_packed_masks_round_trip_at_one_bit_per_pixel(tmp_path):
     folder = "2011_09_26/2011_09_26_drive_0001_sync"
     keys = [(folder, "r" if i % 2 else "l", 100 + i // 2) for i in range(37)]
     path = tmp_path / "2011_09_26_drive_0001_sync.npz"
-    masks.save_packed_masks(path, stack, keys)
+    mask_store.save_packed_masks(path, stack, keys)
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary left
-    loaded = masks.PackedMasks(path)
+    loaded = mask_store.PackedMasks(path)
     assert len(loaded) == 37 and loaded.keys() == keys
     assert (folder, "r", 117) in loaded and (folder, "r", 118) not in loaded
     for i, key in enumerate(keys):
@@ -301,8 +302,8 @@ def test_packed_masks_keep_left_and_right_frames_of_a_folder_apart(tmp_path):
     folder = "2011_09_26/2011_09_26_drive_0001_sync"
     keys = [(folder, "l", 7), (folder, "r", 7), (folder, "l", 8), (folder, "r", 8)]
     path = tmp_path / "masks.npz"
-    masks.save_packed_masks(path, torch.stack([left[0], right[0], left[1], right[1]]), keys)
-    loaded = masks.PackedMasks(path)
+    mask_store.save_packed_masks(path, torch.stack([left[0], right[0], left[1], right[1]]), keys)
+    loaded = mask_store.PackedMasks(path)
     assert len(loaded) == 4
     assert torch.equal(loaded[folder, "l", 7], left[0]) and torch.equal(
         loaded[folder, "r", 7], right[0]
@@ -320,7 +321,7 @@ def test_packed_masks_reject_bad_keys_and_shapes(tmp_path):
     with pytest.raises(
         ValueError, match=r"'masks' must be \[N, H, W\] with N = len\(keys\) = 1, got \[2, 4, 6\]"
     ):
-        masks.save_packed_masks(path, stack, [(folder, "l", 0)])
+        mask_store.save_packed_masks(path, stack, [(folder, "l", 0)])
     for bad in (
         [0, 1],
         [(folder, "x", 0), (folder, "l", 1)],
@@ -329,13 +330,13 @@ def test_packed_masks_reject_bad_keys_and_shapes(tmp_path):
         with pytest.raises(
             ValueError, match=r"'keys'\[0\] must be a \(folder: str, side: 'l' \| 'r'"
         ):
-            masks.save_packed_masks(path, stack, bad)
+            mask_store.save_packed_masks(path, stack, bad)
     with pytest.raises(ValueError, match="'keys' must be distinct"):
-        masks.save_packed_masks(path, stack, [(folder, "l", 0), (folder, "l", 0)])
+        mask_store.save_packed_masks(path, stack, [(folder, "l", 0), (folder, "l", 0)])
     assert not path.exists()
-    masks.save_packed_masks(path, stack, [(folder, "l", 0), (folder, "r", 0)])
+    mask_store.save_packed_masks(path, stack, [(folder, "l", 0), (folder, "r", 0)])
     with pytest.raises(ValueError, match="key must be a"):
-        masks.PackedMasks(path)[0]  # the old frame-only key
+        mask_store.PackedMasks(path)[0]  # the old frame-only key
 
 
 def test_mask_quality_against_ground_truth():

@@ -14,7 +14,7 @@ import torch
 from PIL import Image
 
 from mfdgeo.models import save_manydepth
-from mfdgeo.train import predict
+from mfdgeo.train import networks, predict, prediction
 from mfdgeo.train.checkpoint import load_networks, save_weights
 from mfdgeo.train.networks import build_networks
 from mfdgeo.train.synthetic import generate
@@ -94,8 +94,8 @@ def test_motorcycle_depth_files(kind, folders, loaded, motorcycle, tmp_path, cap
     with Image.open(paths["png"]) as picture:
         assert picture.size == (741, 500) and picture.mode == "RGB"
     # The file holds what the function gives in-process on the same frames.
-    expected = predict.predict_frames(
-        loaded[kind], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi"
+    expected = prediction.predict_frames(
+        loaded[kind], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi_frame"
     )
     assert np.array_equal(depth, expected)
 
@@ -108,7 +108,7 @@ def test_motorcycle_mono_needs_no_source_and_differs_from_multi(
     assert paths["png"] == tmp_path / "left_depth_mono.png" and paths["png"].is_file()
     mono = np.load(paths["npy"])
     assert mono.shape == (500, 741) and np.all(np.isfinite(mono)) and mono.min() > 0
-    multi = predict.predict_frames(loaded["project"], m["target"], m["source"], MOTORCYCLE_K)
+    multi = prediction.predict_frames(loaded["project"], m["target"], m["source"], MOTORCYCLE_K)
     assert np.abs(mono - multi).max() > 1e-6
 
 
@@ -116,15 +116,19 @@ def test_same_weights_same_single_frame_depth_in_both_formats(loaded, motorcycle
     # The empty cost volume and the teacher do not depend on the matching
     # rules, so both readings of the same weights agree exactly.
     target = motorcycle["target"]
-    for mode in ("mono", "teacher"):
-        a = predict.predict_frames(loaded["project"], target, None, None, mode)
-        b = predict.predict_frames(loaded["manydepth"], target, None, None, mode)
+    for mode in ("zero_cost_volume", "teacher"):
+        a = prediction.predict_frames(loaded["project"], target, None, None, mode)
+        b = prediction.predict_frames(loaded["manydepth"], target, None, None, mode)
         assert np.array_equal(a, b), mode
     # Mono ignores the source frame and the intrinsics (ManyDepth zeroes the poses).
     nets = loaded["project"]
-    with_source = predict.predict_frames(nets, target, motorcycle["source"], MOTORCYCLE_K, "mono")
-    assert np.array_equal(with_source, predict.predict_frames(nets, target, None, None, "mono"))
-    teacher = predict.predict_frames(nets, target, None, None, "teacher")
+    with_source = prediction.predict_frames(
+        nets, target, motorcycle["source"], MOTORCYCLE_K, "zero_cost_volume"
+    )
+    assert np.array_equal(
+        with_source, prediction.predict_frames(nets, target, None, None, "zero_cost_volume")
+    )
+    teacher = prediction.predict_frames(nets, target, None, None, "teacher")
     assert np.abs(teacher - with_source).max() > 1e-6
 
 
@@ -133,13 +137,13 @@ def test_the_network_gets_resized_frames_and_pixel_intrinsics(loaded, monkeypatc
     left half and 8 on the right half of the network's 96 x 64 image."""
     calls = []
 
-    def fake_predict_depth(nets, target, K, previous=None, mode="multi", **flags):
+    def fake_predict_depth(nets, target, K, previous=None, mode="multi_frame", **flags):
         calls.append({"target": target, "K": K, "previous": previous, "mode": mode, **flags})
         depth = torch.full((1, 1, 64, 96), 8.0)
         depth[..., :48] = 2.0
         return {"depth": depth}
 
-    monkeypatch.setattr(predict, "predict_depth", fake_predict_depth)
+    monkeypatch.setattr(networks, "predict_depth", fake_predict_depth)
     nets = loaded["project"]
     # A 200 x 100 target: red on top, blue below; the source is grey.
     target = np.zeros((100, 200, 3), dtype=np.uint8)
@@ -147,10 +151,10 @@ def test_the_network_gets_resized_frames_and_pixel_intrinsics(loaded, monkeypatc
     target[50:, :, 2] = 255
     source = np.full((100, 200, 3), 128, dtype=np.uint8)
     K = [[0.5, 0.0, 0.5], [0.0, 2.0, 0.25], [0.0, 0.0, 1.0]]
-    depth = predict.predict_frames(nets, target, source, K, "multi")
+    depth = prediction.predict_frames(nets, target, source, K, "multi_frame")
 
     (call,) = calls
-    assert call["mode"] == "multi" and list(call["target"].shape) == [1, 3, 64, 96]
+    assert call["mode"] == "multi_frame" and list(call["target"].shape) == [1, 3, 64, 96]
     expected_K = torch.tensor([[48.0, 0, 48, 0], [0, 128, 16, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
     assert torch.allclose(call["K"][0], expected_K)
     red, blue = torch.tensor([1.0, 0, 0]), torch.tensor([0, 0, 1.0])
@@ -163,15 +167,15 @@ def test_the_network_gets_resized_frames_and_pixel_intrinsics(loaded, monkeypatc
     assert np.allclose(depth[:, :95], 2.0) and np.allclose(depth[:, 105:], 8.0)
 
     calls.clear()
-    predict.predict_frames(nets, target, None, None, "mono")
-    assert calls[0]["mode"] == "multi" and calls[0]["zero_cost_volume"] is True
+    prediction.predict_frames(nets, target, None, None, "zero_cost_volume")
+    assert calls[0]["mode"] == "zero_cost_volume"
     calls.clear()
     # Columns alternating black and white at 3x the network's width are
     # averaged away by the antialiased resize (plain bilinear keeps 0 and 1).
     stripes = np.zeros((192, 288, 3), dtype=np.uint8)
     stripes[:, ::2] = 255
-    predict.predict_frames(nets, stripes, None, None, "teacher")
-    assert calls[0]["mode"] == "mono"  # predict_depth's name for the teacher
+    prediction.predict_frames(nets, stripes, None, None, "teacher")
+    assert calls[0]["mode"] == "teacher"
     seen = calls[0]["target"]
     assert seen.min() > 0.4 and seen.max() < 0.6
 
@@ -189,9 +193,9 @@ def test_synthetic_frames_written_beside_the_target(folders, loaded, tmp_path, c
     assert (frames / "0000000001_depth_multi.png").is_file()
     nets = loaded["manydepth"]
     assert np.array_equal(
-        depth, predict.predict_frames(nets, target, source, json.loads(K.read_text()))
+        depth, prediction.predict_frames(nets, target, source, json.loads(K.read_text()))
     )
-    teacher = predict.predict_frames(nets, target, None, None, "teacher")
+    teacher = prediction.predict_frames(nets, target, None, None, "teacher")
     assert teacher.shape == (64, 128) and np.all(np.isfinite(teacher)) and teacher.min() > 0
 
 

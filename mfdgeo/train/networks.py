@@ -1,6 +1,7 @@
 """The networks of a run, built from its options, and depth inference with
-them: shared by the trainer, ``mfdgeo.train.evaluate``, ``mfdgeo.train.predict`` and the
-mask generation, so that all of them compute depth the same way."""
+them: one path (:func:`iter_depth`, :func:`batch_depth`, :func:`predict_depth`)
+shared by the trainer, the evaluation, the mask generation and prediction, so
+that all of them compute depth the same way."""
 
 from __future__ import annotations
 
@@ -8,9 +9,12 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from mfdgeo.geometry import disp_to_depth
 from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
+
+from .recipes import is_multi_frame
 
 # Options that fix the architecture: opt.json keeps them, loading rebuilds from them.
 ARCHITECTURE = (
@@ -18,7 +22,6 @@ ARCHITECTURE = (
     "min_depth", "max_depth", "scales", "cost_volume_grad", "depth_binning",
     "max_depth_bin_scale",
 )  # fmt: skip
-MULTI_FRAME_RECIPES = ("manydepth", "inconsistent", "final")
 
 
 @dataclass
@@ -66,7 +69,7 @@ def build_networks(opt) -> Networks:
     arch = architecture(opt)
     scales = tuple(arch.get("scales", (0, 1, 2, 3)))
     depth = None
-    if arch["recipe"] in MULTI_FRAME_RECIPES:
+    if is_multi_frame(arch["recipe"]):
         depth = MultiFrameDepthNet(
             num_depth_bins=arch["num_depth_bins"],
             fusion=not arch["no_fusion"],
@@ -111,51 +114,147 @@ def matching_poses(pose: PoseNet, frames: dict, offsets) -> torch.Tensor:
     return torch.stack([out[f] for f in offsets], dim=1)
 
 
+# --- inference: one path for every tool ---------------------------------------
+#
+# ManyDepth's flags say "mono" for three different things (the teacher, an
+# empty cost volume in test_simple's --mode mono, the median-scaling protocol
+# of evaluate_depth's --eval_mono); the library has one name for each.
+MODES = ("teacher", "multi_frame", "zero_cost_volume", "static_camera", "lowest_cost")
+# The multi-frame variants, which combine: "zero_cost_volume+static_camera" is
+# ManyDepth's evaluation with both of its flags.
+VARIANTS = ("zero_cost_volume", "static_camera", "lowest_cost")
+
+# ManyDepth's command-line names -> the library's modes: the one place they meet.
+# predict --mode (ManyDepth's test_simple): its "mono" is the empty cost volume.
+PREDICT_MODES = {"multi": "multi_frame", "mono": "zero_cost_volume", "teacher": "teacher"}
+
+
+def evaluation_mode(
+    eval_teacher: bool = False, zero_cost_volume: bool = False, static_camera: bool = False
+) -> str:
+    """evaluate's flags (ManyDepth's evaluate_depth) -> the library's mode:
+    --eval_teacher is the teacher; --zero_cost_volume and --static_camera are
+    variants of the multi-frame network, together or alone. (--eval_mono names
+    the median-scaling protocol and selects no network.)"""
+    if eval_teacher:
+        return "teacher"
+    flags = {"zero_cost_volume": zero_cost_volume, "static_camera": static_camera}
+    return "+".join(name for name, on in flags.items() if on) or "multi_frame"
+
+
+def mode_flags(mode: str, caller: str = "predict_depth") -> frozenset[str]:
+    """What ``mode`` asks for: {"teacher"}, the empty set (the multi-frame
+    network as it is) or its variants of VARIANTS. ``mode`` is a name of MODES
+    or variants joined by "+" (in any order). ValueError naming ``caller``."""
+    names = mode.split("+") if isinstance(mode, str) else []
+    valid = names == ["teacher"] or names == ["multi_frame"]
+    valid = valid or (bool(names) and len(set(names)) == len(names) and set(names) <= set(VARIANTS))
+    if not valid:
+        raise ValueError(
+            f"{caller}: argument 'mode' must be one of {MODES} or variants of "
+            f"{VARIANTS} joined by '+', got {mode!r}"
+        )
+    return frozenset(names) - {"multi_frame"}
+
+
+def resolve_device(name: str | None) -> str:
+    """The device of a ``--device`` value: None -> "cuda" when torch sees a
+    CUDA device, else "cpu"; ValueError for "cuda" without one."""
+    if name is None:
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda was requested but torch sees no CUDA device")
+    return name
+
+
 @torch.no_grad()
 def predict_depth(
-    nets: Networks, target, K, previous=None, mode: str = "multi", zero_cost_volume=False,
-    static_camera=False, offsets=None,
-) -> dict:  # fmt: skip
-    """Depth of ``target`` [B, 3, H, W] (at the networks' resolution).
+    nets: Networks, target, K, previous=None, mode: str = "multi_frame", offsets=None
+) -> dict:
+    """Depth of ``target`` [B, 3, H, W] (at the networks' resolution): the
+    per-tensor core of :func:`batch_depth` and :func:`iter_depth`.
 
     Args:
         K: [B, 3, 3] or [B, 4, 4] intrinsics of ``target``.
-        previous: {offset: [B, 3, H, W]} earlier frames (multi mode), holding
-            every offset from -1 down to the earliest of ``offsets``.
-        mode: ``"multi"`` (the multi-frame network) or ``"mono"`` (the teacher).
-        zero_cost_volume: ManyDepth's evaluation flag: match with zero poses
-            (an empty cost volume).
-        static_camera: ManyDepth's flag: the lookup frames are the target.
+        previous: {offset: [B, 3, H, W]} earlier frames (multi-frame modes
+            but static_camera), holding every offset from -1 down to the
+            earliest of ``offsets``: the poses are composed frame to frame.
+        mode: ``"teacher"`` (the single-frame teacher), ``"multi_frame"``
+            (the multi-frame network) or its variants (:func:`mode_flags`):
+            ``"zero_cost_volume"`` (ManyDepth's flag: zero poses, an empty
+            cost volume), ``"static_camera"`` (ManyDepth's: every lookup frame
+            is the target, before the poses are predicted; ``previous`` is not
+            read), ``"lowest_cost"`` (the depth is the cost volume's
+            lowest-cost depth, upsampled nearest to the target's size).
         offsets: the frames matched against (default ``[-1]``).
 
     Returns:
-        {"depth": [B, 1, H, W]} and, in multi mode, "lowest_cost",
-        "confidence" and "poses" [B, S, 4, 4].
+        {"depth": [B, 1, H, W]} and, in multi-frame modes, the cost volume's
+        "lowest_cost" and "confidence" [B, 1, H/4, W/4] and "poses" [B, S, 4, 4].
     """
+    flags = mode_flags(mode)
     size = target.shape[-2:]
-    if mode == "mono":
+    if "teacher" in flags:
         if nets.teacher is None:
-            raise ValueError("predict_depth: mode 'mono' needs a teacher, this run has none")
+            raise ValueError("predict_depth: mode 'teacher' needs a teacher, this run has none")
         disp = nets.teacher(target)[("disp", 0)]
         return {"depth": disparity_to_depth(disp, size, nets.min_depth, nets.max_depth)}
-    if mode != "multi":
-        raise ValueError(f"predict_depth: argument 'mode' must be 'multi' or 'mono', got {mode!r}")
     if nets.depth is None or nets.pose is None:
-        raise ValueError("predict_depth: mode 'multi' needs a multi-frame network and a pose net")
+        raise ValueError(f"predict_depth: mode {mode!r} needs a multi-frame network and a pose net")
     offsets = list(offsets or [-1])
-    frames = {0: target, **(previous or {})}
-    missing = [f for f in range(-1, min(offsets) - 1, -1) if f not in frames]
-    if missing:
-        raise ValueError(f"predict_depth: argument 'previous' lacks frames {missing}")
+    chain = range(-1, min(offsets) - 1, -1)
+    if "static_camera" in flags:  # the poses too are predicted between copies of the target
+        frames = {0: target, **{f: target for f in chain}}
+    else:
+        frames = {0: target, **(previous or {})}
+        missing = [f for f in chain if f not in frames]
+        if missing:
+            raise ValueError(f"predict_depth: argument 'previous' lacks frames {missing}")
     poses = matching_poses(nets.pose, frames, offsets)
-    lookups = torch.stack([target if static_camera else frames[f] for f in offsets], dim=1)
-    if zero_cost_volume:
+    lookups = torch.stack([frames[f] for f in offsets], dim=1)
+    if "zero_cost_volume" in flags:
         poses = torch.zeros_like(poses)
     K3 = K[..., :3, :3]
     outputs = nets.depth(target, lookups, K3, poses, nets.min_depth_bin, nets.max_depth_bin)
+    depth = disparity_to_depth(outputs[("disp", 0)], size, nets.min_depth, nets.max_depth)
+    if "lowest_cost" in flags:
+        depth = F.interpolate(outputs["lowest_cost"], size=tuple(size), mode="nearest")
     return {
-        "depth": disparity_to_depth(outputs[("disp", 0)], size, nets.min_depth, nets.max_depth),
+        "depth": depth,
         "lowest_cost": outputs["lowest_cost"],
         "confidence": outputs["confidence"],
         "poses": poses,
     }
+
+
+@torch.no_grad()
+def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, device, offsets=(-1,)):
+    """:func:`predict_depth` of one batch in the loaders' keys (("color", f, 0),
+    ("K", 0); "missing" flags are the caller's to read), moved to ``device``:
+    a single batch (predict's frames), or a second network's depth of the
+    batch that an :func:`iter_depth` loop yields."""
+    flags = mode_flags(mode, "batch_depth")
+    target = batch[("color", 0, 0)].to(device)
+    previous = None
+    if not flags & {"teacher", "static_camera"}:
+        chain = range(-1, min(offsets) - 1, -1)
+        previous = {f: batch[("color", f, 0)].to(device) for f in chain}
+    K = batch[("K", 0)].to(device)
+    return predict_depth(nets, target, K, previous, mode=mode, offsets=list(offsets))
+
+
+def iter_depth(
+    nets: Networks, loader, mode: str = "multi_frame", *, device, offsets=(-1,),
+    progress: bool = False, desc: str | None = None,
+):  # fmt: skip
+    """The one inference loop: (batch, :func:`batch_depth` of it) for every
+    batch of ``loader`` (a DataLoader or any iterable of batch dicts), in
+    order, with a progress bar (``desc``) when ``progress``. The networks'
+    train / eval mode is the caller's to set."""
+    mode_flags(mode, "iter_depth")  # a bad mode fails here, not at the first batch
+
+    def batches():
+        for batch in tqdm(loader, desc=desc, unit="batch", disable=not progress):
+            yield batch, batch_depth(nets, batch, mode, device=device, offsets=offsets)
+
+    return batches()

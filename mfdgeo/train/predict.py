@@ -31,147 +31,23 @@ inverse depth). Its unit is the one the network learnt: self-supervised
 training from video fixes depth only up to an unknown scale, so the values
 are metres only up to that factor (KITTI evaluations median-scale each
 prediction to the ground truth). A bad argument or file ends the program
-with one line naming it and exit code 2.
+with one line naming it and exit code 2. The library behind it:
+:mod:`mfdgeo.train.prediction`.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 from pathlib import Path
 
-import numpy as np
-import torch
-import torch.nn.functional as F
-from PIL import Image
-
 from .checkpoint import load_networks
-from .logging import colorize_depth
-from .networks import Networks, predict_depth
+from .networks import PREDICT_MODES, resolve_device
 from .options import OneLineParser
+from .prediction import open_image, predict_frames, read_intrinsics, write_depth
 
-MODES = ("multi", "mono", "teacher")
-# Where the intrinsics do not matter (an empty cost volume, the teacher):
-# ManyDepth's normalised KITTI intrinsics stand in for the absent file.
-PLACEHOLDER_K = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
+MODES = tuple(PREDICT_MODES)  # --mode: ManyDepth's names (and the teacher)
 
 
-def image_tensor(image) -> torch.Tensor:
-    """An image as float [3, H, W] in [0, 1]: a path or PIL image (converted
-    to RGB), a uint8 [H, W, 3] array, or a float [3, H, W] tensor."""
-    if isinstance(image, (str, Path)):
-        with Image.open(image) as picture:
-            image = picture.convert("RGB")
-    if isinstance(image, Image.Image):
-        image = np.asarray(image.convert("RGB"))
-    if isinstance(image, np.ndarray):
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ValueError(
-                f"image arrays must be uint8 [H, W, 3], got {image.dtype} {image.shape}"
-            )
-        return torch.from_numpy(image.copy()).permute(2, 0, 1).float() / 255.0
-    if isinstance(image, torch.Tensor):
-        image = image.squeeze(0) if image.dim() == 4 and image.shape[0] == 1 else image
-        if image.dim() != 3 or image.shape[0] != 3:
-            raise ValueError(f"image tensors must be [3, H, W], got {list(image.shape)}")
-        return image.float()
-    raise TypeError(f"cannot read an image from {type(image).__name__}")
-
-
-def network_intrinsics(K_normalized, height: int, width: int) -> torch.Tensor:
-    """Normalised 3 x 3 intrinsics -> [1, 4, 4] in pixels at height x width
-    (the first row times the width, the second times the height)."""
-    K = torch.eye(4, dtype=torch.float64)
-    K[:3, :3] = torch.as_tensor(np.asarray(K_normalized, dtype=np.float64))
-    K[0, :] *= width
-    K[1, :] *= height
-    return K.float()[None]
-
-
-def read_intrinsics(path) -> np.ndarray:
-    """The normalised 3 x 3 intrinsics of a JSON file (a list of 3 lists of
-    3 numbers); ValueError saying what is wrong with it."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"no such file '{path}'")
-    try:
-        K = np.array(json.loads(path.read_text(encoding="utf-8")), dtype=np.float64)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(f"'{path}' is not JSON: {error}") from error
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"'{path}' must hold a 3x3 list of lists of numbers") from error
-    if K.shape != (3, 3):
-        raise ValueError(f"'{path}' must hold a 3x3 list of lists, got shape {list(K.shape)}")
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"'{path}': fx and fy must be positive and every entry finite, got {K}")
-    if not np.allclose(K[2], (0.0, 0.0, 1.0)):
-        raise ValueError(f"'{path}': the last row must be [0, 0, 1], got {K[2].tolist()}")
-    if abs(K[0, 2]) > 2 or abs(K[1, 2]) > 2:
-        raise ValueError(
-            f"'{path}' looks like intrinsics in pixels (cx = {K[0, 2]:g}, cy = {K[1, 2]:g}): "
-            "give them normalised, fx and cx divided by the width, fy and cy by the height"
-        )
-    return K
-
-
-def _device(nets: Networks) -> torch.device:
-    return next(next(iter(nets.modules().values())).parameters()).device
-
-
-@torch.no_grad()
-def predict_frames(nets: Networks, target_image, source_image, K_normalized, mode="multi"):
-    """Depth of ``target_image`` at its own size, float32 [H, W] numpy.
-
-    Args:
-        nets: networks in eval mode (``mfdgeo.train.checkpoint.load_networks``);
-            the images go to their device.
-        target_image, source_image: paths, PIL images, uint8 [H, W, 3]
-            arrays or float [3, H, W] tensors in [0, 1]; the source is the
-            frame before the target, of the same size (None in modes
-            ``mono`` and ``teacher``, which do not use it).
-        K_normalized: the target's 3 x 3 intrinsics, normalised by the image
-            size (ManyDepth's JSON); None in modes ``mono`` and ``teacher``.
-        mode: ``"multi"``, ``"mono"`` (the multi-frame network with an empty
-            cost volume, ManyDepth's) or ``"teacher"``.
-    """
-    if mode not in MODES:
-        raise ValueError(f"predict_frames: argument 'mode' must be one of {MODES}, got {mode!r}")
-    device = _device(nets)
-    target = image_tensor(target_image)
-    size = target.shape[-2:]
-
-    def network_input(image: torch.Tensor) -> torch.Tensor:
-        return F.interpolate(
-            image[None].to(device), size=(nets.height, nets.width), mode="bilinear",
-            align_corners=False, antialias=True,
-        ).clamp(0.0, 1.0)  # fmt: skip
-
-    if K_normalized is None:
-        if mode == "multi":
-            raise ValueError("predict_frames: mode 'multi' needs the intrinsics")
-        K_normalized = PLACEHOLDER_K
-    K = network_intrinsics(K_normalized, nets.height, nets.width).to(device)
-    current = network_input(target)
-    if mode == "multi":  # the source matched against the target
-        if source_image is None:
-            raise ValueError("predict_frames: mode 'multi' needs the source image")
-        source = image_tensor(source_image)
-        if source.shape != target.shape:
-            raise ValueError(
-                f"predict_frames: the source image is {source.shape[2]}x{source.shape[1]}, "
-                f"the target {target.shape[2]}x{target.shape[1]}: they must be frames of one camera"
-            )
-        outputs = predict_depth(nets, current, K, {-1: network_input(source)}, mode="multi")
-    elif mode == "mono":  # ManyDepth's: zero poses, an empty cost volume
-        outputs = predict_depth(nets, current, K, {-1: current}, zero_cost_volume=True)
-    else:  # the teacher, predict_depth's "mono"
-        outputs = predict_depth(nets, current, K, mode="mono")
-    depth = outputs["depth"]
-    disp = F.interpolate(1.0 / depth, size=tuple(size), mode="bilinear", align_corners=False)
-    return (1.0 / disp)[0, 0].float().cpu().numpy()
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser() -> OneLineParser:
     parser = OneLineParser(
         prog="python -m mfdgeo.train.predict",
         description="Depth of your own frames with trained weights (ManyDepth's test_simple).",
@@ -192,32 +68,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _open_image(parser, option: str, path: str) -> Image.Image:
-    if not Path(path).is_file():
-        parser.error(f"--{option}: no such file '{path}'")
+def problems(args) -> list[str]:
+    """What is wrong with the flags before any file is read, each a line
+    naming the flag or file."""
+    found = []
+    if args.mode == "multi":
+        for option in ("source_image_path", "intrinsics_json_path"):
+            if getattr(args, option) is None:
+                found.append(f"--{option} is required with --mode multi")
     try:
-        with Image.open(path) as picture:
-            return picture.convert("RGB")
-    except OSError as error:  # PIL's UnidentifiedImageError and truncated files
-        parser.error(f"--{option}: cannot read the image '{path}': {error}")
+        resolve_device(args.device)
+    except ValueError as error:
+        found.append(str(error))
+    if not Path(args.model_path).is_dir():
+        found.append(f"--model_path: no such weights folder '{args.model_path}'")
+    return found
 
 
 def main(argv=None) -> dict:
     """Runs the command line; returns {"npy": path, "png": path}."""
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.mode == "multi":
-        for option in ("source_image_path", "intrinsics_json_path"):
-            if getattr(args, option) is None:
-                parser.error(f"--{option} is required with --mode multi")
-    if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda was requested but torch sees no CUDA device")
-    if not Path(args.model_path).is_dir():
-        parser.error(f"--model_path: no such weights folder '{args.model_path}'")
-    target = _open_image(parser, "target_image_path", args.target_image_path)
+    args = parser.parse_checked(argv, problems)
+
+    def read(option: str, reader, path):
+        try:
+            return reader(path)
+        except ValueError as error:
+            parser.error(f"--{option}: {error}")
+
+    target = read("target_image_path", open_image, args.target_image_path)
     source = None
     if args.mode == "multi":
-        source = _open_image(parser, "source_image_path", args.source_image_path)
+        source = read("source_image_path", open_image, args.source_image_path)
         if source.size != target.size:
             parser.error(
                 f"--source_image_path: '{args.source_image_path}' is {source.size[0]}x"
@@ -226,17 +108,14 @@ def main(argv=None) -> dict:
             )
     K = None
     if args.intrinsics_json_path is not None:
-        try:
-            K = read_intrinsics(args.intrinsics_json_path)
-        except ValueError as error:
-            parser.error(f"--intrinsics_json_path: {error}")
+        K = read("intrinsics_json_path", read_intrinsics, args.intrinsics_json_path)
     output_dir = Path(args.output_dir or Path(args.target_image_path).parent)
     try:
         output_dir.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         parser.error(f"--output_dir: cannot create '{output_dir}': {error}")
     try:
-        nets = load_networks(args.model_path, args.device)
+        nets = load_networks(args.model_path, resolve_device(args.device))
     except (FileNotFoundError, ValueError) as error:
         parser.error(f"--model_path: {error}")
     if args.mode in ("multi", "mono") and (nets.depth is None or nets.pose is None):
@@ -247,14 +126,8 @@ def main(argv=None) -> dict:
     if args.mode == "teacher" and nets.teacher is None:
         parser.error(f"--model_path: '{args.model_path}' has no teacher for --mode teacher")
 
-    depth = predict_frames(nets, target, source, K, args.mode)
-    stem = Path(args.target_image_path).stem
-    paths = {
-        "npy": output_dir / f"{stem}_depth_{args.mode}.npy",
-        "png": output_dir / f"{stem}_depth_{args.mode}.png",
-    }
-    np.save(paths["npy"], depth.astype(np.float32))
-    Image.fromarray(colorize_depth(depth, cmap="magma")).save(paths["png"])
+    depth = predict_frames(nets, target, source, K, PREDICT_MODES[args.mode])
+    paths = write_depth(depth, output_dir, Path(args.target_image_path).stem, args.mode)
     for path in paths.values():
         print(path)
     return paths

@@ -1,0 +1,165 @@
+"""The data of every tool in one place: datasets by kind (with their image
+extension and intrinsics), the split folders, the check that a split's images
+exist, and the data's own motion masks (``dynamic_mask/image_0X``)."""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from .datasets.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
+from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset
+from .kitti_format import frame_name
+
+# Relative to the working directory, as ManyDepth runs from its clone.
+SPLITS_ROOT = Path("splits")
+# KITTI-layout kinds (KITTI raw and the synthetic data), ManyDepth's preprocessed
+# Cityscapes training triplets, and the Cityscapes test set.
+KITTI_KINDS = ("kitti", "synthetic")
+KINDS = (*KITTI_KINDS, "cityscapes_preprocessed", "cityscapes")
+
+
+def image_format(kind: str, png: bool = False) -> tuple[str, str]:
+    """(image extension, KITTIRawDataset's ``intrinsics``) of KITTI-layout
+    data: ".png" when ``png`` or synthetic, else KITTI's ".jpg"; ManyDepth's
+    fixed intrinsics for KITTI (parity with its numbers), the calibration
+    files for the synthetic data."""
+    if kind not in KITTI_KINDS:
+        raise ValueError(f"image_format: 'kind' must be one of {KITTI_KINDS}, got {kind!r}")
+    return (".png" if png or kind == "synthetic" else ".jpg"), (
+        "manydepth" if kind == "kitti" else "calibration"
+    )
+
+
+def build_dataset(
+    kind: str, data_path, lines, height: int, width: int, *, frames=(0, -1, 1),
+    is_train: bool = False, load_depth: bool = False, png: bool = False, seed: int = 0,
+    inconsistency_masks=None, num_scales: int | None = None,
+):  # fmt: skip
+    """The dataset of ``kind`` (one of KINDS) for split ``lines`` (a split
+    file or its parsed lines) at ``height`` x ``width``.
+
+    KITTI-layout kinds load ``frames``, with :func:`image_format`'s extension
+    and intrinsics, ``load_depth`` (the velodyne ground truth) and stage 3's
+    ``inconsistency_masks`` (a :class:`mfdgeo.train.mask_store.MaskStore`);
+    Cityscapes' triplets hold frames -1, 0, 1 and its test set 0 and -1.
+    ``num_scales`` defaults to the dataset class's own (4, the test set's 1)."""
+    if kind not in KINDS:
+        raise ValueError(f"build_dataset: 'kind' must be one of {KINDS}, got {kind!r}")
+    scales = {} if num_scales is None else {"num_scales": num_scales}
+    if kind in KITTI_KINDS:
+        img_ext, intrinsics = image_format(kind, png)
+        return KITTIRawDataset(
+            data_path, lines, height, width, frame_idxs=frames, is_train=is_train,
+            img_ext=img_ext, intrinsics=intrinsics, load_depth=load_depth, seed=seed,
+            inconsistency_masks=inconsistency_masks, **scales,
+        )  # fmt: skip
+    if inconsistency_masks is not None:
+        raise ValueError(f"build_dataset: kind {kind!r} has no inconsistency-mask loader")
+    if kind == "cityscapes_preprocessed":
+        return CityscapesTripletDataset(
+            data_path, lines, height, width, is_train=is_train, seed=seed, **scales
+        )
+    return CityscapesEvalDataset(data_path, lines, height, width, **scales)
+
+
+# --- split folders --------------------------------------------------------------
+
+
+def split_candidates(data_path, split: str) -> tuple[Path, Path]:
+    """Where a split's files may be, in order: ``<data_path>/splits/<split>/``
+    (the synthetic generator writes them there), then the repository's
+    ``splits/<split>/`` (ManyDepth's place)."""
+    return Path(data_path) / "splits" / split, SPLITS_ROOT / split
+
+
+def find_split_folder(data_path, split: str, file: str = "train_files.txt") -> Path | None:
+    """The first of :func:`split_candidates` that holds ``file``; None when neither does."""
+    return next((f for f in split_candidates(data_path, split) if (f / file).is_file()), None)
+
+
+# --- the split's files ----------------------------------------------------------
+
+
+def check_images(data_path, entries, img_ext: str, lines=None) -> None:
+    """FileNotFoundError naming the first target image of ``entries``
+    ((folder, frame, side) lines) that does not exist, and the split file
+    ``lines`` when given: before predicting, not in a loader worker."""
+    probe = KITTIRawDataset(data_path, [], 32, 32, img_ext=img_ext)
+    for entry in entries:
+        path = probe.image_path(*entry)
+        if not os.path.isfile(path):
+            raise FileNotFoundError(
+                f"missing image {path}" + ("" if lines is None else f" of {lines}")
+            )
+
+
+def kitti_file(data_path, kind: str, entry) -> str:
+    """``<data_path>/<folder>/<kind>/image_0X/<frame>.png`` of a split line
+    (folder, frame, side)."""
+    folder, frame, side = entry
+    camera = f"image_0{SIDE_TO_CAMERA[side]}"
+    return os.path.join(data_path, folder, *kind.split("/"), camera, frame_name(frame))
+
+
+class Lazy(Sequence):
+    """``n`` items, item ``i`` loaded by ``load(i)`` on access (ground truth
+    too large to hold at once); the last two are cached, so that a mask
+    loader may read the ground truth's shape without a second load."""
+
+    def __init__(self, n: int, load):
+        self.n, self.load = n, functools.lru_cache(maxsize=2)(load)
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, index: int):
+        if not 0 <= index < self.n:
+            raise IndexError(index)
+        return self.load(index)
+
+
+# --- the data's motion masks ------------------------------------------------------
+
+
+def motion_mask_paths(data_path, entries, label: str = "motion mask") -> list[str] | None:
+    """The ground-truth motion masks (``dynamic_mask/image_0X``, 255 = moving)
+    of every entry, or None when the data has none; FileNotFoundError
+    ("missing <label> <path>") when only some frames have one."""
+    paths = [kitti_file(data_path, "dynamic_mask", entry) for entry in entries]
+    present = [os.path.isfile(p) for p in paths]
+    if not any(present):
+        return None
+    if not all(present):
+        raise FileNotFoundError(f"missing {label} {paths[present.index(False)]}")
+    return paths
+
+
+def read_mask_png(path) -> np.ndarray:
+    """A 0 / 255 mask PNG -> bool [H, W], as the training loader reads it."""
+    with Image.open(path) as image:
+        return np.asarray(image.convert("L")) > 127
+
+
+def read_motion_mask(path, height: int, width: int) -> torch.Tensor:
+    """:func:`read_mask_png` resized nearest to bool [height, width] (torch's
+    rule, as the training loader resizes it)."""
+    mask = torch.from_numpy(read_mask_png(path))
+    resized = F.interpolate(mask[None, None].float(), size=(height, width), mode="nearest")
+    return resized[0, 0] > 0.5
+
+
+def data_motion_masks(data_path, entries) -> Lazy | None:
+    """The data's motion masks of ``entries`` at their own size, bool
+    [H, W] each, when it has them (None when it has none)."""
+    paths = motion_mask_paths(data_path, entries, "dynamic mask")
+    if paths is None:
+        return None
+    return Lazy(len(paths), lambda i: read_mask_png(paths[i]))

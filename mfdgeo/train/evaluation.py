@@ -1,0 +1,371 @@
+"""Depth evaluation by ManyDepth's protocol, the library behind
+``python -m mfdgeo.train.evaluate``: the test splits with their ground truth
+and protocol (:func:`load_test_set`), prediction over a test set
+(:func:`predict`), the metrics with dynamic and static regions
+(:func:`score`), and ManyDepth's printout (:func:`report`).
+
+Ground truth and protocol per split:
+
+- eigen: ``gt_depths.npz`` beside the split file (``mfdgeo.train.export_gt``), the
+  Garg / Eigen crop, depths in (1e-3, 80), ManyDepth's fixed intrinsics.
+- eigen_benchmark: the same with the improved (dense) ground truth and no
+  crop, as ManyDepth (which keeps ground truth beyond 80 m; here it is left
+  out, as on every split).
+- cityscapes: ``gt_depths/<index:03d>_depth.npy`` beside the split file (or
+  in ``data_path``), bottom quarter removed, ManyDepth's crop.
+- synthetic: the dense ground truth of ``mfdgeo.train.synthetic`` per line, its
+  calibration, no crop.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mfdgeo.metrics import METRIC_NAMES, evaluate_depth
+
+from .checkpoint import load_networks
+from .data import (
+    Lazy,
+    build_dataset,
+    check_images,
+    data_motion_masks,
+    kitti_file,
+    split_candidates,
+)
+from .data import find_split_folder as _find_split_folder
+from .datasets.cityscapes import load_cityscapes_gt, load_dynamic_mask
+from .datasets.kitti import load_dense_depth
+from .networks import Networks, iter_depth, mode_flags
+
+SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
+CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
+MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0
+
+
+@dataclass
+class EvalSet:
+    """A test split ready to evaluate: ``dataset`` items hold ManyDepth's keys
+    ("color", i, 0) [3, h, w], ("K", 0) [4, 4] and ("missing", i);
+    ``gt_depths[i]`` [H, W] metres (0 where none); ``dynamic_masks[i]``
+    [H, W] bool or None; ``crop`` as :func:`mfdgeo.metrics.evaluate_depth`."""
+
+    name: str
+    dataset: torch.utils.data.Dataset
+    gt_depths: Sequence
+    dynamic_masks: Sequence | None
+    crop: str | None
+
+
+def find_split_folder(data_path, split: str) -> Path:
+    """The split's folder holding test_files.txt (:func:`mfdgeo.train.data.find_split_folder`);
+    FileNotFoundError naming both places."""
+    folder = _find_split_folder(data_path, split, "test_files.txt")
+    if folder is None:
+        candidates = split_candidates(data_path, split)
+        raise FileNotFoundError(
+            f"--eval_split {split}: no test_files.txt in {candidates[0]} or {candidates[1]}"
+        )
+    return folder
+
+
+def matching_frames(mode: str, source_offset: int) -> list[int]:
+    """The frames a prediction in ``mode`` reads: 0, and in multi-frame modes
+    every earlier frame down to ``source_offset`` (the poses are composed
+    frame to frame)."""
+    if "teacher" in mode_flags(mode, "matching_frames"):
+        return [0]
+    return list(range(0, source_offset - 1, -1))
+
+
+def _read_gt_npz(path: Path, count: int) -> np.ndarray:
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"missing ground truth {path} (write it with mfdgeo.train.export_gt)"
+        )
+    try:
+        # KITTI's images differ in size: ManyDepth's file holds an object array.
+        data = np.load(path, fix_imports=True, encoding="latin1", allow_pickle=True)["data"]
+    except (OSError, ValueError, KeyError) as error:
+        raise ValueError(f"cannot read ground truth {path}: {error}") from error
+    if len(data) != count:
+        raise ValueError(f"{path} holds {len(data)} depth maps for {count} test lines")
+    return data
+
+
+def _cityscapes(data_path, folder: Path, height: int, width: int, frames):
+    if any(f < -1 for f in frames):
+        raise ValueError("the Cityscapes test set holds one earlier frame: use --source_offset -1")
+    dataset = build_dataset("cityscapes", data_path, folder / "test_files.txt", height, width)
+    # ManyDepth keeps them beside the split file (splits/cityscapes/gt_depths).
+    candidates = (folder / "gt_depths", Path(data_path) / "gt_depths")
+    gt_dir = next((d for d in candidates if d.is_dir()), None)
+    if gt_dir is None:
+        raise FileNotFoundError(
+            f"missing Cityscapes ground truth folder {candidates[0]} (or {candidates[1]})"
+        )
+    return dataset, Lazy(len(dataset), functools.partial(load_cityscapes_gt, gt_dir))
+
+
+def _kitti(data_path, split: str, folder: Path, height: int, width: int, frames, png: bool):
+    lines = folder / "test_files.txt"
+    kind = "synthetic" if split == "synthetic" else "kitti"
+    dataset = build_dataset(
+        kind, data_path, lines, height, width, frames=frames, num_scales=1, png=png
+    )
+    check_images(data_path, dataset.entries, dataset.img_ext, lines)
+    if split != "synthetic":
+        return dataset, _read_gt_npz(folder / "gt_depths.npz", len(dataset))
+    paths = [kitti_file(data_path, "proj_depth/groundtruth", e) for e in dataset.entries]
+    missing = [p for p in paths if not Path(p).is_file()]
+    if missing:
+        raise FileNotFoundError(f"missing dense ground truth {missing[0]}")
+    return dataset, Lazy(len(paths), lambda i: load_dense_depth(paths[i]))
+
+
+def load_test_set(
+    data_path, split: str, height: int, width: int, frames=(0, -1), png: bool = False,
+    dynamic_masks=None,
+) -> EvalSet:  # fmt: skip
+    """The test lines of ``split`` with their ground truth, images resized to
+    ``height`` x ``width`` (the networks' size), ``frames`` loaded (0 and
+    the earlier frames matched against, :func:`matching_frames`; a missing
+    earlier frame is black, as ManyDepth loads it). ``dynamic_masks``: a
+    folder of ``<index:03d>_mask.png`` / ``.npy``, else the data's own masks
+    when every test frame has one. Raises FileNotFoundError / ValueError
+    naming the file."""
+    if split not in SPLITS:
+        raise ValueError(f"--eval_split must be one of {', '.join(SPLITS)}, got {split!r}")
+    folder = find_split_folder(data_path, split)
+    if split == "cityscapes":
+        dataset, gts = _cityscapes(data_path, folder, height, width, frames)
+    else:
+        dataset, gts = _kitti(data_path, split, folder, height, width, frames, png)
+    if dynamic_masks is not None:
+        if not Path(dynamic_masks).is_dir():
+            raise FileNotFoundError(f"--dynamic_masks: no such folder {dynamic_masks}")
+        masks = Lazy(len(gts), lambda i: load_dynamic_mask(dynamic_masks, i, gts[i].shape))
+    else:
+        masks = None if split == "cityscapes" else data_motion_masks(data_path, dataset.entries)
+    return EvalSet(split, dataset, gts, masks, CROPS[split])
+
+
+@torch.no_grad()
+def predict(
+    nets: Networks, dataset, *, mode: str = "multi_frame", source_offset: int = -1,
+    batch_size: int = 4, num_workers: int = 0, device="cpu", progress: bool = True,
+) -> tuple[np.ndarray, int]:  # fmt: skip
+    """Depth of every item of ``dataset`` (frames of :func:`matching_frames`)
+    in ``mode`` (:func:`mfdgeo.train.networks.predict_depth`'s), matching frame
+    ``source_offset``. Returns (depths [N, h, w] float32 at the networks'
+    resolution, the number of items whose matching frames were missing and
+    matched as black frames; none in static_camera mode, which matches the
+    target against itself)."""
+    earlier = matching_frames(mode, source_offset)[1:]
+    counted = earlier if "static_camera" not in mode_flags(mode) else []
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
+    )
+    depths, incomplete = [], 0
+    batches = iter_depth(nets, loader, mode, device=device, offsets=(source_offset,),
+                         progress=progress, desc="predicting")  # fmt: skip
+    for batch, out in batches:
+        if counted:
+            incomplete += int(torch.stack([batch[("missing", f)] for f in counted]).any(0).sum())
+        depths.append(out["depth"][:, 0].float().cpu().numpy())
+    return np.concatenate(depths), incomplete
+
+
+# Score prefixes: the full image, its regions with the image's scale, and
+# each region scaled on its own (see score()).
+REGIONS = ("", "dynamic_", "static_", "dynamic_region_scaled_", "static_region_scaled_")
+
+
+def score(
+    gt_depths, pred_depths, dynamic_masks=None, *, crop: str | None = "eigen",
+    min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH, median_scaling: bool = True,
+    scale_factor: float = 1.0,
+) -> dict:  # fmt: skip
+    """Mean metrics over images (each weighs the same, as ManyDepth), each
+    image by :func:`mfdgeo.metrics.evaluate_depth`: the seven metric names,
+    ``images``, ``ratio_median``, ``ratio_std`` (of ratios / median) and, with
+    ``dynamic_masks`` ([H, W] bool per image), the same metrics and
+    ``images`` for its regions:
+
+    - ``dynamic_`` (inside the masks) and ``static_`` (outside), with the
+      *image's* scale: the prediction is median-scaled over the whole
+      evaluated image, as the Eigen protocol scales it, then scored inside
+      the region. A network that puts a moving car at the wrong depth
+      relative to the road around it is penalised there (Table 4's metric).
+    - ``dynamic_region_scaled_`` and ``static_region_scaled_``: each region
+      median-scaled on its own. That cancels a per-object scale error, the
+      very error M_i exists for: a constant depth map scores well there.
+
+    Without median scaling every region uses ``scale_factor``. Images without
+    a pixel in a region are left out of that region's mean; a region no image
+    has gets None metrics."""
+    if len(gt_depths) != len(pred_depths):
+        raise ValueError(f"{len(gt_depths)} ground-truth maps for {len(pred_depths)} predictions")
+    regions = REGIONS if dynamic_masks is not None else ("",)
+    found = {prefix: ([], []) for prefix in regions}
+    for i in range(len(gt_depths)):
+        gt, mask = gt_depths[i], None
+        if dynamic_masks is not None:
+            mask = np.asarray(dynamic_masks[i], dtype=bool)
+            if mask.shape != gt.shape:
+                raise ValueError(
+                    f"dynamic mask {i} is {mask.shape[0]}x{mask.shape[1]}, its ground truth "
+                    f"{gt.shape[0]}x{gt.shape[1]}"
+                )
+        image_ratio = None
+        for prefix in regions:
+            region = None if prefix == "" else mask if prefix.startswith("dynamic") else ~mask
+            image_scaled = median_scaling and prefix in ("dynamic_", "static_")
+            if image_scaled and image_ratio is None:
+                break  # no pixel in the image: none in its regions
+            errors, ratio = evaluate_depth(
+                gt, pred_depths[i], min_depth=min_depth, max_depth=max_depth, crop=crop,
+                median_scaling=median_scaling and not image_scaled,
+                fixed_scale=image_ratio if image_scaled else scale_factor, region_mask=region,
+            )  # fmt: skip
+            if prefix == "":
+                image_ratio = ratio
+            if errors is not None:
+                found[prefix][0].append(errors)
+                found[prefix][1].append(ratio)
+    if not found[""][0]:
+        raise ValueError("no test image has a ground-truth pixel to evaluate")
+    results = {}
+    for prefix, (errors, ratios) in found.items():
+        for name in METRIC_NAMES:
+            results[prefix + name] = float(np.mean([e[name] for e in errors])) if errors else None
+        results[prefix + "images"] = len(errors)
+        if prefix == "":
+            results["ratio_median"] = float(np.median(ratios))
+            results["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
+    return results
+
+
+def evaluate(
+    nets: Networks, test_set: EvalSet, *, mode: str = "multi_frame", source_offset: int = -1,
+    median_scaling: bool = True, scale_factor: float = 1.0, batch_size: int = 4,
+    num_workers: int = 0, device="cpu", progress: bool = False,
+) -> dict:  # fmt: skip
+    """:func:`predict` then :func:`score` with the split's protocol: the flat
+    dict of :func:`score` plus ``mode`` and ``missing_source_frames``. The
+    test set's frames must include :func:`matching_frames` of the mode."""
+    depths, incomplete = predict(
+        nets, test_set.dataset, mode=mode, source_offset=source_offset, batch_size=batch_size,
+        num_workers=num_workers, device=device, progress=progress,
+    )  # fmt: skip
+    results = score(
+        test_set.gt_depths, depths, test_set.dynamic_masks, crop=test_set.crop,
+        median_scaling=median_scaling, scale_factor=scale_factor,
+    )  # fmt: skip
+    return {**results, "mode": mode, "missing_source_frames": incomplete}
+
+
+def disparity_file_tag(mode: str, source_offset: int = -1) -> str:
+    """ManyDepth's name for saved disparities ({tag}_{split}_split.npy) of a
+    mode; a non-default source frame is added."""
+    flags = mode_flags(mode, "disparity_file_tag")
+    if "teacher" in flags:
+        return "teacher"
+    tag = next(
+        (t for name, t in (("zero_cost_volume", "zero_cv"), ("static_camera", "static_camera"),
+                           ("lowest_cost", "lowest_cost")) if name in flags),
+        "multi",
+    )  # fmt: skip
+    return tag + (f"_source{source_offset}" if source_offset != -1 else "")
+
+
+def describe(mode: str, source_offset: int = -1) -> str:
+    """The network a mode evaluates, in words."""
+    flags = mode_flags(mode, "describe")
+    if "teacher" in flags:
+        return "the teacher (single frame)"
+    what = f"the multi-frame network, matching frame {source_offset}"
+    words = {"zero_cost_volume": "zero cost volume", "static_camera": "static camera",
+             "lowest_cost": "lowest-cost depth"}  # fmt: skip
+    return what + "".join(f", {words[name]}" for name in words if name in flags)
+
+
+def evaluate_folder(
+    folder, data_path, split: str = "eigen", *, mode: str = "multi_frame",
+    source_offset: int = -1, median_scaling: bool = True, scale_factor: float = 1.0,
+    dynamic_masks=None, png: bool = False, batch_size: int = 4, num_workers: int = 0,
+    device="cpu", save_pred_disps: bool = False, progress: bool = True, log=print,
+) -> dict:  # fmt: skip
+    """What ``python -m mfdgeo.train.evaluate`` does, its progress lines
+    written through ``log``: loads the weights folder (this project's or
+    ManyDepth's) at its resolution, predicts the test split in ``mode``,
+    saves the disparities (1 / depth, [N, h, w]) in the folder when
+    ``save_pred_disps``, and returns :func:`evaluate`'s flat dict."""
+    folder = Path(folder)
+    log(f"-> Loading weights from {folder}")
+    nets = load_networks(folder, device)
+    teacher = "teacher" in mode_flags(mode, "evaluate_folder")
+    if not teacher and (nets.depth is None or nets.pose is None):
+        raise ValueError(f"{folder} holds no multi-frame network: evaluate it with --eval_teacher")
+    if teacher and nets.teacher is None:
+        raise ValueError(f"{folder} holds no teacher (mono_encoder.pth, mono_depth.pth)")
+    test_set = load_test_set(
+        data_path, split, nets.height, nets.width, matching_frames(mode, source_offset), png,
+        dynamic_masks,
+    )  # fmt: skip
+    log(f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
+        f"images) at {nets.height}x{nets.width}")  # fmt: skip
+    if median_scaling:
+        log("   Mono evaluation - using median scaling")
+    else:
+        log(f"   Median scaling disabled - scaling by {scale_factor}")
+    depths, incomplete = predict(
+        nets, test_set.dataset, mode=mode, source_offset=source_offset, batch_size=batch_size,
+        num_workers=num_workers, device=device, progress=progress,
+    )  # fmt: skip
+    if incomplete:
+        log(f"   {incomplete} test images lack an earlier frame down to {source_offset}: "
+            "matched against black frames, as ManyDepth does")  # fmt: skip
+    if save_pred_disps:
+        path = folder / f"{disparity_file_tag(mode, source_offset)}_{split}_split.npy"
+        log(f"-> Saving predicted disparities to {path}")
+        np.save(path, 1.0 / depths)
+    results = score(
+        test_set.gt_depths, depths, test_set.dynamic_masks, crop=test_set.crop,
+        median_scaling=median_scaling, scale_factor=scale_factor,
+    )  # fmt: skip
+    return {**results, "mode": mode, "missing_source_frames": incomplete}
+
+
+def metrics_row(results: dict, prefix: str = "") -> str:
+    """ManyDepth's LaTeX-ready row of the seven metrics."""
+    return "".join(f"&{results[prefix + name]: 8.3f}  " for name in METRIC_NAMES) + "\\\\"
+
+
+def report(results: dict, median_scaling: bool = True) -> str:
+    """ManyDepth's printout: scaling ratios, header, the row; then the
+    dynamic and static rows when they exist."""
+    lines = []
+    if median_scaling:
+        lines.append(
+            f" Scaling ratios | med: {results['ratio_median']:0.3f} | "
+            f"std: {results['ratio_std']:0.3f}"
+        )
+    lines += ["", "  " + "".join(f"{name:>8} | " for name in METRIC_NAMES), metrics_row(results)]
+    for prefix, label in (
+        ("dynamic_", "dynamic regions, image-scaled"),
+        ("static_", "static regions, image-scaled"),
+        ("dynamic_region_scaled_", "dynamic regions, each scaled on its own"),
+        ("static_region_scaled_", "static regions, each scaled on its own"),
+    ):
+        if prefix + "images" not in results:
+            continue
+        images = results[prefix + "images"]
+        lines.append(f"   {label} ({images} images):")
+        lines.append(metrics_row(results, prefix) if images else "   (no pixel to evaluate)")
+    return "\n".join(lines)

@@ -1,0 +1,171 @@
+"""Depth of your own frames with trained weights, ManyDepth's ``test_simple.py``
+with this project's networks: the library behind ``python -m mfdgeo.train.predict``.
+
+Both frames are resized to the resolution the network was trained at,
+bilinearly with antialiasing, and the intrinsics are ManyDepth's *normalised*
+3 x 3 matrix (``[[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]``), scaled to
+the network's resolution. The depth comes back at the image's own size,
+upsampled as ManyDepth upsamples its disparity (bilinearly, in inverse depth).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from .logging import colorize_depth
+from .networks import Networks, batch_depth
+
+# The modes of predict_frames (mfdgeo.train.networks' names): the cost volume
+# against the source frame, an empty one (zero poses), the teacher.
+FRAME_MODES = ("multi_frame", "zero_cost_volume", "teacher")
+# Where the intrinsics do not matter (an empty cost volume, the teacher):
+# ManyDepth's normalised KITTI intrinsics stand in for the absent file.
+PLACEHOLDER_K = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
+
+
+def open_image(path) -> Image.Image:
+    """An image file as RGB; ValueError saying what is wrong with it."""
+    if not Path(path).is_file():
+        raise ValueError(f"no such file '{path}'")
+    try:
+        with Image.open(path) as picture:
+            return picture.convert("RGB")
+    except OSError as error:  # PIL's UnidentifiedImageError and truncated files
+        raise ValueError(f"cannot read the image '{path}': {error}") from error
+
+
+def image_tensor(image) -> torch.Tensor:
+    """An image as float [3, H, W] in [0, 1]: a path or PIL image (converted
+    to RGB), a uint8 [H, W, 3] array, or a float [3, H, W] tensor."""
+    if isinstance(image, (str, Path)):
+        with Image.open(image) as picture:
+            image = picture.convert("RGB")
+    if isinstance(image, Image.Image):
+        image = np.asarray(image.convert("RGB"))
+    if isinstance(image, np.ndarray):
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(
+                f"image arrays must be uint8 [H, W, 3], got {image.dtype} {image.shape}"
+            )
+        return torch.from_numpy(image.copy()).permute(2, 0, 1).float() / 255.0
+    if isinstance(image, torch.Tensor):
+        image = image.squeeze(0) if image.dim() == 4 and image.shape[0] == 1 else image
+        if image.dim() != 3 or image.shape[0] != 3:
+            raise ValueError(f"image tensors must be [3, H, W], got {list(image.shape)}")
+        return image.float()
+    raise TypeError(f"cannot read an image from {type(image).__name__}")
+
+
+def network_intrinsics(K_normalized, height: int, width: int) -> torch.Tensor:
+    """Normalised 3 x 3 intrinsics -> [1, 4, 4] in pixels at height x width
+    (the first row times the width, the second times the height)."""
+    K = torch.eye(4, dtype=torch.float64)
+    K[:3, :3] = torch.as_tensor(np.asarray(K_normalized, dtype=np.float64))
+    K[0, :] *= width
+    K[1, :] *= height
+    return K.float()[None]
+
+
+def read_intrinsics(path) -> np.ndarray:
+    """The normalised 3 x 3 intrinsics of a JSON file (a list of 3 lists of
+    3 numbers); ValueError saying what is wrong with it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no such file '{path}'")
+    try:
+        K = np.array(json.loads(path.read_text(encoding="utf-8")), dtype=np.float64)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(f"'{path}' is not JSON: {error}") from error
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"'{path}' must hold a 3x3 list of lists of numbers") from error
+    if K.shape != (3, 3):
+        raise ValueError(f"'{path}' must hold a 3x3 list of lists, got shape {list(K.shape)}")
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"'{path}': fx and fy must be positive and every entry finite, got {K}")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)):
+        raise ValueError(f"'{path}': the last row must be [0, 0, 1], got {K[2].tolist()}")
+    if abs(K[0, 2]) > 2 or abs(K[1, 2]) > 2:
+        raise ValueError(
+            f"'{path}' looks like intrinsics in pixels (cx = {K[0, 2]:g}, cy = {K[1, 2]:g}): "
+            "give them normalised, fx and cx divided by the width, fy and cy by the height"
+        )
+    return K
+
+
+def _device(nets: Networks) -> torch.device:
+    return next(next(iter(nets.modules().values())).parameters()).device
+
+
+@torch.no_grad()
+def predict_frames(nets: Networks, target_image, source_image, K_normalized, mode="multi_frame"):
+    """Depth of ``target_image`` at its own size, float32 [H, W] numpy.
+
+    Args:
+        nets: networks in eval mode (``mfdgeo.train.checkpoint.load_networks``);
+            the images go to their device.
+        target_image, source_image: paths, PIL images, uint8 [H, W, 3]
+            arrays or float [3, H, W] tensors in [0, 1]; the source is the
+            frame before the target, of the same size (None in modes
+            ``zero_cost_volume`` and ``teacher``, which do not use it).
+        K_normalized: the target's 3 x 3 intrinsics, normalised by the image
+            size (ManyDepth's JSON); None in modes ``zero_cost_volume`` and
+            ``teacher``.
+        mode: one of FRAME_MODES: ``"multi_frame"``, ``"zero_cost_volume"``
+            (the multi-frame network with an empty cost volume: ManyDepth's
+            ``--mode mono``) or ``"teacher"``.
+    """
+    if mode not in FRAME_MODES:
+        raise ValueError(
+            f"predict_frames: argument 'mode' must be one of {FRAME_MODES}, got {mode!r}"
+        )
+    device = _device(nets)
+    target = image_tensor(target_image)
+    size = target.shape[-2:]
+
+    def network_input(image: torch.Tensor) -> torch.Tensor:
+        return F.interpolate(
+            image[None].to(device), size=(nets.height, nets.width), mode="bilinear",
+            align_corners=False, antialias=True,
+        ).clamp(0.0, 1.0)  # fmt: skip
+
+    if K_normalized is None:
+        if mode == "multi_frame":
+            raise ValueError("predict_frames: mode 'multi_frame' needs the intrinsics")
+        K_normalized = PLACEHOLDER_K
+    K = network_intrinsics(K_normalized, nets.height, nets.width).to(device)
+    current = network_input(target)
+    source = current  # the empty cost volume matches the target against itself, as ManyDepth
+    if mode == "multi_frame":
+        if source_image is None:
+            raise ValueError("predict_frames: mode 'multi_frame' needs the source image")
+        frame = image_tensor(source_image)
+        if frame.shape != target.shape:
+            raise ValueError(
+                f"predict_frames: the source image is {frame.shape[2]}x{frame.shape[1]}, "
+                f"the target {target.shape[2]}x{target.shape[1]}: they must be frames of one camera"
+            )
+        source = network_input(frame)
+    batch = {("color", 0, 0): current, ("color", -1, 0): source, ("K", 0): K}
+    depth = batch_depth(nets, batch, mode, device=device)["depth"]
+    disp = F.interpolate(1.0 / depth, size=tuple(size), mode="bilinear", align_corners=False)
+    return (1.0 / disp)[0, 0].float().cpu().numpy()
+
+
+def write_depth(depth: np.ndarray, output_dir, stem: str, name: str) -> dict:
+    """Writes ``<stem>_depth_<name>.npy`` (float32 [H, W]) and ``.png`` (the
+    depth coloured as Monodepth2 shows it, magma) to ``output_dir``; returns
+    {"npy": path, "png": path}."""
+    output_dir = Path(output_dir)
+    paths = {
+        "npy": output_dir / f"{stem}_depth_{name}.npy",
+        "png": output_dir / f"{stem}_depth_{name}.png",
+    }
+    np.save(paths["npy"], depth.astype(np.float32))
+    Image.fromarray(colorize_depth(depth, cmap="magma")).save(paths["png"])
+    return paths
