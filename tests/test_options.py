@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from mfdgeo.train import config as config_module
 from mfdgeo.train import options
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,3 +137,65 @@ def test_the_command_line_reports_a_bad_option_in_one_line():
     assert result.stderr.strip().splitlines() == [
         "python -m mfdgeo.train.train: error: --height must be a positive multiple of 32, got 100"
     ]
+
+
+def test_the_typed_config_has_one_field_per_option(data):
+    """TrainConfig and the parser name the same options, and the config holds
+    the parsed values with the recipe applied (lists as tuples)."""
+    from dataclasses import fields
+
+    from mfdgeo.train.config import TrainConfig
+
+    dests = {a.dest for a in options.build_parser()._actions if a.dest != "help"}
+    assert {f.name for f in fields(TrainConfig)} == dests
+    opt = parse(data, "--recipe", "manydepth")
+    config = TrainConfig.from_options(opt)
+    assert config.no_fusion is True and config.matching == "manydepth"
+    assert config.scales == (0, 1, 2, 3) and config.as_dict()["scales"] == [0, 1, 2, 3]
+    assert config.spec.multi_frame and config.matching_ids == [-1]
+    with pytest.raises(ValueError, match="missing options"):
+        TrainConfig.from_options({"recipe": "teacher"})
+
+
+@pytest.mark.parametrize("recipe", ["teacher", "manydepth", "inconsistent", "final"])
+def test_a_config_round_trips_through_its_command_line(data, recipe):
+    """to_argv(config) parses back to the same config, with every switch
+    flipped from the recipe's value and every value changed."""
+    extra = {
+        "inconsistent": ["--mono_weights_folder", str(data / "teacher")],
+        "final": ["--no_inconsistency_mask"],
+    }.get(recipe, [])
+    config = config_module.parse_config(
+        ["--data_path", str(data / "data"), "--split", "synthetic", "--device", "cpu",
+         "--recipe", recipe, *extra]
+    )  # fmt: skip
+    assert config_module.parse_config(config.to_argv()) == config
+    changed = config.replace(
+        no_fusion=not config.no_fusion, cost_volume_grad=not config.cost_volume_grad,
+        png=True, height=96, learning_rate=3e-5, scales=(0, 2), frame_ids=(0, -1),
+        models_to_load=("pose",), val_steps=7, freeze_teacher_epoch=-1, threads=1,
+        stage2_augmented="distill", max_depth_bin_scale=4.0, max_steps=3,
+    )  # fmt: skip
+    assert config_module.parse_config(changed.to_argv()) == changed
+    with pytest.raises(ValueError, match="unknown option 'nope'"):
+        options.to_argv({"nope": 1})
+
+
+def test_recipes_are_one_table():
+    """Every recipe's behaviour is a field of its row: the options, the
+    networks, the checkpoints and the trainer read it."""
+    from mfdgeo.train import recipes
+
+    table = recipes.RECIPES
+    assert sorted(table) == sorted(
+        options.build_parser()._option_string_actions["--recipe"].choices
+    )
+    assert [r for r in table if table[r].multi_frame] == ["manydepth", "inconsistent", "final"]
+    assert (
+        table["inconsistent"].teacher == recipes.FROZEN and table["teacher"].pose == recipes.ALWAYS
+    )
+    assert [r for r in table if table[r].reads_masks] == ["final"]
+    for recipe in table.values():
+        assert callable(recipe.objective_fn())
+    with pytest.raises(ValueError, match="--recipe must be one of final, inconsistent"):
+        recipes.get_recipe("stage5")

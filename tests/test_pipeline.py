@@ -17,15 +17,16 @@ from PIL import Image
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 from mfdgeo.train import pipeline
+from mfdgeo.train import stages as pipeline_stages
 from mfdgeo.train.checkpoint import load_networks
 from mfdgeo.train.datasets.kitti import read_split
-from mfdgeo.train.evaluate import evaluate, load_test_set
+from mfdgeo.train.evaluation import evaluate, load_test_set
 from mfdgeo.train.logging import read_metrics
 from mfdgeo.train.motion_truth import oracle_quality
 
 # 3 drives of 6 frames: 4 train, 4 val and 4 test lines; 2 steps an epoch.
 TINY = {
-    **pipeline.PRESETS["demo"],
+    **pipeline_stages.PRESETS["demo"],
     "name": "tiny",
     "data": {"sequences": 3, "frames": 6, "width": 96, "height": 64, "static": 3, "moving": 2,
              "seed": 0},
@@ -37,12 +38,12 @@ TINY = {
 }  # fmt: skip
 STAGES = ("teacher", "inconsistent", "masks", "final", "baseline")
 TRAINED = ("teacher", "inconsistent", "final", "baseline")
-NETWORKS = {"teacher": "mono", "inconsistent": "multi", "final": "multi", "final_teacher": "mono",
-            "baseline": "multi"}  # fmt: skip
+NETWORKS = {"teacher": "teacher", "inconsistent": "multi_frame", "final": "multi_frame",
+            "final_teacher": "teacher", "baseline": "multi_frame"}  # fmt: skip
 
 
 def markers(log_dir: Path) -> dict:
-    return {s: json.loads((log_dir / s / pipeline.MARKER).read_text()) for s in STAGES}
+    return {s: json.loads((log_dir / s / pipeline_stages.MARKER).read_text()) for s in STAGES}
 
 
 def steps_logged(run_dir: Path) -> list[int]:
@@ -53,7 +54,7 @@ def steps_logged(run_dir: Path) -> list[int]:
 def run(module_tmp):
     root = module_tmp("pipeline")
     data, log_dir = root / "data", root / "runs"
-    report = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    report = pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1)
     return data, log_dir, report
 
 
@@ -97,7 +98,8 @@ def test_report_holds_every_stage_and_table(run):
     for title in titles:
         assert title in text
     assert "Table 4 analogue" not in text  # only with the whole ablation
-    opt = json.loads((pipeline.weights_folder(log_dir / "baseline") / "opt.json").read_text())
+    baseline = pipeline_stages.weights_folder(log_dir / "baseline")
+    opt = json.loads((baseline / "opt.json").read_text())
     assert opt["no_inconsistency_mask"] and opt["no_robust_mask"] and opt["recipe"] == "final"
     assert opt["inconsistency_masks"] is None and opt["mono_weights_folder"].endswith("weights_0")
     row = next(line for line in text.splitlines() if line.startswith("| final, stage 4"))
@@ -109,7 +111,7 @@ def test_report_numbers_are_those_of_evaluate(run):
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
     for key, mode in NETWORKS.items():
         stage = "final" if key == "final_teacher" else key
-        nets = load_networks(pipeline.weights_folder(log_dir / stage))
+        nets = load_networks(pipeline_stages.weights_folder(log_dir / stage))
         expected = evaluate(nets, test_set, mode=mode)
         for name in METRIC_NAMES:
             for prefix in ("", "static_", "dynamic_"):
@@ -140,16 +142,16 @@ def test_reruns_skip_redo_and_resume(run, monkeypatch):
     data, log_dir, report = run
     before = markers(log_dir)
     # A second run trains nothing.
-    again = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    again = pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1)
     assert markers(log_dir) == before
     assert again["stage_seconds"] == report["stage_seconds"]
     assert steps_logged(log_dir / "final") == [1, 2]
     # Another schedule is refused, not mixed into the report.
     with pytest.raises(RuntimeError, match="another schedule"):
-        pipeline.run_pipeline(data, log_dir, TINY, threads=1, steps_scale=2.0)
+        pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1, steps_scale=2.0)
     # Deleting a marker redoes that stage only.
-    (log_dir / "final" / pipeline.MARKER).unlink()
-    redone = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    (log_dir / "final" / pipeline_stages.MARKER).unlink()
+    redone = pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1)
     after = markers(log_dir)
     others = [s for s in STAGES if s != "final"]
     assert {s: after[s]["id"] for s in others} == {s: before[s]["id"] for s in others}
@@ -159,8 +161,8 @@ def test_reruns_skip_redo_and_resume(run, monkeypatch):
     assert redone["stage_seconds"]["final"] != report["stage_seconds"]["final"]
 
     # An interrupted stage resumes: the trainer stops after step 1 as on SIGINT.
-    (log_dir / "final" / pipeline.MARKER).unlink()
-    real_train = pipeline.train_main
+    (log_dir / "final" / pipeline_stages.MARKER).unlink()
+    real_train = pipeline_stages.train_main
 
     def interrupted(argv):
         argv = list(argv)
@@ -168,20 +170,20 @@ def test_reruns_skip_redo_and_resume(run, monkeypatch):
         real_train(argv)
         raise SystemExit(130)
 
-    monkeypatch.setattr(pipeline, "train_main", interrupted)
+    monkeypatch.setattr(pipeline_stages, "train_main", interrupted)
     started = time.time()
     with pytest.raises(SystemExit):
-        pipeline.run_pipeline(data, log_dir, TINY, threads=1)
-    assert not (log_dir / "final" / pipeline.MARKER).exists()
+        pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1)
+    assert not (log_dir / "final" / pipeline_stages.MARKER).exists()
     assert (log_dir / "final" / "resume.pt").is_file()
-    monkeypatch.setattr(pipeline, "train_main", real_train)
-    resumed = pipeline.run_pipeline(data, log_dir, TINY, threads=1)
+    monkeypatch.setattr(pipeline_stages, "train_main", real_train)
+    resumed = pipeline_stages.run_pipeline(data, log_dir, TINY, threads=1)
     final = markers(log_dir)["final"]
     assert final["resumed"] and "--resume" in final["argv"]
     assert steps_logged(log_dir / "final") == [1, 2]
     assert resumed["resumed"] == ["final"]
     assert 0 < resumed["stage_seconds"]["final"] <= time.time() - started
-    nets = load_networks(pipeline.weights_folder(log_dir / "final"))
+    nets = load_networks(pipeline_stages.weights_folder(log_dir / "final"))
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
     assert resumed["final"]["abs_rel"] == pytest.approx(evaluate(nets, test_set)["abs_rel"])
 
@@ -190,16 +192,16 @@ def test_full_preset_ablation_runs(tmp_path):
     for stage in ("teacher", "inconsistent"):
         (tmp_path / stage / "models" / "weights_3").mkdir(parents=True)
         (tmp_path / stage / "models" / "weights_12").mkdir(parents=True)
-    preset = pipeline.resolve_preset("full", steps_scale=0.15, max_steps_per_stage=100)
+    preset = pipeline_stages.resolve_preset("full", steps_scale=0.15, max_steps_per_stage=100)
     preset["steps"]["manydepth"] = 1000  # capped below
-    preset = pipeline.resolve_preset(preset, steps_scale=1.0, max_steps_per_stage=100)
+    preset = pipeline_stages.resolve_preset(preset, steps_scale=1.0, max_steps_per_stage=100)
     assert preset["steps"]["teacher"] == 60 and preset["steps"]["manydepth"] == 100
-    assert pipeline.PRESETS["full"]["steps"]["teacher"] == 400  # not changed in place
+    assert pipeline_stages.PRESETS["full"]["steps"]["teacher"] == 400  # not changed in place
     system = {"threads": 1, "num_workers": 0, "device": None}
     argv = {}
     for stage in ("final", "baseline", "mi", "manydepth", "final_seed1", "baseline_seed1"):
-        schedule = pipeline.stage_schedule(preset, stage, train_lines=580)
-        argv[stage] = " ".join(pipeline.train_argv(stage, schedule, "D", tmp_path, system))
+        schedule = pipeline_stages.stage_schedule(preset, stage, train_lines=580)
+        argv[stage] = " ".join(pipeline_stages.train_argv(stage, schedule, "D", tmp_path, system))
     init = (
         f"--mono_weights_folder {tmp_path}/teacher/models/weights_12 --load_weights_folder "
         f"{tmp_path}/inconsistent/models/weights_12 --models_to_load pose_encoder pose"
@@ -218,10 +220,11 @@ def test_full_preset_ablation_runs(tmp_path):
     assert "--num_epochs 1 " in argv["final"] and "--max_steps 30 " in argv["final"]
     assert "--val_steps 50" in argv["final"] and "--pytorch_random_seed 0 " in argv["final"]
     # Stage 2's bins and stage 3's settings come from the preset.
-    stage2 = pipeline.stage_schedule(preset, "inconsistent", train_lines=580)
-    stage2_argv = pipeline.train_argv("inconsistent", stage2, "D", tmp_path, system)
+    stage2 = pipeline_stages.stage_schedule(preset, "inconsistent", train_lines=580)
+    stage2_argv = pipeline_stages.train_argv("inconsistent", stage2, "D", tmp_path, system)
     assert stage2_argv[-2:] == ["--max_depth_bin_scale", "4"]
-    masks_argv = pipeline.masks_argv(pipeline.stage_schedule(preset, "masks", 580), "D",
+    masks_schedule = pipeline_stages.stage_schedule(preset, "masks", 580)
+    masks_argv = pipeline_stages.masks_argv(masks_schedule, "D",
                                      tmp_path, system)  # fmt: skip
     assert " --alignment mode --inconsistent_depth lowest_cost" in " ".join(masks_argv)
     assert "--max_depth_bin_scale" not in argv["final"]  # stage 2's own
@@ -238,7 +241,7 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     metrics.update(images=4, static_images=4, dynamic_images=3)
     stages = ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
               "final_seed1", "baseline_seed1"]  # fmt: skip
-    report = {key: dict(metrics) for key in pipeline.evaluated_networks(stages)}
+    report = {key: dict(metrics) for key in pipeline_stages.evaluated_networks(stages)}
     assert "final_teacher_seed1" in report and "mi_seed1" not in report
     report["baseline"]["dynamic_abs_rel"] = 0.5
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
@@ -247,14 +250,14 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     report["final_seed1"]["dynamic_abs_rel"] = 0.2
     report["mi"]["dynamic_abs_rel"] = 0.35
     report.update(
-        preset="full", preset_definition=pipeline.PRESETS["full"], constant_depth=metrics,
-        initialisation=pipeline.INITIALISATION, resumed=["mi"], report_seconds=3.0,
+        preset="full", preset_definition=pipeline_stages.PRESETS["full"], constant_depth=metrics,
+        initialisation=pipeline_stages.INITIALISATION, resumed=["mi"], report_seconds=3.0,
         mask_quality={"mi": {"precision": 0.5, "recall": 0.25, "iou": 0.2},
                       "manydepth": {"precision": 0.1, "recall": 0.9, "iou": 0.1}},
         stage_seconds={"data": 1.0, "teacher": 2.0, "mi": 4.0},
         schedule={stage: {} for stage in stages},
     )  # fmt: skip
-    pipeline.add_ablation(report)
+    pipeline_stages.add_ablation(report)
     assert report["ablation"]["baseline"]["seeds"] == ["baseline", "baseline_seed1"]
     assert report["ablation"]["mi"]["spread"]["abs_rel"] is None  # one seed
     # 0.6 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
@@ -268,7 +271,7 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
         ("mi", "final", 0.2, 0.05, True),
     ]
     assert not report["paper_order_beyond_spread"]
-    text = pipeline.report_markdown(report)
+    text = pipeline_stages.report_markdown(report)
     table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
     table = table[: next(i for i, line in enumerate(table) if line.startswith("| step |"))]
     rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]
@@ -285,9 +288,9 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text
     assert "short run" not in text  # the demo's note
     report["mi"]["dynamic_abs_rel"] = 0.45  # now above the baseline's mean
-    pipeline.add_ablation(report)
+    pipeline_stages.add_ablation(report)
     assert not report["paper_order_holds"]
-    assert "does not hold" in pipeline.report_markdown(report)
+    assert "does not hold" in pipeline_stages.report_markdown(report)
 
 
 def test_command_line_errors(tmp_path, capsys):
@@ -309,12 +312,12 @@ def test_learning_curves_are_the_runs_validation_lines(tmp_path):
         text = "".join(json.dumps(line) + "\n" for line in lines)
         (tmp_path / stage / "metrics.jsonl").write_text(text)
     markers_ = {"teacher": {}, "masks": {}, "final": {}, "final_seed1": {}}  # teacher: no log
-    curves = pipeline.learning_curves(tmp_path, markers_)
+    curves = pipeline_stages.learning_curves(tmp_path, markers_)
     assert list(curves) == ["final", "final_seed1"]
     assert curves["final_seed1"] == [
         {"step": 50, "val/abs_rel": 0.6, "val/dynamic_abs_rel": 0.3},
         {"step": 100, "val/abs_rel": 0.3, "val/dynamic_abs_rel": 0.15},
     ]
-    path = pipeline.plot_learning_curves(curves, tmp_path)
+    path = pipeline_stages.plot_learning_curves(curves, tmp_path)
     with Image.open(path) as image:
         assert image.size == (1100, 400)

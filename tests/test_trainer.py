@@ -19,8 +19,9 @@ import torch
 
 from mfdgeo.models import load_manydepth
 from mfdgeo.train import checkpoint
-from mfdgeo.train.evaluate import data_motion_masks, evaluate, load_test_set, score
+from mfdgeo.train.data import data_motion_masks
 from mfdgeo.train.evaluate import main as evaluate_main
+from mfdgeo.train.evaluation import evaluate, load_test_set, score
 from mfdgeo.train.logging import read_metrics
 from mfdgeo.train.make_masks import main as make_masks_main
 from mfdgeo.train.networks import build_networks, disparity_to_depth
@@ -145,7 +146,7 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3
     trained.min_depth_bin = state["depth_range"]["min_depth"]
     trained.max_depth_bin = state["depth_range"]["max_depth"]
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
-    expected = evaluate(trained.eval(), test_set, mode="mono" if mode else "multi")
+    expected = evaluate(trained.eval(), test_set, mode="teacher" if mode else "multi_frame")
     saved = json.loads(report.read_text())
     for name in ("abs_rel", "rmse", "a1", "dynamic_abs_rel", "static_abs_rel"):
         assert saved[name] == pytest.approx(expected[name], rel=1e-9, abs=1e-12), name

@@ -1,1 +1,2 @@
-"""Datasets, training, evaluation and command-line entry points (`python -m mfdgeo.train.<name>`)."""
+"""Datasets, training, evaluation and the command-line entry points
+(`python -m mfdgeo.train.<name>`, or the `mfdgeo-<name>` console scripts)."""

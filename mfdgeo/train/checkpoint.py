@@ -16,21 +16,54 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from mfdgeo.io import save_atomic, write_text_atomic
 from mfdgeo.models import load_manydepth, save_manydepth
 
 from .networks import Networks, architecture, build_networks
+from .recipes import is_multi_frame
 
 # ManyDepth's file pairs: (the network's body, its decoder).
 FILES = {"depth": ("encoder", "depth"), "pose": ("pose_encoder", "pose"),
          "teacher": ("mono_encoder", "mono_depth")}  # fmt: skip
 METADATA = ("height", "width", "min_depth_bin", "max_depth_bin")
 RESUME, PREVIOUS_RESUME = "resume.pt", "resume.prev.pt"
+# A run's weights folders under models/: weights_{epoch} (ManyDepth's), and
+# weights_step_{step} every --checkpoint_steps.
+EPOCH_PREFIX, STEP_PREFIX = "weights_", "weights_step_"
+
+
+def epoch_weights_name(epoch: int) -> str:
+    return f"{EPOCH_PREFIX}{epoch}"
+
+
+def step_weights_name(step: int) -> str:
+    return f"{STEP_PREFIX}{step}"
+
+
+def numbered_folders(models_dir, prefix: str) -> dict[int, Path]:
+    """{number: folder} of ``<prefix><number>`` folders (``weights_3`` for
+    EPOCH_PREFIX; ``weights_step_3`` is not an epoch folder)."""
+    found = {}
+    for path in Path(models_dir).glob(prefix + "*"):
+        number = path.name[len(prefix) :]
+        if number.isdigit() and path.is_dir():
+            found[int(number)] = path
+    return found
+
+
+def last_weights_folder(run_dir) -> Path:
+    """The last ``models/weights_{epoch}`` of a run."""
+    folders = numbered_folders(Path(run_dir) / "models", EPOCH_PREFIX)
+    if not folders:
+        raise FileNotFoundError(f"{run_dir} holds no models/weights_{{epoch}} folder")
+    return folders[max(folders)]
 
 
 def read_state(path) -> dict:
@@ -49,7 +82,7 @@ def is_manydepth_network(arch: dict) -> bool:
     """ManyDepth's own structure (no fusion, ResNet-18 teacher, 4 scales):
     its weights are written in ManyDepth's format, readable by ManyDepth."""
     return (
-        arch.get("recipe") in ("manydepth", "inconsistent", "final")
+        is_multi_frame(arch.get("recipe"))
         and arch.get("no_fusion", False)
         and arch.get("teacher") == "resnet18"
         and tuple(arch.get("scales", (0, 1, 2, 3))) == (0, 1, 2, 3)
@@ -184,3 +217,33 @@ def load_resume(run_dir) -> dict:
     raise FileNotFoundError(
         f"--resume: no readable resume file in {run_dir}: " + "; ".join(problems)
     )
+
+
+# --- the random state of a run ------------------------------------------------
+
+
+def capture_rng(generator: torch.Generator, sampler_seed: int) -> dict:
+    """torch's, numpy's and Python's global RNG states and the step's own
+    generator (matching augmentation, automask noise), as plain values
+    (weights-only loads take no numpy arrays). The data order and the
+    augmentation draws are functions of (seed, epoch, index), so loader
+    workers carry no state of their own."""
+    name, keys, pos, has_gauss, gauss = np.random.get_state()
+    version, internal, py_gauss = random.getstate()
+    return {
+        "torch": torch.get_rng_state(),
+        "generator": generator.get_state(),
+        "numpy": [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)],
+        "python": [version, list(internal), py_gauss],
+        "sampler_seed": sampler_seed,
+    }
+
+
+def restore_rng(state: dict, generator: torch.Generator) -> None:
+    """Puts back what :func:`capture_rng` captured."""
+    torch.set_rng_state(state["torch"])
+    generator.set_state(state["generator"])
+    name, keys, pos, has_gauss, gauss = state["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss))
+    version, internal, py_gauss = state["python"]
+    random.setstate((version, tuple(internal), py_gauss))

@@ -13,40 +13,16 @@ import argparse
 import os
 from pathlib import Path
 
-import torch
+from .data import SPLITS_ROOT, find_split_folder
+from .recipes import RECIPES, get_recipe
 
-# Relative to the working directory, as ManyDepth runs from its clone: its
-# `splits/` and `kitti_data/`. Never the installed package's folder.
-SPLITS_ROOT = Path("splits")
+# Relative to the working directory, as ManyDepth runs from its clone (its
+# `kitti_data/`; SPLITS_ROOT is its `splits/`). Never the installed package's folder.
 DEFAULT_DATA_PATH = "kitti_data"
 DATASETS = ("kitti", "cityscapes_preprocessed", "synthetic")
 TEACHERS = ("hrnet18", "resnet18")
 MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth")
 
-# Each recipe fixes which networks train and with which losses; its values
-# are the defaults of the options below, and an option given on the command
-# line wins over its recipe.
-RECIPES = {
-    # Stage 1: the single-frame HRNet-18 teacher, Monodepth2's recipe.
-    "teacher": {"teacher": "hrnet18"},
-    # ManyDepth's own training: no fusion, ResNet-18 teacher, its consistency
-    # mask, and a cost volume without gradients, as ManyDepth builds it.
-    "manydepth": {
-        "teacher": "resnet18",
-        "no_fusion": True,
-        "cost_volume_grad": False,
-        "matching": "manydepth",
-    },  # fmt: skip
-    # Stage 2: the multi-frame network with fusion, both matching
-    # augmentations, no regularisation of dynamic regions: every sample,
-    # augmented or not, gets the plain photometric loss (--stage2_augmented);
-    # the teacher is a frozen stage-1 teacher (--mono_weights_folder).
-    "inconsistent": {"teacher": "hrnet18"},
-    # Stage 4: the paper's Eq. 17 with the stage-3 masks; the teacher trains
-    # jointly and, as on KITTI in the paper, is never frozen.
-    "final": {"teacher": "hrnet18", "freeze_teacher_epoch": -1},
-}
-MULTI_FRAME_RECIPES = ("manydepth", "inconsistent", "final")
 MANYDEPTH_FREEZE_EPOCH = 15
 SPLIT_FILES = ("train_files.txt", "val_files.txt")
 
@@ -85,8 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
     add("--data_path", default=DEFAULT_DATA_PATH, help="the training data")
     add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
     add("--model_name", default="mdp", help="the run's folder under --log_dir")
-    add("--split", default="eigen_zhou", help="split files: <data_path>/splits/<split>/ or "
-        "the repository's splits/<split>/")  # fmt: skip
+    add(
+        "--split",
+        default="eigen_zhou",
+        help="split files: <data_path>/splits/<split>/ or the repository's splits/<split>/",
+    )
     add("--dataset", default="kitti", choices=DATASETS)
     add("--png", action="store_true", help="the images are .png (else .jpg)")
     add("--height", type=int, default=192)
@@ -94,9 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
     add("--min_depth", type=float, default=0.1)
     add("--max_depth", type=float, default=100.0)
     add("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="scales of the loss")
-    add("--frame_ids", type=int, nargs="+", default=[0, -1, 1],
+    add(
+        "--frame_ids",
+        type=int,
+        nargs="+",
+        default=[0, -1, 1],
         help="the target and the neighbours of the photometric loss (the cost volume's "
-        "frames -1 .. -num_matching_frames are loaded besides)")  # fmt: skip
+        "frames -1 .. -num_matching_frames are loaded besides)",
+    )
     add("--disparity_smoothness", type=float, default=1e-3)
     # Cost volume (ManyDepth's).
     add("--num_depth_bins", type=int, default=96)
@@ -114,58 +98,122 @@ def build_parser() -> argparse.ArgumentParser:
         "ManyDepth: 1)",
     )
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
-    add("--no_matching_augmentation", action="store_true",
-        help="no static-camera or zero-cost-volume augmentation")  # fmt: skip
+    add(
+        "--no_matching_augmentation",
+        action="store_true",
+        help="no static-camera or zero-cost-volume augmentation",
+    )
     add("--disable_automasking", action="store_true")
     # Optimisation and schedules (ManyDepth's).
     add("--batch_size", type=int, default=12)
     add("--learning_rate", type=float, default=1e-4)
     add("--num_epochs", type=int, default=20)
     add("--scheduler_step_size", type=int, default=15, help="epochs before lr x 0.1")
-    add("--freeze_teacher_epoch", type=int, default=None,
+    add(
+        "--freeze_teacher_epoch",
+        type=int,
+        default=None,
         help="freeze teacher and pose net at this epoch (-1: never; default: 15, ManyDepth's, "
-        "or the recipe's)")  # fmt: skip
+        "or the recipe's)",
+    )
     add("--freeze_teacher_step", type=int, default=-1, help="or at this step (-1: never)")
     add("--pytorch_random_seed", type=int, default=None)
     # System, loading, logging (ManyDepth's).
-    add("--num_workers", type=int, default=None,
+    add(
+        "--num_workers",
+        type=int,
+        default=None,
         help="loader processes (default: ManyDepth's 12, but at most the cores less 2, so "
-        "that workers and the step's threads do not compete for the cores)")  # fmt: skip
+        "that workers and the step's threads do not compete for the cores)",
+    )
     add("--load_weights_folder", default=None, help="start from these weights")
-    add("--models_to_load", nargs="+", default=["encoder", "depth", "pose_encoder", "pose"],
-        choices=MODELS)  # fmt: skip
+    add(
+        "--models_to_load",
+        nargs="+",
+        default=["encoder", "depth", "pose_encoder", "pose"],
+        choices=MODELS,
+    )
     add("--mono_weights_folder", default=None, help="a trained single-frame teacher")
     add("--log_frequency", type=int, default=250, help="steps between log lines")
     add("--save_frequency", type=int, default=1, help="epochs between checkpoints")
     # This project's.
-    add("--recipe", default="teacher", choices=sorted(RECIPES))
+    add(
+        "--recipe",
+        default="teacher",
+        choices=sorted(RECIPES),
+        help="what to train: " + "; ".join(f"{r.name}: {r.help}" for r in RECIPES.values()),
+    )
     add("--teacher", choices=TEACHERS, help="teacher backbone (default: the recipe's)")
-    add("--no_fusion", action="store_true", default=None,
-        help="match F_2 instead of the fused F_ms (ManyDepth's network)")  # fmt: skip
+    fusion = p.add_mutually_exclusive_group()
+    fusion.add_argument(
+        "--no_fusion",
+        dest="no_fusion",
+        action="store_true",
+        default=None,
+        help="match F_2 instead of the fused F_ms (ManyDepth's network)",
+    )
+    fusion.add_argument(
+        "--fusion",
+        dest="no_fusion",
+        action="store_false",
+        help="match the fused F_ms (the default but for --recipe manydepth)",
+    )
     grad = p.add_mutually_exclusive_group()
-    grad.add_argument("--cost_volume_grad", dest="cost_volume_grad", action="store_true",
-                      default=None, help="gradients through the cost volume")  # fmt: skip
+    grad.add_argument(
+        "--cost_volume_grad",
+        dest="cost_volume_grad",
+        action="store_true",
+        default=None,
+        help="gradients through the cost volume",
+    )
     grad.add_argument("--no_cost_volume_grad", dest="cost_volume_grad", action="store_false")
-    add("--matching", choices=["mfdgeo", "manydepth"], default=None,
-        help="cost-volume rules (default: the recipe's)")  # fmt: skip
-    add("--checkpoint_steps", type=int, default=None,
-        help="also write weights_step_{N}/ and the resume file every N steps")  # fmt: skip
-    add("--keep_step_checkpoints", type=int, default=None,
-        help="keep only the newest K weights_step_{N}/ folders (default: all)")  # fmt: skip
-    add("--save_optimizer", action="store_true",
+    add(
+        "--matching",
+        choices=["mfdgeo", "manydepth"],
+        default=None,
+        help="cost-volume rules (default: the recipe's)",
+    )
+    add(
+        "--checkpoint_steps",
+        type=int,
+        default=None,
+        help="also write weights_step_{N}/ and the resume file every N steps",
+    )
+    add(
+        "--keep_step_checkpoints",
+        type=int,
+        default=None,
+        help="keep only the newest K weights_step_{N}/ folders (default: all)",
+    )
+    add(
+        "--save_optimizer",
+        action="store_true",
         help="also write adam.pth into each weights folder, as ManyDepth does (twice the "
-        "networks' size; the resume file always holds the optimiser)")  # fmt: skip
-    add("--num_val_images", type=int, default=200,
-        help="val images scored each epoch (0: no validation)")  # fmt: skip
-    add("--val_steps", type=int, default=None,
-        help="also validate every N steps (learning curves)")  # fmt: skip
+        "networks' size; the resume file always holds the optimiser)",
+    )
+    add(
+        "--num_val_images",
+        type=int,
+        default=200,
+        help="val images scored each epoch (0: no validation)",
+    )
+    add("--val_steps", type=int, default=None, help="also validate every N steps (learning curves)")
     add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
-    add("--inconsistency_masks", default=None,
-        help="stage 3's masks M_i (mfdgeo.train.make_masks --out), for --recipe final")  # fmt: skip
-    add("--no_inconsistency_mask", action="store_true",
-        help="final recipe without M_i (the ablation's baseline)")  # fmt: skip
-    add("--no_robust_mask", action="store_true",
-        help="final recipe without M_r: distil augmented samples outside M_i")  # fmt: skip
+    add(
+        "--inconsistency_masks",
+        default=None,
+        help="stage 3's masks M_i (mfdgeo.train.make_masks --out), for --recipe final",
+    )
+    add(
+        "--no_inconsistency_mask",
+        action="store_true",
+        help="final recipe without M_i (the ablation's baseline)",
+    )
+    add(
+        "--no_robust_mask",
+        action="store_true",
+        help="final recipe without M_r: distil augmented samples outside M_i",
+    )
     add(
         "--multi_frame_automask",
         action="store_true",
@@ -180,25 +228,36 @@ def build_parser() -> argparse.ArgumentParser:
         "paper's stage 2, no regularisation) or are distilled from the teacher on every "
         "pixel (ManyDepth's choice)",
     )
-    add("--unfreeze_teacher_epoch", type=int, default=None,
-        help="unfreeze teacher and pose net (and the depth range) at this epoch")  # fmt: skip
+    add(
+        "--unfreeze_teacher_epoch",
+        type=int,
+        default=None,
+        help="unfreeze teacher and pose net (and the depth range) at this epoch",
+    )
     add("--max_steps", type=int, default=None, help="stop after this many steps")
     add("--resume", action="store_true", help="continue the run from its resume file")
-    add("--device", choices=["cpu", "cuda"], default=None,
-        help="default: cuda when available")  # fmt: skip
+    add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")
     add("--threads", type=int, default=None, help="torch threads of the main process")
     # Speed (benchmarks/train_step.py measured each; README, Performance).
-    add("--precision", choices=["float32", "bfloat16"], default="float32",
+    add(
+        "--precision",
+        choices=["float32", "bfloat16"],
+        default="float32",
         help="bfloat16: the networks' convolutions under autocast (heads, poses, cost volume "
-        "and losses stay float32); fast on CPUs with AMX / AVX-512 BF16 and on GPUs")  # fmt: skip
+        "and losses stay float32); fast on CPUs with AMX / AVX-512 BF16 and on GPUs",
+    )
     add(
         "--channels_last",
         action="store_true",
         help="networks in channels-last memory order (pays off with --precision bfloat16)",
     )
-    add("--adam", choices=["fused", "foreach", "loop"], default="fused",
+    add(
+        "--adam",
+        choices=["fused", "foreach", "loop"],
+        default="fused",
         help="Adam's implementation: one fused kernel (default), foreach, or torch's per-tensor "
-        "loop (ManyDepth's); the same update up to float rounding")  # fmt: skip
+        "loop (ManyDepth's); the same update up to float rounding",
+    )
     return p
 
 
@@ -215,7 +274,7 @@ def default_num_workers(cores: int | None = None) -> int:
 def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     """Options left unset (None) take their recipe's value, then the
     project's defaults; the device defaults to CUDA when there is one."""
-    preset = RECIPES[opt.recipe]
+    preset = get_recipe(opt.recipe).defaults
     for name in ("teacher", "no_fusion", "cost_volume_grad", "matching", "freeze_teacher_epoch"):
         if getattr(opt, name) is None:
             setattr(opt, name, preset.get(name))
@@ -228,18 +287,15 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
         opt.freeze_teacher_epoch = MANYDEPTH_FREEZE_EPOCH
     opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
     if opt.device is None:
-        opt.device = "cuda" if torch.cuda.is_available() else "cpu"
+        from .networks import resolve_device
+
+        opt.device = resolve_device(None)
     return opt
 
 
 def split_folder(opt: argparse.Namespace) -> Path | None:
-    """Where the split files are: ``<data_path>/splits/<split>/`` (the
-    synthetic generator writes them there) before the repository's
-    ``splits/<split>/`` (ManyDepth's place); None when neither has them."""
-    for root in (Path(opt.data_path) / "splits", SPLITS_ROOT):
-        if (root / opt.split / SPLIT_FILES[0]).is_file():
-            return root / opt.split
-    return None
+    """Where the split files are (:func:`mfdgeo.train.data.find_split_folder`)."""
+    return find_split_folder(opt.data_path, opt.split)
 
 
 def problems(opt: argparse.Namespace) -> list[str]:
@@ -286,27 +342,29 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--scales must include 0 and lie in 0..3, got {opt.scales}")
     if 0 not in opt.frame_ids:
         found.append(f"--frame_ids must include 0 (the target frame), got {opt.frame_ids}")
-    if opt.recipe in MULTI_FRAME_RECIPES and opt.num_matching_frames < 1:
+    recipe = get_recipe(opt.recipe)
+    if recipe.multi_frame and opt.num_matching_frames < 1:
         found.append(
             f"--recipe {opt.recipe} needs at least one frame in its cost volume: "
             f"--num_matching_frames must be >= 1, got {opt.num_matching_frames}"
         )
-    if opt.recipe == "final" and opt.dataset == "cityscapes_preprocessed":
+    if recipe.reads_masks and opt.dataset == "cityscapes_preprocessed":
         found.append(
-            "--recipe final reads stage 3's masks for KITTI-layout data (kitti, synthetic); "
+            f"--recipe {opt.recipe} reads stage 3's masks for KITTI-layout data (kitti, "
+            "synthetic); "
             "--dataset cityscapes_preprocessed has no mask loader yet"
         )
-    if opt.recipe == "final" and not opt.no_inconsistency_mask:
+    if recipe.reads_masks and not opt.no_inconsistency_mask:
         if opt.inconsistency_masks is None:
             found.append(
-                "--recipe final needs stage 3's masks: --inconsistency_masks DIR "
+                f"--recipe {opt.recipe} needs stage 3's masks: --inconsistency_masks DIR "
                 "(or --no_inconsistency_mask)"
             )
         elif not Path(opt.inconsistency_masks).is_dir():
             found.append(f"--inconsistency_masks: no such folder {opt.inconsistency_masks}")
-    if opt.recipe == "inconsistent" and opt.mono_weights_folder is None:
+    if recipe.needs_teacher_weights and opt.mono_weights_folder is None:
         found.append(
-            "--recipe inconsistent distils from a frozen stage-1 teacher: "
+            f"--recipe {opt.recipe} distils from a frozen stage-1 teacher: "
             "--mono_weights_folder is required"
         )
     if opt.unfreeze_teacher_epoch is not None and opt.unfreeze_teacher_epoch <= max(
@@ -316,8 +374,12 @@ def problems(opt: argparse.Namespace) -> list[str]:
             f"--unfreeze_teacher_epoch ({opt.unfreeze_teacher_epoch}) must come after "
             f"--freeze_teacher_epoch ({opt.freeze_teacher_epoch})"
         )
-    if opt.device == "cuda" and not torch.cuda.is_available():
-        found.append("--device cuda was requested but torch sees no CUDA device")
+    from .networks import resolve_device
+
+    try:
+        resolve_device(opt.device)
+    except ValueError as error:
+        found.append(str(error))
     for name in ("data_path",):
         if not Path(getattr(opt, name)).is_dir():
             found.append(f"--{name}: no such folder {getattr(opt, name)}")
@@ -351,3 +413,33 @@ def parse_options(argv=None) -> argparse.Namespace:
     if found:
         parser.error(found[0])
     return opt
+
+
+def to_argv(values: dict) -> list[str]:
+    """The command line that :func:`parse_options` turns into ``values``
+    (option name -> value; None leaves the option at its default, as do
+    absent names). ValueError naming an unknown option."""
+    actions = {}
+    for action in build_parser()._actions:
+        actions.setdefault(action.dest, []).append(action)
+    argv = []
+    for name, value in values.items():
+        if name not in actions:
+            raise ValueError(f"to_argv: unknown option {name!r}")
+        if value is None:
+            continue
+        flags = {type(a).__name__: a.option_strings[0] for a in actions[name]}
+        if "_StoreTrueAction" in flags or "_StoreFalseAction" in flags:
+            if value and "_StoreTrueAction" in flags:
+                argv.append(flags["_StoreTrueAction"])
+            elif not value and "_StoreFalseAction" in flags:
+                argv.append(flags["_StoreFalseAction"])
+            elif value and "_StoreTrueAction" not in flags:
+                raise ValueError(f"to_argv: option {name!r} cannot be switched on")
+            continue
+        flag = flags["_StoreAction"]
+        if isinstance(value, (list, tuple)):
+            argv += [flag, *map(str, value)]
+        else:
+            argv += [flag, str(value)]
+    return argv

@@ -1,5 +1,5 @@
-"""The paper's four stages in order, then the report:
-``python -m mfdgeo.train.pipeline --data_path D --log_dir L --preset {demo,full}``.
+"""The paper's four stages in order, then the report (the library behind
+``python -m mfdgeo.train.pipeline --data_path D --log_dir L --preset {demo,full}``).
 
 Stages, each the output folder under ``L`` it finishes::
 
@@ -52,14 +52,12 @@ smoke runs); ``--threads`` defaults to the cores but one (see
 
 from __future__ import annotations
 
-import argparse
 import copy
 import hashlib
 import json
 import math
 import os
 import shutil
-import sys
 import time
 import uuid
 from pathlib import Path
@@ -73,14 +71,23 @@ from mfdgeo.io import write_atomic, write_text_atomic
 from mfdgeo.masks import depth_inconsistency_mask, scale_align
 from mfdgeo.metrics import METRIC_NAMES
 
-from . import checkpoint, make_masks, motion_truth, synthetic
+from . import checkpoint, inconsistency, motion_truth, synthetic
+from .config import parse_config
 from .datasets.kitti import read_split
-from .evaluate import evaluate, load_test_set, predict, score
+from .evaluation import evaluate, load_test_set, predict, score
 from .logging import preview_panel, read_metrics
-from .networks import predict_depth
-from .train import main as train_main
+from .mask_store import SUMMARY as MASKS_SUMMARY
+from .networks import batch_depth, iter_depth, resolve_device
+from .options import to_argv
+from .recipes import SCHEDULE, Recipe, get_recipe
+from .trainer import run_training
 
 SPLIT = "synthetic"
+# The ablation's rows: stage 4 without M_i and M_r, and without M_r.
+ABLATION_OPTIONS = {
+    "baseline": {"no_inconsistency_mask": True, "no_robust_mask": True},
+    "mi": {"no_robust_mask": True},
+}
 SPLIT_FILES = ("train_files.txt", "val_files.txt", "test_files.txt")
 MARKER, STARTED = ".complete", ".started.json"
 TRAINING_STAGES = ("teacher", "inconsistent", "final", "baseline", "mi", "manydepth")
@@ -99,13 +106,13 @@ INPUTS = {
 SEED_SUFFIX = "_seed"
 # The networks of the report: (stage, evaluation mode).
 EVALUATED = {
-    "teacher": ("teacher", "mono"),
-    "inconsistent": ("inconsistent", "multi"),
-    "final": ("final", "multi"),
-    "final_teacher": ("final", "mono"),
-    "baseline": ("baseline", "multi"),
-    "mi": ("mi", "multi"),
-    "manydepth": ("manydepth", "multi"),
+    "teacher": ("teacher", "teacher"),
+    "inconsistent": ("inconsistent", "multi_frame"),
+    "final": ("final", "multi_frame"),
+    "final_teacher": ("final", "teacher"),
+    "baseline": ("baseline", "multi_frame"),
+    "mi": ("mi", "multi_frame"),
+    "manydepth": ("manydepth", "multi_frame"),
 }
 LABELS = {
     "constant_depth": "constant depth (median-scaled)",
@@ -254,84 +261,136 @@ def stage_schedule(preset: dict, stage: str, train_lines: int) -> dict:
         "steps": steps,
         "num_epochs": epochs,
         "scheduler_step_size": max(1, int(preset["lr_drop_fraction"] * epochs)),
-        **{k: preset[k] for k in ("height", "width", "batch_size", "num_depth_bins",
-                                  "learning_rate", "num_val_images", "log_frequency")},
+        **{
+            k: preset[k]
+            for k in (
+                "height",
+                "width",
+                "batch_size",
+                "num_depth_bins",
+                "learning_rate",
+                "num_val_images",
+                "log_frequency",
+            )
+        },
         "seed": stage_seed(stage, preset),
-    }  # fmt: skip
+    }
     if preset.get("val_steps"):
         schedule["val_steps"] = preset["val_steps"]
-    if base in ("inconsistent", "manydepth"):
+    if freezes(get_recipe(schedule["recipe"])):
         schedule["freeze_teacher_step"] = max(1, int(preset["freeze_fraction"] * steps))
-    schedule["switches"] = {
-        "baseline": ["--no_inconsistency_mask", "--no_robust_mask"], "mi": ["--no_robust_mask"]
-    }.get(base, [])  # fmt: skip
-    # Stage 2's own options (its bins: D_i must be able to say "much farther").
+    # The ablation's switches, and stage 2's own options (its bins: D_i must
+    # be able to say "much farther").
+    schedule["options"] = {**ABLATION_OPTIONS.get(base, {})}
     if base == "inconsistent":
-        for name, value in preset.get("stage2", {}).items():
-            schedule["switches"] = [*schedule["switches"], f"--{name}", str(value)]
+        schedule["options"].update(preset.get("stage2", {}))
     return schedule
+
+
+def freezes(recipe: Recipe) -> bool:
+    """The recipe freezes teacher or pose net by the schedule (its default
+    --freeze_teacher_epoch is not -1): the pipeline freezes them at
+    ``freeze_fraction`` of the steps instead, as ManyDepth at its epoch 15 of 20."""
+    by_schedule = SCHEDULE in (recipe.teacher, recipe.pose)
+    return by_schedule and recipe.defaults.get("freeze_teacher_epoch") != -1
 
 
 def weights_folder(run_dir) -> Path:
     """The last ``models/weights_{epoch}`` of a run."""
-    folders = [p for p in (Path(run_dir) / "models").glob("weights_*") if p.name[8:].isdigit()]
-    if not folders:
-        raise FileNotFoundError(f"{run_dir} holds no models/weights_{{epoch}} folder")
-    return max(folders, key=lambda p: int(p.name[8:]))
+    return checkpoint.last_weights_folder(run_dir)
+
+
+def train_options(stage: str, schedule: dict, data_path, log_dir, system: dict) -> dict:
+    """The options of a training stage (names of ``python -m
+    mfdgeo.train.train``), in the order its command line lists them."""
+    log_dir, s = Path(log_dir), schedule
+    recipe = get_recipe(s["recipe"])
+    values = {
+        "dataset": "synthetic",
+        "split": SPLIT,
+        "data_path": str(data_path),
+        "log_dir": str(log_dir),
+        "model_name": stage,
+        "recipe": recipe.name,
+        "height": s["height"],
+        "width": s["width"],
+        "batch_size": s["batch_size"],
+        "num_depth_bins": s["num_depth_bins"],
+        "learning_rate": s["learning_rate"],
+        "num_epochs": s["num_epochs"],
+        "scheduler_step_size": s["scheduler_step_size"],
+        "max_steps": s["steps"],
+        "save_frequency": s["num_epochs"],
+        "log_frequency": s["log_frequency"],
+        "num_val_images": s["num_val_images"],
+        "pytorch_random_seed": s["seed"],
+        "num_workers": system["num_workers"],
+        "threads": system.get("threads") or None,
+        "device": system.get("device"),
+    }
+    if system.get("precision", "float32") != "float32":
+        values.update(precision=system["precision"], channels_last=True)
+    values["val_steps"] = s.get("val_steps")
+    if "freeze_teacher_step" in s:
+        values.update(freeze_teacher_epoch=-1, freeze_teacher_step=s["freeze_teacher_step"])
+    # Stage 2 starts from the stage-1 teacher (frozen) and pose net; stage 4
+    # from the stage-1 teacher, the stage-2 pose net and a fresh multi-frame network.
+    if recipe.needs_teacher_weights or recipe.reads_masks:
+        values["mono_weights_folder"] = str(weights_folder(log_dir / "teacher"))
+    if recipe.reads_masks:
+        values["load_weights_folder"] = str(weights_folder(log_dir / "inconsistent"))
+        values["models_to_load"] = ["pose_encoder", "pose"]
+        if not s["options"].get("no_inconsistency_mask"):
+            values["inconsistency_masks"] = str(log_dir / "masks")
+    return {**values, **s["options"]}
 
 
 def train_argv(stage: str, schedule: dict, data_path, log_dir, system: dict) -> list[str]:
-    """The ``python -m mfdgeo.train.train`` command line of a training stage."""
+    """The ``python -m mfdgeo.train.train`` command line of a training stage:
+    :func:`train_options` through :func:`mfdgeo.train.options.to_argv`."""
+    return to_argv(train_options(stage, schedule, data_path, log_dir, system))
+
+
+def train_main(argv) -> dict:
+    """Trains a stage from its command line, in this process."""
+    return run_training(parse_config(argv))
+
+
+def masks_options(schedule: dict, data_path, log_dir, system: dict) -> dict:
+    """The options of stage 3 (names of ``python -m mfdgeo.train.make_masks``)."""
     log_dir = Path(log_dir)
-    s = schedule
-    argv = [
-        "--dataset", "synthetic", "--split", SPLIT, "--data_path", str(data_path),
-        "--log_dir", str(log_dir), "--model_name", stage, "--recipe", s["recipe"],
-        "--height", str(s["height"]), "--width", str(s["width"]),
-        "--batch_size", str(s["batch_size"]), "--num_depth_bins", str(s["num_depth_bins"]),
-        "--learning_rate", str(s["learning_rate"]), "--num_epochs", str(s["num_epochs"]),
-        "--scheduler_step_size", str(s["scheduler_step_size"]), "--max_steps", str(s["steps"]),
-        "--save_frequency", str(s["num_epochs"]), "--log_frequency", str(s["log_frequency"]),
-        "--num_val_images", str(s["num_val_images"]), "--pytorch_random_seed", str(s["seed"]),
-        "--num_workers", str(system["num_workers"]),
-    ]  # fmt: skip
-    if system.get("threads"):
-        argv += ["--threads", str(system["threads"])]
+    values = {
+        "teacher_folder": str(weights_folder(log_dir / "teacher")),
+        "inconsistent_folder": str(weights_folder(log_dir / "inconsistent")),
+        "data_path": str(data_path), "split": SPLIT, "dataset": "synthetic",
+        "out": str(log_dir / "masks"), "height": schedule["height"],
+        "width": schedule["width"], "num_workers": system["num_workers"],
+    }  # fmt: skip
+    values.update({k: schedule[k] for k in ("alignment", "inconsistent_depth") if k in schedule})
     if system.get("device"):
-        argv += ["--device", system["device"]]
-    if system.get("precision", "float32") != "float32":
-        argv += ["--precision", system["precision"], "--channels_last"]
-    if "val_steps" in s:
-        argv += ["--val_steps", str(s["val_steps"])]
-    if "freeze_teacher_step" in s:
-        argv += ["--freeze_teacher_epoch", "-1", "--freeze_teacher_step",
-                 str(s["freeze_teacher_step"])]  # fmt: skip
-    if s["recipe"] == "inconsistent":
-        argv += ["--mono_weights_folder", str(weights_folder(log_dir / "teacher"))]
-    if s["recipe"] == "final":
-        argv += ["--mono_weights_folder", str(weights_folder(log_dir / "teacher")),
-                 "--load_weights_folder", str(weights_folder(log_dir / "inconsistent")),
-                 "--models_to_load", "pose_encoder", "pose"]  # fmt: skip
-        if "--no_inconsistency_mask" not in s["switches"]:
-            argv += ["--inconsistency_masks", str(log_dir / "masks")]
-    return argv + list(s["switches"])
+        values["device"] = system["device"]
+    return values
 
 
 def masks_argv(schedule: dict, data_path, log_dir, system: dict) -> list[str]:
-    log_dir = Path(log_dir)
-    argv = [
-        "--teacher_folder", str(weights_folder(log_dir / "teacher")),
-        "--inconsistent_folder", str(weights_folder(log_dir / "inconsistent")),
-        "--data_path", str(data_path), "--split", SPLIT, "--dataset", "synthetic",
-        "--out", str(log_dir / "masks"), "--height", str(schedule["height"]),
-        "--width", str(schedule["width"]), "--num_workers", str(system["num_workers"]),
-    ]  # fmt: skip
-    for name in ("alignment", "inconsistent_depth"):
-        if name in schedule:
-            argv += [f"--{name}", str(schedule[name])]
-    if system.get("device"):
-        argv += ["--device", system["device"]]
-    return argv
+    """The ``python -m mfdgeo.train.make_masks`` command line of stage 3 (every
+    option of :func:`masks_options` takes one value)."""
+    values = masks_options(schedule, data_path, log_dir, system)
+    return [token for name, value in values.items() for token in (f"--{name}", str(value))]
+
+
+def run_masks(values: dict) -> dict:
+    """Stage 3 from :func:`masks_options`, in this process; returns its summary."""
+    lines = Path(values["data_path"]) / "splits" / values["split"] / "train_files.txt"
+    job = inconsistency.prepare(
+        values["teacher_folder"], values["inconsistent_folder"], values["data_path"], lines,
+        values["out"], kind=values["dataset"], height=values["height"], width=values["width"],
+        device=resolve_device(values.get("device")),
+        **{k: values[k] for k in ("alignment", "inconsistent_depth") if k in values},
+    )  # fmt: skip
+    summary = job.run(num_workers=values["num_workers"])
+    print(inconsistency.storage_report(summary))
+    return summary
 
 
 # --- markers --------------------------------------------------------------------
@@ -403,14 +462,23 @@ def ensure_data(data_path, log_dir, preset: dict) -> dict:
     seconds, generated = 0.0, False
     if not present:
         d = preset["data"]
-        print(f"-> data: generating {d['sequences']} sequences of {d['frames']} frames at "
-              f"{d['width']}x{d['height']} in {data_path}")  # fmt: skip
+        print(
+            f"-> data: generating {d['sequences']} sequences of {d['frames']} frames at "
+            f"{d['width']}x{d['height']} in {data_path}"
+        )
         start = time.perf_counter()
         synthetic.generate(
-            str(data_path), d["sequences"], d["frames"], d["width"], d["height"], d["static"],
-            d["moving"], d["seed"], workers=max(1, min(2, os.cpu_count() or 1)),
+            str(data_path),
+            d["sequences"],
+            d["frames"],
+            d["width"],
+            d["height"],
+            d["static"],
+            d["moving"],
+            d["seed"],
+            workers=max(1, min(2, os.cpu_count() or 1)),
             layout=d.get("layout", "traffic"),
-        )  # fmt: skip
+        )
         seconds, generated = time.perf_counter() - start, True
     data_id = split_digest(data_path)
     previous = _read_json(record_path)
@@ -459,7 +527,7 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
         resume = step is not None and step < schedule["steps"]
         status = "resume" if resume else "fresh"
     elif status == "resume":  # make_masks resumes, unless it had finished (marker deleted)
-        summary = _read_json(folder / make_masks.SUMMARY) or {}
+        summary = _read_json(folder / MASKS_SUMMARY) or {}
         status = "fresh" if summary.get("complete") else "resume"
     if status == "resume":
         started = _read_json(folder / STARTED)
@@ -472,13 +540,15 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
         print(f"-> {stage}: {folder} is not a finished stage of this schedule: starting it again")
         shutil.rmtree(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    _write_json(folder / STARTED, {**wanted, "attempt_started": time.time(),
-                                   "previous_seconds": previous_seconds})  # fmt: skip
+    _write_json(
+        folder / STARTED,
+        {**wanted, "attempt_started": time.time(), "previous_seconds": previous_seconds},
+    )
     if stage == "masks":
         argv = masks_argv(schedule, data_path, log_dir, system)
         print(f"-> {stage}: python -m mfdgeo.train.make_masks {' '.join(argv)}")
         start = time.perf_counter()
-        make_masks.main(argv)
+        run_masks(masks_options(schedule, data_path, log_dir, system))
     else:
         argv = train_argv(stage, schedule, data_path, log_dir, system)
         if resume:
@@ -543,25 +613,27 @@ def write_figures(log_dir, data_path, device, masks_settings: dict | None = None
     (``masks_settings``: the preset's ``alignment`` and ``inconsistent_depth``)."""
     settings = {"alignment": "mode", "inconsistent_depth": "network", **(masks_settings or {})}
     log_dir = Path(log_dir)
-    nets = {s: checkpoint.load_networks(weights_folder(log_dir / s), device)
-            for s in ("teacher", "inconsistent", "final")}  # fmt: skip
+    nets = {
+        s: checkpoint.load_networks(weights_folder(log_dir / s), device)
+        for s in ("teacher", "inconsistent", "final")
+    }
     h, w = nets["final"].height, nets["final"].width
     test_set = load_test_set(data_path, SPLIT, h, w, frames=(0, -1))
     folder = log_dir / "figures"
     folder.mkdir(parents=True, exist_ok=True)
     written = []
-    for sequence, index in _middle_frames(test_set.dataset.entries).items():
-        sample = test_set.dataset[index]
-        image = sample[("color", 0, 0)][None].to(device)
-        K = sample[("K", 0)][None].to(device)
-        previous = {-1: sample[("color", -1, 0)][None].to(device)}
-        batch = {("color", 0, 0): image, ("K", 0): K, ("color", -1, 0): previous[-1]}
-        d_c, d_i, manydepth, K3 = make_masks.predict_mask_inputs(
-            nets["teacher"], nets["inconsistent"], batch, device, (h, w),
-            settings["inconsistent_depth"],
+    middle = _middle_frames(test_set.dataset.entries)
+    frames = torch.utils.data.Subset(test_set.dataset, list(middle.values()))
+    loader = torch.utils.data.DataLoader(frames, batch_size=1)
+    stage2 = iter_depth(nets["inconsistent"], loader, "multi_frame", device=device)
+    for (sequence, index), (batch, multi) in zip(middle.items(), stage2, strict=True):
+        d_c, d_i, manydepth, K3 = inconsistency.mask_inputs(
+            nets["teacher"], batch, multi, device=device,
+            inconsistent_depth=settings["inconsistent_depth"],
         )  # fmt: skip
         masks = depth_inconsistency_mask(d_i, d_c, K3, alignment=settings["alignment"])
-        d_f = predict_depth(nets["final"], image, K, previous)["depth"].cpu()
+        d_f = batch_depth(nets["final"], batch, "multi_frame", device=device)["depth"].cpu()
+        image = batch[("color", 0, 0)]
         gt = torch.as_tensor(test_set.gt_depths[index], dtype=torch.float64)
         gt = F.interpolate(gt[None, None], size=(h, w), mode="nearest")
         scale = max(1, math.ceil(128 / h))
@@ -599,8 +671,9 @@ def cost_volume_use(log_dir, data_path, stage: str, test_sets: dict, device) -> 
         test_sets[key] = load_test_set(data_path, SPLIT, *key, frames=(0, -1))
     test_set = test_sets[key]
     depth, _ = predict(nets, test_set.dataset, device=device, progress=False)
-    zeroed, _ = predict(nets, test_set.dataset, zero_cost_volume=True, device=device,
-                        progress=False)  # fmt: skip
+    zeroed, _ = predict(
+        nets, test_set.dataset, mode="zero_cost_volume", device=device, progress=False
+    )
     change = np.abs(zeroed / depth - 1)
     regions = {"static": [], "dynamic": []}
     for i in range(len(change)):
@@ -666,14 +739,19 @@ def report_markdown(report: dict) -> str:
     lines += mask_quality_lines(report)
     use = report.get("cost_volume_use") or {}
     if use:
-        lines += ["## Use of the cost volume (test split)", "",
-                  "Relative change of a multi-frame network's depth when its cost volume is "
-                  "zeroed, |D_zeroed / D - 1| over pixels: ~0 means the network ignores it.", "",
-                  "| stage | static, median | static, mean | dynamic, median | dynamic, mean |",
-                  "|---|---|---|---|---|"]  # fmt: skip
+        lines += [
+            "## Use of the cost volume (test split)",
+            "",
+            "Relative change of a multi-frame network's depth when its cost volume is "
+            "zeroed, |D_zeroed / D - 1| over pixels: ~0 means the network ignores it.",
+            "",
+            "| stage | static, median | static, mean | dynamic, median | dynamic, mean |",
+            "|---|---|---|---|---|",
+        ]
         for stage, u in use.items():
-            cells = [u[k] for k in ("static_median", "static_mean", "dynamic_median",
-                                    "dynamic_mean")]  # fmt: skip
+            cells = [
+                u[k] for k in ("static_median", "static_mean", "dynamic_median", "dynamic_mean")
+            ]
             lines.append(f"| {stage} | " + " | ".join(_percent(v) for v in cells) + " |")
         lines.append("")
     if report.get("ablation"):
@@ -681,31 +759,51 @@ def report_markdown(report: dict) -> str:
         for key, row in report["ablation"].items():
             cells = [_mean_spread(row["mean"][n], row["spread"][n]) for n in TABLE4]
             rows.append(f"| {TABLE4_ROWS[key]} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
-        lines += ["## Table 4 analogue: dynamic regions of the test split", "",
-                  "Mean over seeds ± half their range (one seed: no spread).", "",
-                  "| method | seeds | " + " | ".join(HEADERS[n] for n in TABLE4) + " |",
-                  "|" + "---|" * (len(TABLE4) + 2), *rows, ""]  # fmt: skip
+        lines += [
+            "## Table 4 analogue: dynamic regions of the test split",
+            "",
+            "Mean over seeds ± half their range (one seed: no spread).",
+            "",
+            "| method | seeds | " + " | ".join(HEADERS[n] for n in TABLE4) + " |",
+            "|" + "---|" * (len(TABLE4) + 2),
+            *rows,
+            "",
+        ]
         holds = "holds" if report["paper_order_holds"] else "does not hold"
-        lines += [f"Order of dynamic AbsRel (lower first): {report['ablation_order']}. The "
-                  f"paper's order (ManyDepth ≥ baseline > + M_i > + M_i + M_r) {holds} for the "
-                  "means.", ""]  # fmt: skip
-        lines += ["| step | AbsRel gained | seed spread (sum of half ranges) | beyond it |",
-                  "|---|---|---|---|"]  # fmt: skip
+        lines += [
+            f"Order of dynamic AbsRel (lower first): {report['ablation_order']}. The "
+            f"paper's order (ManyDepth ≥ baseline > + M_i > + M_i + M_r) {holds} for the "
+            "means.",
+            "",
+        ]
+        lines += [
+            "| step | AbsRel gained | seed spread (sum of half ranges) | beyond it |",
+            "|---|---|---|---|",
+        ]
         for e in report.get("ablation_effects", []):
-            lines.append(f"| {TABLE4_ROWS[e['from']]} → {TABLE4_ROWS[e['to']]} | "
-                         f"{e['improvement']:+.3f} | {e['spread']:.3f} | "
-                         f"{'yes' if e['beyond_spread'] else 'no'} |")  # fmt: skip
+            lines.append(
+                f"| {TABLE4_ROWS[e['from']]} → {TABLE4_ROWS[e['to']]} | "
+                f"{e['improvement']:+.3f} | {e['spread']:.3f} | "
+                f"{'yes' if e['beyond_spread'] else 'no'} |"
+            )
         lines.append("")
     if report.get("learning_curves"):
-        lines += ["Learning curves (validation on the val split while training): "
-                  "`figures/learning_curves.png`.", ""]  # fmt: skip
+        lines += [
+            "Learning curves (validation on the val split while training): "
+            "`figures/learning_curves.png`.",
+            "",
+        ]
     lines += ["## Stage times", "", "| stage | seconds |", "|---|---|"]
     for stage, seconds in report["stage_seconds"].items():
         resumed = " (resumed)" if stage in report["resumed"] else ""
         lines.append(f"| {stage}{resumed} | {seconds:.0f} |")
     total = sum(report["stage_seconds"].values())
-    lines += [f"| total | {total:.0f} |", "",
-              f"Report and figures: {report['report_seconds']:.0f} s.", ""]  # fmt: skip
+    lines += [
+        f"| total | {total:.0f} |",
+        "",
+        f"Report and figures: {report['report_seconds']:.0f} s.",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -725,8 +823,10 @@ def mask_quality_lines(report: dict) -> list[str]:
     """Markdown of M_i's and ManyDepth's mask quality on the training frames,
     by kind of motion, beside the oracle ceiling."""
     quality, oracle = report["mask_quality"], report.get("oracle")
-    lines = ["## Mask quality on the training frames (pooled over pixels, against the true "
-             "motion)", ""]  # fmt: skip
+    lines = [
+        "## Mask quality on the training frames (pooled over pixels, against the true motion)",
+        "",
+    ]
     rows = [
         ("M_i (stage 3)", quality["mi"]),
         ("ManyDepth's inconsistency mask", quality["manydepth"]),
@@ -750,13 +850,19 @@ def mask_quality_lines(report: dict) -> list[str]:
     lines.append("")
     if by_kind:
         pixels = ", ".join(f"{k} {quality['mi']['by_kind'][k]['pixels']}" for k in kinds)
-        lines += [f"Moving pixels by kind: {pixels}. A kind's precision and IoU count the "
-                  "false positives of all static pixels.", ""]  # fmt: skip
+        lines += [
+            f"Moving pixels by kind: {pixels}. A kind's precision and IoU count the "
+            "false positives of all static pixels.",
+            "",
+        ]
     if oracle:
         a = next(k for k in oracle if k != "frames")
-        lines += [f"The ceiling applies this project's M_i to the ideal matcher's D_i against "
-                  f"the true depth on {oracle['frames']} frames; M_g costs it "
-                  f"{oracle[a]['ground_recall_loss']:.3f} of recall.", ""]  # fmt: skip
+        lines += [
+            f"The ceiling applies this project's M_i to the ideal matcher's D_i against "
+            f"the true depth on {oracle['frames']} frames; M_g costs it "
+            f"{oracle[a]['ground_recall_loss']:.3f} of recall.",
+            "",
+        ]
     return lines
 
 
@@ -782,9 +888,10 @@ def ablation(report: dict) -> dict:
         rows[key] = {
             "seeds": runs,
             "mean": {n: float(np.mean(v)) for n, v in values.items()},
-            "spread": {n: (float(max(v) - min(v)) / 2 if len(v) > 1 else None)
-                       for n, v in values.items()},
-        }  # fmt: skip
+            "spread": {
+                n: (float(max(v) - min(v)) / 2 if len(v) > 1 else None) for n, v in values.items()
+            },
+        }
     return rows
 
 
@@ -819,8 +926,15 @@ def ablation_effects(rows: dict) -> list[dict]:
     for before, after in zip(order, order[1:], strict=False):
         gain = rows[before]["mean"]["abs_rel"] - rows[after]["mean"]["abs_rel"]
         spread = sum(rows[k]["spread"]["abs_rel"] or 0.0 for k in (before, after))
-        effects.append({"from": before, "to": after, "improvement": gain, "spread": spread,
-                        "beyond_spread": bool(gain > spread)})  # fmt: skip
+        effects.append(
+            {
+                "from": before,
+                "to": after,
+                "improvement": gain,
+                "spread": spread,
+                "beyond_spread": bool(gain > spread),
+            }
+        )
     return effects
 
 
@@ -834,8 +948,9 @@ def learning_curves(log_dir, markers: dict) -> dict:
             continue
         lines = [line for line in read_metrics(path) if "val/abs_rel" in line]
         keep = ("val/abs_rel", "val/static_abs_rel", "val/dynamic_abs_rel", "val/a1")
-        points = [{"step": line["step"], **{k: line[k] for k in keep if k in line}}
-                  for line in lines]  # fmt: skip
+        points = [
+            {"step": line["step"], **{k: line[k] for k in keep if k in line}} for line in lines
+        ]
         if points:
             curves[stage] = points
     return curves
@@ -858,8 +973,14 @@ def plot_learning_curves(curves: dict, log_dir) -> str:
             if xs:  # a stage's seeds share its colour, dashed
                 style = "--" if SEED_SUFFIX in stage else "-"
                 colour = f"C{bases.index(base_stage(stage)) % 10}"
-                axis.plot(xs, [p[key] for p in points if key in p], style, marker=".",
-                          color=colour, label=stage)  # fmt: skip
+                axis.plot(
+                    xs,
+                    [p[key] for p in points if key in p],
+                    style,
+                    marker=".",
+                    color=colour,
+                    label=stage,
+                )
         axis.set_title(f"val AbsRel, {title}")
         axis.set_xlabel("step")
         axis.grid(alpha=0.3)
@@ -895,9 +1016,9 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
         print(f"-> evaluating {key} ({stage}, {mode}) on the test split")
         report[key] = evaluate_stage(log_dir, data_path, stage, mode, test_sets, device)
     report["constant_depth"] = constant_depth(next(iter(test_sets.values())))
-    quality = _read_json(log_dir / "masks" / make_masks.QUALITY)
+    quality = _read_json(log_dir / "masks" / inconsistency.QUALITY)
     if quality is None:
-        raise FileNotFoundError(f"missing {log_dir / 'masks' / make_masks.QUALITY}")
+        raise FileNotFoundError(f"missing {log_dir / 'masks' / inconsistency.QUALITY}")
     keep = ("precision", "recall", "iou", "by_kind")
     report["mask_quality"] = {
         k: {m: quality[k][m] for m in keep if m in quality[k]} for k in ("mi", "manydepth")
@@ -932,10 +1053,17 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
 
 
 def run_pipeline(
-    data_path, log_dir, preset="demo", *, steps_scale: float = 1.0,
-    max_steps_per_stage: int | None = None, threads: int | None = None, num_workers: int = 0,
-    device: str | None = None, precision: str = "float32",
-) -> dict:  # fmt: skip
+    data_path,
+    log_dir,
+    preset="demo",
+    *,
+    steps_scale: float = 1.0,
+    max_steps_per_stage: int | None = None,
+    threads: int | None = None,
+    num_workers: int = 0,
+    device: str | None = None,
+    precision: str = "float32",
+) -> dict:
     """Runs the preset's stages (skipping finished ones), evaluates and
     writes the report; returns report.json's content. ``preset`` is a name
     of PRESETS or a dict of the same form."""
@@ -943,13 +1071,17 @@ def run_pipeline(
     log_dir = Path(log_dir)
     log_dir.mkdir(parents=True, exist_ok=True)
     threads = default_threads() if threads is None else threads
-    system = {"threads": threads, "num_workers": num_workers, "device": device,
-              "precision": precision}  # fmt: skip
+    system = {
+        "threads": threads,
+        "num_workers": num_workers,
+        "device": device,
+        "precision": precision,
+    }
     data = ensure_data(data_path, log_dir, preset)
     markers = {}
     for stage in preset["stages"]:
         markers[stage] = run_stage(stage, preset, data_path, log_dir, data["id"], system)
-    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    device = resolve_device(device)
     return write_report(log_dir, data_path, preset, markers, data, device)
 
 
@@ -959,59 +1091,3 @@ def default_threads() -> int:
     (each parallel region waits for the descheduled thread); 1 thread was
     1.3x slower than 2 on an idle machine."""
     return max(1, (os.cpu_count() or 1) - 1)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="python -m mfdgeo.train.pipeline",
-        description="The paper's four stages (and, with --preset full, the ablation), then "
-        "the report.",
-    )
-    p.add_argument("--data_path", required=True, help="synthetic data (generated if missing)")
-    p.add_argument("--log_dir", required=True, help="stage folders, report and figures")
-    p.add_argument("--preset", choices=sorted(PRESETS), default="demo")
-    p.add_argument("--steps_scale", type=float, default=1.0, help="scales every stage's steps")
-    p.add_argument("--max_steps_per_stage", type=int, default=None, help="caps them")
-    p.add_argument(
-        "--threads", type=int, default=default_threads(), help="torch threads (default: cores - 1)"
-    )
-    p.add_argument("--num_workers", type=int, default=0, help="data loader processes")
-    p.add_argument("--device", choices=["cpu", "cuda"], default=None)
-    p.add_argument(
-        "--precision",
-        choices=["float32", "bfloat16"],
-        default="float32",
-        help="the trainer's --precision (bfloat16 adds --channels_last)",
-    )
-    return p
-
-
-def main(argv=None) -> dict:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.steps_scale <= 0 or (args.max_steps_per_stage is not None
-                                 and args.max_steps_per_stage < 1):  # fmt: skip
-        parser.error("--steps_scale must be > 0 and --max_steps_per_stage >= 1")
-    start = time.perf_counter()
-    try:
-        report = run_pipeline(
-            args.data_path, args.log_dir, args.preset, steps_scale=args.steps_scale,
-            max_steps_per_stage=args.max_steps_per_stage, threads=args.threads,
-            num_workers=args.num_workers, device=args.device, precision=args.precision,
-        )  # fmt: skip
-    except (RuntimeError, FileNotFoundError, ValueError) as error:
-        parser.exit(1, f"{parser.prog}: error: {error}\n")
-    log_dir = Path(args.log_dir)
-    print()
-    print((log_dir / "report.md").read_text())
-    print(f"-> report: {log_dir / 'report.json'}, {log_dir / 'report.md'}")
-    print("-> figures: " + ", ".join(report["figures"]))
-    print(f"-> this run took {time.perf_counter() - start:.0f} s")
-    if args.preset == "demo":
-        print(DEMO_NOTE)
-    sys.stdout.flush()
-    return report
-
-
-if __name__ == "__main__":
-    main()

@@ -1,24 +1,16 @@
-"""``python -m mfdgeo.train.train``: trains one stage of the paper's method (or
-ManyDepth's recipe); ``torchrun --nproc_per_node N -m mfdgeo.train.train ...`` for
-data parallelism. See ``mfdgeo/train/options.py`` for the options."""
+"""``python -m mfdgeo.train.train`` (``mfdgeo-train``): trains one stage of the
+paper's method (or ManyDepth's recipe); ``torchrun --nproc_per_node N -m
+mfdgeo.train.train ...`` for data parallelism. The options:
+``mfdgeo/train/options.py``; the training: ``mfdgeo/train/trainer.py``."""
 
 from __future__ import annotations
 
-import sys
-
-from .options import parse_options
-from .trainer import Trainer
+from .config import parse_config
+from .trainer import run_training
 
 
 def main(argv=None) -> dict:
-    opt = parse_options(argv)
-    try:
-        trainer = Trainer(opt)
-    except (FileNotFoundError, ValueError) as error:
-        # Data or weights that do not fit: one line, before any training.
-        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
-    return trainer.train()
+    return run_training(parse_config(argv))
 
 
 if __name__ == "__main__":

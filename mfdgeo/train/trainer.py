@@ -1,5 +1,8 @@
-"""The training loop of every recipe: data, one step, the freeze schedule, one
-optimiser, checkpoints, resume, distributed data parallelism and logging.
+"""The training of every recipe: data, one step, the freeze schedule, one
+optimiser, resume and distributed data parallelism; around the step, the
+hooks of :mod:`mfdgeo.train.hooks` (log, validation, previews, checkpoints,
+signals). The run's options arrive as a :class:`~mfdgeo.train.config.TrainConfig`;
+what differs between recipes comes from its :class:`~mfdgeo.train.recipes.Recipe`.
 
 What a step computes is ManyDepth's (see DESIGN.md, Training): loss poses
 from the colour-augmented frames, the cost volume's poses from a second pose
@@ -15,9 +18,9 @@ import math
 import os
 import random
 import shutil
-import signal
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,23 +31,16 @@ from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import write_text_atomic
 from mfdgeo.models import use_bfloat16
 
-from . import checkpoint
-from .datasets import CityscapesTripletDataset, KITTIRawDataset, read_split
-from .evaluate import data_motion_masks, score
+from . import checkpoint, hooks
+from .config import TrainConfig
+from .data import build_dataset, data_motion_masks, find_split_folder
+from .datasets import read_split
+from .evaluation import score
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
-from .make_masks import MaskStore
-from .networks import (
-    MULTI_FRAME_RECIPES,
-    Networks,
-    build_networks,
-    disparity_to_depth,
-    matching_poses,
-    predict_depth,
-)
-from .objectives import OBJECTIVES, StepOutputs, identity_errors, upsample_nearest
-from .options import split_folder
-
-STEP_PREFIX = "weights_step_"
+from .mask_store import open_for_split
+from .networks import Networks, build_networks, disparity_to_depth, iter_depth, matching_poses
+from .objectives import StepOutputs, identity_errors, upsample_nearest
+from .recipes import ALWAYS, SCHEDULE
 
 # --models_to_load names -> (network, which half: its body or its decoder)
 PARTS = {
@@ -114,12 +110,27 @@ def copy_parts(source: Networks, target: Networks, models, folder) -> list[str]:
     return copied
 
 
-class Trainer:
-    """``Trainer(opt).train()``: one run of a recipe, resumable, on one
-    process or under ``torchrun`` (gloo on CPU, NCCL on CUDA)."""
+@dataclass
+class StepResult:
+    """What :meth:`Trainer.compute_loss` computed: the loss, its named terms,
+    the masks it used (for the previews), the networks' outputs and whether
+    the teacher trained this step."""
 
-    def __init__(self, opt, load_data: bool = True):
-        self.opt = opt
+    loss: torch.Tensor
+    terms: dict
+    masks: dict
+    outputs: StepOutputs
+    teacher_trains: bool
+
+
+class Trainer:
+    """``Trainer(config).train()``: one run of a recipe, resumable, on one
+    process or under ``torchrun`` (gloo on CPU, NCCL on CUDA). ``config``: a
+    TrainConfig, or parsed options (``mfdgeo.train.options.parse_options``)."""
+
+    def __init__(self, config, load_data: bool = True, hooks_: list | None = None):
+        self.config = opt = TrainConfig.from_options(config)
+        self.recipe = opt.spec
         self.rank, self.world = self._init_distributed()
         if opt.threads:
             torch.set_num_threads(opt.threads)
@@ -131,7 +142,7 @@ class Trainer:
         np.random.seed(self.seed)
         random.seed(self.seed)
         self.run_dir = Path(opt.log_dir) / opt.model_name
-        self.options = dict(vars(opt))
+        self.options = opt.as_dict()
         self.nets = build_networks(opt)
         if opt.sync_bn:
             for name, net in self.nets.modules().items():
@@ -141,11 +152,9 @@ class Trainer:
             use_bfloat16(net, opt.precision == "bfloat16")
             if opt.channels_last:
                 net.to(memory_format=torch.channels_last)
-        self.multi_frame = opt.recipe in MULTI_FRAME_RECIPES
-        self.matching_ids = [-i for i in range(1, opt.num_matching_frames + 1)]
-        if not self.multi_frame:
-            self.matching_ids = []
-        self.loss_ids = [f for f in opt.frame_ids if f != 0]
+        self.multi_frame = self.recipe.multi_frame
+        self.matching_ids = opt.matching_ids
+        self.loss_ids = opt.loss_ids
         self.depth_range = AdaptiveDepthRange(floor=opt.min_depth)
         # The matching augmentation's draws and the automask's noise.
         self.generator = torch.Generator(self.device).manual_seed(self.seed)
@@ -165,9 +174,17 @@ class Trainer:
             self.train_set, self.val_set = self._datasets()
             self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
         self.logger = None  # made when training starts, after a resume has trimmed the log
-        self.stop_signal = None
+        self.hooks = hooks.default_hooks() if hooks_ is None else hooks_
         self.preview = None
         self._saved_at = None
+        self.last = {}  # the last step's terms
+        self.batches_per_epoch = 0
+        self._bar = None
+
+    @property
+    def opt(self) -> TrainConfig:
+        """The run's configuration under ManyDepth's name for it."""
+        return self.config
 
     # --- set-up ------------------------------------------------------------
 
@@ -201,29 +218,25 @@ class Trainer:
     def _dataset(self, lines: str, is_train: bool, load_depth: bool = False):
         opt = self.opt
         masks = None
-        if is_train and opt.recipe == "final" and not opt.no_inconsistency_mask:
-            masks = MaskStore(opt.inconsistency_masks)
-            keys = [(folder, side, frame) for folder, frame, side in read_split(lines)]
-            missing = masks.missing(keys)
-            if missing:
-                raise ValueError(
-                    f"--inconsistency_masks {opt.inconsistency_masks}: no mask for {len(missing)} "
-                    f"of {len(keys)} training frames, e.g. {missing[0]} (run mfdgeo.train.make_masks "
-                    "on this split)"
-                )
+        if is_train and opt.uses_masks:
+            masks = open_for_split(opt.inconsistency_masks, read_split(lines))
         frames = sorted(set(opt.frame_ids) | set(self.matching_ids), reverse=True)
-        if opt.dataset == "cityscapes_preprocessed":
-            return CityscapesTripletDataset(opt.data_path, lines, opt.height, opt.width,
-                                            is_train=is_train, seed=self.seed)  # fmt: skip
-        return KITTIRawDataset(
-            opt.data_path, lines, opt.height, opt.width, frame_idxs=frames, is_train=is_train,
-            img_ext=".png" if opt.png or opt.dataset == "synthetic" else ".jpg",
-            intrinsics="manydepth" if opt.dataset == "kitti" else "calibration",
-            load_depth=load_depth, seed=self.seed, inconsistency_masks=masks,
-        )  # fmt: skip
+        return build_dataset(
+            opt.dataset,
+            opt.data_path,
+            lines,
+            opt.height,
+            opt.width,
+            frames=frames,
+            is_train=is_train,
+            load_depth=load_depth,
+            png=opt.png,
+            seed=self.seed,
+            inconsistency_masks=masks,
+        )
 
     def _datasets(self):
-        folder = split_folder(self.opt)
+        folder = find_split_folder(self.opt.data_path, self.opt.split)
         train = self._dataset(folder / "train_files.txt", is_train=True)
         if len(train) < self.opt.batch_size * self.world:
             raise ValueError(
@@ -242,21 +255,24 @@ class Trainer:
         self.sampler.skip = skip_batches * self.opt.batch_size
         self.train_set.set_epoch(epoch)
         return torch.utils.data.DataLoader(
-            self.train_set, self.opt.batch_size, sampler=self.sampler,
-            num_workers=self.opt.num_workers, drop_last=True, worker_init_fn=worker_init_fn,
+            self.train_set,
+            self.opt.batch_size,
+            sampler=self.sampler,
+            num_workers=self.opt.num_workers,
+            drop_last=True,
+            worker_init_fn=worker_init_fn,
             generator=torch.Generator().manual_seed(self.seed * 1000 + epoch),
-            pin_memory=self.device.type == "cuda", persistent_workers=False,
-        )  # fmt: skip
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=False,
+        )
 
     # --- the freeze schedule -------------------------------------------------
 
     def schedule_active(self) -> bool:
-        """Teacher and pose train (ManyDepth's ``train_teacher_and_pose``):
-        until --freeze_teacher_epoch / --freeze_teacher_step, and again from
-        --unfreeze_teacher_epoch. The teacher recipe always trains them."""
+        """The freeze schedule lets teacher and pose train (ManyDepth's
+        ``train_teacher_and_pose``): until --freeze_teacher_epoch /
+        --freeze_teacher_step, and again from --unfreeze_teacher_epoch."""
         opt = self.opt
-        if opt.recipe == "teacher":
-            return True
         if opt.unfreeze_teacher_epoch is not None and self.epoch >= opt.unfreeze_teacher_epoch:
             return True
         frozen_by_epoch = 0 <= opt.freeze_teacher_epoch <= self.epoch
@@ -268,9 +284,11 @@ class Trainer:
         (the optimiser is never rebuilt, so the LR schedule goes on);
         returns (teacher_trains, pose_trains)."""
         active = self.schedule_active()
-        pose_trains = active
-        # Stage 2 distils from a frozen stage-1 teacher; its pose net trains.
-        teacher_trains = active and self.opt.recipe != "inconsistent"
+
+        def trains(policy: str) -> bool:
+            return policy == ALWAYS or (policy == SCHEDULE and active)
+
+        teacher_trains, pose_trains = trains(self.recipe.teacher), trains(self.recipe.pose)
         for net, trains in ((self.nets.teacher, teacher_trains), (self.nets.pose, pose_trains)):
             net.train(trains)
             net.requires_grad_(trains)
@@ -304,16 +322,19 @@ class Trainer:
             target=batch[("color", 0, 0)],
             colors={s: batch[("color", 0, s)] for s in opt.scales},
             sources={f: batch[("color", f, 0)] for f in self.loss_ids},
-            poses=poses, K=K, teacher_disps=teacher_disps,
-            teacher_depths={s: disparity_to_depth(d, size, opt.min_depth, opt.max_depth)
-                            for s, d in teacher_disps.items()},
-            identity=None, teacher_trains=teacher_trains, pose_trains=pose_trains,
-            smoothness_weight=opt.disparity_smoothness,
+            poses=poses,
+            K=K,
+            teacher_disps=teacher_disps,
+            teacher_depths={
+                s: disparity_to_depth(d, size, opt.min_depth, opt.max_depth)
+                for s, d in teacher_disps.items()
+            },
+            identity=None,
+            teacher_trains=teacher_trains,
+            pose_trains=pose_trains,
             inconsistency_mask=batch.get("inconsistency_mask"),
-            robust_mask=not opt.no_robust_mask,
-            multi_frame_automask=opt.multi_frame_automask,
-            stage2_augmented=opt.stage2_augmented,
-        )  # fmt: skip
+            **vars(opt.loss),
+        )
         if not opt.disable_automasking:
             out.identity = identity_errors(out.target, out.sources, self.generator)
         if self.multi_frame:
@@ -335,9 +356,13 @@ class Trainer:
         if not opt.no_matching_augmentation:
             lookups, T, augmented = matching_augmentation(lookups, T, out.target, self.generator)
         outputs = self.nets.depth(
-            color_aug[0], lookups, out.K[:, :3, :3], T,
-            self.depth_range.min_depth, self.depth_range.max_depth,
-        )  # fmt: skip
+            color_aug[0],
+            lookups,
+            out.K[:, :3, :3],
+            T,
+            self.depth_range.min_depth,
+            self.depth_range.max_depth,
+        )
         size = (opt.height, opt.width)
         out.disps = {s: outputs[("disp", s)] for s in opt.scales}
         out.depths = {
@@ -359,8 +384,12 @@ class Trainer:
         for p in trainable:
             if p.grad is None:
                 p.grad = torch.zeros_like(p)
-        buffers = [b for net in self.nets.modules().values() for b in net.buffers()
-                   if b.is_floating_point()]  # fmt: skip
+        buffers = [
+            b
+            for net in self.nets.modules().values()
+            for b in net.buffers()
+            if b.is_floating_point()
+        ]
         tensors = [p.grad for p in trainable] + buffers
         if not tensors:
             return
@@ -372,8 +401,8 @@ class Trainer:
             t.copy_(flat[offset : offset + t.numel()].view_as(t))
             offset += t.numel()
 
-    def compute_loss(self, batch: dict):
-        """The step's forward: (loss, terms, masks, outputs, teacher_trains)."""
+    def compute_loss(self, batch: dict) -> StepResult:
+        """The step's forward and the recipe's loss."""
         batch = self._to_device(batch)
         teacher_trains, pose_trains = self.apply_schedule()
         # A (disabled) autocast region around the whole forward keeps autocast's
@@ -381,8 +410,8 @@ class Trainer:
         # per network per step, not one per call (the pose net runs 3 times).
         with torch.autocast(self.device.type, enabled=False):
             out = self.forward(batch, teacher_trains, pose_trains)
-        loss, terms, masks = OBJECTIVES[self.opt.recipe](out)
-        return loss, terms, masks, out, teacher_trains
+        loss, terms, masks = self.recipe.objective_fn()(out)
+        return StepResult(loss, terms, masks, out, teacher_trains)
 
     def backward(self, loss: torch.Tensor) -> None:
         self.optimizer.zero_grad(set_to_none=True)
@@ -395,11 +424,12 @@ class Trainer:
             self.depth_range.update(out.teacher_depths[0])
 
     def train_step(self, batch: dict) -> dict:
-        loss, terms, masks, out, teacher_trains = self.compute_loss(batch)
-        self.backward(loss)
-        self.optimizer_step(out, teacher_trains)
-        self.preview = (out, masks)
-        return {"loss": float(loss.detach()), **{k: float(v) for k, v in terms.items()}}
+        result = self.compute_loss(batch)
+        self.backward(result.loss)
+        self.optimizer_step(result.outputs, result.teacher_trains)
+        self.preview = (result.outputs, result.masks)
+        terms = {k: float(v) for k, v in result.terms.items()}
+        return {"loss": float(result.loss.detach()), **terms}
 
     # --- checkpoints and resume ----------------------------------------------
 
@@ -415,10 +445,10 @@ class Trainer:
         optimizer = self.optimizer if self.opt.save_optimizer else None
         checkpoint.save_weights(models / name, self.nets, self.options, optimizer)
         keep = self.opt.keep_step_checkpoints
-        if keep is not None and name.startswith(STEP_PREFIX):
-            steps = sorted(int(p.name[len(STEP_PREFIX) :]) for p in models.glob(STEP_PREFIX + "*"))
-            for step in steps[:-keep]:
-                shutil.rmtree(models / f"{STEP_PREFIX}{step}", ignore_errors=True)
+        if keep is not None and name.startswith(checkpoint.STEP_PREFIX):
+            folders = checkpoint.numbered_folders(models, checkpoint.STEP_PREFIX)
+            for step in sorted(folders)[:-keep]:
+                shutil.rmtree(folders[step], ignore_errors=True)
 
     def resume_state(self) -> dict:
         return {
@@ -429,15 +459,7 @@ class Trainer:
             "step": self.step,
             "batch_in_epoch": self.batch_in_epoch,
             "depth_range": self.depth_range.state_dict(),
-            "rng": {
-                "torch": torch.get_rng_state(),
-                "generator": self.generator.get_state(),
-                "numpy": _numpy_state(),
-                "python": _python_state(),
-                # The data order and the augmentation draws are functions of
-                # (seed, epoch, index), so workers carry no state of their own.
-                "sampler_seed": self.seed,
-            },
+            "rng": checkpoint.capture_rng(self.generator, self.seed),
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
@@ -462,11 +484,7 @@ class Trainer:
         if self.rank == 0 and metrics.is_file():
             kept = [line for line in read_metrics(metrics) if line.get("step", 0) <= self.step]
             write_text_atomic(metrics, "".join(json.dumps(line) + "\n" for line in kept))
-        rng = state["rng"]
-        torch.set_rng_state(rng["torch"])
-        self.generator.set_state(rng["generator"])
-        np.random.set_state(_numpy_state(rng["numpy"]))
-        random.setstate(_python_state(rng["python"]))
+        checkpoint.restore_rng(state["rng"], self.generator)
 
     # --- the depth range of a pre-trained teacher ------------------------------
 
@@ -478,14 +496,13 @@ class Trainer:
         was_training = self.nets.teacher.training
         self.nets.teacher.eval()
         n = min(len(self.train_set), RANGE_INIT_BATCHES * self.opt.batch_size)
-        unaugmented = _unaugmented(self.train_set)
-        depths = []
-        for i in range(self.rank, n, self.world):
-            sample = unaugmented[i]
-            image = sample[("color", 0, 0)][None].to(self.device)
-            disp = self.nets.teacher(image)[("disp", 0)]
-            depths.append(disparity_to_depth(disp, image.shape[-2:], self.opt.min_depth,
-                                             self.opt.max_depth))  # fmt: skip
+        images = torch.utils.data.Subset(
+            _unaugmented(self.train_set), range(self.rank, n, self.world)
+        )
+        loader = torch.utils.data.DataLoader(images, batch_size=1)
+        depths = [
+            out["depth"] for _, out in iter_depth(self.nets, loader, "teacher", device=self.device)
+        ]
         start = AdaptiveDepthRange(floor=self.opt.min_depth, momentum=0.0)
         start.update(torch.cat(depths) if depths else torch.empty(0, 1))
         self.depth_range.min_depth, self.depth_range.max_depth = start.min_depth, start.max_depth
@@ -504,18 +521,15 @@ class Trainer:
         self.nets.min_depth_bin = self.depth_range.min_depth
         self.nets.max_depth_bin = self.depth_range.max_depth
         gts, preds = [], []
-        for i in range(min(len(self.val_set), self.opt.num_val_images)):
-            sample = self.val_set[i]
-            image = sample[("color", 0, 0)][None].to(self.device)
-            K = sample[("K", 0)][None].to(self.device)
-            if self.multi_frame:
-                previous = {f: sample[("color", f, 0)][None].to(self.device)
-                            for f in self.matching_ids}  # fmt: skip
-                depth = predict_depth(self.nets, image, K, previous, offsets=[-1])["depth"]
-            else:
-                depth = predict_depth(self.nets, image, K, mode="mono")["depth"]
-            gts.append(sample["depth_gt"][0].numpy())
-            preds.append(depth[0, 0].cpu().numpy())
+        images = torch.utils.data.Subset(
+            self.val_set, range(min(len(self.val_set), self.opt.num_val_images))
+        )
+        # One image a batch: the metrics stay those of the unbatched networks.
+        loader = torch.utils.data.DataLoader(images, batch_size=1)
+        mode = "multi_frame" if self.multi_frame else "teacher"
+        for batch, out in iter_depth(self.nets, loader, mode, device=self.device):
+            gts.append(batch["depth_gt"][0, 0].numpy())
+            preds.append(out["depth"][0, 0].cpu().numpy())
         for name, net in self.nets.modules().items():
             net.train(modes[name])
         crop = "eigen" if self.opt.dataset == "kitti" else None
@@ -533,8 +547,11 @@ class Trainer:
         out, masks = self.preview
         depths = {"teacher": out.teacher_depths[0][0, 0].detach()}
         if out.depths:
-            depths = {"depth": out.depths[0][0, 0].detach(), **depths,
-                      "lowest cost": out.lowest_cost[0, 0]}  # fmt: skip
+            depths = {
+                "depth": out.depths[0][0, 0].detach(),
+                **depths,
+                "lowest cost": out.lowest_cost[0, 0],
+            }
         shown = {name: m[0, 0] for name, m in masks.items()}
         self.logger.write_preview(self.epoch, out.target[0].cpu(), depths, shown)
         images = {"input": out.target[0].cpu()}
@@ -544,8 +561,17 @@ class Trainer:
 
     # --- the loop ---------------------------------------------------------------
 
-    def _handle_signal(self, signum, frame) -> None:
-        self.stop_signal = signum
+    def reached_max_steps(self) -> bool:
+        return self.opt.max_steps is not None and self.step >= self.opt.max_steps
+
+    def close_progress(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+    def _call(self, event: str) -> None:
+        for hook in self.hooks:
+            getattr(hook, event)(self)
 
     def train(self) -> dict:
         """Runs to --num_epochs (or --max_steps); returns the last log line."""
@@ -558,84 +584,61 @@ class Trainer:
         if self.rank == 0:
             text = json.dumps(self.options, indent=2, default=str)
             write_text_atomic(self.run_dir / "opt.json", text)
-        previous = {
-            s: signal.signal(s, self._handle_signal) for s in (signal.SIGINT, signal.SIGTERM)
-        }
-        last = {}
+        signals = [h for h in self.hooks if isinstance(h, hooks.SignalHook)]
+        for hook in signals:
+            hook.install()
         try:
-            last = self._loop()
+            self._loop()
         finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
+            for hook in signals:
+                hook.uninstall()
+            self.close_progress()
             self.logger.close()
         if self.world > 1:
             self._write_rank_digest()
-        return last
+        return self.last
 
-    def _loop(self) -> dict:
+    def _loop(self) -> None:
+        """Steps and the hooks' events (module mfdgeo.train.hooks)."""
         opt = self.opt
-        last = {}
         while self.epoch < opt.num_epochs:
             loader = self.loader(self.epoch, self.batch_in_epoch)
-            per_epoch = len(loader) + self.batch_in_epoch
-            bar = self.logger.progress(total=per_epoch, initial=self.batch_in_epoch,
-                                       desc=f"epoch {self.epoch}")  # fmt: skip
+            self.batches_per_epoch = len(loader) + self.batch_in_epoch
+            self._bar = self.logger.progress(
+                total=self.batches_per_epoch,
+                initial=self.batch_in_epoch,
+                desc=f"epoch {self.epoch}",
+            )
             tick = time.perf_counter()
             for batch in loader:
                 terms = self.train_step(batch)
                 self.step += 1
                 self.batch_in_epoch += 1
-                now = time.perf_counter()
-                rate = opt.batch_size * self.world / max(now - tick, 1e-9)
-                tick = now
+                rate = opt.batch_size * self.world / max(time.perf_counter() - tick, 1e-9)
                 if not math.isfinite(terms["loss"]):
                     raise FloatingPointError(f"step {self.step}: the loss is {terms['loss']}")
-                bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
-                bar.update(1)
-                last = {
+                self._bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
+                self._bar.update(1)
+                self.last = {
                     **terms,
                     "lr": self.optimizer.param_groups[0]["lr"],
                     "min_depth_bin": self.depth_range.min_depth,
                     "max_depth_bin": self.depth_range.max_depth,
                     "samples_per_s": rate,
                 }
-                if self.step % opt.log_frequency == 0 or self.step == 1:
-                    self.logger.log_scalars(self.step, last, epoch=self.epoch)
-                # Every --val_steps and at the last step; an epoch's end has its own.
-                stops = opt.max_steps is not None and self.step >= opt.max_steps
-                due = opt.val_steps and (self.step % opt.val_steps == 0 or stops)
-                if due and (stops or self.batch_in_epoch < per_epoch):
-                    metrics = self.validate()
-                    if metrics:
-                        self.logger.log_scalars(self.step, metrics, epoch=self.epoch)
-                    tick = time.perf_counter()  # the next rate without the validation
-                if opt.checkpoint_steps and self.step % opt.checkpoint_steps == 0:
-                    self.save_weights(f"{STEP_PREFIX}{self.step}")
-                    self.save_resume()
-                if self.stop_signal is not None:
-                    bar.close()
-                    self.save_resume()
-                    name = signal.Signals(self.stop_signal).name
-                    print(f"{name}: saved {self.run_dir / checkpoint.RESUME} at step "
-                          f"{self.step}; continue with --resume", file=sys.stderr)  # fmt: skip
-                    raise SystemExit(128 + self.stop_signal)
-                if opt.max_steps is not None and self.step >= opt.max_steps:
-                    bar.close()
-                    self.save_weights(f"weights_{self.epoch}")
-                    self.save_resume()
-                    return last
-            bar.close()
+                self._call("after_step")
+                if self.reached_max_steps():
+                    self.close_progress()
+                    self._call("end_train")
+                    return
+                tick = time.perf_counter()  # the next rate without the hooks' time
+            self.close_progress()
             self.scheduler.step()
-            metrics = self.validate()
-            if metrics:
-                self.logger.log_scalars(self.step, metrics, epoch=self.epoch)
-            self.write_preview()
-            if (self.epoch + 1) % opt.save_frequency == 0 or self.epoch + 1 == opt.num_epochs:
-                self.save_weights(f"weights_{self.epoch}")
+            self._call("end_epoch")
             self.epoch += 1
             self.batch_in_epoch = 0
-            self.save_resume()
-        return last
+            self._call("new_epoch")
+        self._call("end_train")
 
     def _write_rank_digest(self) -> None:
         """Each rank writes a digest of its weights and its depth range, so that
@@ -655,6 +658,18 @@ class Trainer:
             "max_depth_bin": self.depth_range.max_depth,
         }
         write_text_atomic(folder / f"rank{self.rank}.json", json.dumps(record))
+
+
+def run_training(config) -> dict:
+    """Trains one run (a TrainConfig, or parsed options); returns its last log
+    line. Data or weights that do not fit end it before the first step with
+    one line naming the file and exit code 2."""
+    try:
+        trainer = Trainer(config)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+    return trainer.train()
 
 
 def matching_augmentation(lookups, T, target, generator, probability: float = 0.25):
@@ -684,20 +699,3 @@ def _unaugmented(dataset):
 
 def _plain(value) -> bool:
     return value is None or isinstance(value, (bool, int, float, str, list, tuple))
-
-
-def _numpy_state(state=None):
-    """numpy's RNG state as plain lists (weights-only loads take no arrays) and back."""
-    if state is None:
-        name, keys, pos, has_gauss, gauss = np.random.get_state()
-        return [name, keys.tolist(), int(pos), int(has_gauss), float(gauss)]
-    name, keys, pos, has_gauss, gauss = state
-    return (name, np.asarray(keys, dtype=np.uint32), pos, has_gauss, gauss)
-
-
-def _python_state(state=None):
-    if state is None:
-        version, internal, gauss = random.getstate()
-        return [version, list(internal), gauss]
-    version, internal, gauss = state
-    return (version, tuple(internal), gauss)

@@ -1,0 +1,137 @@
+"""What happens around the training step, one concern per hook: the log,
+validation, previews, checkpoints and signals. :meth:`Trainer.train
+<mfdgeo.train.trainer.Trainer.train>` runs the step and calls, in the
+order of :func:`default_hooks`:
+
+- ``after_step(trainer)`` after every step (``trainer.last`` holds its
+  terms, ``trainer.step`` counts it);
+- ``end_epoch(trainer)`` when an epoch's batches are done, before the epoch
+  counter moves (the LR schedule has stepped);
+- ``new_epoch(trainer)`` once the counter has moved: the resume point;
+- ``end_train(trainer)`` when the run stops at --max_steps or --num_epochs.
+
+Each cadence (every --log_frequency, --val_steps, --checkpoint_steps steps,
+every --save_frequency epochs) lives in its hook.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+from . import checkpoint
+
+
+class Hook:
+    def after_step(self, trainer) -> None:
+        pass
+
+    def end_epoch(self, trainer) -> None:
+        pass
+
+    def new_epoch(self, trainer) -> None:
+        pass
+
+    def end_train(self, trainer) -> None:
+        pass
+
+
+class LogHook(Hook):
+    """The step's terms every --log_frequency steps, and the first step's."""
+
+    def after_step(self, trainer) -> None:
+        if trainer.step % trainer.config.log_frequency == 0 or trainer.step == 1:
+            trainer.logger.log_scalars(trainer.step, trainer.last, epoch=trainer.epoch)
+
+
+class ValidationHook(Hook):
+    """Validation at every epoch's end, and every --val_steps steps and at the
+    last step (but not at an epoch's last batch, which has its own)."""
+
+    def _validate(self, trainer) -> None:
+        metrics = trainer.validate()
+        if metrics:
+            trainer.logger.log_scalars(trainer.step, metrics, epoch=trainer.epoch)
+
+    def after_step(self, trainer) -> None:
+        every = trainer.config.val_steps
+        stops = trainer.reached_max_steps()
+        due = every and (trainer.step % every == 0 or stops)
+        if due and (stops or trainer.batch_in_epoch < trainer.batches_per_epoch):
+            self._validate(trainer)
+
+    def end_epoch(self, trainer) -> None:
+        self._validate(trainer)
+
+
+class PreviewHook(Hook):
+    """The panel of the epoch's last batch."""
+
+    def end_epoch(self, trainer) -> None:
+        trainer.write_preview()
+
+
+class CheckpointHook(Hook):
+    """Weights and the resume file: ``weights_step_{N}`` and the resume file
+    every --checkpoint_steps steps; ``weights_{epoch}`` every --save_frequency
+    epochs and at the last one; the resume file at every new epoch; at
+    --max_steps, ``weights_{epoch}`` and the resume file."""
+
+    def after_step(self, trainer) -> None:
+        every = trainer.config.checkpoint_steps
+        if every and trainer.step % every == 0:
+            trainer.save_weights(checkpoint.step_weights_name(trainer.step))
+            trainer.save_resume()
+
+    def end_epoch(self, trainer) -> None:
+        config, done = trainer.config, trainer.epoch + 1
+        if done % config.save_frequency == 0 or done == config.num_epochs:
+            trainer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
+
+    def new_epoch(self, trainer) -> None:
+        trainer.save_resume()
+
+    def end_train(self, trainer) -> None:
+        if trainer.reached_max_steps():
+            trainer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
+            trainer.save_resume()
+
+
+class SignalHook(Hook):
+    """SIGINT / SIGTERM: the step in progress finishes, the resume file is
+    written, and the run exits with 128 + the signal's number."""
+
+    def __init__(self):
+        self.received = None
+        self._previous = {}
+
+    def _handle(self, signum, frame) -> None:
+        self.received = signum
+
+    def install(self) -> None:
+        self._previous = {
+            s: signal.signal(s, self._handle) for s in (signal.SIGINT, signal.SIGTERM)
+        }
+
+    def uninstall(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
+
+    def after_step(self, trainer) -> None:
+        if self.received is None:
+            return
+        trainer.close_progress()
+        trainer.save_resume()
+        name = signal.Signals(self.received).name
+        print(
+            f"{name}: saved {trainer.run_dir / checkpoint.RESUME} at step {trainer.step}; "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        raise SystemExit(128 + self.received)
+
+
+def default_hooks() -> list[Hook]:
+    """The hooks of every run, in the order they run."""
+    return [LogHook(), ValidationHook(), PreviewHook(), CheckpointHook(), SignalHook()]
