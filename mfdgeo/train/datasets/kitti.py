@@ -99,7 +99,7 @@ class KITTIRawDataset(FrameDataset):
         self.intrinsics = intrinsics
         self.load_depth = load_depth
         self.load_dynamic_mask = load_dynamic_mask
-        # Stage 3's M_i: a mapping (folder, side, frame) -> bool [h, w] (make_masks.MaskStore).
+        # Stage 3's M_i: a mapping (folder, side, frame) -> bool [h, w] (mask_store.MaskStore).
         self.inconsistency_masks = inconsistency_masks
         self._calibration = {}
 
