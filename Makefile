@@ -13,7 +13,7 @@ READ_REQUIREMENTS := import tomllib; p = tomllib.load(open("pyproject.toml", "rb
 	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev") \
 	for r in p["optional-dependencies"][k]]))
 
-.PHONY: all setup build test demo reproduce bench bench-train lint format clean
+.PHONY: all setup build test test-fast demo reproduce bench bench-train lint format clean
 
 all: test
 
@@ -39,6 +39,12 @@ build: $(BUILD_STAMP)
 
 test: $(BUILD_STAMP)
 	$(PY) -m pytest -q tests
+
+# The suite without the tests marked slow (tests/conftest.py's SLOW list):
+# 901 of 1011 tests, 3 min 9 s against 15 min 15 s for `make test` (both
+# measured on 2 cores shared with other work).
+test-fast: $(BUILD_STAMP)
+	$(PY) -m pytest -q -m "not slow" tests
 
 # The paper's four stages on synthetic data (generated if missing), with a
 # report: a short run, 5 to 9 minutes on 2 cores (measured on one machine,

@@ -35,7 +35,7 @@ from PIL import Image
 from mfdgeo import masks
 from mfdgeo.train.datasets.kitti import KITTIRawDataset, load_dense_depth
 from mfdgeo.train.kitti_format import frame_name
-from mfdgeo.train.synthetic import CAMERA_HEIGHT, MAX_DEPTH, generate
+from mfdgeo.train.scenes import CAMERA_HEIGHT, MAX_DEPTH, generate
 
 
 def components(mask: torch.Tensor) -> torch.Tensor:
@@ -69,9 +69,14 @@ def frames(root: str):
 
 def run(args, root: str) -> dict:
     generate(
-        root, args.sequences, args.frames, args.width, args.height, seed=args.seed,
+        root,
+        args.sequences,
+        args.frames,
+        args.width,
+        args.height,
+        seed=args.seed,
         progress=not args.json,
-    )  # fmt: skip
+    )
     dataset = KITTIRawDataset(root, [], height=args.height, width=args.width)
     rng = torch.Generator().manual_seed(args.seed)
     margins = [float(m) for m in args.margins.split(",")]
@@ -95,9 +100,13 @@ def run(args, root: str) -> dict:
         for margin in margins:  # the plane is fitted once, then reused for every margin
             planes = None if result is None else result.planes
             result = masks.depth_inconsistency_mask(
-                d_i[None, None], d_c[None, None], K, planes=planes, margin=margin,
+                d_i[None, None],
+                d_c[None, None],
+                K,
+                planes=planes,
+                margin=margin,
                 fallback=previous,
-            )  # fmt: skip
+            )
             ground[margin].append(result.ground[0, 0])
             inconsistent[margin].append(result.inconsistent[0, 0])
         plane = result.planes[0]

@@ -53,8 +53,16 @@ def networks(mode: str, width: int, height: int, precision: str):
     from mfdgeo.train.networks import build_networks
 
     torch.manual_seed(0)
-    opt = {"recipe": "final", "teacher": "hrnet18", "no_fusion": False, "num_depth_bins": 96,
-           "height": height, "width": width, "min_depth": 0.1, "max_depth": 100.0}  # fmt: skip
+    opt = {
+        "recipe": "final",
+        "teacher": "hrnet18",
+        "no_fusion": False,
+        "num_depth_bins": 96,
+        "height": height,
+        "width": width,
+        "min_depth": 0.1,
+        "max_depth": 100.0,
+    }
     nets = build_networks(opt).eval()
     nets.min_depth_bin, nets.max_depth_bin = 1.0, 60.0
     if mode != "manydepth-style" and precision == "bfloat16":
@@ -73,8 +81,11 @@ def worker(args) -> dict:
     g = torch.Generator().manual_seed(0)
     target, previous = torch.rand(1, 3, H, W, generator=g), torch.rand(1, 3, H, W, generator=g)
     K = torch.tensor([[[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1.0]]])
-    backend = mfdgeo.ops.use_backend("reference") if args.worker_mode == "manydepth-style" \
-        else contextlib.nullcontext()  # fmt: skip
+    backend = (
+        mfdgeo.ops.use_backend("reference")
+        if args.worker_mode == "manydepth-style"
+        else contextlib.nullcontext()
+    )
     mode = "teacher" if args.worker_mode == "teacher" else "multi_frame"
 
     def call():
@@ -94,9 +105,22 @@ def worker(args) -> dict:
 
 
 def run_worker(mode: str, size, args, memory: bool) -> dict:
-    argv = [sys.executable, __file__, "--worker_mode", mode, "--width", str(size[0]),
-            "--height", str(size[1]), "--threads", str(args.threads), "--repeats",
-            str(args.repeats), "--precision", args.resolved_precision]  # fmt: skip
+    argv = [
+        sys.executable,
+        __file__,
+        "--worker_mode",
+        mode,
+        "--width",
+        str(size[0]),
+        "--height",
+        str(size[1]),
+        "--threads",
+        str(args.threads),
+        "--repeats",
+        str(args.repeats),
+        "--precision",
+        args.resolved_precision,
+    ]
     env = {**os.environ, **(PROMPT_FREE_ENV if memory else {})}
     if memory:
         argv.append("--memory")
@@ -138,10 +162,14 @@ def main(argv=None) -> list[dict]:
     for size in sizes:
         by_mode = {}
         for mode in modes:
-            record = {"config": mode, "width": size[0], "height": size[1], "batch": 1,
-                      "threads": args.threads,
-                      "precision": "float32" if mode == "manydepth-style"
-                      else args.resolved_precision}  # fmt: skip
+            record = {
+                "config": mode,
+                "width": size[0],
+                "height": size[1],
+                "batch": 1,
+                "threads": args.threads,
+                "precision": "float32" if mode == "manydepth-style" else args.resolved_precision,
+            }
             record.update(run_worker(mode, size, args, memory=False))
             record["peak_mb"] = None
             if not args.no_memory:
@@ -155,14 +183,18 @@ def main(argv=None) -> list[dict]:
         print(json.dumps(records, indent=2))
         return records
     print(f"{machine_description()}; {args.threads} threads, B = 1, median of {args.repeats} calls")
-    print(f"{'size':>9} {'config':>15} {'precision':>9} {'ms':>7} {'fps':>6} {'peak MB':>8} "
-          f"{'fps ratio':>9} {'memory':>7}")  # fmt: skip
+    print(
+        f"{'size':>9} {'config':>15} {'precision':>9} {'ms':>7} {'fps':>6} {'peak MB':>8} "
+        f"{'fps ratio':>9} {'memory':>7}"
+    )
     for r in records:
         ratio = f"{r['fps_ratio']:.2f}x" if "fps_ratio" in r else ""
         mem = f"{r['memory_ratio']:.2f}x" if "memory_ratio" in r else ""
         peak = "-" if r["peak_mb"] is None else f"{r['peak_mb']:.0f}"
-        print(f"{r['width']:>4}x{r['height']:<4} {r['config']:>15} {r['precision']:>9} "
-              f"{r['ms']:7.0f} {r['fps']:6.2f} {peak:>8} {ratio:>9} {mem:>7}")  # fmt: skip
+        print(
+            f"{r['width']:>4}x{r['height']:<4} {r['config']:>15} {r['precision']:>9} "
+            f"{r['ms']:7.0f} {r['fps']:6.2f} {peak:>8} {ratio:>9} {mem:>7}"
+        )
     return records
 
 

@@ -39,8 +39,15 @@ QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
 
 
 @torch.no_grad()
-def diagnose(teacher_folder, inconsistent_folder, data_path, split="synthetic", every=12,
-             alpha=2.0, beta=0.85) -> dict:  # fmt: skip
+def diagnose(
+    teacher_folder,
+    inconsistent_folder,
+    data_path,
+    split="synthetic",
+    every=12,
+    alpha=2.0,
+    beta=0.85,
+) -> dict:
     teacher = checkpoint.load_networks(teacher_folder)
     inconsistent = checkpoint.load_networks(inconsistent_folder)
     h, w = inconsistent.height, inconsistent.width
@@ -78,10 +85,11 @@ def diagnose(teacher_folder, inconsistent_folder, data_path, split="synthetic", 
         **{f"{part}_of_moving": counts[part][0] / max(pixels[0], 1) for part in PARTS},
         **{f"{part}_of_static": counts[part][1] / max(pixels[1], 1) for part in PARTS},
         "moving_ratio_quantiles": {f"{q:.2f}": float(np.quantile(ratio, q)) for q in QUANTILES}
-        if ratio.size else {},
+        if ratio.size
+        else {},
         "alpha": alpha,
         "beta": beta,
-    }  # fmt: skip
+    }
 
 
 def main(argv=None) -> dict:
@@ -96,13 +104,16 @@ def main(argv=None) -> dict:
     if args.every < 1:
         p.error(f"--every must be >= 1, got {args.every}")
     torch.set_num_threads(1)
-    result = diagnose(args.teacher_folder, args.inconsistent_folder, args.data_path,
-                      args.split, args.every)  # fmt: skip
+    result = diagnose(
+        args.teacher_folder, args.inconsistent_folder, args.data_path, args.split, args.every
+    )
     if args.json:
         print(json.dumps(result))
         return result
-    print(f"{result['frames']} frames, {result['moving_pixels']} moving and "
-          f"{result['static_pixels']} static pixels")  # fmt: skip
+    print(
+        f"{result['frames']} frames, {result['moving_pixels']} moving and "
+        f"{result['static_pixels']} static pixels"
+    )
     print("part          of moving  of static")
     for part in PARTS:
         moving, static = result[f"{part}_of_moving"], result[f"{part}_of_static"]

@@ -52,47 +52,14 @@ from _harness import (  # noqa: E402
 )
 from tqdm import tqdm  # noqa: E402
 
+from mfdgeo.train.step_inputs import synthetic_batch, trainer_options  # noqa: E402
+
 CONFIGS = "640x192x2,192x64x4"  # KITTI's size at B = 2; the demo's size and batch
 BINS = {(640, 192): 96, (192, 64): 32}  # ManyDepth's bins; the demo preset's
 RECIPES = ("teacher", "inconsistent", "final", "manydepth")
 MODES = ("mfdgeo", "manydepth-style")
 PARTS = ("networks", "cost volume", "warps", "photometric errors", "mask logic", "optimiser")
 SCOPE = "part: "  # record_function names of the profiled parts
-
-
-def trainer_options(recipe: str, width: int, height: int, batch: int, bins: int, extra=()):
-    from mfdgeo.train.options import apply_recipe, build_parser
-
-    argv = [
-        "--recipe", recipe, "--width", str(width), "--height", str(height),
-        "--batch_size", str(batch), "--num_depth_bins", str(bins), "--device", "cpu",
-        "--data_path", ".", *extra,
-    ]  # fmt: skip
-    if recipe == "final":
-        argv.append("--no_inconsistency_mask")  # M_i comes with the synthetic batch
-    return apply_recipe(build_parser().parse_args(argv))
-
-
-def synthetic_batch(opt, seed: int = 0) -> dict:
-    """The loader's keys with random images, KITTI-like intrinsics, no
-    missing neighbour and an M_i covering about a tenth of the pixels."""
-    g = torch.Generator().manual_seed(seed)
-    B, H, W = opt.batch_size, opt.height, opt.width
-    frames = sorted(set(opt.frame_ids) | {-i for i in range(1, opt.num_matching_frames + 1)})
-    K = torch.eye(4).repeat(B, 1, 1)
-    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 0.58 * W, 1.92 * H, 0.5 * W, 0.5 * H
-    batch = {("K", 0): K}
-    for f in frames:
-        image = torch.rand(B, 3, H, W, generator=g)
-        batch[("color_aug", f, 0)] = image
-        for s in opt.scales:
-            batch[("color", f, s)] = torch.nn.functional.interpolate(
-                image, scale_factor=0.5**s, mode="area"
-            ) if s else image  # fmt: skip
-        if f < 0:
-            batch[("missing", f)] = torch.zeros(B, dtype=torch.bool)
-    batch["inconsistency_mask"] = torch.rand(B, 1, H, W, generator=g) < 0.1
-    return batch
 
 
 def make_trainer(args):
@@ -124,18 +91,22 @@ def backend_scope(mode: str):
 
 def one_step(trainer, batch, timings: list | None = None, annotate=contextlib.nullcontext):
     start = time.perf_counter()
-    loss, _, _, out, teacher_trains = trainer.compute_loss(batch)
+    result = trainer.compute_loss(batch)
     forward = time.perf_counter()
-    trainer.backward(loss)
+    trainer.backward(result.loss)
     backward = time.perf_counter()
     with annotate():
-        trainer.optimizer_step(out, teacher_trains)
+        trainer.optimizer_step(result.outputs, result.teacher_trains)
     end = time.perf_counter()
     if timings is not None:
-        timings.append({
-            "forward_ms": (forward - start) * 1e3, "backward_ms": (backward - forward) * 1e3,
-            "optimiser_ms": (end - backward) * 1e3, "step_ms": (end - start) * 1e3,
-        })  # fmt: skip
+        timings.append(
+            {
+                "forward_ms": (forward - start) * 1e3,
+                "backward_ms": (backward - forward) * 1e3,
+                "optimiser_ms": (end - backward) * 1e3,
+                "step_ms": (end - start) * 1e3,
+            }
+        )
 
 
 def timing_worker(args) -> dict:
@@ -182,11 +153,19 @@ def annotated_parts(trainer):
     import mfdgeo.ops
     import mfdgeo.train.objectives as objectives
 
-    patches = [(mfdgeo.ops, "cost_volume", "cost volume"),
-               (mfdgeo.ops, "backproject_warp", "warps"),
-               (mfdgeo.ops, "photometric_error", "photometric errors")]  # fmt: skip
-    for name in ("automask_manydepth", "automask_monodepth2", "manydepth_consistency_mask",
-                 "robust_mask", "min_reprojection", "upsample_nearest"):  # fmt: skip
+    patches = [
+        (mfdgeo.ops, "cost_volume", "cost volume"),
+        (mfdgeo.ops, "backproject_warp", "warps"),
+        (mfdgeo.ops, "photometric_error", "photometric errors"),
+    ]
+    for name in (
+        "automask_manydepth",
+        "automask_monodepth2",
+        "manydepth_consistency_mask",
+        "robust_mask",
+        "min_reprojection",
+        "upsample_nearest",
+    ):
         patches.append((objectives, name, "mask logic"))
     for net in trainer.nets.modules().values():
         patches.append((net, "forward", "networks"))
@@ -249,12 +228,31 @@ def profile_step(trainer, batch) -> dict:
 def run_worker(kind: str, mode: str, recipe: str, size, args) -> dict:
     width, height, batch = size
     argv = [
-        sys.executable, __file__, "--worker", kind, "--worker_mode", mode, "--recipe", recipe,
-        "--width", str(width), "--height", str(height), "--batch", str(batch),
-        "--bins", str(BINS.get((width, height), 96)), "--threads", str(args.threads),
-        "--repeats", str(args.repeats), "--warmup", str(args.warmup),
-        f"--mfdgeo_args={args.mfdgeo_args}", f"--manydepth_args={args.manydepth_args}",
-    ]  # fmt: skip
+        sys.executable,
+        __file__,
+        "--worker",
+        kind,
+        "--worker_mode",
+        mode,
+        "--recipe",
+        recipe,
+        "--width",
+        str(width),
+        "--height",
+        str(height),
+        "--batch",
+        str(batch),
+        "--bins",
+        str(BINS.get((width, height), 96)),
+        "--threads",
+        str(args.threads),
+        "--repeats",
+        str(args.repeats),
+        "--warmup",
+        str(args.warmup),
+        f"--mfdgeo_args={args.mfdgeo_args}",
+        f"--manydepth_args={args.manydepth_args}",
+    ]
     if args.profile:
         argv.append("--profile")
     env = {**os.environ, **(PROMPT_FREE_ENV if kind == "memory" else {})}
@@ -283,9 +281,12 @@ def format_table(records: list[dict]) -> str:
         )
     shares = [r for r in records if r.get("shares")]
     if shares:
-        lines += ["", "share of the step's CPU time (torch profiler, one step):",
-                  f"{'recipe':>12} {'size':>9} {'config':>15} "
-                  + " ".join(f"{p[:11]:>11}" for p in (*PARTS, "other"))]  # fmt: skip
+        lines += [
+            "",
+            "share of the step's CPU time (torch profiler, one step):",
+            f"{'recipe':>12} {'size':>9} {'config':>15} "
+            + " ".join(f"{p[:11]:>11}" for p in (*PARTS, "other")),
+        ]
         for r in shares:
             lines.append(
                 f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['config']:>15} "
@@ -304,9 +305,12 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--profile", action="store_true", help="each part's share of the step")
     p.add_argument("--no_memory", action="store_true", help="skip the peak-memory processes")
-    p.add_argument("--mfdgeo_args", default="auto",
-                   help="trainer options of the mfdgeo run (auto: --precision bfloat16 "
-                   "--channels_last where the CPU has bfloat16, else none)")  # fmt: skip
+    p.add_argument(
+        "--mfdgeo_args",
+        default="auto",
+        help="trainer options of the mfdgeo run (auto: --precision bfloat16 "
+        "--channels_last where the CPU has bfloat16, else none)",
+    )
     p.add_argument("--manydepth_args", default="", help="extra trainer options of the other")
     p.add_argument("--json", action="store_true")
     # One worker's arguments (internal).
@@ -334,9 +338,15 @@ def main(argv=None) -> list[dict]:
             pair = {}
             for mode in modes:
                 bar.set_postfix_str(f"{recipe} {size[0]}x{size[1]} {mode}")
-                record = {"recipe": recipe, "config": mode, "width": size[0],
-                          "height": size[1], "batch": size[2], "threads": args.threads,
-                          "bins": BINS.get(size[:2], 96)}  # fmt: skip
+                record = {
+                    "recipe": recipe,
+                    "config": mode,
+                    "width": size[0],
+                    "height": size[1],
+                    "batch": size[2],
+                    "threads": args.threads,
+                    "bins": BINS.get(size[:2], 96),
+                }
                 record.update(run_worker("timing", mode, recipe, size, args))
                 record["peak_mb"] = None
                 if not args.no_memory:

@@ -29,15 +29,42 @@ CONFIGS = "640x192x2,416x128x4"  # width x height x batch: KITTI's size, the syn
 RECIPES = ("teacher", "manydepth", "inconsistent")
 
 
-def train_args(data, log_dir, name, recipe, width, height, batch, steps, threads, extra=(),
-               workers=1):  # fmt: skip
+def train_args(
+    data, log_dir, name, recipe, width, height, batch, steps, threads, extra=(), workers=1
+):
     return [
-        "--dataset", "synthetic", "--split", "synthetic", "--data_path", str(data),
-        "--log_dir", str(log_dir), "--model_name", name, "--recipe", recipe,
-        "--height", str(height), "--width", str(width), "--batch_size", str(batch),
-        "--num_workers", str(workers), "--threads", str(threads), "--log_frequency", "1",
-        "--max_steps", str(steps), "--num_val_images", "0", "--num_epochs", "100", *extra,
-    ]  # fmt: skip
+        "--dataset",
+        "synthetic",
+        "--split",
+        "synthetic",
+        "--data_path",
+        str(data),
+        "--log_dir",
+        str(log_dir),
+        "--model_name",
+        name,
+        "--recipe",
+        recipe,
+        "--height",
+        str(height),
+        "--width",
+        str(width),
+        "--batch_size",
+        str(batch),
+        "--num_workers",
+        str(workers),
+        "--threads",
+        str(threads),
+        "--log_frequency",
+        "1",
+        "--max_steps",
+        str(steps),
+        "--num_val_images",
+        "0",
+        "--num_epochs",
+        "100",
+        *extra,
+    ]
 
 
 def child(argv) -> None:
@@ -78,7 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     sys.path.insert(0, str(ROOT))
-    from mfdgeo.train.synthetic import generate
+    from mfdgeo.train.scenes import generate
 
     records = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -86,8 +113,15 @@ def main() -> None:
         for width, height, batch in configs:
             data = tmp / f"data_{width}"
             # 2 training drives of 14 lines: one epoch holds every timed step.
-            generate(str(data), sequences=4, frames=16, width=width, height=height,
-                     progress=False, workers=2)  # fmt: skip
+            generate(
+                str(data),
+                sequences=4,
+                frames=16,
+                width=width,
+                height=height,
+                progress=False,
+                workers=2,
+            )
             teacher = None
             recipes = args.recipes.split(",")
             if "inconsistent" in recipes and "teacher" not in recipes:
@@ -97,25 +131,46 @@ def main() -> None:
                 extra = ["--mono_weights_folder", str(teacher)] if recipe == "inconsistent" else []
                 extra += ["--no_inconsistency_mask"] if recipe == "final" else []
                 extra += args.extra.split()
-                seconds, child_out = run(train_args(data, tmp, name, recipe, width, height, batch,
-                                                    args.steps, args.threads, extra,
-                                                    args.num_workers))  # fmt: skip
+                seconds, child_out = run(
+                    train_args(
+                        data,
+                        tmp,
+                        name,
+                        recipe,
+                        width,
+                        height,
+                        batch,
+                        args.steps,
+                        args.threads,
+                        extra,
+                        args.num_workers,
+                    )
+                )
                 if recipe == "teacher":
                     teacher = tmp / name / "models" / "weights_0"
-                records.append({
-                    "recipe": recipe, "width": width, "height": height, "batch": batch,
-                    "threads": args.threads, "num_workers": args.num_workers,
-                    "samples_per_s": samples_per_second(tmp / name),
-                    "peak_mb": child_out["peak_mb"], "wall_s": seconds,
-                })  # fmt: skip
+                records.append(
+                    {
+                        "recipe": recipe,
+                        "width": width,
+                        "height": height,
+                        "batch": batch,
+                        "threads": args.threads,
+                        "num_workers": args.num_workers,
+                        "samples_per_s": samples_per_second(tmp / name),
+                        "peak_mb": child_out["peak_mb"],
+                        "wall_s": seconds,
+                    }
+                )
         resume = None if args.no_resume else time_resume(tmp, configs[-1], args)
     if args.json:
         print(json.dumps({"training": records, "resume": resume}, indent=2))
         return
     print(f"{'recipe':>12} {'size':>9} {'batch':>5} {'samples/s':>9} {'peak MB':>8}")
     for r in records:
-        print(f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['batch']:>5} "
-              f"{r['samples_per_s']:9.2f} {r['peak_mb']:8.0f}")  # fmt: skip
+        print(
+            f"{r['recipe']:>12} {r['width']:>4}x{r['height']:<4} {r['batch']:>5} "
+            f"{r['samples_per_s']:9.2f} {r['peak_mb']:8.0f}"
+        )
     if resume:
         print(
             f"resume ({resume['steps']} steps of manydepth at {resume['width']}x"
@@ -137,9 +192,14 @@ def time_resume(tmp: Path, config, args) -> dict:
         train_args(data, tmp, "split", "manydepth", *common, 2 * n, args.threads, ["--resume"])
     )
     return {
-        "recipe": "manydepth", "width": width, "height": height, "batch": batch,
-        "steps": 2 * n, "uninterrupted_s": whole, "resumed_s": first + second,
-    }  # fmt: skip
+        "recipe": "manydepth",
+        "width": width,
+        "height": height,
+        "batch": batch,
+        "steps": 2 * n,
+        "uninterrupted_s": whole,
+        "resumed_s": first + second,
+    }
 
 
 if __name__ == "__main__":

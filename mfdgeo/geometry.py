@@ -200,13 +200,13 @@ class AdaptiveDepthRange:
 
     def __init__(
         self,
-        min_depth: float = 0.1,
-        max_depth: float = 10.0,
+        min_depth_bin: float = 0.1,
+        max_depth_bin: float = 10.0,
         floor: float = 0.1,
         momentum: float = 0.99,
     ):
-        self.min_depth = float(min_depth)
-        self.max_depth = float(max_depth)
+        self.min_depth_bin = float(min_depth_bin)
+        self.max_depth_bin = float(max_depth_bin)
         self.floor = float(floor)
         self.momentum = float(momentum)
         self.frozen = False
@@ -233,7 +233,7 @@ class AdaptiveDepthRange:
                 the mean over all images when ranks have different batch sizes.
         """
         if self.frozen:
-            return self.min_depth, self.max_depth
+            return self.min_depth_bin, self.max_depth_bin
         if depth.dim() < 2:
             raise ValueError(
                 "AdaptiveDepthRange.update: argument 'depth' must have shape [B, ...], "
@@ -264,9 +264,9 @@ class AdaptiveDepthRange:
             )
         new_min = max(self.floor, 0.9 * sum_min / count)
         new_max = 1.1 * sum_max / count
-        self.min_depth = self.momentum * self.min_depth + (1 - self.momentum) * new_min
-        self.max_depth = self.momentum * self.max_depth + (1 - self.momentum) * new_max
-        return self.min_depth, self.max_depth
+        self.min_depth_bin = self.momentum * self.min_depth_bin + (1 - self.momentum) * new_min
+        self.max_depth_bin = self.momentum * self.max_depth_bin + (1 - self.momentum) * new_max
+        return self.min_depth_bin, self.max_depth_bin
 
     def freeze(self) -> None:
         """Stops the updates (the teacher is frozen)."""
@@ -278,19 +278,22 @@ class AdaptiveDepthRange:
 
     def bins(self, num_bins: int = 96, mode: str = "linear") -> torch.Tensor:
         """[num_bins] depth bins over the current range (:func:`depth_bins`)."""
-        return depth_bins(self.min_depth, self.max_depth, num_bins, mode)
+        return depth_bins(self.min_depth_bin, self.max_depth_bin, num_bins, mode)
 
     def state_dict(self) -> dict:
         return {
-            "min_depth": self.min_depth,
-            "max_depth": self.max_depth,
+            "min_depth_bin": self.min_depth_bin,
+            "max_depth_bin": self.max_depth_bin,
             "floor": self.floor,
             "momentum": self.momentum,
             "frozen": self.frozen,
         }
 
     def load_state_dict(self, state: dict) -> None:
-        keys = ("min_depth", "max_depth", "floor", "momentum", "frozen")
+        # Resume files of earlier versions named the range min_depth / max_depth.
+        legacy = {"min_depth": "min_depth_bin", "max_depth": "max_depth_bin"}
+        state = {legacy.get(key, key): value for key, value in state.items()}
+        keys = ("min_depth_bin", "max_depth_bin", "floor", "momentum", "frozen")
         missing = [key for key in keys if key not in state]
         if missing:
             raise ValueError(

@@ -272,9 +272,16 @@ class InconsistencyMasks:
 
 
 def depth_inconsistency_mask(
-    inconsistent_depth, consistent_depth, K, alpha: float = 2.0, beta: float = 0.85, planes=None,
-    margin: float = 0.0, fallback=None, alignment: str = "mode",
-) -> InconsistencyMasks:  # fmt: skip
+    inconsistent_depth,
+    consistent_depth,
+    K,
+    alpha: float = 2.0,
+    beta: float = 0.85,
+    planes=None,
+    margin: float = 0.0,
+    fallback=None,
+    alignment: str = "mode",
+) -> InconsistencyMasks:
     """Sec. 3.3.2: where the multi-frame depth D_i, scale-aligned to the
     single-frame depth D_c (:func:`scale_align`: ``alignment`` "mode", the
     default, or the paper's "median"), over-estimates (> alpha D_c) or

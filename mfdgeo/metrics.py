@@ -138,24 +138,90 @@ def evaluate_depth(
     return compute_errors(gt, pred), ratio
 
 
-def evaluate_dataset(gt_depths, pred_depths, **options) -> dict:
-    """Metrics averaged over images (each image weighs the same), with the
-    median-scaling ratios' median and standard deviation. Images without an
-    evaluated pixel (e.g. no dynamic object) are skipped and counted."""
-    per_image, ratios = [], []
-    for gt, pred in zip(gt_depths, pred_depths, strict=True):
-        errors, ratio = evaluate_depth(gt, pred, **options)
-        if errors is not None:
-            per_image.append(errors)
-            ratios.append(ratio)
-    if not per_image:
-        raise ValueError("evaluate_dataset: no image had a pixel to evaluate")
-    mean = {name: float(np.mean([e[name] for e in per_image])) for name in METRIC_NAMES}
-    mean["images"] = len(per_image)
-    mean["skipped"] = len(gt_depths) - len(per_image) if hasattr(gt_depths, "__len__") else None
-    mean["ratio_median"] = float(np.median(ratios))
-    mean["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
-    return mean
+# Score prefixes: the full image, its regions with the image's scale, and
+# each region scaled on its own (see evaluate_dataset()).
+REGIONS = ("", "dynamic_", "static_", "dynamic_region_scaled_", "static_region_scaled_")
+
+
+def evaluate_dataset(
+    gt_depths,
+    pred_depths,
+    dynamic_masks=None,
+    *,
+    crop: str | None = "eigen",
+    min_depth: float = 1e-3,
+    max_depth: float = 80.0,
+    median_scaling: bool = True,
+    fixed_scale: float | None = None,
+) -> dict:
+    """Mean metrics over images (each weighs the same, as ManyDepth), each
+    image by :func:`evaluate_depth`: the seven metric names, ``images`` (with
+    a pixel to evaluate), ``skipped`` (without one), ``ratio_median``,
+    ``ratio_std`` (of ratios / median) and, with
+    ``dynamic_masks`` ([H, W] bool per image), the same metrics and
+    ``images`` for its regions:
+
+    - ``dynamic_`` (inside the masks) and ``static_`` (outside), with the
+      *image's* scale: the prediction is median-scaled over the whole
+      evaluated image, as the Eigen protocol scales it, then scored inside
+      the region. A network that puts a moving car at the wrong depth
+      relative to the road around it is penalised there (Table 4's metric).
+    - ``dynamic_region_scaled_`` and ``static_region_scaled_``: each region
+      median-scaled on its own. That cancels a per-object scale error, the
+      very error M_i exists for: a constant depth map scores well there.
+
+    Without median scaling every region uses ``fixed_scale`` (None: 1). Images without
+    a pixel in a region are left out of that region's mean; a region no image
+    has gets None metrics."""
+    if len(gt_depths) != len(pred_depths):
+        raise ValueError(
+            f"evaluate_dataset: {len(gt_depths)} ground-truth maps for {len(pred_depths)} "
+            "predictions"
+        )
+    regions = REGIONS if dynamic_masks is not None else ("",)
+    found = {prefix: ([], []) for prefix in regions}
+    for i in range(len(gt_depths)):
+        gt, mask = gt_depths[i], None
+        if dynamic_masks is not None:
+            mask = np.asarray(dynamic_masks[i], dtype=bool)
+            if mask.shape != gt.shape:
+                raise ValueError(
+                    f"dynamic mask {i} is {mask.shape[0]}x{mask.shape[1]}, its ground truth "
+                    f"{gt.shape[0]}x{gt.shape[1]}"
+                )
+        image_ratio = None
+        for prefix in regions:
+            region = None if prefix == "" else mask if prefix.startswith("dynamic") else ~mask
+            image_scaled = median_scaling and prefix in ("dynamic_", "static_")
+            if image_scaled and image_ratio is None:
+                break  # no pixel in the image: none in its regions
+            errors, ratio = evaluate_depth(
+                gt,
+                pred_depths[i],
+                min_depth=min_depth,
+                max_depth=max_depth,
+                crop=crop,
+                median_scaling=median_scaling and not image_scaled,
+                fixed_scale=image_ratio if image_scaled else fixed_scale,
+                region_mask=region,
+            )
+            if prefix == "":
+                image_ratio = ratio
+            if errors is not None:
+                found[prefix][0].append(errors)
+                found[prefix][1].append(ratio)
+    if not found[""][0]:
+        raise ValueError("evaluate_dataset: no image has a ground-truth pixel to evaluate")
+    results = {}
+    for prefix, (errors, ratios) in found.items():
+        for name in METRIC_NAMES:
+            results[prefix + name] = float(np.mean([e[name] for e in errors])) if errors else None
+        results[prefix + "images"] = len(errors)
+        if prefix == "":
+            results["skipped"] = len(gt_depths) - len(errors)
+            results["ratio_median"] = float(np.median(ratios))
+            results["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
+    return results
 
 
 def format_metrics(errors: dict) -> str:

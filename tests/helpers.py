@@ -1,11 +1,18 @@
 """Test helpers shared by the test modules (imported as ``helpers``; pytest
 advises against importing conftest): geometry builders, the ``requires_cpp``
-marker and the backend parameter list."""
+marker and the backend parameter list, the small networks' architecture
+options, and the benchmark scripts run or imported from the tests."""
 
+import importlib.util
 import math
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 # Skipped (with its reason shown) where the C++ extension is not available;
 # conftest.py checks it once, so that collection does not load the extension.
@@ -177,3 +184,55 @@ def assert_backends_agree_in_gradient(loss, inputs, rtol, atol, backends=("cpp",
     for cpp, ref in zip(*(grads[b] for b in backends), strict=True):
         assert cpp.abs().sum() > 0
         torch.testing.assert_close(cpp, ref, rtol=rtol, atol=atol)
+
+
+# --- the training side ----------------------------------------------------------
+
+
+def architecture_options(**changes) -> dict:
+    """The architecture options (mfdgeo.train.networks.ARCHITECTURE) of the
+    tests' small networks: stage 2 (fusion, HRNet-18 teacher) at 96 x 64 with
+    16 bins, ``changes`` applied. A new dict on every call: callers may
+    change theirs."""
+    return {
+        "recipe": "inconsistent",
+        "teacher": "hrnet18",
+        "no_fusion": False,
+        "num_depth_bins": 16,
+        "height": 64,
+        "width": 96,
+        "min_depth": 0.1,
+        "max_depth": 100.0,
+        "scales": [0, 1, 2, 3],
+        "matching": "mfdgeo",
+        "cost_volume_grad": True,
+        **changes,
+    }
+
+
+def run_benchmark(script, *args):
+    """Runs benchmarks/<script> with `args`; returns its standard output."""
+    cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args]
+    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    assert result.returncode == 0, result.stderr
+    return result.stdout
+
+
+def benchmark_module(name: str):
+    """benchmarks/<name>.py imported as a module, for a test of its
+    functions; the scripts put benchmarks/ on sys.path to find their
+    harness, which is undone here so that no test imports from it by accident."""
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    saved = list(sys.path)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    finally:
+        sys.path[:] = saved
+    return module

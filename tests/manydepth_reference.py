@@ -127,8 +127,9 @@ def resnet_encoder(images, state):
 
 
 def reflect_conv3x3(x, state, prefix):
-    return F.conv2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), state[prefix + "weight"],
-                    state[prefix + "bias"])  # fmt: skip
+    return F.conv2d(
+        F.pad(x, (1, 1, 1, 1), mode="reflect"), state[prefix + "weight"], state[prefix + "bias"]
+    )
 
 
 def depth_decoder(features, state, scales=(0, 1, 2, 3)):
@@ -171,8 +172,12 @@ def matching_depth_net(encoder, decoder, current, lookups, poses, K, min_bin, ma
     K_quarter[:, :2] /= 4
     filled, _, _, confidence, argmin = manydepth_matching(f1, lookup_feats, poses, K_quarter, bins)
     volume = filled * confidence[:, None].to(filled.dtype)
-    x = F.conv2d(torch.cat([f1, volume], 1), encoder["reduce_conv.0.weight"],
-                 encoder["reduce_conv.0.bias"], padding=1)  # fmt: skip
+    x = F.conv2d(
+        torch.cat([f1, volume], 1),
+        encoder["reduce_conv.0.weight"],
+        encoder["reduce_conv.0.bias"],
+        padding=1,
+    )
     f2 = resnet_layer(F.relu(x), encoder, "layer2.", 2)
     f3 = resnet_layer(f2, encoder, "layer3.", 2)
     f4 = resnet_layer(f3, encoder, "layer4.", 2)

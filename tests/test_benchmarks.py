@@ -2,21 +2,9 @@
 is asserted: speed is measured in benchmarks/, never in unit tests)."""
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def run_benchmark(script, *args):
-    """Runs benchmarks/<script> with `args`; returns its standard output."""
-    cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args]
-    result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
-    assert result.returncode == 0, result.stderr
-    return result.stdout
+from helpers import architecture_options, benchmark_module, run_benchmark
 
 
 @pytest.mark.requires_cpp
@@ -41,7 +29,7 @@ def test_costvolume_benchmark_reports_every_backend_and_thread_count():
             "--repeats",
             "2",
             "--json",
-        )  # fmt: skip
+        )
     )
     assert report["op"] == "cost_volume"
     assert "B=1 C=4 H=8 W=12 D=5 S=2" in report["setting"]
@@ -58,9 +46,25 @@ def test_costvolume_benchmark_reports_every_backend_and_thread_count():
 
 def test_costvolume_benchmark_prints_a_table():
     lines = run_benchmark(
-        "costvolume.py", "-B", "1", "-C", "2", "-H", "6", "-W", "8", "-D", "3",
-        "--threads", "1", "--repeats", "1", "--backends", "reference", "--no-memory",
-    ).splitlines()  # fmt: skip
+        "costvolume.py",
+        "-B",
+        "1",
+        "-C",
+        "2",
+        "-H",
+        "6",
+        "-W",
+        "8",
+        "-D",
+        "3",
+        "--threads",
+        "1",
+        "--repeats",
+        "1",
+        "--backends",
+        "reference",
+        "--no-memory",
+    ).splitlines()
     assert lines[0].startswith("cost_volume: B=1 C=2 H=6 W=8 D=3 S=1 float32")
     header = next(i for i, line in enumerate(lines) if line.startswith("backend"))
     assert lines[header + 1].split()[:2] == ["reference", "1"]
@@ -106,7 +110,7 @@ def test_training_benchmark_reports_every_recipe():
             "96x64x2",
             "--no_resume",
             "--json",
-        )  # fmt: skip
+        )
     )
     recipes = [r["recipe"] for r in report["training"]]
     assert recipes == ["teacher", "manydepth", "inconsistent"]
@@ -116,33 +120,39 @@ def test_training_benchmark_reports_every_recipe():
     assert report["resume"] is None  # timed in the README's run, skipped here for time
 
 
-def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
+def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path, synthetic_data):
     import numpy as np
     import torch
 
     from mfdgeo.train.checkpoint import save_weights
-    from mfdgeo.train.evaluate import data_motion_masks
+    from mfdgeo.train.data import data_motion_masks
     from mfdgeo.train.networks import build_networks
-    from mfdgeo.train.synthetic import generate
 
-    generate(str(tmp_path / "data"), sequences=2, frames=5, width=96, height=64, progress=False)
-    options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
-               "num_depth_bins": 8, "height": 64, "width": 96, "min_depth": 0.1,
-               "max_depth": 100.0, "scales": [0, 1, 2, 3], "matching": "mfdgeo",
-               "cost_volume_grad": False}  # fmt: skip
+    data = synthetic_data(sequences=2, frames=5, width=96, height=64)
+    options = architecture_options(num_depth_bins=8, cost_volume_grad=False)
     torch.manual_seed(0)
     nets = build_networks(options)
     nets.min_depth_bin, nets.max_depth_bin = 1.0, 40.0
     save_weights(tmp_path / "w", nets, options)  # its teacher is D_c, its network D_i
     w = str(tmp_path / "w")
-    report = json.loads(run_benchmark(
-        "mask_diagnosis.py", "--teacher_folder", w, "--inconsistent_folder", w,
-        "--data_path", str(tmp_path / "data"), "--every", "2", "--json",
-    ))  # fmt: skip
-    lines = (tmp_path / "data" / "splits" / "synthetic" / "train_files.txt").read_text().split()
+    report = json.loads(
+        run_benchmark(
+            "mask_diagnosis.py",
+            "--teacher_folder",
+            w,
+            "--inconsistent_folder",
+            w,
+            "--data_path",
+            str(data),
+            "--every",
+            "2",
+            "--json",
+        )
+    )
+    lines = (data / "splits" / "synthetic" / "train_files.txt").read_text().split()
     entries = [(lines[i], int(lines[i + 1]), lines[i + 2]) for i in range(0, len(lines), 3)]
     frames = entries[::2]
-    motion = data_motion_masks(tmp_path / "data", frames)  # 64 x 96 already
+    motion = data_motion_masks(data, frames)  # 64 x 96 already
     moving = sum(int(np.asarray(motion[i]).sum()) for i in range(len(frames)))
     assert report["frames"] == len(frames) and report["moving_pixels"] == moving > 0
     assert report["moving_pixels"] + report["static_pixels"] == len(frames) * 64 * 96
@@ -157,10 +167,21 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path):
 
 @pytest.mark.requires_cpp
 def test_train_step_benchmark_reports_both_configurations():
-    records = json.loads(run_benchmark(
-        "train_step.py", "--configs", "64x64x1", "--recipes", "teacher", "--repeats", "1",
-        "--warmup", "0", "--no_memory", "--json",
-    ))  # fmt: skip
+    records = json.loads(
+        run_benchmark(
+            "train_step.py",
+            "--configs",
+            "64x64x1",
+            "--recipes",
+            "teacher",
+            "--repeats",
+            "1",
+            "--warmup",
+            "0",
+            "--no_memory",
+            "--json",
+        )
+    )
     assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style"]
     for r in records:
         assert (r["recipe"], r["width"], r["height"], r["batch"]) == ("teacher", 64, 64, 1)
@@ -173,16 +194,15 @@ def test_train_step_benchmark_reports_both_configurations():
 
 @pytest.mark.requires_cpp
 def test_train_step_profile_attributes_forward_and_backward_to_each_part():
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    import train_step
-
     import mfdgeo.ops
+    from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
     from mfdgeo.train.trainer import Trainer
 
-    opt = train_step.trainer_options("final", 64, 64, 1, 8)
+    train_step = benchmark_module("train_step")
+    opt = trainer_options("final", 64, 64, 1, 8)
     opt.threads = None
     trainer = Trainer(opt, load_data=False)
-    batch = train_step.synthetic_batch(opt)
+    batch = synthetic_batch(opt)
     for backend in ("auto", "reference"):  # the C++ ops, then their references
         with mfdgeo.ops.use_backend(backend):
             shares = train_step.profile_step(trainer, batch)
@@ -198,10 +218,19 @@ def test_train_step_profile_attributes_forward_and_backward_to_each_part():
 
 @pytest.mark.requires_cpp
 def test_inference_benchmark_reports_frames_per_second():
-    records = json.loads(run_benchmark(
-        "inference.py", "--sizes", "64x64", "--repeats", "1", "--precision", "float32",
-        "--no_memory", "--json",
-    ))  # fmt: skip
+    records = json.loads(
+        run_benchmark(
+            "inference.py",
+            "--sizes",
+            "64x64",
+            "--repeats",
+            "1",
+            "--precision",
+            "float32",
+            "--no_memory",
+            "--json",
+        )
+    )
     assert [r["config"] for r in records] == ["mfdgeo", "manydepth-style", "teacher"]
     for r in records:
         assert r["batch"] == 1 and r["fps"] == pytest.approx(1000.0 / r["ms"])

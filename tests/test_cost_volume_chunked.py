@@ -25,10 +25,12 @@ CASES = {
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_values_equal_the_reference(name, chunk_bins, rules):
     target, sources, K, T, bins, kwargs = make_case(**CASES[name])
-    cost, count = ops.cost_volume(target, sources, K, T, bins, backend="chunked",
-                                  chunk_bins=chunk_bins, rules=rules, **kwargs)  # fmt: skip
-    ref_cost, ref_count = ops.cost_volume(target, sources, K, T, bins, backend="reference",
-                                          rules=rules, **kwargs)  # fmt: skip
+    cost, count = ops.cost_volume(
+        target, sources, K, T, bins, backend="chunked", chunk_bins=chunk_bins, rules=rules, **kwargs
+    )
+    ref_cost, ref_count = ops.cost_volume(
+        target, sources, K, T, bins, backend="reference", rules=rules, **kwargs
+    )
     assert torch.equal(count, ref_count)
     torch.testing.assert_close(cost, ref_cost, rtol=1e-12, atol=1e-14)
     assert 0 < (count > 0).float().mean() < 1  # valid and invalid matches alike
@@ -45,8 +47,9 @@ def test_gradients_equal_the_reference(name, chunk_bins):
         extra = {"chunk_bins": chunk_bins} if backend == "chunked" else {}
         cost, _ = ops.cost_volume(t, s, K, T, bins, backend=backend, **kwargs, **extra)
         if weight is None:
-            weight = torch.randn(cost.shape, generator=torch.Generator().manual_seed(1),
-                                 dtype=cost.dtype)  # fmt: skip
+            weight = torch.randn(
+                cost.shape, generator=torch.Generator().manual_seed(1), dtype=cost.dtype
+            )
         return (cost * weight).sum()
 
     assert_backends_agree_in_gradient(
@@ -68,8 +71,9 @@ def test_gradcheck_float64():
 def test_gradient_into_the_target_only():
     target, sources, K, T, bins, kwargs = make_case()
     target.requires_grad_(True)
-    cost, _ = ops.cost_volume(target, sources, K, T, bins, backend="chunked", chunk_bins=3,
-                              **kwargs)  # fmt: skip
+    cost, _ = ops.cost_volume(
+        target, sources, K, T, bins, backend="chunked", chunk_bins=3, **kwargs
+    )
     (grad,) = torch.autograd.grad(cost.sum(), target)
     ref = target.detach().requires_grad_(True)
     (expected,) = torch.autograd.grad(
@@ -82,15 +86,17 @@ def test_gradient_into_the_target_only():
 def test_auto_uses_the_chunked_path_where_no_kernel_runs(monkeypatch):
     calls = []
     original = _cost_volume_chunked.ChunkedCostVolume.apply
-    monkeypatch.setattr(_cost_volume_chunked.ChunkedCostVolume, "apply",
-                        lambda *a: calls.append(1) or original(*a))  # fmt: skip
+    monkeypatch.setattr(
+        _cost_volume_chunked.ChunkedCostVolume, "apply", lambda *a: calls.append(1) or original(*a)
+    )
     target, sources, K, T, bins, kwargs = make_case()
     # bfloat16 has no kernel on CPU (as CUDA tensors have none): chunked.
     half = [x.to(torch.bfloat16) for x in (target, sources)]
     cost, _ = ops.cost_volume(*half, K.float(), T.float(), bins.float(), **kwargs)
     assert calls and cost.dtype == torch.bfloat16
-    ref, _ = ops.cost_volume(*half, K.float(), T.float(), bins.float(), backend="reference",
-                             **kwargs)  # fmt: skip
+    ref, _ = ops.cost_volume(
+        *half, K.float(), T.float(), bins.float(), backend="reference", **kwargs
+    )
     assert torch.equal(cost, ref)
     calls.clear()
     with ops.use_backend("reference"):  # ManyDepth's formulation: the plain reference

@@ -13,9 +13,16 @@ import mfdgeo.ops as ops
 
 def make_case(B=2, S=1, C=6, h=12, w=16, D=24, seed=0, max_translation=0.4, zero_views=()):
     current, lookups, K, T, bins, _ = cost_volume_case(
-        B=B, S=S, C=C, H=h, W=w, D=D, seed=seed, max_translation=max_translation,
+        B=B,
+        S=S,
+        C=C,
+        H=h,
+        W=w,
+        D=D,
+        seed=seed,
+        max_translation=max_translation,
         bins_range=(0.3, 12.0),
-    )  # fmt: skip
+    )
     for b, s in zero_views:
         T[b, s] = 0
     return current, lookups, K, T, bins
@@ -77,8 +84,9 @@ def test_view_with_zero_error_is_not_counted():
     sources = torch.stack([torch.zeros_like(current), second], 1)
     T2[:, 1] = T2[:, 0]  # both views see the same pixels
     for backend in ("cpp", "reference"):
-        cost, count = ops.cost_volume(current, sources, K, T2, bins, rules="manydepth",
-                                      backend=backend)  # fmt: skip
+        cost, count = ops.cost_volume(
+            current, sources, K, T2, bins, rules="manydepth", backend=backend
+        )
         plain, plain_count = ops.cost_volume(current, sources, K, T2, bins, backend=backend)
         inside = plain_count[0, 0] > 0
         assert (count[0, 0][inside] == 1).all() and (plain_count[0, 0][inside] == 2).all()

@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 import mfdgeo.ops as ops
-from mfdgeo.train import data, export_gt, synthetic
+from mfdgeo.train import data, scenes
 from mfdgeo.train.datasets import (
     CityscapesEvalDataset,
     CityscapesTripletDataset,
@@ -26,10 +26,10 @@ H, W = 64, 208
 
 
 @pytest.fixture(scope="module")
-def dataset_root(module_tmp):
-    root = module_tmp("synthetic")
-    synthetic.generate(str(root), sequences=3, frames=6, width=W, height=H, seed=3, progress=False)
-    return root
+def dataset_root(synthetic_data, module_tmp):
+    # A copy: the ground-truth export writes into it.
+    into = module_tmp("synthetic")
+    return synthetic_data(into=into, sequences=3, frames=6, width=W, height=H, seed=3)
 
 
 def split(root, name="train"):
@@ -39,7 +39,7 @@ def split(root, name="train"):
 def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        synthetic.generate(
+        scenes.generate(
             str(out), sequences=1, frames=3, width=64, height=32, seed=7, progress=False
         )
     drive = "2011_01_01/2011_01_01_drive_0001_sync"
@@ -55,9 +55,7 @@ def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
         assert (a / rel).is_file(), rel
         assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
     other = tmp_path / "c"
-    synthetic.generate(
-        str(other), sequences=1, frames=3, width=64, height=32, seed=8, progress=False
-    )
+    scenes.generate(str(other), sequences=1, frames=3, width=64, height=32, seed=8, progress=False)
     assert not filecmp.cmp(
         a / f"{drive}/image_02/data/0000000001.png",
         other / f"{drive}/image_02/data/0000000001.png",
@@ -74,7 +72,7 @@ def test_splits_use_manydepth_lines_with_both_neighbours(dataset_root):
 
 def test_lidar_points_reproject_onto_the_dense_depth(dataset_root):
     entries = read_split(split(dataset_root, "test"))
-    out = export_gt.export(str(dataset_root), "synthetic", progress=False)
+    out = data.export_ground_truth(str(dataset_root), "synthetic", progress=False)
     sparse = np.load(out)["data"]
     assert sparse.shape == (len(entries), H, W)
     for depth, (folder, frame, _) in zip(sparse, entries, strict=True):
@@ -85,7 +83,7 @@ def test_lidar_points_reproject_onto_the_dense_depth(dataset_root):
         assert hit.sum() > 500
         # Same pixels (MATLAB's offset undone) and depths to the PNG's 1/256 m.
         assert np.abs(depth[hit] - dense[hit]).max() < 0.01
-    dense_out = export_gt.export(str(dataset_root), "synthetic", dense=True, progress=False)
+    dense_out = data.export_ground_truth(str(dataset_root), "synthetic", dense=True, progress=False)
     assert np.load(dense_out)["data"].shape == (len(entries), H, W)
 
 
@@ -118,10 +116,12 @@ def test_ground_truth_geometry_explains_static_pixels_but_not_moving_ones(datase
         has = (depth > 0) & valid
         dynamic = x["dynamic_mask"][None]
         # A static pixel hidden by a moving car in frame -1 is no test of the geometry.
-        source = KITTIRawDataset(dataset_root, [(folder, frame - 1, side)], H, W, num_scales=1,
-                                 load_dynamic_mask=True)[0]["dynamic_mask"]  # fmt: skip
-        hidden, _ = ops.backproject_warp(source[None].float(), depth.clamp(min=1e-3),
-                                         x[("K", 0)][None], T, padding="zeros")  # fmt: skip
+        source = KITTIRawDataset(
+            dataset_root, [(folder, frame - 1, side)], H, W, num_scales=1, load_dynamic_mask=True
+        )[0]["dynamic_mask"]
+        hidden, _ = ops.backproject_warp(
+            source[None].float(), depth.clamp(min=1e-3), x[("K", 0)][None], T, padding="zeros"
+        )
         has &= hidden == 0
         static_errors.append(error[has & ~dynamic])
         moving_errors.append(error[has & dynamic])
@@ -163,8 +163,9 @@ def test_inconsistency_masks_are_read_flipped_and_resized_with_their_image(datas
     g = torch.Generator().manual_seed(0)
     # Stored at half the training resolution, as a stage-3 run at another size would.
     store = {(f, s, k): torch.rand(H // 2, W // 2, generator=g) > 0.5 for f, k, s in lines}
-    data = KITTIRawDataset(dataset_root, split(dataset_root), H, W, is_train=True,
-                           inconsistency_masks=store)  # fmt: skip
+    data = KITTIRawDataset(
+        dataset_root, split(dataset_root), H, W, is_train=True, inconsistency_masks=store
+    )
     seen = set()
     for i, (folder, frame, side) in enumerate(lines):
         item = data[i]
@@ -279,8 +280,8 @@ def test_missing_neighbours_are_zeros_and_flagged(dataset_root):
 
 def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    synthetic.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
-    synthetic.generate(
+    scenes.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
+    scenes.generate(
         str(two), sequences=2, frames=3, width=64, height=32, seed=5, progress=False, workers=2
     )
     comparison = filecmp.dircmp(one, two)
@@ -299,7 +300,7 @@ def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_
         one / "2011_01_01" / "2011_01_01_drive_0001_sync" / "image_02" / "data" / "0000000000.png"
     )
     before = finished.stat().st_mtime_ns
-    synthetic.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
+    scenes.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
     assert finished.stat().st_mtime_ns == before  # finished drives are not redone
     assert filecmp.cmp(
         drive2 / "image_02" / "data" / "0000000002.png",
@@ -308,17 +309,17 @@ def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_
     )
 
 
-@pytest.mark.parametrize("layout", synthetic.LAYOUTS)
+@pytest.mark.parametrize("layout", scenes.LAYOUTS)
 def test_no_car_comes_within_the_cameras_corridor(layout):
     """The camera never drives into a car nor has one right at its lens (the
     first generator put a car 0.5 m ahead of it, which dominated the
     full-image metrics), and the cars are still there: the test rays cast
     from the camera's centre column."""
     kept, nearest = 0, float("inf")
-    K = synthetic.intrinsics(96, 32)
+    K = scenes.intrinsics(96, 32)
     for index in range(6):  # the first generator had a car 0.6 m ahead in one of these
         rng = np.random.default_rng([0, index])
-        scene = synthetic.Scene(rng, 60, 6, synthetic.DEFAULT_MOVING[layout], index, layout)
+        scene = scenes.Scene(rng, 60, 6, scenes.DEFAULT_MOVING[layout], index, layout)
         kept += len(scene.boxes)
         for k in range(0, 60, 4):
             _, depth, moving, _ = scene._cast(k, K, 32, 96, 0.0, 0.0, shade=False)
@@ -328,12 +329,11 @@ def test_no_car_comes_within_the_cameras_corridor(layout):
                 nearest = min(nearest, float(depth.reshape(32, 96)[:, 40:56][ahead].min()))
         for box in scene.boxes:
             assert scene.clear_of_camera(box)
-    assert kept >= 0.95 * 6 * (6 + synthetic.DEFAULT_MOVING[layout])  # few draws are dropped
-    assert synthetic.MIN_GAP <= nearest < 30.0  # cars ahead, none nearer than the gap
+    assert kept >= 0.95 * 6 * (6 + scenes.DEFAULT_MOVING[layout])  # few draws are dropped
+    assert scenes.MIN_GAP <= nearest < 30.0  # cars ahead, none nearer than the gap
     # And the check itself rejects a car parked on the camera's path.
-    scene = synthetic.Scene(np.random.default_rng(1), 10, 0, 0, 1)
-    blocking = synthetic.Box(np.array([0.0, synthetic.CAMERA_HEIGHT, 5.0]), np.zeros(3), 1,
-                             np.ones(3))  # fmt: skip
+    scene = scenes.Scene(np.random.default_rng(1), 10, 0, 0, 1)
+    blocking = scenes.Box(np.array([0.0, scenes.CAMERA_HEIGHT, 5.0]), np.zeros(3), 1, np.ones(3))
     assert not scene.clear_of_camera(blocking)
 
 
@@ -355,13 +355,30 @@ def test_the_dataset_factory_sets_extension_intrinsics_and_options(
     masks = {("folder", "l", 1): torch.zeros(H, W, dtype=torch.bool)}
     lines = split(dataset_root)
     dataset = data.build_dataset(
-        kind, dataset_root, lines, H, W, frames=(0, -1), is_train=True, load_depth=True,
-        png=png, seed=5, inconsistency_masks=masks, num_scales=2,
-    )  # fmt: skip
+        kind,
+        dataset_root,
+        lines,
+        H,
+        W,
+        frames=(0, -1),
+        is_train=True,
+        load_depth=True,
+        png=png,
+        seed=5,
+        inconsistency_masks=masks,
+        num_scales=2,
+    )
     assert type(dataset) is KITTIRawDataset
     assert data.image_format(kind, png) == (img_ext, intrinsics)
-    found = (dataset.img_ext, dataset.intrinsics, dataset.frame_idxs, dataset.is_train,
-             dataset.load_depth, dataset.seed, dataset.num_scales)  # fmt: skip
+    found = (
+        dataset.img_ext,
+        dataset.intrinsics,
+        dataset.frame_idxs,
+        dataset.is_train,
+        dataset.load_depth,
+        dataset.seed,
+        dataset.num_scales,
+    )
     assert found == (img_ext, intrinsics, (0, -1), True, True, 5, 2)
     assert dataset.inconsistency_masks is masks and dataset.entries == read_split(lines)
     plain = data.build_dataset(kind, dataset_root, lines, H, W)
@@ -371,8 +388,9 @@ def test_the_dataset_factory_sets_extension_intrinsics_and_options(
 
 def test_the_dataset_factory_builds_cityscapes_and_refuses_unknown_kinds(tmp_path):
     lines = [("berlin", "berlin_000123_000019")]
-    triplets = data.build_dataset("cityscapes_preprocessed", tmp_path, lines, 192, 512,
-                                  is_train=True, seed=2)  # fmt: skip
+    triplets = data.build_dataset(
+        "cityscapes_preprocessed", tmp_path, lines, 192, 512, is_train=True, seed=2
+    )
     assert type(triplets) is CityscapesTripletDataset
     assert (triplets.is_train, triplets.seed, triplets.num_scales) == (True, 2, 4)
     test_set = data.build_dataset("cityscapes", tmp_path, lines, 192, 512)
@@ -380,8 +398,9 @@ def test_the_dataset_factory_builds_cityscapes_and_refuses_unknown_kinds(tmp_pat
     with pytest.raises(ValueError, match="'kind' must be one of"):
         data.build_dataset("nuscenes", tmp_path, lines, 192, 512)
     with pytest.raises(ValueError, match="no inconsistency-mask loader"):
-        data.build_dataset("cityscapes_preprocessed", tmp_path, lines, 192, 512,
-                           inconsistency_masks={})  # fmt: skip
+        data.build_dataset(
+            "cityscapes_preprocessed", tmp_path, lines, 192, 512, inconsistency_masks={}
+        )
 
 
 def test_split_folders_are_found_under_the_data_before_the_repository(tmp_path, monkeypatch):
@@ -397,8 +416,9 @@ def test_split_folders_are_found_under_the_data_before_the_repository(tmp_path, 
     assert test_folder == data.SPLITS_ROOT / "s"
     assert data.find_split_folder(tmp_path / "data", "other") is None
     assert data.split_candidates(tmp_path / "data", "s") == (
-        tmp_path / "data" / "splits" / "s", data.SPLITS_ROOT / "s",
-    )  # fmt: skip
+        tmp_path / "data" / "splits" / "s",
+        data.SPLITS_ROOT / "s",
+    )
 
 
 def test_missing_images_and_partial_motion_masks_are_named(dataset_root, tmp_path):

@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import architecture_options
 from PIL import Image
 
-from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluate_depth
+from mfdgeo.metrics import METRIC_NAMES, REGIONS, evaluate_dataset, evaluate_depth
 from mfdgeo.models import save_manydepth
 from mfdgeo.train import evaluate as ev
 from mfdgeo.train import evaluation, networks
 from mfdgeo.train.checkpoint import save_weights
+from mfdgeo.train.data import export_ground_truth as export
 from mfdgeo.train.datasets.cityscapes import CityscapesEvalDataset
-from mfdgeo.train.export_gt import export
 from mfdgeo.train.networks import batch_depth, build_networks, iter_depth, predict_depth
-from mfdgeo.train.synthetic import generate
 
 W, H = 128, 64
 DATE = "2011_01_01"
@@ -36,10 +36,7 @@ CAMERA = torch.tensor(
 
 
 def network_options(**changes) -> dict:
-    return {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
-            "num_depth_bins": 16, "height": H, "width": W, "min_depth": 0.1, "max_depth": 100.0,
-            "scales": [0, 1, 2, 3], "matching": "mfdgeo", "cost_volume_grad": True,
-            **changes}  # fmt: skip
+    return architecture_options(width=W, **changes)
 
 
 def random_networks(seed: int, **changes):
@@ -54,10 +51,9 @@ def random_networks(seed: int, **changes):
 
 
 @pytest.fixture(scope="module")
-def data(module_tmp):
-    root = module_tmp("synthetic")
-    # One drive (rendering is the slow part), its frames as the test split.
-    generate(str(root), sequences=1, frames=6, width=W, height=H, progress=False)
+def data(synthetic_data, module_tmp):
+    # Its first drive's frames as the test split (a copy: the split is rewritten).
+    root = synthetic_data(into=module_tmp("synthetic"), sequences=2, frames=6, width=W, height=H)
     lines = "".join(f"{DRIVE} {f} l\n" for f in FRAMES)
     (root / "splits" / "synthetic" / "test_files.txt").write_text(lines)
     return root
@@ -159,9 +155,17 @@ def cli(tmp_path, *argv) -> dict:
 
 def test_synthetic_metrics_match_an_independent_computation(data, fused, default, tmp_path, capsys):
     folder = shutil.copytree(fused[1], tmp_path / "weights")
-    result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(data),
-                 "--eval_split", "synthetic", "--save_pred_disps")  # fmt: skip
-    regions = [p + name for p in evaluation.REGIONS for name in METRIC_NAMES]
+    result = cli(
+        tmp_path,
+        "--load_weights_folder",
+        str(folder),
+        "--data_path",
+        str(data),
+        "--eval_split",
+        "synthetic",
+        "--save_pred_disps",
+    )
+    regions = [p + name for p in REGIONS for name in METRIC_NAMES]
     assert set(regions) <= set(result)
     assert_metrics(result, default[1])
     assert result["images"] == result["dynamic_images"] == len(FRAMES)
@@ -203,14 +207,34 @@ def test_flags_change_what_is_evaluated(data, fused, default, flags, reference):
 
 
 def test_a_manydepth_folder_gives_the_numbers_of_its_network(data, tmp_path):
-    nets = random_networks(2, recipe="manydepth", teacher="resnet18", no_fusion=True,
-                           matching="manydepth", cost_volume_grad=False)  # fmt: skip
+    nets = random_networks(
+        2,
+        recipe="manydepth",
+        teacher="resnet18",
+        no_fusion=True,
+        matching="manydepth",
+        cost_volume_grad=False,
+    )
     folder = tmp_path / "manydepth"
-    save_manydepth(folder, nets.depth, nets.pose, nets.teacher, height=H, width=W,
-                   min_depth_bin=0.5, max_depth_bin=40.0)  # fmt: skip
+    save_manydepth(
+        folder,
+        nets.depth,
+        nets.pose,
+        nets.teacher,
+        height=H,
+        width=W,
+        min_depth_bin=0.5,
+        max_depth_bin=40.0,
+    )
     assert not (folder / "opt.json").exists()
-    args = ["--load_weights_folder", str(folder), "--data_path", str(data), "--eval_split",
-            "synthetic"]  # fmt: skip
+    args = [
+        "--load_weights_folder",
+        str(folder),
+        "--data_path",
+        str(data),
+        "--eval_split",
+        "synthetic",
+    ]
     assert_metrics(cli(tmp_path, *args), expected(data, reference_depths(nets, data)))
     teacher = cli(tmp_path, *args, "--eval_teacher", "--save_pred_disps")
     assert teacher["mode"] == "mono"
@@ -234,7 +258,7 @@ def test_eigen_layout_applies_the_crop(data, fused, default, tmp_path):
     def abs_rel(changed) -> float:  # the split's ground truth and crop, as the CLI loads them
         np.savez_compressed(npz, data=changed)
         test_set = evaluation.load_test_set(root, "eigen", H, W, png=True)
-        return evaluation.score(test_set.gt_depths, default[0], crop=test_set.crop)["abs_rel"]
+        return evaluate_dataset(test_set.gt_depths, default[0], crop=test_set.crop)["abs_rel"]
 
     # A far-off value above the crop (row 2 of 64; the crop starts at row 26)
     # changes nothing, though it would without the crop; inside, it does.
@@ -270,8 +294,15 @@ def test_cityscapes_reads_manydepths_gt_folder_and_crops(fused, tmp_path):
     for i, gt in enumerate(gts):
         gt[192:] = 1e4  # the bottom quarter (the ego car): cropped away before anything else
         np.save(split / "gt_depths" / f"{i:03d}_depth.npy", gt)
-    result = cli(tmp_path, "--load_weights_folder", str(folder), "--data_path", str(tmp_path),
-                 "--eval_split", "cityscapes")  # fmt: skip
+    result = cli(
+        tmp_path,
+        "--load_weights_folder",
+        str(folder),
+        "--data_path",
+        str(tmp_path),
+        "--eval_split",
+        "cityscapes",
+    )
     items = [CityscapesEvalDataset(tmp_path, split / "test_files.txt", H, W)[i] for i in (0, 1)]
     batch = {k: torch.stack([item[k] for item in items]) for k in items[0]}
     previous = {-1: batch[("color", -1, 0)]}
@@ -292,7 +323,7 @@ def test_a_dynamic_masks_folder_replaces_the_datas_masks(data, tmp_path):
         data, "synthetic", H, W, frames=(0,), dynamic_masks=tmp_path
     )
     depths = np.random.default_rng(0).uniform(1, 30, (len(FRAMES), H // 2, W // 2))
-    result = evaluation.score(test_set.gt_depths, depths, test_set.dynamic_masks, crop=None)
+    result = evaluate_dataset(test_set.gt_depths, depths, test_set.dynamic_masks, crop=None)
     gts = [read_png(data, "proj_depth/groundtruth", f) / 256.0 for f in FRAMES]
     regions = [np.where(m, g, 0) for g, m in zip(gts, masks, strict=True)]
     dynamic = evaluate_dataset(regions, list(depths), crop=None)
@@ -310,7 +341,7 @@ def test_dynamic_regions_take_the_images_scale_a_hand_computed_case():
     # (20 / 5 = 4) the car would score 0, as would the constant map anywhere.
     gt = np.array([[10.0, 10.0, 10.0, 20.0]])
     mask = np.array([[False, False, False, True]])
-    result = evaluation.score([gt], [np.full((1, 4), 5.0)], [mask], crop=None)
+    result = evaluate_dataset([gt], [np.full((1, 4), 5.0)], [mask], crop=None)
     assert result["dynamic_abs_rel"] == pytest.approx(0.5)
     assert result["dynamic_rmse"] == pytest.approx(10.0)
     assert result["dynamic_a1"] == 0.0
@@ -343,13 +374,21 @@ def test_bad_input_gives_one_line_naming_the_file(data, fused, tmp_path, capsys)
     args = ["--load_weights_folder", str(folder), "--data_path", str(data)]
     code, err = fails(capsys, *args, "--eval_split", "cityscapes")
     assert code == 2 and "test_files.txt" in err
-    code, err = fails(capsys, *args, "--eval_split", "synthetic", "--eval_teacher",
-                      "--source_offset", "-2")  # fmt: skip
+    code, err = fails(
+        capsys, *args, "--eval_split", "synthetic", "--eval_teacher", "--source_offset", "-2"
+    )
     assert code == 2 and "--source_offset" in err
     broken = shutil.copytree(folder, tmp_path / "broken")
     (broken / "encoder.pth").write_bytes(b"not a checkpoint")
-    code, err = fails(capsys, "--load_weights_folder", str(broken), "--data_path", str(data),
-                      "--eval_split", "synthetic")  # fmt: skip
+    code, err = fails(
+        capsys,
+        "--load_weights_folder",
+        str(broken),
+        "--data_path",
+        str(data),
+        "--eval_split",
+        "synthetic",
+    )
     assert code == 1 and str(broken / "encoder.pth") in err
 
 
@@ -367,8 +406,9 @@ def test_iter_depth_yields_each_batch_with_its_predict_depth(data, fused):
     assert [batch[("color", 0, 0)].shape[0] for batch, _ in found] == [3, 1]
     for batch, out in found:
         previous = {f: batch[("color", f, 0)] for f in (-1, -2)}
-        expected = predict_depth(nets, batch[("color", 0, 0)], batch[("K", 0)], previous,
-                                 "multi_frame", offsets=[-2])  # fmt: skip
+        expected = predict_depth(
+            nets, batch[("color", 0, 0)], batch[("K", 0)], previous, "multi_frame", offsets=[-2]
+        )
         assert set(out) == {"depth", "lowest_cost", "confidence", "poses"}
         for key, value in expected.items():
             assert torch.equal(out[key], value), key
@@ -400,8 +440,13 @@ def test_static_camera_matches_the_target_against_itself_and_modes_combine(data,
     lowest = predict_depth(nets, target, K, real, "lowest_cost")
     assert torch.equal(lowest["depth"], F.interpolate(multi["lowest_cost"], (H, W)))
     assert torch.equal(lowest["lowest_cost"], multi["lowest_cost"])
-    for bad in ("teacher+zero_cost_volume", "multi_frame+static_camera", "", "bogus",
-                "static_camera+static_camera"):  # fmt: skip
+    for bad in (
+        "teacher+zero_cost_volume",
+        "multi_frame+static_camera",
+        "",
+        "bogus",
+        "static_camera+static_camera",
+    ):
         with pytest.raises(ValueError, match="predict_depth: argument 'mode' must be one of"):
             predict_depth(nets, target, K, real, bad)
 
@@ -415,8 +460,10 @@ def test_manydepths_flag_names_map_to_the_library_modes_in_one_place():
     assert networks.mode_flags(both) == {"zero_cost_volume", "static_camera"}
     # predict --mode mono is ManyDepth's empty cost volume, not the teacher
     assert networks.PREDICT_MODES == {
-        "multi": "multi_frame", "mono": "zero_cost_volume", "teacher": "teacher",
-    }  # fmt: skip
+        "multi": "multi_frame",
+        "mono": "zero_cost_volume",
+        "teacher": "teacher",
+    }
     assert set(networks.MODES) == {"teacher", "multi_frame", *networks.VARIANTS}
     assert networks.resolve_device("cpu") == "cpu"
     assert networks.resolve_device(None) == ("cuda" if torch.cuda.is_available() else "cpu")

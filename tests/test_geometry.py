@@ -104,7 +104,7 @@ def test_depth_bins_linear_and_inverse_as_manydepth():
 
 def test_adaptive_depth_range_follows_manydepth_rule():
     tracker = geometry.AdaptiveDepthRange()
-    assert (tracker.min_depth, tracker.max_depth) == (0.1, 10.0)
+    assert (tracker.min_depth_bin, tracker.max_depth_bin) == (0.1, 10.0)
     # Two images: minima 2 and 4 (mean 3), maxima 20 and 40 (mean 30).
     depth = torch.tensor([[[[2.0, 20.0]]], [[[4.0, 40.0]]]])
     lo, hi = tracker.update(depth)
@@ -120,12 +120,12 @@ def test_adaptive_depth_range_follows_manydepth_rule():
     assert tracker.update(torch.full((1, 1, 2, 2), 50.0)) == (lo2, hi2)
     restored = geometry.AdaptiveDepthRange()
     restored.load_state_dict(state)
-    assert (restored.min_depth, restored.max_depth, restored.frozen) == (lo2, hi2, False)
+    assert (restored.min_depth_bin, restored.max_depth_bin, restored.frozen) == (lo2, hi2, False)
     assert restored.bins(4).tolist() == pytest.approx(np.linspace(lo2, hi2, 4).tolist())
 
 
 def test_adaptive_depth_range_unfreezes_and_round_trips_the_frozen_state():
-    tracker = geometry.AdaptiveDepthRange(min_depth=1.0, max_depth=20.0)
+    tracker = geometry.AdaptiveDepthRange(min_depth_bin=1.0, max_depth_bin=20.0)
     tracker.freeze()
     assert tracker.update(torch.full((1, 1, 2, 2), 50.0)) == (1.0, 20.0)
     state = tracker.state_dict()
@@ -139,7 +139,7 @@ def test_adaptive_depth_range_unfreezes_and_round_trips_the_frozen_state():
     assert lo == pytest.approx(0.99 * 1.0 + 0.01 * 45.0) and hi == pytest.approx(0.99 * 20.0 + 0.55)
     again = geometry.AdaptiveDepthRange()
     again.load_state_dict(restored.state_dict())
-    assert (again.min_depth, again.max_depth, again.frozen) == (lo, hi, False)
+    assert (again.min_depth_bin, again.max_depth_bin, again.frozen) == (lo, hi, False)
     with pytest.raises(ValueError, match=r"'state' lacks keys \['frozen'\]"):
         again.load_state_dict({k: v for k, v in state.items() if k != "frozen"})
 

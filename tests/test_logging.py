@@ -13,7 +13,13 @@ import torch
 from matplotlib import colormaps
 from PIL import Image
 
-from mfdgeo.train.logging import RunLogger, colorize_depth, colorize_mask, preview_panel, read_metrics
+from mfdgeo.train.logging import (
+    RunLogger,
+    colorize_depth,
+    colorize_mask,
+    preview_panel,
+    read_metrics,
+)
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:

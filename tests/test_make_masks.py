@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import architecture_options
 from PIL import Image
 
 import mfdgeo.train.make_masks as mm
@@ -25,15 +26,11 @@ from mfdgeo.train.datasets.transforms import resize
 from mfdgeo.train.mask_store import PackedMasks
 from mfdgeo.train.motion_truth import MOVING_KINDS, STATIC, kind_map
 from mfdgeo.train.networks import build_networks, predict_depth
-from mfdgeo.train.synthetic import generate, intrinsics
+from mfdgeo.train.scenes import intrinsics
 
 H, W = 64, 96
 RAW_W, RAW_H = 128, 64
-OPTIONS = {
-    "recipe": "teacher", "teacher": "hrnet18", "no_fusion": False, "num_depth_bins": 16,
-    "height": H, "width": W, "min_depth": 0.1, "max_depth": 100.0, "scales": [0, 1, 2, 3],
-    "matching": "mfdgeo", "cost_volume_grad": True,
-}  # fmt: skip
+OPTIONS = architecture_options(recipe="teacher")
 
 
 def _sharpen(nets, factor=20.0):
@@ -49,10 +46,9 @@ def _sharpen(nets, factor=20.0):
 
 
 @pytest.fixture(scope="module")
-def setup(module_tmp):
+def setup(module_tmp, synthetic_data):
     root = module_tmp("make_masks")
-    data = root / "data"
-    generate(str(data), sequences=2, frames=6, width=RAW_W, height=RAW_H, progress=False)
+    data = synthetic_data(sequences=2, frames=6, width=RAW_W, height=RAW_H)  # read only
     torch.manual_seed(0)
     teacher = build_networks(OPTIONS)
     teacher.depth = None  # a teacher run's folder holds the teacher and the pose net
@@ -64,21 +60,37 @@ def setup(module_tmp):
     save_weights(root / "inconsistent", inconsistent, options)
     splits = data / "splits" / "synthetic"
     return {
-        "root": root, "data": data, "teacher": root / "teacher",
+        "root": root,
+        "data": data,
+        "teacher": root / "teacher",
         "inconsistent": root / "inconsistent",
         "train": read_split(splits / "train_files.txt"),
         # both drives (the split's train lines hold one): for the per-drive tests
         "both": read_split(splits / "train_files.txt") + read_split(splits / "test_files.txt"),
-    }  # fmt: skip
+    }
 
 
 def _argv(setup, out, *extra):
     return [
-        "--teacher_folder", str(setup["teacher"]), "--inconsistent_folder",
-        str(setup["inconsistent"]), "--data_path", str(setup["data"]), "--split", "synthetic",
-        "--dataset", "synthetic", "--out", str(out), "--num_workers", "0", "--device", "cpu",
-        "--no_progress", *extra,
-    ]  # fmt: skip
+        "--teacher_folder",
+        str(setup["teacher"]),
+        "--inconsistent_folder",
+        str(setup["inconsistent"]),
+        "--data_path",
+        str(setup["data"]),
+        "--split",
+        "synthetic",
+        "--dataset",
+        "synthetic",
+        "--out",
+        str(out),
+        "--num_workers",
+        "0",
+        "--device",
+        "cpu",
+        "--no_progress",
+        *extra,
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -239,8 +251,10 @@ def test_mask_quality_pools_the_counts_of_all_frames(setup, cli_run):
     for (folder, frame, side), row in zip(setup["train"], quality["frames"], strict=True):
         assert (row["folder"], row["frame"], row["side"]) == (folder, frame, side)
         truth = _motion_truth(setup, folder, frame)
-        for name, pred in (("mi", store[folder, side, frame]),
-                           ("manydepth", manydepth[folder, side, frame])):  # fmt: skip
+        for name, pred in (
+            ("mi", store[folder, side, frame]),
+            ("manydepth", manydepth[folder, side, frame]),
+        ):
             assert row[name] == pytest.approx(mask_quality(pred, truth))
             counts[name] += [(pred & truth).sum(), (pred & ~truth).sum(), (~pred & truth).sum()]
             kinds = torch.from_numpy(kind_map(setup["data"], folder, side, frame, H, W))
@@ -320,8 +334,9 @@ def test_a_frame_without_a_road_takes_the_last_fitted_plane_of_its_drive(setup, 
 
     monkeypatch.setattr(networks, "predict_depth", road)
     teacher, inconsistent = load_networks(setup["teacher"]), load_networks(setup["inconsistent"])
-    inconsistency.make_masks(teacher, inconsistent, setup["data"], setup["train"], out,
-                             batch_size=4, progress=False)  # fmt: skip
+    inconsistency.make_masks(
+        teacher, inconsistent, setup["data"], setup["train"], out, batch_size=4, progress=False
+    )
     record = json.loads(mask_store.sequence_record_path(out, setup["train"][0][0]).read_text())
     planes = [row["plane"] for row in record["frames"]]
     assert [p["source"] for p in planes] == ["fit", "fallback", "fit", "fit"]

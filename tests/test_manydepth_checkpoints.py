@@ -19,7 +19,13 @@ from manydepth_reference import (
     transformation_from_parameters,
 )
 
-from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet, load_manydepth, save_manydepth
+from mfdgeo.models import (
+    MultiFrameDepthNet,
+    PoseNet,
+    SingleFrameDepthNet,
+    load_manydepth,
+    save_manydepth,
+)
 
 HEIGHT, WIDTH, BINS = 64, 96, 96
 DEC_CHANNELS = (16, 32, 64, 128, 256)
@@ -284,8 +290,16 @@ def test_files_load_weights_only(folder):
 def test_save_writes_manydepth_names_and_round_trips(folder, tmp_path):
     nets = load_manydepth(folder)
     out = tmp_path / "saved"
-    save_manydepth(out, nets["depth"], nets["pose"], nets["teacher"], height=HEIGHT, width=WIDTH,
-                   min_depth_bin=0.4, max_depth_bin=14.0)  # fmt: skip
+    save_manydepth(
+        out,
+        nets["depth"],
+        nets["pose"],
+        nets["teacher"],
+        height=HEIGHT,
+        width=WIDTH,
+        min_depth_bin=0.4,
+        max_depth_bin=14.0,
+    )
     original = {
         f: torch.load(folder / f"{f}.pth", weights_only=True) for f in manydepth_folder_keys()
     }
@@ -299,8 +313,11 @@ def test_save_writes_manydepth_names_and_round_trips(folder, tmp_path):
                 assert torch.equal(value, original[file][key]), (file, key)
     meta = torch.load(out / "encoder.pth", weights_only=True)
     assert (meta["height"], meta["width"], meta["min_depth_bin"], meta["max_depth_bin"]) == (
-        HEIGHT, WIDTH, 0.4, 14.0,
-    )  # fmt: skip
+        HEIGHT,
+        WIDTH,
+        0.4,
+        14.0,
+    )
     again = load_manydepth(out)
     current, lookups, K, poses = frames()
     with torch.no_grad():
@@ -315,8 +332,9 @@ def test_save_a_network_trained_here(tmp_path):
     torch.manual_seed(0)
     depth = MultiFrameDepthNet(num_depth_bins=BINS, fusion=False).eval()
     pose = PoseNet().eval()
-    save_manydepth(tmp_path, depth, pose, height=HEIGHT, width=WIDTH, min_depth_bin=0.1,
-                   max_depth_bin=10.0)  # fmt: skip
+    save_manydepth(
+        tmp_path, depth, pose, height=HEIGHT, width=WIDTH, min_depth_bin=0.1, max_depth_bin=10.0
+    )
     saved = torch.load(tmp_path / "pose.pth", weights_only=True)
     assert (
         saved["net.3.weight"].shape == (12, 256, 1, 1)
@@ -330,17 +348,33 @@ def test_save_a_network_trained_here(tmp_path):
             pose(current, lookups[:, 0], -1), loaded["pose"](current, lookups[:, 0], -1)
         )
     with pytest.raises(ValueError, match="fusion=False"):
-        save_manydepth(tmp_path, MultiFrameDepthNet(num_depth_bins=8), pose, height=HEIGHT,
-                       width=WIDTH, min_depth_bin=0.1, max_depth_bin=10.0)  # fmt: skip
+        save_manydepth(
+            tmp_path,
+            MultiFrameDepthNet(num_depth_bins=8),
+            pose,
+            height=HEIGHT,
+            width=WIDTH,
+            min_depth_bin=0.1,
+            max_depth_bin=10.0,
+        )
     with pytest.raises(ValueError, match="resnet18"):
-        save_manydepth(tmp_path, depth, pose, SingleFrameDepthNet("hrnet18"), height=HEIGHT,
-                       width=WIDTH, min_depth_bin=0.1, max_depth_bin=10.0)  # fmt: skip
+        save_manydepth(
+            tmp_path,
+            depth,
+            pose,
+            SingleFrameDepthNet("hrnet18"),
+            height=HEIGHT,
+            width=WIDTH,
+            min_depth_bin=0.1,
+            max_depth_bin=10.0,
+        )
 
 
 def test_backprojection_grids_have_manydepth_values(tmp_path):
     depth = MultiFrameDepthNet(num_depth_bins=4, fusion=False)
-    save_manydepth(tmp_path, depth, PoseNet(), height=32, width=64, min_depth_bin=0.1,
-                   max_depth_bin=10.0)  # fmt: skip
+    save_manydepth(
+        tmp_path, depth, PoseNet(), height=32, width=64, min_depth_bin=0.1, max_depth_bin=10.0
+    )
     encoder = torch.load(tmp_path / "encoder.pth", weights_only=True)
     h, w = 8, 16
     pix = encoder["backprojector.pix_coords"]

@@ -325,12 +325,14 @@ def test_cost_volume_bins_linear_inverse_and_a_farther_last_bin():
 
 
 def test_the_bins_options_reach_the_network_and_its_checkpoint(tmp_path):
+    from helpers import architecture_options
+
     from mfdgeo.train.checkpoint import load_networks, save_weights
     from mfdgeo.train.networks import build_networks
 
-    options = {"recipe": "inconsistent", "teacher": "hrnet18", "no_fusion": False,
-               "num_depth_bins": 8, "matching": "mfdgeo", "height": 64, "width": 96,
-               "depth_binning": "inverse", "max_depth_bin_scale": 4.0}  # fmt: skip
+    options = architecture_options(
+        num_depth_bins=8, depth_binning="inverse", max_depth_bin_scale=4.0
+    )
     nets = build_networks(options)
     assert (nets.depth.binning, nets.depth.max_bin_scale) == ("inverse", 4.0)
     save_weights(tmp_path / "w", nets, options)

@@ -5,8 +5,9 @@ import json
 
 import numpy as np
 import pytest
+from helpers import run_benchmark
 
-from mfdgeo.train import motion_truth, synthetic
+from mfdgeo.train import motion_truth, scenes
 from mfdgeo.train.datasets.kitti import read_split
 
 K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
@@ -43,12 +44,8 @@ def test_a_car_keeping_pace_matches_at_the_farthest_depth():
 
 
 @pytest.fixture(scope="module")
-def traffic(module_tmp):
-    root = module_tmp("traffic")
-    synthetic.generate(
-        str(root), sequences=3, frames=5, width=96, height=32, seed=2, progress=False
-    )
-    return root
+def traffic(synthetic_data):
+    return synthetic_data(sequences=3, frames=5, width=96, height=32, seed=2)
 
 
 def test_instance_masks_and_objects_agree_with_the_motion_mask(traffic):
@@ -60,7 +57,7 @@ def test_instance_masks_and_objects_agree_with_the_motion_mask(traffic):
         moving = np.asarray(Image.open(path)) > 127
         np.testing.assert_array_equal(kinds != motion_truth.STATIC, moving)
     objects = motion_truth.load_objects(traffic, folder)
-    assert {o["kind"] for o in objects} <= set(synthetic.KINDS)
+    assert {o["kind"] for o in objects} <= set(scenes.KINDS)
     assert any(o["kind"] == "same_direction" for o in objects)
 
 
@@ -80,7 +77,7 @@ def test_motion_statistics_are_written_and_add_up(traffic):
 @pytest.mark.parametrize("layout", ["traffic", "sparse"])
 def test_each_layout_keeps_its_cars_and_kinds(layout):
     rng = np.random.default_rng([0, 1])
-    scene = synthetic.Scene(rng, 40, 6, synthetic.DEFAULT_MOVING[layout], 1, layout)
+    scene = scenes.Scene(rng, 40, 6, scenes.DEFAULT_MOVING[layout], 1, layout)
     kinds = [b.kind for b in scene.boxes]
     assert kinds.count("parked") >= 5
     assert {"same_direction", "oncoming"} <= set(kinds)
@@ -88,17 +85,15 @@ def test_each_layout_keeps_its_cars_and_kinds(layout):
         beside = [
             b
             for b in scene.boxes
-            if b.kind == "same_direction" and abs(abs(b.centre[0]) - synthetic.LANE) < 1.0
+            if b.kind == "same_direction" and abs(abs(b.centre[0]) - scenes.LANE) < 1.0
         ]
         rears = [b.bounds(0)[0][2] for b in beside]
         assert len(beside) >= 2 and sum(5 <= z <= 15 for z in rears) >= 2
     with pytest.raises(ValueError, match="'layout' must be one of"):
-        synthetic.Scene(rng, 4, 0, 0, 1, "grid")
+        scenes.Scene(rng, 4, 0, 0, 1, "grid")
 
 
 def test_mask_oracle_benchmark_reports_the_ceiling_by_kind(traffic):
-    from test_benchmarks import run_benchmark
-
     report = json.loads(run_benchmark("mask_oracle.py", "--data_path", str(traffic), "--json"))
     assert report["frames"] == 3 and report["alignment"] == "mode"
     # Ideal depths leave static pixels consistent: the mode alignment finds the

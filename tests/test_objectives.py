@@ -21,8 +21,13 @@ from mfdgeo.train.trainer import matching_augmentation
 B, H, W = 2, 32, 48
 
 
-def outputs(augmented=(False, False), student_offset=(0.0, 0.0), teacher_trains=False,
-            pose_trains=False, seed=0) -> StepOutputs:  # fmt: skip
+def outputs(
+    augmented=(False, False),
+    student_offset=(0.0, 0.0),
+    teacher_trains=False,
+    pose_trains=False,
+    seed=0,
+) -> StepOutputs:
     """A step where the student's depth is the teacher's plus a per-sample offset."""
     g = torch.Generator().manual_seed(seed)
     target = torch.rand(B, 3, H, W, generator=g)
@@ -38,15 +43,22 @@ def outputs(augmented=(False, False), student_offset=(0.0, 0.0), teacher_trains=
     offset = torch.tensor(student_offset).reshape(B, 1, 1, 1)
     depths = {s: (teacher_depth + offset).requires_grad_() for s in range(4)}
     return StepOutputs(
-        target=target, colors={s: target[..., :: 2**s, :: 2**s] for s in range(4)},
-        sources=sources, poses=poses, K=K,
-        teacher_disps={0: 1 / teacher_depth}, teacher_depths={0: teacher_depth},
+        target=target,
+        colors={s: target[..., :: 2**s, :: 2**s] for s in range(4)},
+        sources=sources,
+        poses=poses,
+        K=K,
+        teacher_disps={0: 1 / teacher_depth},
+        teacher_depths={0: teacher_depth},
         identity=identity_errors(target, sources, g),
-        disps={s: 1 / depths[s][..., :: 2**s, :: 2**s] for s in range(4)}, depths=depths,
+        disps={s: 1 / depths[s][..., :: 2**s, :: 2**s] for s in range(4)},
+        depths=depths,
         augmented=torch.tensor(augmented),
-        lowest_cost=teacher_depth.clone(), confidence=torch.ones(B, 1, H, W, dtype=torch.bool),
-        teacher_trains=teacher_trains, pose_trains=pose_trains,
-    )  # fmt: skip
+        lowest_cost=teacher_depth.clone(),
+        confidence=torch.ones(B, 1, H, W, dtype=torch.bool),
+        teacher_trains=teacher_trains,
+        pose_trains=pose_trains,
+    )
 
 
 @pytest.mark.parametrize("objective", [manydepth_objective, inconsistent_objective])
@@ -185,8 +197,9 @@ def test_final_distils_normal_samples_in_m_i_only():
 def test_final_distils_augmented_samples_where_the_teacher_is_better_outside_m_i():
     # Sample 1 augmented and 1 m off; M_i the left half. Without M_r: the right half of
     # sample 1, a quarter of all pixels.
-    step = outputs(augmented=(False, True), student_offset=(0.0, 1.0), teacher_trains=True,
-                   pose_trains=True)  # fmt: skip
+    step = outputs(
+        augmented=(False, True), student_offset=(0.0, 1.0), teacher_trains=True, pose_trains=True
+    )
     step.inconsistency_mask = left_half()
     step.robust_mask = False
     _, terms, _ = final_objective(step)

@@ -43,16 +43,32 @@ def test_defaults_are_manydepths(data):
     """ManyDepth's options.py defaults (facts read from it)."""
     opt = parse(data)
     expected = {
-        "model_name": "mdp", "height": 192, "width": 640, "batch_size": 12,
-        "learning_rate": 1e-4, "num_epochs": 20, "scheduler_step_size": 15,
-        "freeze_teacher_epoch": 15, "freeze_teacher_step": -1, "num_depth_bins": 96,
-        "depth_binning": "linear", "num_matching_frames": 1, "pytorch_random_seed": None,
-        "log_frequency": 250, "save_frequency": 1,
+        "model_name": "mdp",
+        "height": 192,
+        "width": 640,
+        "batch_size": 12,
+        "learning_rate": 1e-4,
+        "num_epochs": 20,
+        "scheduler_step_size": 15,
+        "freeze_teacher_epoch": 15,
+        "freeze_teacher_step": -1,
+        "num_depth_bins": 96,
+        "depth_binning": "linear",
+        "num_matching_frames": 1,
+        "pytorch_random_seed": None,
+        "log_frequency": 250,
+        "save_frequency": 1,
         "models_to_load": ["encoder", "depth", "pose_encoder", "pose"],
-        "min_depth": 0.1, "max_depth": 100.0, "scales": [0, 1, 2, 3], "frame_ids": [0, -1, 1],
-        "disparity_smoothness": 1e-3, "png": False, "disable_automasking": False,
-        "no_matching_augmentation": False, "dataset": "kitti",
-    }  # fmt: skip
+        "min_depth": 0.1,
+        "max_depth": 100.0,
+        "scales": [0, 1, 2, 3],
+        "frame_ids": [0, -1, 1],
+        "disparity_smoothness": 1e-3,
+        "png": False,
+        "disable_automasking": False,
+        "no_matching_augmentation": False,
+        "dataset": "kitti",
+    }
     assert {k: getattr(opt, k) for k in expected} == expected
     assert options.build_parser().parse_args([]).split == "eigen_zhou"
 
@@ -69,8 +85,10 @@ def test_recipes_are_presets_and_the_command_line_wins(data):
     assert teacher.cost_volume_grad is True
     manydepth = parse(data, "--recipe", "manydepth")
     assert (manydepth.teacher, manydepth.no_fusion, manydepth.cost_volume_grad) == (
-        "resnet18", True, False,
-    )  # fmt: skip
+        "resnet18",
+        True,
+        False,
+    )
     mixed = parse(data, "--recipe", "manydepth", "--teacher", "hrnet18", "--cost_volume_grad")
     assert (mixed.teacher, mixed.no_fusion, mixed.cost_volume_grad) == ("hrnet18", True, True)
     stage2 = parse(data, "--recipe", "inconsistent", "--mono_weights_folder", str(data / "teacher"))
@@ -130,9 +148,17 @@ def test_cuda_without_a_device_is_refused(capsys, data, monkeypatch):
 
 def test_the_command_line_reports_a_bad_option_in_one_line():
     result = subprocess.run(
-        [sys.executable, "-c", "from mfdgeo.train import options; options.parse_options()", "--height",
-         "100"], capture_output=True, text=True, cwd=ROOT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-c",
+            "from mfdgeo.train import options; options.parse_options()",
+            "--height",
+            "100",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         "python -m mfdgeo.train.train: error: --height must be a positive multiple of 32, got 100"
@@ -166,16 +192,35 @@ def test_a_config_round_trips_through_its_command_line(data, recipe):
         "final": ["--no_inconsistency_mask"],
     }.get(recipe, [])
     config = config_module.parse_config(
-        ["--data_path", str(data / "data"), "--split", "synthetic", "--device", "cpu",
-         "--recipe", recipe, *extra]
-    )  # fmt: skip
+        [
+            "--data_path",
+            str(data / "data"),
+            "--split",
+            "synthetic",
+            "--device",
+            "cpu",
+            "--recipe",
+            recipe,
+            *extra,
+        ]
+    )
     assert config_module.parse_config(config.to_argv()) == config
     changed = config.replace(
-        no_fusion=not config.no_fusion, cost_volume_grad=not config.cost_volume_grad,
-        png=True, height=96, learning_rate=3e-5, scales=(0, 2), frame_ids=(0, -1),
-        models_to_load=("pose",), val_steps=7, freeze_teacher_epoch=-1, threads=1,
-        stage2_augmented="distill", max_depth_bin_scale=4.0, max_steps=3,
-    )  # fmt: skip
+        no_fusion=not config.no_fusion,
+        cost_volume_grad=not config.cost_volume_grad,
+        png=True,
+        height=96,
+        learning_rate=3e-5,
+        scales=(0, 2),
+        frame_ids=(0, -1),
+        models_to_load=("pose",),
+        val_steps=7,
+        freeze_teacher_epoch=-1,
+        threads=1,
+        stage2_augmented="distill",
+        max_depth_bin_scale=4.0,
+        max_steps=3,
+    )
     assert config_module.parse_config(changed.to_argv()) == changed
     with pytest.raises(ValueError, match="unknown option 'nope'"):
         options.to_argv({"nope": 1})

@@ -38,8 +38,13 @@ TINY = {
 }  # fmt: skip
 STAGES = ("teacher", "inconsistent", "masks", "final", "baseline")
 TRAINED = ("teacher", "inconsistent", "final", "baseline")
-NETWORKS = {"teacher": "teacher", "inconsistent": "multi_frame", "final": "multi_frame",
-            "final_teacher": "teacher", "baseline": "multi_frame"}  # fmt: skip
+NETWORKS = {
+    "teacher": "teacher",
+    "inconsistent": "multi_frame",
+    "final": "multi_frame",
+    "final_teacher": "teacher",
+    "baseline": "multi_frame",
+}
 
 
 def markers(log_dir: Path) -> dict:
@@ -92,9 +97,16 @@ def test_report_holds_every_stage_and_table(run):
         assert steps_logged(log_dir / stage) == [1, 2]
         assert not (log_dir / stage / "resume.pt").exists()
     text = (log_dir / "report.md").read_text()
-    titles = ("full image", "static regions (image-scaled)", "dynamic regions (image-scaled",
-              "dynamic regions, each scaled on its own", "Mask quality", "ceiling: M_i of ideal",
-              "Use of the cost volume", "Stage times")  # fmt: skip
+    titles = (
+        "full image",
+        "static regions (image-scaled)",
+        "dynamic regions (image-scaled",
+        "dynamic regions, each scaled on its own",
+        "Mask quality",
+        "ceiling: M_i of ideal",
+        "Use of the cost volume",
+        "Stage times",
+    )
     for title in titles:
         assert title in text
     assert "Table 4 analogue" not in text  # only with the whole ablation
@@ -224,8 +236,7 @@ def test_full_preset_ablation_runs(tmp_path):
     stage2_argv = pipeline_stages.train_argv("inconsistent", stage2, "D", tmp_path, system)
     assert stage2_argv[-2:] == ["--max_depth_bin_scale", "4"]
     masks_schedule = pipeline_stages.stage_schedule(preset, "masks", 580)
-    masks_argv = pipeline_stages.masks_argv(masks_schedule, "D",
-                                     tmp_path, system)  # fmt: skip
+    masks_argv = pipeline_stages.masks_argv(masks_schedule, "D", tmp_path, system)
     assert " --alignment mode --inconsistent_depth lowest_cost" in " ".join(masks_argv)
     assert "--max_depth_bin_scale" not in argv["final"]  # stage 2's own
     # A repeat is its stage with another seed, in its own folder.
@@ -236,11 +247,21 @@ def test_full_preset_ablation_runs(tmp_path):
 
 
 def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
-    metrics = {p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_",
-               "dynamic_")}  # fmt: skip
+    metrics = {
+        p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_", "dynamic_")
+    }
     metrics.update(images=4, static_images=4, dynamic_images=3)
-    stages = ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
-              "final_seed1", "baseline_seed1"]  # fmt: skip
+    stages = [
+        "teacher",
+        "inconsistent",
+        "masks",
+        "final",
+        "baseline",
+        "mi",
+        "manydepth",
+        "final_seed1",
+        "baseline_seed1",
+    ]
     report = {key: dict(metrics) for key in pipeline_stages.evaluated_networks(stages)}
     assert "final_teacher_seed1" in report and "mi_seed1" not in report
     report["baseline"]["dynamic_abs_rel"] = 0.5
@@ -250,21 +271,29 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     report["final_seed1"]["dynamic_abs_rel"] = 0.2
     report["mi"]["dynamic_abs_rel"] = 0.35
     report.update(
-        preset="full", preset_definition=pipeline_stages.PRESETS["full"], constant_depth=metrics,
-        initialisation=pipeline_stages.INITIALISATION, resumed=["mi"], report_seconds=3.0,
-        mask_quality={"mi": {"precision": 0.5, "recall": 0.25, "iou": 0.2},
-                      "manydepth": {"precision": 0.1, "recall": 0.9, "iou": 0.1}},
+        preset="full",
+        preset_definition=pipeline_stages.PRESETS["full"],
+        constant_depth=metrics,
+        initialisation=pipeline_stages.INITIALISATION,
+        resumed=["mi"],
+        report_seconds=3.0,
+        mask_quality={
+            "mi": {"precision": 0.5, "recall": 0.25, "iou": 0.2},
+            "manydepth": {"precision": 0.1, "recall": 0.9, "iou": 0.1},
+        },
         stage_seconds={"data": 1.0, "teacher": 2.0, "mi": 4.0},
         schedule={stage: {} for stage in stages},
-    )  # fmt: skip
+    )
     pipeline_stages.add_ablation(report)
     assert report["ablation"]["baseline"]["seeds"] == ["baseline", "baseline_seed1"]
     assert report["ablation"]["mi"]["spread"]["abs_rel"] is None  # one seed
     # 0.6 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
     assert report["paper_order_holds"]
     # ... but baseline -> + M_i gains 0.05, within the baseline's seed spread of 0.1.
-    effects = [(e["from"], e["to"], round(e["improvement"], 6), round(e["spread"], 6),
-                e["beyond_spread"]) for e in report["ablation_effects"]]  # fmt: skip
+    effects = [
+        (e["from"], e["to"], round(e["improvement"], 6), round(e["spread"], 6), e["beyond_spread"])
+        for e in report["ablation_effects"]
+    ]
     assert effects == [
         ("manydepth", "baseline", 0.2, 0.1, True),
         ("baseline", "mi", 0.05, 0.1, False),
@@ -276,8 +305,12 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     table = table[: next(i for i, line in enumerate(table) if line.startswith("| step |"))]
     rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]
     assert [row[0].strip() for row in rows] == [
-        "method", "ManyDepth", "Baseline", "Baseline + M_i", "Baseline + M_i + M_r"
-    ]  # fmt: skip
+        "method",
+        "ManyDepth",
+        "Baseline",
+        "Baseline + M_i",
+        "Baseline + M_i + M_r",
+    ]
     assert rows[0][2:] == [" AbsRel ", " RMSE ", " RMSE log ", " δ<1.25 ", " δ<1.25² "]
     assert rows[2][1].strip() == "2" and rows[2][2].strip() == "0.400 ± 0.100"
     assert rows[3][1].strip() == "1" and rows[3][2].strip() == "0.350"
@@ -295,8 +328,9 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
 
 def test_command_line_errors(tmp_path, capsys):
     with pytest.raises(SystemExit) as error:
-        pipeline.main(["--data_path", str(tmp_path), "--log_dir", str(tmp_path),
-                       "--steps_scale", "0"])  # fmt: skip
+        pipeline.main(
+            ["--data_path", str(tmp_path), "--log_dir", str(tmp_path), "--steps_scale", "0"]
+        )
     assert error.value.code == 2
     with pytest.raises(SystemExit) as error:
         pipeline.main(["--data_path", str(tmp_path), "--log_dir", str(tmp_path), "--preset", "x"])
@@ -307,8 +341,10 @@ def test_learning_curves_are_the_runs_validation_lines(tmp_path):
     for stage, values in (("final", [0.5, 0.4]), ("final_seed1", [0.6, 0.3])):
         (tmp_path / stage).mkdir()
         lines = [{"step": 1, "epoch": 0, "loss": 0.2}]  # a training line: not a point
-        lines += [{"step": 50 * (i + 1), "epoch": 0, "val/abs_rel": v, "val/dynamic_abs_rel": v / 2}
-                  for i, v in enumerate(values)]  # fmt: skip
+        lines += [
+            {"step": 50 * (i + 1), "epoch": 0, "val/abs_rel": v, "val/dynamic_abs_rel": v / 2}
+            for i, v in enumerate(values)
+        ]
         text = "".join(json.dumps(line) + "\n" for line in lines)
         (tmp_path / stage / "metrics.jsonl").write_text(text)
     markers_ = {"teacher": {}, "masks": {}, "final": {}, "final_seed1": {}}  # teacher: no log

@@ -11,20 +11,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import architecture_options
 from PIL import Image
 
 from mfdgeo.models import save_manydepth
 from mfdgeo.train import networks, predict, prediction
 from mfdgeo.train.checkpoint import load_networks, save_weights
 from mfdgeo.train.networks import build_networks
-from mfdgeo.train.synthetic import generate
+from mfdgeo.train.scenes import generate
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-OPTIONS = {
-    "recipe": "manydepth", "teacher": "resnet18", "no_fusion": True, "num_depth_bins": 16,
-    "height": 64, "width": 96, "min_depth": 0.1, "max_depth": 100.0, "scales": [0, 1, 2, 3],
-    "matching": "mfdgeo", "cost_volume_grad": False,
-}  # fmt: skip
+OPTIONS = architecture_options(
+    recipe="manydepth", teacher="resnet18", no_fusion=True, cost_volume_grad=False
+)
 TARGET, SOURCE, INTRINSICS, MODEL = (
     "--target_image_path", "--source_image_path", "--intrinsics_json_path", "--model_path",
 )  # fmt: skip
@@ -48,9 +47,15 @@ def folders(module_tmp):
     nets.min_depth_bin, nets.max_depth_bin = 1.0, 40.0
     save_weights(root / "project", nets, OPTIONS)
     save_manydepth(
-        root / "manydepth", nets.depth, nets.pose, nets.teacher,
-        height=64, width=96, min_depth_bin=1.0, max_depth_bin=40.0,
-    )  # fmt: skip
+        root / "manydepth",
+        nets.depth,
+        nets.pose,
+        nets.teacher,
+        height=64,
+        width=96,
+        min_depth_bin=1.0,
+        max_depth_bin=40.0,
+    )
     return {"project": root / "project", "manydepth": root / "manydepth"}
 
 
@@ -68,8 +73,12 @@ def motorcycle(module_tmp):
     Image.fromarray(left).save(root / "left.png")
     Image.fromarray(right).save(root / "right.png")
     (root / "K.json").write_text(json.dumps(MOTORCYCLE_K))
-    return {"target": root / "left.png", "source": root / "right.png", "K": root / "K.json",
-            "size": left.shape[:2]}  # fmt: skip
+    return {
+        "target": root / "left.png",
+        "source": root / "right.png",
+        "K": root / "K.json",
+        "size": left.shape[:2],
+    }
 
 
 def run(target, model, out, mode="multi", source=None, K=None):
@@ -207,14 +216,18 @@ def bad_inputs(tmp_path, motorcycle, folders):
         return path
 
     return {
-        "target": motorcycle["target"], "source": motorcycle["source"], "K": motorcycle["K"],
-        "model": folders["project"], "missing": tmp_path / "nowhere.png",
+        "target": motorcycle["target"],
+        "source": motorcycle["source"],
+        "K": motorcycle["K"],
+        "model": folders["project"],
+        "missing": tmp_path / "nowhere.png",
         "K_2x3": write("K23.json", json.dumps([[1, 0, 0.5], [0, 1, 0.5]])),
         "K_text": write("Knot.json", "fx = 0.58"),
         "K_pixels": write("Kpx.json", json.dumps([[580, 0, 320], [0, 580, 96], [0, 0, 1]])),
         "not_image": write("notes.png", "not a picture"),
-        "small": tmp_path / "small.png", "out": tmp_path / "out",
-    }  # fmt: skip
+        "small": tmp_path / "small.png",
+        "out": tmp_path / "out",
+    }
 
 
 CASES = {  # the argument changed and its value, then what the message must name
@@ -263,6 +276,16 @@ def test_command_line(folders, motorcycle, tmp_path):
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message without CUDA")
 def test_cuda_without_a_device(folders, motorcycle, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        predict.main([TARGET, str(motorcycle["target"]), MODEL, str(folders["project"]),
-                      "--mode", "mono", "--device", "cuda"])  # fmt: skip
+        predict.main(
+            [
+                TARGET,
+                str(motorcycle["target"]),
+                MODEL,
+                str(folders["project"]),
+                "--mode",
+                "mono",
+                "--device",
+                "cuda",
+            ]
+        )
     assert exit_info.value.code == 2 and "--device cuda" in capsys.readouterr().err

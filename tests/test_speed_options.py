@@ -1,18 +1,14 @@
 """The trainer's speed options change nothing beyond float noise, except
 bfloat16, which stays within its documented precision: one step of the
 final recipe with each option against the plain float32 step, on the same
-weights and the same synthetic batch (benchmarks/train_step.py's)."""
-
-import sys
-from pathlib import Path
+weights and the same synthetic batch (mfdgeo.train.step_inputs, which
+benchmarks/train_step.py times)."""
 
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from train_step import synthetic_batch, trainer_options  # noqa: E402
-
-from mfdgeo.train.trainer import Trainer  # noqa: E402
+from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
+from mfdgeo.train.trainer import Trainer
 
 pytestmark = pytest.mark.requires_cpp
 
@@ -24,8 +20,8 @@ def make(*extra, recipe="final", size=64):
 
 
 def forward(trainer, batch):
-    loss, _, _, out, _ = trainer.compute_loss(batch)
-    return loss, out
+    result = trainer.compute_loss(batch)
+    return result.loss, result.outputs
 
 
 def flat_grads(trainer):
@@ -62,16 +58,21 @@ def test_channels_last_is_float_noise(plain):
 
 
 def network_grads(trainer) -> dict:
-    return {name: torch.cat([p.grad.reshape(-1) for p in net.parameters() if p.grad is not None])
-            for name, net in trainer.nets.modules().items()}  # fmt: skip
+    return {
+        name: torch.cat([p.grad.reshape(-1) for p in net.parameters() if p.grad is not None])
+        for name, net in trainer.nets.modules().items()
+    }
 
 
 def perturbed(batch, relative: float, seed: int = 5) -> dict:
     """The batch with every image scaled by 1 + relative * N(0, 1) per pixel."""
     g = torch.Generator().manual_seed(seed)
-    return {k: v * (1 + relative * torch.randn(v.shape, generator=g))
-            if isinstance(k, tuple) and k[0] in ("color", "color_aug") else v
-            for k, v in batch.items()}  # fmt: skip
+    return {
+        k: v * (1 + relative * torch.randn(v.shape, generator=g))
+        if isinstance(k, tuple) and k[0] in ("color", "color_aug")
+        else v
+        for k, v in batch.items()
+    }
 
 
 def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
@@ -94,12 +95,18 @@ def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
     loss, out, grads = runs["float32"]
     other_loss, other, other_grads = runs["bfloat16"]
     # Depths, poses and the cost volume's outputs leave the networks in float32.
-    for tensor in (other.depths[0], other.teacher_depths[0], other.lowest_cost,
-                   *other.poses.values()):  # fmt: skip
+    for tensor in (
+        other.depths[0],
+        other.teacher_depths[0],
+        other.lowest_cost,
+        *other.poses.values(),
+    ):
         assert tensor.dtype == torch.float32
     assert abs(other_loss - loss) < 0.01 * loss
-    for mine, theirs in ((other.depths[0], out.depths[0]),
-                         (other.teacher_depths[0], out.teacher_depths[0])):  # fmt: skip
+    for mine, theirs in (
+        (other.depths[0], out.depths[0]),
+        (other.teacher_depths[0], out.teacher_depths[0]),
+    ):
         assert ((mine - theirs).abs() / theirs).median() < 0.01
         assert not torch.equal(mine, theirs)  # it did run in bfloat16
     for f, T in other.poses.items():

@@ -17,39 +17,69 @@ from pathlib import Path
 import pytest
 import torch
 
+from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import load_manydepth
 from mfdgeo.train import checkpoint
 from mfdgeo.train.data import data_motion_masks
 from mfdgeo.train.evaluate import main as evaluate_main
-from mfdgeo.train.evaluation import evaluate, load_test_set, score
+from mfdgeo.train.evaluation import evaluate, load_test_set
 from mfdgeo.train.logging import read_metrics
 from mfdgeo.train.make_masks import main as make_masks_main
 from mfdgeo.train.networks import build_networks, disparity_to_depth
-from mfdgeo.train.synthetic import generate
 from mfdgeo.train.train import main
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
-        "--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1",
-        "--log_frequency", "1", "--num_val_images", "2"]  # fmt: skip
+TINY = [
+    "--dataset",
+    "synthetic",
+    "--split",
+    "synthetic",
+    "--height",
+    "64",
+    "--width",
+    "96",
+    "--batch_size",
+    "2",
+    "--num_workers",
+    "0",
+    "--num_depth_bins",
+    "16",
+    "--threads",
+    "1",
+    "--log_frequency",
+    "1",
+    "--num_val_images",
+    "2",
+]
 
 
 @pytest.fixture(scope="module")
-def data(module_tmp):
-    root = module_tmp("synthetic")
+def data(synthetic_data):
     # The sparse layout: few moving pixels, so that a few steps of every recipe
     # visibly lower the loss (the traffic layout is the pipeline tests' data).
-    generate(str(root), sequences=3, frames=8, width=128, height=64, progress=False,
-             layout="sparse")  # fmt: skip
-    return root  # 6 training lines: 3 batches of 2 per epoch
+    # Read only: 6 training lines, 3 batches of 2 per epoch.
+    return synthetic_data(sequences=3, frames=8, width=128, height=64, layout="sparse")
 
 
 @pytest.fixture(scope="module")
 def teacher_run(data, module_tmp):
     """A stage-1 teacher, for the recipes that start from one."""
     log_dir = module_tmp("teacher")
-    main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "t",
-          "--recipe", "teacher", "--num_epochs", "1"])  # fmt: skip
+    main(
+        [
+            *TINY,
+            "--data_path",
+            str(data),
+            "--log_dir",
+            str(log_dir),
+            "--model_name",
+            "t",
+            "--recipe",
+            "teacher",
+            "--num_epochs",
+            "1",
+        ]
+    )
     drop_resume_files(log_dir / "t")
     return log_dir / "t" / "models" / "weights_0"
 
@@ -58,15 +88,43 @@ def teacher_run(data, module_tmp):
 def stage_3(data, teacher_run, module_tmp):
     """A stage-2 network from the teacher, and stage 3's masks of both."""
     log_dir = module_tmp("stage2")
-    main([*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "i",
-          "--recipe", "inconsistent", "--num_epochs", "1", "--mono_weights_folder",
-          str(teacher_run)])  # fmt: skip
+    main(
+        [
+            *TINY,
+            "--data_path",
+            str(data),
+            "--log_dir",
+            str(log_dir),
+            "--model_name",
+            "i",
+            "--recipe",
+            "inconsistent",
+            "--num_epochs",
+            "1",
+            "--mono_weights_folder",
+            str(teacher_run),
+        ]
+    )
     drop_resume_files(log_dir / "i")
     inconsistent = log_dir / "i" / "models" / "weights_0"
     masks = log_dir / "masks"
-    make_masks_main(["--teacher_folder", str(teacher_run), "--inconsistent_folder",
-                     str(inconsistent), "--data_path", str(data), "--split", "synthetic",
-                     "--dataset", "synthetic", "--out", str(masks), "--no_progress"])  # fmt: skip
+    make_masks_main(
+        [
+            "--teacher_folder",
+            str(teacher_run),
+            "--inconsistent_folder",
+            str(inconsistent),
+            "--data_path",
+            str(data),
+            "--split",
+            "synthetic",
+            "--dataset",
+            "synthetic",
+            "--out",
+            str(masks),
+            "--no_progress",
+        ]
+    )
     return inconsistent, masks
 
 
@@ -77,8 +135,16 @@ def drop_resume_files(run: Path) -> None:
 
 
 def args(data, log_dir, name, *extra):
-    return [*TINY, "--data_path", str(data), "--log_dir", str(log_dir), "--model_name", name,
-            *extra]  # fmt: skip
+    return [
+        *TINY,
+        "--data_path",
+        str(data),
+        "--log_dir",
+        str(log_dir),
+        "--model_name",
+        name,
+        *extra,
+    ]
 
 
 def losses(run: Path) -> list[float]:
@@ -98,7 +164,7 @@ RECIPE_FILES = {
         "pose.pth",
         "mono_encoder.pth",
         "mono_depth.pth",
-    },  # fmt: skip
+    },
 }
 RECIPE_FILES["inconsistent"] = RECIPE_FILES["final"] = RECIPE_FILES["manydepth"]
 
@@ -108,17 +174,38 @@ def recipe_args(recipe, teacher_run, stage_3):
         return ["--mono_weights_folder", str(teacher_run)]
     if recipe == "final":  # the pipeline's initialisation: teacher of stage 1, pose of stage 2
         inconsistent, masks = stage_3
-        return ["--inconsistency_masks", str(masks), "--mono_weights_folder", str(teacher_run),
-                "--load_weights_folder", str(inconsistent), "--models_to_load", "pose_encoder",
-                "pose"]  # fmt: skip
+        return [
+            "--inconsistency_masks",
+            str(masks),
+            "--mono_weights_folder",
+            str(teacher_run),
+            "--load_weights_folder",
+            str(inconsistent),
+            "--models_to_load",
+            "pose_encoder",
+            "pose",
+        ]
     return []
 
 
 @pytest.mark.parametrize("recipe", ["teacher", "manydepth", "inconsistent", "final"])
 def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3, recipe):
     extra = recipe_args(recipe, teacher_run, stage_3 if recipe == "final" else None)
-    main(args(data, tmp_path, recipe, "--recipe", recipe, "--num_epochs", "4",
-              "--save_frequency", "2", "--no_matching_augmentation", *extra))  # fmt: skip
+    main(
+        args(
+            data,
+            tmp_path,
+            recipe,
+            "--recipe",
+            recipe,
+            "--num_epochs",
+            "4",
+            "--save_frequency",
+            "2",
+            "--no_matching_augmentation",
+            *extra,
+        )
+    )
     run = tmp_path / recipe
     values = losses(run)
     assert len(values) == 12
@@ -137,14 +224,25 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3
     report = tmp_path / "eval.json"
     mode = ["--eval_teacher"] if recipe == "teacher" else []
     folder = run / "models" / "weights_3"
-    evaluate_main(["--load_weights_folder", str(folder), "--data_path", str(data),
-                   "--eval_split", "synthetic", "--json", str(report), *mode])  # fmt: skip
+    evaluate_main(
+        [
+            "--load_weights_folder",
+            str(folder),
+            "--data_path",
+            str(data),
+            "--eval_split",
+            "synthetic",
+            "--json",
+            str(report),
+            *mode,
+        ]
+    )
     state = checkpoint.read_state(run / "resume.pt")
     trained = build_networks(state["options"])
     for name, net in trained.modules().items():
         net.load_state_dict(state["models"][name])
-    trained.min_depth_bin = state["depth_range"]["min_depth"]
-    trained.max_depth_bin = state["depth_range"]["max_depth"]
+    trained.min_depth_bin = state["depth_range"]["min_depth_bin"]
+    trained.max_depth_bin = state["depth_range"]["max_depth_bin"]
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
     expected = evaluate(trained.eval(), test_set, mode="teacher" if mode else "multi_frame")
     saved = json.loads(report.read_text())
@@ -160,13 +258,24 @@ def test_manydepth_recipe_writes_folders_manydepth_reads(tmp_path, data):
     ours = state["models"]["depth"]
     for name, value in theirs["depth"].state_dict().items():
         assert torch.equal(value, ours[name]), name
-    assert theirs["min_depth_bin"] == pytest.approx(state["depth_range"]["min_depth"])
+    assert theirs["min_depth_bin"] == pytest.approx(state["depth_range"]["min_depth_bin"])
     assert theirs["height"] == 64 and theirs["width"] == 96
 
 
 def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, data, teacher_run):
-    main(args(data, tmp_path, "i", "--recipe", "inconsistent", "--max_steps", "1",
-              "--mono_weights_folder", str(teacher_run)))  # fmt: skip
+    main(
+        args(
+            data,
+            tmp_path,
+            "i",
+            "--recipe",
+            "inconsistent",
+            "--max_steps",
+            "1",
+            "--mono_weights_folder",
+            str(teacher_run),
+        )
+    )
     teacher = checkpoint.load_networks(teacher_run).teacher
     from mfdgeo.train.datasets import KITTIRawDataset
 
@@ -186,17 +295,38 @@ def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, d
 
 
 def test_val_steps_validate_static_and_dynamic_regions_during_an_epoch(tmp_path, data):
-    main(args(data, tmp_path, "v", "--recipe", "teacher", "--max_steps", "3", "--val_steps", "2",
-              "--save_frequency", "9"))  # fmt: skip
+    main(
+        args(
+            data,
+            tmp_path,
+            "v",
+            "--recipe",
+            "teacher",
+            "--max_steps",
+            "3",
+            "--val_steps",
+            "2",
+            "--save_frequency",
+            "9",
+        )
+    )
     lines = [line for line in read_metrics(tmp_path / "v") if "val/abs_rel" in line]
     assert [line["step"] for line in lines] == [2, 3]  # every 2 steps, and at the last one
     # The last one is the saved teacher on the first 2 val lines, with the data's motion masks.
     from mfdgeo.train.datasets import KITTIRawDataset
 
     teacher = checkpoint.load_networks(tmp_path / "v" / "models" / "weights_0").teacher
-    val = KITTIRawDataset(data, data / "splits" / "synthetic" / "val_files.txt", 64, 96,
-                          frame_idxs=(0,), is_train=False, img_ext=".png", load_depth=True,
-                          intrinsics="calibration")  # fmt: skip
+    val = KITTIRawDataset(
+        data,
+        data / "splits" / "synthetic" / "val_files.txt",
+        64,
+        96,
+        frame_idxs=(0,),
+        is_train=False,
+        img_ext=".png",
+        load_depth=True,
+        intrinsics="calibration",
+    )
     gts, preds = [], []
     with torch.no_grad():
         for i in range(2):
@@ -205,7 +335,7 @@ def test_val_steps_validate_static_and_dynamic_regions_during_an_epoch(tmp_path,
             preds.append(disp_to_depth_np(disp))
             gts.append(sample["depth_gt"][0].numpy())
     masks = data_motion_masks(data, val.entries[:2])
-    expected = score(gts, preds, [masks[0], masks[1]], crop=None, max_depth=80.0)
+    expected = evaluate_dataset(gts, preds, [masks[0], masks[1]], crop=None, max_depth=80.0)
     for name in ("abs_rel", "static_abs_rel", "dynamic_abs_rel", "a1"):
         assert lines[-1]["val/" + name] == pytest.approx(expected[name], rel=1e-6), name
     assert lines[-1]["val/static_abs_rel"] != lines[-1]["val/dynamic_abs_rel"]
@@ -216,8 +346,21 @@ def disp_to_depth_np(disp):
 
 
 def test_freezing_keeps_the_lr_schedule_and_fixes_teacher_pose_and_bins(tmp_path, data):
-    main(args(data, tmp_path, "f", "--recipe", "manydepth", "--num_epochs", "3",
-              "--scheduler_step_size", "1", "--freeze_teacher_epoch", "1"))  # fmt: skip
+    main(
+        args(
+            data,
+            tmp_path,
+            "f",
+            "--recipe",
+            "manydepth",
+            "--num_epochs",
+            "3",
+            "--scheduler_step_size",
+            "1",
+            "--freeze_teacher_epoch",
+            "1",
+        )
+    )
     lines = [line for line in read_metrics(tmp_path / "f" / "metrics.jsonl") if "loss" in line]
     by_epoch = {}
     for line in lines:
@@ -236,8 +379,13 @@ def test_freezing_keeps_the_lr_schedule_and_fixes_teacher_pose_and_bins(tmp_path
 
 
 def run_in_subprocess(argv):
-    return subprocess.Popen([sys.executable, "-m", "mfdgeo.train.train", *argv], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, "-m", "mfdgeo.train.train", *argv],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_for_step(run: Path, step: int, process, timeout: float = 120.0) -> None:
@@ -253,9 +401,22 @@ def wait_for_step(run: Path, step: int, process, timeout: float = 120.0) -> None
 
 
 def test_a_run_killed_mid_epoch_resumes_bitwise(tmp_path, data):
-    common = ["--recipe", "manydepth", "--num_epochs", "3", "--checkpoint_steps", "2",
-              "--keep_step_checkpoints", "1", "--save_frequency", "3", "--max_steps", "7",
-              "--pytorch_random_seed", "3"]  # fmt: skip
+    common = [
+        "--recipe",
+        "manydepth",
+        "--num_epochs",
+        "3",
+        "--checkpoint_steps",
+        "2",
+        "--keep_step_checkpoints",
+        "1",
+        "--save_frequency",
+        "3",
+        "--max_steps",
+        "7",
+        "--pytorch_random_seed",
+        "3",
+    ]
     main(args(data, tmp_path, "whole", *common))
     killed = run_in_subprocess(args(data, tmp_path, "killed", *common))
     wait_for_step(tmp_path / "killed", 5, killed)  # epoch 1, after the resume file of step 4
@@ -288,9 +449,22 @@ def test_sigterm_saves_a_resume_file_and_says_how_to_continue(tmp_path, data):
 
 
 def test_a_damaged_resume_file_falls_back_to_the_previous_one(tmp_path, data):
-    main(args(data, tmp_path, "d", "--recipe", "teacher", "--max_steps", "3",
-              "--checkpoint_steps", "1", "--keep_step_checkpoints", "2",
-              "--save_optimizer"))  # fmt: skip
+    main(
+        args(
+            data,
+            tmp_path,
+            "d",
+            "--recipe",
+            "teacher",
+            "--max_steps",
+            "3",
+            "--checkpoint_steps",
+            "1",
+            "--keep_step_checkpoints",
+            "2",
+            "--save_optimizer",
+        )
+    )
     run = tmp_path / "d"
     names = sorted(p.name for p in (run / "models").iterdir())
     assert names == ["weights_0", "weights_step_2", "weights_step_3"]  # step 1's removed
@@ -320,10 +494,30 @@ def test_too_small_a_split_is_one_line_before_training(tmp_path, data, capsys):
 
 def torchrun(data, log_dir, name, port, *extra):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    command = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
-               "--master_port", str(port), "-m", "mfdgeo.train.train",
-               *args(data, log_dir, name, "--recipe", "manydepth", "--num_epochs", "6",
-                     "--save_frequency", "6", "--no_matching_augmentation", *extra)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        str(port),
+        "-m",
+        "mfdgeo.train.train",
+        *args(
+            data,
+            log_dir,
+            name,
+            "--recipe",
+            "manydepth",
+            "--num_epochs",
+            "6",
+            "--save_frequency",
+            "6",
+            "--no_matching_augmentation",
+            *extra,
+        ),
+    ]
     done = subprocess.run(command, cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     return [json.loads((log_dir / name / "ranks" / f"rank{r}.json").read_text()) for r in (0, 1)]

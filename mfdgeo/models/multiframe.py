@@ -57,8 +57,9 @@ class MultiFrameDepthNet(nn.Module):
     forward(target [B, 3, H, W], sources [B, S, 3, H, W] (or [B, 3, H, W]),
     K [B, 3, 3] at full resolution, T [B, S, 4, 4] target -> source (treated
     as constants; an all-zero T means "no lookup frame" under ManyDepth's
-    matching), min_depth, max_depth (floats or [B]), zero_cost_volume [B]
-    bool (samples whose cost volume is zeroed: the augmentation)) ->
+    matching), min_depth_bin, max_depth_bin (the bins' range: floats or
+    [B]), zero_cost_volume [B] bool (samples whose cost volume is zeroed: the
+    augmentation)) ->
     {("disp", s): [B, 1, H / 2**s, W / 2**s], "lowest_cost": [B, 1, H/4, W/4]
     depth (ManyDepth returns its inverse), "confidence": [B, 1, H/4, W/4] bool}.
     """
@@ -112,11 +113,17 @@ class MultiFrameDepthNet(nn.Module):
         f2 = self.encoder.layer1(self.encoder.maxpool(f1))
         return f1, f2, (f2 if self.fusion is None else self.fusion(f1, f2))
 
-    def forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume=None) -> dict:
+    def forward(
+        self, target, sources, K, T, min_depth_bin, max_depth_bin, zero_cost_volume=None
+    ) -> dict:
         with bfloat16_region(self, target):
-            return self._forward(target, sources, K, T, min_depth, max_depth, zero_cost_volume)
+            return self._forward(
+                target, sources, K, T, min_depth_bin, max_depth_bin, zero_cost_volume
+            )
 
-    def _forward(self, target, sources, K, T, min_depth, max_depth, zero_cost_volume) -> dict:
+    def _forward(
+        self, target, sources, K, T, min_depth_bin, max_depth_bin, zero_cost_volume
+    ) -> dict:
         check_size(type(self).__name__, target)
         if sources.dim() == 4:
             sources = sources[:, None]
@@ -130,9 +137,14 @@ class MultiFrameDepthNet(nn.Module):
         # Bins, the cost volume and its post-processing in float32 at least
         # (the features may be bfloat16): the kernels take float32 / float64.
         like = at_least_float32(f2)
-        max_depth = torch.as_tensor(max_depth, dtype=like.dtype, device=like.device)
+        max_depth_bin = torch.as_tensor(max_depth_bin, dtype=like.dtype, device=like.device)
         bins = cost_volume_bins(
-            min_depth, max_depth * self.max_bin_scale, self.num_depth_bins, B, like, self.binning
+            min_depth_bin,
+            max_depth_bin * self.max_bin_scale,
+            self.num_depth_bins,
+            B,
+            like,
+            self.binning,
         )
         K_quarter = scale_intrinsics(K[..., :3, :3], 0.25)
         with torch.set_grad_enabled(self.cost_volume_grad and torch.is_grad_enabled()):
@@ -140,10 +152,14 @@ class MultiFrameDepthNet(nn.Module):
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
             match_target = texture if self.cost_volume_grad else texture.detach()
             cost, count = ops.cost_volume(
-                at_least_float32(match_target), at_least_float32(match_sources), K_quarter,
-                T.detach(), bins,
-                rules=self.matching, backend=self.cost_volume_backend,
-            )  # fmt: skip
+                at_least_float32(match_target),
+                at_least_float32(match_sources),
+                K_quarter,
+                T.detach(),
+                bins,
+                rules=self.matching,
+                backend=self.cost_volume_backend,
+            )
             filled, confidence, lowest_cost = ops.postprocess_cost_volume(
                 cost, count, bins, rules=self.matching
             )

@@ -21,8 +21,9 @@ def use_backend(backend: str):
     runs a whole training step as plain torch, ManyDepth's formulation
     (benchmarks/train_step.py). Calls naming a backend are unaffected."""
     if backend not in BACKENDS:
-        raise ValueError(f"use_backend: argument 'backend' must be one of {BACKENDS}, "
-                         f"got {backend!r}")  # fmt: skip
+        raise ValueError(
+            f"use_backend: argument 'backend' must be one of {BACKENDS}, got {backend!r}"
+        )
     previous = getattr(_auto, "backend", "auto")
     _auto.backend = backend
     try:

@@ -73,9 +73,18 @@ _registration.declare(
 
 
 def cost_volume(
-    target, sources, K, T, depth_bins, *, K_source=None, border=2, rules="mfdgeo",
-    backend="auto", chunk_bins=None,
-):  # fmt: skip
+    target,
+    sources,
+    K,
+    T,
+    depth_bins,
+    *,
+    K_source=None,
+    border=2,
+    rules="mfdgeo",
+    backend="auto",
+    chunk_bins=None,
+):
     """Plane-sweep L1 cost volume of ``target`` against warped ``sources``.
 
     Args:

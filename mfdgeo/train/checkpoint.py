@@ -30,8 +30,11 @@ from .networks import Networks, architecture, build_networks
 from .recipes import is_multi_frame
 
 # ManyDepth's file pairs: (the network's body, its decoder).
-FILES = {"depth": ("encoder", "depth"), "pose": ("pose_encoder", "pose"),
-         "teacher": ("mono_encoder", "mono_depth")}  # fmt: skip
+FILES = {
+    "depth": ("encoder", "depth"),
+    "pose": ("pose_encoder", "pose"),
+    "teacher": ("mono_encoder", "mono_depth"),
+}
 METADATA = ("height", "width", "min_depth_bin", "max_depth_bin")
 RESUME, PREVIOUS_RESUME = "resume.pt", "resume.prev.pt"
 # A run's weights folders under models/: weights_{epoch} (ManyDepth's), and
@@ -181,12 +184,17 @@ def load_networks(folder, device="cpu") -> Networks:
     except (ValueError, FileNotFoundError) as error:
         raise type(error)(f"{folder}: {error}") from error
     nets = Networks(
-        depth=loaded["depth"], pose=loaded["pose"], teacher=loaded["teacher"],
-        min_depth_bin=loaded["min_depth_bin"], max_depth_bin=loaded["max_depth_bin"],
-        height=loaded["height"], width=loaded["width"],
-        min_depth=options.get("min_depth", 0.1), max_depth=options.get("max_depth", 100.0),
+        depth=loaded["depth"],
+        pose=loaded["pose"],
+        teacher=loaded["teacher"],
+        min_depth_bin=loaded["min_depth_bin"],
+        max_depth_bin=loaded["max_depth_bin"],
+        height=loaded["height"],
+        width=loaded["width"],
+        min_depth=options.get("min_depth", 0.1),
+        max_depth=options.get("max_depth", 100.0),
         options=options,
-    )  # fmt: skip
+    )
     return nets.eval().to(device)
 
 

@@ -13,10 +13,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from PIL import Image
+from tqdm import tqdm
 
 from .datasets.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
-from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset
-from .kitti_format import frame_name
+from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, load_dense_depth, read_split
+from .kitti_format import frame_name, generate_depth_map
 
 # Relative to the working directory, as ManyDepth runs from its clone.
 SPLITS_ROOT = Path("splits")
@@ -39,10 +40,20 @@ def image_format(kind: str, png: bool = False) -> tuple[str, str]:
 
 
 def build_dataset(
-    kind: str, data_path, lines, height: int, width: int, *, frames=(0, -1, 1),
-    is_train: bool = False, load_depth: bool = False, png: bool = False, seed: int = 0,
-    inconsistency_masks=None, num_scales: int | None = None,
-):  # fmt: skip
+    kind: str,
+    data_path,
+    lines,
+    height: int,
+    width: int,
+    *,
+    frames=(0, -1, 1),
+    is_train: bool = False,
+    load_depth: bool = False,
+    png: bool = False,
+    seed: int = 0,
+    inconsistency_masks=None,
+    num_scales: int | None = None,
+):
     """The dataset of ``kind`` (one of KINDS) for split ``lines`` (a split
     file or its parsed lines) at ``height`` x ``width``.
 
@@ -57,10 +68,19 @@ def build_dataset(
     if kind in KITTI_KINDS:
         img_ext, intrinsics = image_format(kind, png)
         return KITTIRawDataset(
-            data_path, lines, height, width, frame_idxs=frames, is_train=is_train,
-            img_ext=img_ext, intrinsics=intrinsics, load_depth=load_depth, seed=seed,
-            inconsistency_masks=inconsistency_masks, **scales,
-        )  # fmt: skip
+            data_path,
+            lines,
+            height,
+            width,
+            frame_idxs=frames,
+            is_train=is_train,
+            img_ext=img_ext,
+            intrinsics=intrinsics,
+            load_depth=load_depth,
+            seed=seed,
+            inconsistency_masks=inconsistency_masks,
+            **scales,
+        )
     if inconsistency_masks is not None:
         raise ValueError(f"build_dataset: kind {kind!r} has no inconsistency-mask loader")
     if kind == "cityscapes_preprocessed":
@@ -163,3 +183,42 @@ def data_motion_masks(data_path, entries) -> Lazy | None:
     if paths is None:
         return None
     return Lazy(len(paths), lambda i: read_mask_png(paths[i]))
+
+
+# --- ground truth ----------------------------------------------------------------
+
+
+def export_ground_truth(
+    data_path, split: str, split_dir=None, dense: bool = False, progress: bool = True
+) -> str:
+    """Writes ``<split_dir>/<split>/gt_depths.npz`` (key "data", one [H, W]
+    map per test line, as Monodepth2's export_gt_depth.py) from the velodyne
+    points, or from the dense 16-bit PNG ground truth (``dense``); returns its path."""
+    split_dir = split_dir or os.path.join(data_path, "splits")
+    entries = read_split(os.path.join(split_dir, split, "test_files.txt"))
+    depths = []
+    for folder, frame, side in tqdm(entries, desc="ground truth", disable=not progress):
+        camera = SIDE_TO_CAMERA[side]
+        if dense:
+            path = os.path.join(
+                data_path,
+                folder,
+                "proj_depth",
+                "groundtruth",
+                f"image_0{camera}",
+                frame_name(frame),
+            )
+            if not os.path.isfile(path):
+                raise FileNotFoundError(f"missing dense ground truth {path}")
+            depths.append(load_dense_depth(path))
+        else:
+            calib_dir = os.path.join(data_path, folder.split("/")[0])
+            velo = os.path.join(
+                data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin")
+            )
+            if not os.path.isfile(velo):
+                raise FileNotFoundError(f"missing velodyne points {velo}")
+            depths.append(generate_depth_map(calib_dir, velo, camera).astype(np.float32))
+    out = os.path.join(split_dir, split, "gt_depths.npz")
+    np.savez_compressed(out, data=np.array(depths))
+    return out

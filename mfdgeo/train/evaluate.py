@@ -27,7 +27,7 @@ as a black frame, as ManyDepth loads it, and counted. Region metrics come
 from ``--dynamic_masks`` or, for KITTI-layout data, the data's own
 ``dynamic_mask/image_0X`` masks: ``dynamic_`` / ``static_`` with the whole
 image's median scale, ``dynamic_region_scaled_`` / ``static_region_scaled_``
-with each region's own (see :func:`mfdgeo.train.evaluation.score`). Errors
+with each region's own (see :func:`mfdgeo.metrics.evaluate_dataset`). Errors
 are one line: bad flags and missing inputs exit with code 2, a file that cannot
 be read during evaluation with code 1.
 """
@@ -40,8 +40,6 @@ from pathlib import Path
 from mfdgeo.io import write_text_atomic
 
 from . import evaluation
-from .data import data_motion_masks  # noqa: F401 (temporary, see the end)
-from .evaluation import REGIONS, load_test_set, score  # noqa: F401 (temporary, see the end)
 from .networks import evaluation_mode, resolve_device
 from .options import DEFAULT_DATA_PATH, OneLineParser, one_line
 
@@ -55,20 +53,38 @@ def build_parser() -> OneLineParser:
     add("--data_path", default=DEFAULT_DATA_PATH, help="the test data")
     add("--eval_split", default="eigen", choices=evaluation.SPLITS)
     add("--eval_teacher", action="store_true", help="evaluate the single-frame teacher")
-    add("--eval_mono", action="store_true",
+    add(
+        "--eval_mono",
+        action="store_true",
         help="ManyDepth's monocular protocol (median scaling): the default, accepted for "
-        "ManyDepth's command lines; it does not select the teacher")  # fmt: skip
+        "ManyDepth's command lines; it does not select the teacher",
+    )
     add("--zero_cost_volume", action="store_true", help="match with zero poses")
     add("--static_camera", action="store_true", help="the earlier frames are the target")
-    add("--source_offset", type=int, default=-1, choices=[-1, -2, -3],
-        help="the earlier frame the cost volume matches against")  # fmt: skip
+    add(
+        "--source_offset",
+        type=int,
+        default=-1,
+        choices=[-1, -2, -3],
+        help="the earlier frame the cost volume matches against",
+    )
     add("--disable_median_scaling", action="store_true")
-    add("--pred_depth_scale_factor", type=float, default=1.0,
-        help="scale of the predictions when median scaling is disabled")  # fmt: skip
-    add("--dynamic_masks", default=None,
-        help="folder of <index:03d>_mask.png / .npy for dynamic / static metrics")  # fmt: skip
-    add("--save_pred_disps", action="store_true",
-        help="save the disparities (1 / depth), [N, h, w], in the weights folder")  # fmt: skip
+    add(
+        "--pred_depth_scale_factor",
+        type=float,
+        default=1.0,
+        help="scale of the predictions when median scaling is disabled",
+    )
+    add(
+        "--dynamic_masks",
+        default=None,
+        help="folder of <index:03d>_mask.png / .npy for dynamic / static metrics",
+    )
+    add(
+        "--save_pred_disps",
+        action="store_true",
+        help="save the disparities (1 / depth), [N, h, w], in the weights folder",
+    )
     add("--json", default=None, help="write the metrics to this file as a flat JSON object")
     add("--png", action="store_true", help="the KITTI images are .png (else .jpg)")
     add("--batch_size", type=int, default=4)
@@ -89,9 +105,11 @@ def problems(args) -> list[str]:
             f"and {args.num_workers}"
         )
     if args.eval_teacher:
-        multi_only = {"--zero_cost_volume": args.zero_cost_volume,
-                      "--static_camera": args.static_camera,
-                      "--source_offset": args.source_offset != -1}  # fmt: skip
+        multi_only = {
+            "--zero_cost_volume": args.zero_cost_volume,
+            "--static_camera": args.static_camera,
+            "--source_offset": args.source_offset != -1,
+        }
         used = [flag for flag, on in multi_only.items() if on]
         if used:
             found.append(f"{used[0]} applies to the multi-frame network, not to --eval_teacher")
@@ -123,13 +141,20 @@ def run(args) -> dict:
     ``mode`` in ManyDepth's words ("mono" for the teacher, else "multi")."""
     median_scaling = not args.disable_median_scaling
     results = evaluation.evaluate_folder(
-        args.load_weights_folder, args.data_path, args.eval_split,
+        args.load_weights_folder,
+        args.data_path,
+        args.eval_split,
         mode=evaluation_mode(args.eval_teacher, args.zero_cost_volume, args.static_camera),
-        source_offset=args.source_offset, median_scaling=median_scaling,
-        scale_factor=args.pred_depth_scale_factor, dynamic_masks=args.dynamic_masks,
-        png=args.png, batch_size=args.batch_size, num_workers=args.num_workers,
-        device=resolve_device(args.device), save_pred_disps=args.save_pred_disps,
-    )  # fmt: skip
+        source_offset=args.source_offset,
+        median_scaling=median_scaling,
+        scale_factor=args.pred_depth_scale_factor,
+        dynamic_masks=args.dynamic_masks,
+        png=args.png,
+        batch_size=args.batch_size,
+        num_workers=args.num_workers,
+        device=resolve_device(args.device),
+        save_pred_disps=args.save_pred_disps,
+    )
     results["mode"] = "mono" if args.eval_teacher else "multi"
     print(evaluation.report(results, median_scaling))
     if args.json:
@@ -145,37 +170,3 @@ def main(argv=None) -> dict:
         return run(args)
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
-
-
-# --- temporary: the names stages.py, trainer.py and tests/test_trainer.py,
-# tests/test_pipeline.py import from here, predict and evaluate with
-# ManyDepth's mode names; to go once they use mfdgeo.train.evaluation and
-# mfdgeo.train.data.
-
-
-def _library_mode(mode: str, zero_cost_volume: bool, static_camera: bool) -> str:
-    if mode not in ("multi", "mono"):
-        raise ValueError(f"argument 'mode' must be 'multi' or 'mono', got {mode!r}")
-    return evaluation_mode(mode == "mono", zero_cost_volume, static_camera)
-
-
-def predict(nets, dataset, *, mode="multi", source_offset=-1, zero_cost_volume=False,
-            static_camera=False, **kwargs):  # fmt: skip
-    """:func:`mfdgeo.train.evaluation.predict` with ManyDepth's mode names."""
-    library = _library_mode(mode, zero_cost_volume, static_camera)
-    return evaluation.predict(nets, dataset, mode=library, source_offset=source_offset, **kwargs)
-
-
-def evaluate(nets, test_set, *, mode="multi", source_offset=-1, zero_cost_volume=False,
-             static_camera=False, **kwargs) -> dict:  # fmt: skip
-    """:func:`mfdgeo.train.evaluation.evaluate` with ManyDepth's mode names
-    ("mode" in the result too)."""
-    library = _library_mode(mode, zero_cost_volume, static_camera)
-    results = evaluation.evaluate(
-        nets, test_set, mode=library, source_offset=source_offset, **kwargs
-    )
-    return {**results, "mode": mode}
-
-
-if __name__ == "__main__":
-    main()

@@ -2,7 +2,7 @@
 ``python -m mfdgeo.train.evaluate``: the test splits with their ground truth
 and protocol (:func:`load_test_set`), prediction over a test set
 (:func:`predict`), the metrics with dynamic and static regions
-(:func:`score`), and ManyDepth's printout (:func:`report`).
+(:func:`mfdgeo.metrics.evaluate_dataset`), and ManyDepth's printout (:func:`report`).
 
 Ground truth and protocol per split:
 
@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mfdgeo.metrics import METRIC_NAMES, evaluate_depth
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 
 from .checkpoint import load_networks
 from .data import (
@@ -129,9 +129,14 @@ def _kitti(data_path, split: str, folder: Path, height: int, width: int, frames,
 
 
 def load_test_set(
-    data_path, split: str, height: int, width: int, frames=(0, -1), png: bool = False,
+    data_path,
+    split: str,
+    height: int,
+    width: int,
+    frames=(0, -1),
+    png: bool = False,
     dynamic_masks=None,
-) -> EvalSet:  # fmt: skip
+) -> EvalSet:
     """The test lines of ``split`` with their ground truth, images resized to
     ``height`` x ``width`` (the networks' size), ``frames`` loaded (0 and
     the earlier frames matched against, :func:`matching_frames`; a missing
@@ -157,9 +162,16 @@ def load_test_set(
 
 @torch.no_grad()
 def predict(
-    nets: Networks, dataset, *, mode: str = "multi_frame", source_offset: int = -1,
-    batch_size: int = 4, num_workers: int = 0, device="cpu", progress: bool = True,
-) -> tuple[np.ndarray, int]:  # fmt: skip
+    nets: Networks,
+    dataset,
+    *,
+    mode: str = "multi_frame",
+    source_offset: int = -1,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    device="cpu",
+    progress: bool = True,
+) -> tuple[np.ndarray, int]:
     """Depth of every item of ``dataset`` (frames of :func:`matching_frames`)
     in ``mode`` (:func:`mfdgeo.train.networks.predict_depth`'s), matching frame
     ``source_offset``. Returns (depths [N, h, w] float32 at the networks'
@@ -172,8 +184,15 @@ def predict(
         dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
     )
     depths, incomplete = [], 0
-    batches = iter_depth(nets, loader, mode, device=device, offsets=(source_offset,),
-                         progress=progress, desc="predicting")  # fmt: skip
+    batches = iter_depth(
+        nets,
+        loader,
+        mode,
+        device=device,
+        offsets=(source_offset,),
+        progress=progress,
+        desc="predicting",
+    )
     for batch, out in batches:
         if counted:
             incomplete += int(torch.stack([batch[("missing", f)] for f in counted]).any(0).sum())
@@ -181,92 +200,40 @@ def predict(
     return np.concatenate(depths), incomplete
 
 
-# Score prefixes: the full image, its regions with the image's scale, and
-# each region scaled on its own (see score()).
-REGIONS = ("", "dynamic_", "static_", "dynamic_region_scaled_", "static_region_scaled_")
-
-
-def score(
-    gt_depths, pred_depths, dynamic_masks=None, *, crop: str | None = "eigen",
-    min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH, median_scaling: bool = True,
-    scale_factor: float = 1.0,
-) -> dict:  # fmt: skip
-    """Mean metrics over images (each weighs the same, as ManyDepth), each
-    image by :func:`mfdgeo.metrics.evaluate_depth`: the seven metric names,
-    ``images``, ``ratio_median``, ``ratio_std`` (of ratios / median) and, with
-    ``dynamic_masks`` ([H, W] bool per image), the same metrics and
-    ``images`` for its regions:
-
-    - ``dynamic_`` (inside the masks) and ``static_`` (outside), with the
-      *image's* scale: the prediction is median-scaled over the whole
-      evaluated image, as the Eigen protocol scales it, then scored inside
-      the region. A network that puts a moving car at the wrong depth
-      relative to the road around it is penalised there (Table 4's metric).
-    - ``dynamic_region_scaled_`` and ``static_region_scaled_``: each region
-      median-scaled on its own. That cancels a per-object scale error, the
-      very error M_i exists for: a constant depth map scores well there.
-
-    Without median scaling every region uses ``scale_factor``. Images without
-    a pixel in a region are left out of that region's mean; a region no image
-    has gets None metrics."""
-    if len(gt_depths) != len(pred_depths):
-        raise ValueError(f"{len(gt_depths)} ground-truth maps for {len(pred_depths)} predictions")
-    regions = REGIONS if dynamic_masks is not None else ("",)
-    found = {prefix: ([], []) for prefix in regions}
-    for i in range(len(gt_depths)):
-        gt, mask = gt_depths[i], None
-        if dynamic_masks is not None:
-            mask = np.asarray(dynamic_masks[i], dtype=bool)
-            if mask.shape != gt.shape:
-                raise ValueError(
-                    f"dynamic mask {i} is {mask.shape[0]}x{mask.shape[1]}, its ground truth "
-                    f"{gt.shape[0]}x{gt.shape[1]}"
-                )
-        image_ratio = None
-        for prefix in regions:
-            region = None if prefix == "" else mask if prefix.startswith("dynamic") else ~mask
-            image_scaled = median_scaling and prefix in ("dynamic_", "static_")
-            if image_scaled and image_ratio is None:
-                break  # no pixel in the image: none in its regions
-            errors, ratio = evaluate_depth(
-                gt, pred_depths[i], min_depth=min_depth, max_depth=max_depth, crop=crop,
-                median_scaling=median_scaling and not image_scaled,
-                fixed_scale=image_ratio if image_scaled else scale_factor, region_mask=region,
-            )  # fmt: skip
-            if prefix == "":
-                image_ratio = ratio
-            if errors is not None:
-                found[prefix][0].append(errors)
-                found[prefix][1].append(ratio)
-    if not found[""][0]:
-        raise ValueError("no test image has a ground-truth pixel to evaluate")
-    results = {}
-    for prefix, (errors, ratios) in found.items():
-        for name in METRIC_NAMES:
-            results[prefix + name] = float(np.mean([e[name] for e in errors])) if errors else None
-        results[prefix + "images"] = len(errors)
-        if prefix == "":
-            results["ratio_median"] = float(np.median(ratios))
-            results["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
-    return results
-
-
 def evaluate(
-    nets: Networks, test_set: EvalSet, *, mode: str = "multi_frame", source_offset: int = -1,
-    median_scaling: bool = True, scale_factor: float = 1.0, batch_size: int = 4,
-    num_workers: int = 0, device="cpu", progress: bool = False,
-) -> dict:  # fmt: skip
-    """:func:`predict` then :func:`score` with the split's protocol: the flat
-    dict of :func:`score` plus ``mode`` and ``missing_source_frames``. The
+    nets: Networks,
+    test_set: EvalSet,
+    *,
+    mode: str = "multi_frame",
+    source_offset: int = -1,
+    median_scaling: bool = True,
+    scale_factor: float = 1.0,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    device="cpu",
+    progress: bool = False,
+) -> dict:
+    """:func:`predict` then :func:`mfdgeo.metrics.evaluate_dataset` with the
+    split's protocol: its flat dict plus ``mode`` and ``missing_source_frames``. The
     test set's frames must include :func:`matching_frames` of the mode."""
     depths, incomplete = predict(
-        nets, test_set.dataset, mode=mode, source_offset=source_offset, batch_size=batch_size,
-        num_workers=num_workers, device=device, progress=progress,
-    )  # fmt: skip
-    results = score(
-        test_set.gt_depths, depths, test_set.dynamic_masks, crop=test_set.crop,
-        median_scaling=median_scaling, scale_factor=scale_factor,
-    )  # fmt: skip
+        nets,
+        test_set.dataset,
+        mode=mode,
+        source_offset=source_offset,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        device=device,
+        progress=progress,
+    )
+    results = evaluate_dataset(
+        test_set.gt_depths,
+        depths,
+        test_set.dynamic_masks,
+        crop=test_set.crop,
+        median_scaling=median_scaling,
+        fixed_scale=scale_factor,
+    )
     return {**results, "mode": mode, "missing_source_frames": incomplete}
 
 
@@ -277,10 +244,17 @@ def disparity_file_tag(mode: str, source_offset: int = -1) -> str:
     if "teacher" in flags:
         return "teacher"
     tag = next(
-        (t for name, t in (("zero_cost_volume", "zero_cv"), ("static_camera", "static_camera"),
-                           ("lowest_cost", "lowest_cost")) if name in flags),
+        (
+            t
+            for name, t in (
+                ("zero_cost_volume", "zero_cv"),
+                ("static_camera", "static_camera"),
+                ("lowest_cost", "lowest_cost"),
+            )
+            if name in flags
+        ),
         "multi",
-    )  # fmt: skip
+    )
     return tag + (f"_source{source_offset}" if source_offset != -1 else "")
 
 
@@ -290,17 +264,32 @@ def describe(mode: str, source_offset: int = -1) -> str:
     if "teacher" in flags:
         return "the teacher (single frame)"
     what = f"the multi-frame network, matching frame {source_offset}"
-    words = {"zero_cost_volume": "zero cost volume", "static_camera": "static camera",
-             "lowest_cost": "lowest-cost depth"}  # fmt: skip
+    words = {
+        "zero_cost_volume": "zero cost volume",
+        "static_camera": "static camera",
+        "lowest_cost": "lowest-cost depth",
+    }
     return what + "".join(f", {words[name]}" for name in words if name in flags)
 
 
 def evaluate_folder(
-    folder, data_path, split: str = "eigen", *, mode: str = "multi_frame",
-    source_offset: int = -1, median_scaling: bool = True, scale_factor: float = 1.0,
-    dynamic_masks=None, png: bool = False, batch_size: int = 4, num_workers: int = 0,
-    device="cpu", save_pred_disps: bool = False, progress: bool = True, log=print,
-) -> dict:  # fmt: skip
+    folder,
+    data_path,
+    split: str = "eigen",
+    *,
+    mode: str = "multi_frame",
+    source_offset: int = -1,
+    median_scaling: bool = True,
+    scale_factor: float = 1.0,
+    dynamic_masks=None,
+    png: bool = False,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    device="cpu",
+    save_pred_disps: bool = False,
+    progress: bool = True,
+    log=print,
+) -> dict:
     """What ``python -m mfdgeo.train.evaluate`` does, its progress lines
     written through ``log``: loads the weights folder (this project's or
     ManyDepth's) at its resolution, predicts the test split in ``mode``,
@@ -315,30 +304,49 @@ def evaluate_folder(
     if teacher and nets.teacher is None:
         raise ValueError(f"{folder} holds no teacher (mono_encoder.pth, mono_depth.pth)")
     test_set = load_test_set(
-        data_path, split, nets.height, nets.width, matching_frames(mode, source_offset), png,
+        data_path,
+        split,
+        nets.height,
+        nets.width,
+        matching_frames(mode, source_offset),
+        png,
         dynamic_masks,
-    )  # fmt: skip
-    log(f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
-        f"images) at {nets.height}x{nets.width}")  # fmt: skip
+    )
+    log(
+        f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
+        f"images) at {nets.height}x{nets.width}"
+    )
     if median_scaling:
         log("   Mono evaluation - using median scaling")
     else:
         log(f"   Median scaling disabled - scaling by {scale_factor}")
     depths, incomplete = predict(
-        nets, test_set.dataset, mode=mode, source_offset=source_offset, batch_size=batch_size,
-        num_workers=num_workers, device=device, progress=progress,
-    )  # fmt: skip
+        nets,
+        test_set.dataset,
+        mode=mode,
+        source_offset=source_offset,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        device=device,
+        progress=progress,
+    )
     if incomplete:
-        log(f"   {incomplete} test images lack an earlier frame down to {source_offset}: "
-            "matched against black frames, as ManyDepth does")  # fmt: skip
+        log(
+            f"   {incomplete} test images lack an earlier frame down to {source_offset}: "
+            "matched against black frames, as ManyDepth does"
+        )
     if save_pred_disps:
         path = folder / f"{disparity_file_tag(mode, source_offset)}_{split}_split.npy"
         log(f"-> Saving predicted disparities to {path}")
         np.save(path, 1.0 / depths)
-    results = score(
-        test_set.gt_depths, depths, test_set.dynamic_masks, crop=test_set.crop,
-        median_scaling=median_scaling, scale_factor=scale_factor,
-    )  # fmt: skip
+    results = evaluate_dataset(
+        test_set.gt_depths,
+        depths,
+        test_set.dynamic_masks,
+        crop=test_set.crop,
+        median_scaling=median_scaling,
+        fixed_scale=scale_factor,
+    )
     return {**results, "mode": mode, "missing_source_frames": incomplete}
 
 

@@ -204,20 +204,32 @@ def measure_quality(out_dir, data_path, entries, truth_paths, height: int, width
 
 
 def mask_settings(
-    height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder,
-    alignment="mode", inconsistent_depth="network",
-) -> dict:  # fmt: skip
+    height,
+    width,
+    alpha,
+    beta,
+    intrinsics,
+    teacher_folder,
+    inconsistent_folder,
+    alignment="mode",
+    inconsistent_depth="network",
+) -> dict:
     """masks.json's SETTINGS (the folders resolved)."""
 
     def folder(path):
         return None if path is None else str(Path(path).resolve())
 
     return {
-        "height": height, "width": width, "alpha": alpha, "beta": beta,
-        "intrinsics": intrinsics, "teacher_folder": folder(teacher_folder),
-        "inconsistent_folder": folder(inconsistent_folder), "alignment": alignment,
+        "height": height,
+        "width": width,
+        "alpha": alpha,
+        "beta": beta,
+        "intrinsics": intrinsics,
+        "teacher_folder": folder(teacher_folder),
+        "inconsistent_folder": folder(inconsistent_folder),
+        "alignment": alignment,
         "inconsistent_depth": inconsistent_depth,
-    }  # fmt: skip
+    }
 
 
 def check_out_dir(out_dir, settings: dict) -> None:
@@ -258,12 +270,21 @@ class _Drive:
         self.keys.append((self.folder, side, frame))
         self.inconsistent.append(masks.inconsistent[0, 0].numpy())
         self.manydepth.append(manydepth[0, 0].numpy())
-        self.frames.append({
-            "side": side, "frame": frame, "previous_missing": previous_missing,
-            "plane": {"source": plane.source, "height": plane.height,
-                      "normal": [float(x) for x in plane.normal], "inliers": plane.inliers},
-            "mi_pixels": int(masks.inconsistent.sum()), "manydepth_pixels": int(manydepth.sum()),
-        })  # fmt: skip
+        self.frames.append(
+            {
+                "side": side,
+                "frame": frame,
+                "previous_missing": previous_missing,
+                "plane": {
+                    "source": plane.source,
+                    "height": plane.height,
+                    "normal": [float(x) for x in plane.normal],
+                    "inliers": plane.inliers,
+                },
+                "mi_pixels": int(masks.inconsistent.sum()),
+                "manydepth_pixels": int(manydepth.sum()),
+            }
+        )
 
     def write(self, out_dir) -> None:
         """ManyDepth's masks and the record first, M_i last: the M_i file's
@@ -284,8 +305,9 @@ class _Drive:
 
 
 @torch.no_grad()
-def mask_inputs(teacher_nets: Networks, batch: dict, multi: dict, *, device,
-                inconsistent_depth: str = "network"):  # fmt: skip
+def mask_inputs(
+    teacher_nets: Networks, batch: dict, multi: dict, *, device, inconsistent_depth: str = "network"
+):
     """(D_c, D_i, ManyDepth's inconsistency mask, K [B, 3, 3]) of a batch, on
     the CPU: ``multi`` is the inconsistent network's
     :func:`mfdgeo.train.networks.batch_depth` of ``batch`` (mode
@@ -335,13 +357,27 @@ def _summary(out_dir, entries, folders, settings) -> dict:
 
 @torch.no_grad()
 def make_masks(
-    teacher_nets: Networks, inconsistent_nets: Networks, data_path, entries, out_dir, *,
-    height: int | None = None, width: int | None = None, alpha: float = 2.0,
-    beta: float = 0.85, kind: str = "synthetic", png: bool = False,
-    batch_size: int = 4, num_workers: int = 0, device="cpu", teacher_folder=None,
-    inconsistent_folder=None, progress: bool = True, alignment: str = "mode",
+    teacher_nets: Networks,
+    inconsistent_nets: Networks,
+    data_path,
+    entries,
+    out_dir,
+    *,
+    height: int | None = None,
+    width: int | None = None,
+    alpha: float = 2.0,
+    beta: float = 0.85,
+    kind: str = "synthetic",
+    png: bool = False,
+    batch_size: int = 4,
+    num_workers: int = 0,
+    device="cpu",
+    teacher_folder=None,
+    inconsistent_folder=None,
+    progress: bool = True,
+    alignment: str = "mode",
     inconsistent_depth: str = "network",
-) -> dict:  # fmt: skip
+) -> dict:
     """Writes the masks of ``entries`` ((folder, frame, side) split lines)
     to ``out_dir`` (layout in the module's docstring) and returns the
     summary written to masks.json, with ``"quality"`` (mask_quality.json's
@@ -367,9 +403,16 @@ def make_masks(
     truth_paths = motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
     settings = mask_settings(
-        height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder, alignment,
+        height,
+        width,
+        alpha,
+        beta,
+        intrinsics,
+        teacher_folder,
+        inconsistent_folder,
+        alignment,
         inconsistent_depth,
-    )  # fmt: skip
+    )
     check_out_dir(out_dir, settings)
     for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
         (out_dir / sub).mkdir(parents=True, exist_ok=True)
@@ -388,13 +431,21 @@ def make_masks(
         kind, data_path, pending, height, width, frames=(0, -1), num_scales=1, png=png
     )
     loader = torch.utils.data.DataLoader(
-        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers,
+        dataset,
+        batch_size=batch_size,
+        shuffle=False,
+        num_workers=num_workers,
         pin_memory=str(device).startswith("cuda"),
-    )  # fmt: skip
+    )
     lines = iter(pending)
     drive = None
-    with tqdm(total=len(entries), initial=len(entries) - len(pending), unit="frame",
-              desc="masks", disable=not progress) as bar:  # fmt: skip
+    with tqdm(
+        total=len(entries),
+        initial=len(entries) - len(pending),
+        unit="frame",
+        desc="masks",
+        disable=not progress,
+    ) as bar:
         for batch, multi in iter_depth(inconsistent_nets, loader, "multi_frame", device=device):
             d_c, d_i, manydepth, K = mask_inputs(
                 teacher_nets, batch, multi, device=device, inconsistent_depth=inconsistent_depth
@@ -454,18 +505,37 @@ class MaskJob:
     def run(self, *, batch_size: int = 4, num_workers: int = 0, progress: bool = True) -> dict:
         """:func:`make_masks` of the job; returns its summary."""
         return make_masks(
-            self.teacher, self.inconsistent, self.data_path, self.entries, self.out_dir,
-            height=self.height, width=self.width, batch_size=batch_size,
-            num_workers=num_workers, progress=progress, **self.options,
-        )  # fmt: skip
+            self.teacher,
+            self.inconsistent,
+            self.data_path,
+            self.entries,
+            self.out_dir,
+            height=self.height,
+            width=self.width,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            progress=progress,
+            **self.options,
+        )
 
 
 def prepare(
-    teacher_folder, inconsistent_folder, data_path, lines, out_dir, *, kind: str = "synthetic",
-    png: bool = False, height: int | None = None, width: int | None = None, alpha: float = 2.0,
-    beta: float = 0.85, alignment: str = "mode", inconsistent_depth: str = "network",
+    teacher_folder,
+    inconsistent_folder,
+    data_path,
+    lines,
+    out_dir,
+    *,
+    kind: str = "synthetic",
+    png: bool = False,
+    height: int | None = None,
+    width: int | None = None,
+    alpha: float = 2.0,
+    beta: float = 0.85,
+    alignment: str = "mode",
+    inconsistent_depth: str = "network",
     device="cpu",
-) -> MaskJob:  # fmt: skip
+) -> MaskJob:
     """Loads both weights folders and checks the networks, the split file
     ``lines``, its images and ``out_dir``'s settings; FileNotFoundError /
     ValueError naming the folder or file."""
@@ -478,13 +548,26 @@ def prepare(
     height = height or inconsistent.height
     width = width or inconsistent.width
     settings = mask_settings(
-        height, width, alpha, beta, intrinsics, teacher_folder, inconsistent_folder, alignment,
+        height,
+        width,
+        alpha,
+        beta,
+        intrinsics,
+        teacher_folder,
+        inconsistent_folder,
+        alignment,
         inconsistent_depth,
-    )  # fmt: skip
+    )
     check_out_dir(out_dir, settings)
     options = {
-        "alpha": alpha, "beta": beta, "kind": kind, "png": png, "device": device,
-        "teacher_folder": teacher_folder, "inconsistent_folder": inconsistent_folder,
-        "alignment": alignment, "inconsistent_depth": inconsistent_depth,
-    }  # fmt: skip
+        "alpha": alpha,
+        "beta": beta,
+        "kind": kind,
+        "png": png,
+        "device": device,
+        "teacher_folder": teacher_folder,
+        "inconsistent_folder": inconsistent_folder,
+        "alignment": alignment,
+        "inconsistent_depth": inconsistent_depth,
+    }
     return MaskJob(teacher, inconsistent, data_path, entries, out_dir, height, width, options)

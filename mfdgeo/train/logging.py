@@ -251,9 +251,14 @@ class RunLogger:
         """A tqdm bar on stderr, disabled (a silent stand-in with the same
         methods) when the logger is; use ``set_postfix`` and ``update``."""
         return tqdm(
-            iterable, total=total, desc=desc, initial=initial, disable=not self.enabled,
-            dynamic_ncols=True, file=sys.stderr,
-        )  # fmt: skip
+            iterable,
+            total=total,
+            desc=desc,
+            initial=initial,
+            disable=not self.enabled,
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
 
     def log_scalars(self, step: int, scalars: dict, epoch: int | None = None) -> None:
         """Appends {"step", "epoch", "time" (unix seconds), **scalars} to

@@ -27,12 +27,8 @@ from mfdgeo.masks import ALIGNMENTS
 
 from . import inconsistency
 from .data import find_split_folder, split_candidates
-from .inconsistency import QUALITY  # noqa: F401 (temporary: stages.py reads it here)
-from .mask_store import (
-    SUMMARY,
-    MaskStore,  # noqa: F401 (temporary: trainer.py imports it from here)
-)
-from .networks import batch_depth, resolve_device
+from .mask_store import SUMMARY
+from .networks import resolve_device
 from .options import DEFAULT_DATA_PATH, OneLineParser, one_line
 
 PROG = "python -m mfdgeo.train.make_masks"
@@ -121,11 +117,21 @@ def main(argv=None) -> dict:
     lines = find_split_folder(args.data_path, args.split) / "train_files.txt"
     try:  # everything checkable before predicting: exit 2
         job = inconsistency.prepare(
-            args.teacher_folder, args.inconsistent_folder, args.data_path, lines, args.out,
-            kind=args.dataset, png=args.png, height=args.height, width=args.width,
-            alpha=args.alpha, beta=args.beta, alignment=args.alignment,
-            inconsistent_depth=args.inconsistent_depth, device=resolve_device(args.device),
-        )  # fmt: skip
+            args.teacher_folder,
+            args.inconsistent_folder,
+            args.data_path,
+            lines,
+            args.out,
+            kind=args.dataset,
+            png=args.png,
+            height=args.height,
+            width=args.width,
+            alpha=args.alpha,
+            beta=args.beta,
+            alignment=args.alignment,
+            inconsistent_depth=args.inconsistent_depth,
+            device=resolve_device(args.device),
+        )
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.error(one_line(error))
     print(
@@ -152,16 +158,6 @@ def main(argv=None) -> dict:
             )
     print(f"-> Wrote {Path(args.out) / SUMMARY}")
     return summary
-
-
-def predict_mask_inputs(teacher_nets, inconsistent_nets, batch, device, size=None,
-                        inconsistent_depth="network"):  # fmt: skip
-    """Temporary, for stages.write_figures: :func:`mfdgeo.train.inconsistency.mask_inputs`
-    of the inconsistent network's batch_depth (``size`` is the target's)."""
-    multi = batch_depth(inconsistent_nets, batch, "multi_frame", device=device)
-    return inconsistency.mask_inputs(
-        teacher_nets, batch, multi, device=device, inconsistent_depth=inconsistent_depth
-    )
 
 
 if __name__ == "__main__":

@@ -55,9 +55,12 @@ def save_packed_masks(path, masks, keys) -> None:
     bits = np.packbits(masks.reshape(N, H * W).cpu().numpy(), axis=1)
     folders, sides, frames = zip(*keys, strict=True) if keys else ((), (), ())
     arrays = {
-        "bits": bits, "shape": np.array([H, W]), "folders": np.array(folders, dtype=str),
-        "sides": np.array(sides, dtype=str), "frames": np.array(frames, dtype=np.int64),
-    }  # fmt: skip
+        "bits": bits,
+        "shape": np.array([H, W]),
+        "folders": np.array(folders, dtype=str),
+        "sides": np.array(sides, dtype=str),
+        "frames": np.array(frames, dtype=np.int64),
+    }
     write_atomic(path, lambda handle: np.savez_compressed(handle, **arrays))
 
 

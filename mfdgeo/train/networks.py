@@ -244,9 +244,15 @@ def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, devic
 
 
 def iter_depth(
-    nets: Networks, loader, mode: str = "multi_frame", *, device, offsets=(-1,),
-    progress: bool = False, desc: str | None = None,
-):  # fmt: skip
+    nets: Networks,
+    loader,
+    mode: str = "multi_frame",
+    *,
+    device,
+    offsets=(-1,),
+    progress: bool = False,
+    desc: str | None = None,
+):
     """The one inference loop: (batch, :func:`batch_depth` of it) for every
     batch of ``loader`` (a DataLoader or any iterable of batch dicts), in
     order, with a progress bar (``desc``) when ``progress``. The networks'

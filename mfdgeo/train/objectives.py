@@ -157,10 +157,14 @@ def manydepth_objective(out: StepOutputs):
         valid = consistent & normal
         valid = valid if automask is None else valid & automask
         distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), ~valid)
-        entries.append({
-            "photometric": photometric, "valid": valid, "distillation": distillation,
-            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
-        })  # fmt: skip
+        entries.append(
+            {
+                "photometric": photometric,
+                "valid": valid,
+                "distillation": distillation,
+                "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+            }
+        )
     total, terms = multi_scale_total(
         _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
     )
@@ -182,10 +186,14 @@ def inconsistent_objective(out: StepOutputs):
         valid = ~augmented.expand_as(photometric)
         valid = valid if automask is None else valid & automask
         distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), augmented)
-        entries.append({
-            "photometric": photometric, "valid": valid, "distillation": distillation,
-            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
-        })  # fmt: skip
+        entries.append(
+            {
+                "photometric": photometric,
+                "valid": valid,
+                "distillation": distillation,
+                "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+            }
+        )
     total, terms = multi_scale_total(
         _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
     )
@@ -229,14 +237,19 @@ def final_objective(out: StepOutputs):
         distillation = robust_distillation_loss(
             out.depths[scale], _teacher_target(out, scale), reliable, dynamic, out.augmented
         )
-        entries[scale].update({
-            "photometric": photometric, "valid": valid, "distillation": distillation,
-            "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
-        })  # fmt: skip
+        entries[scale].update(
+            {
+                "photometric": photometric,
+                "valid": valid,
+                "distillation": distillation,
+                "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+            }
+        )
     total, terms = multi_scale_total(
-        entries, inconsistency_mask=out.inconsistency_mask,
+        entries,
+        inconsistency_mask=out.inconsistency_mask,
         smoothness_weight=out.smoothness_weight,
-    )  # fmt: skip
+    )
     return total, terms, {"inconsistency": dynamic, "robust": reliable}
 
 

@@ -60,9 +60,13 @@ def build_parser() -> OneLineParser:
         help="normalised 3x3 intrinsics as JSON: [[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]",
     )
     add("--model_path", required=True, help="a weights folder (this project's or ManyDepth's)")
-    add("--mode", choices=MODES, default="multi",
+    add(
+        "--mode",
+        choices=MODES,
+        default="multi",
         help="multi: match the source frame; mono: ManyDepth's, an empty cost volume; "
-        "teacher: the single-frame teacher")  # fmt: skip
+        "teacher: the single-frame teacher",
+    )
     add("--device", choices=("cpu", "cuda"), default="cpu")
     add("--output_dir", help="where to write (default: the target image's folder)")
     return parser

@@ -130,9 +130,12 @@ def predict_frames(nets: Networks, target_image, source_image, K_normalized, mod
 
     def network_input(image: torch.Tensor) -> torch.Tensor:
         return F.interpolate(
-            image[None].to(device), size=(nets.height, nets.width), mode="bilinear",
-            align_corners=False, antialias=True,
-        ).clamp(0.0, 1.0)  # fmt: skip
+            image[None].to(device),
+            size=(nets.height, nets.width),
+            mode="bilinear",
+            align_corners=False,
+            antialias=True,
+        ).clamp(0.0, 1.0)
 
     if K_normalized is None:
         if mode == "multi_frame":

@@ -69,12 +69,12 @@ from PIL import Image
 
 from mfdgeo.io import write_atomic, write_text_atomic
 from mfdgeo.masks import depth_inconsistency_mask, scale_align
-from mfdgeo.metrics import METRIC_NAMES
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 
-from . import checkpoint, inconsistency, motion_truth, synthetic
+from . import checkpoint, inconsistency, motion_truth, scenes
 from .config import parse_config
 from .datasets.kitti import read_split
-from .evaluation import evaluate, load_test_set, predict, score
+from .evaluation import evaluate, load_test_set, predict
 from .logging import preview_panel, read_metrics
 from .mask_store import SUMMARY as MASKS_SUMMARY
 from .networks import batch_depth, iter_depth, resolve_device
@@ -362,10 +362,14 @@ def masks_options(schedule: dict, data_path, log_dir, system: dict) -> dict:
     values = {
         "teacher_folder": str(weights_folder(log_dir / "teacher")),
         "inconsistent_folder": str(weights_folder(log_dir / "inconsistent")),
-        "data_path": str(data_path), "split": SPLIT, "dataset": "synthetic",
-        "out": str(log_dir / "masks"), "height": schedule["height"],
-        "width": schedule["width"], "num_workers": system["num_workers"],
-    }  # fmt: skip
+        "data_path": str(data_path),
+        "split": SPLIT,
+        "dataset": "synthetic",
+        "out": str(log_dir / "masks"),
+        "height": schedule["height"],
+        "width": schedule["width"],
+        "num_workers": system["num_workers"],
+    }
     values.update({k: schedule[k] for k in ("alignment", "inconsistent_depth") if k in schedule})
     if system.get("device"):
         values["device"] = system["device"]
@@ -383,11 +387,17 @@ def run_masks(values: dict) -> dict:
     """Stage 3 from :func:`masks_options`, in this process; returns its summary."""
     lines = Path(values["data_path"]) / "splits" / values["split"] / "train_files.txt"
     job = inconsistency.prepare(
-        values["teacher_folder"], values["inconsistent_folder"], values["data_path"], lines,
-        values["out"], kind=values["dataset"], height=values["height"], width=values["width"],
+        values["teacher_folder"],
+        values["inconsistent_folder"],
+        values["data_path"],
+        lines,
+        values["out"],
+        kind=values["dataset"],
+        height=values["height"],
+        width=values["width"],
         device=resolve_device(values.get("device")),
         **{k: values[k] for k in ("alignment", "inconsistent_depth") if k in values},
-    )  # fmt: skip
+    )
     summary = job.run(num_workers=values["num_workers"])
     print(inconsistency.storage_report(summary))
     return summary
@@ -467,7 +477,7 @@ def ensure_data(data_path, log_dir, preset: dict) -> dict:
             f"{d['width']}x{d['height']} in {data_path}"
         )
         start = time.perf_counter()
-        synthetic.generate(
+        scenes.generate(
             str(data_path),
             d["sequences"],
             d["frames"],
@@ -591,7 +601,9 @@ def constant_depth(test_set) -> dict:
     """The metrics of a constant depth map (ones), median-scaled to each
     image's ground truth: the floor any depth network must beat."""
     gts = [test_set.gt_depths[i] for i in range(len(test_set.gt_depths))]
-    return score(gts, [np.ones_like(gt) for gt in gts], test_set.dynamic_masks, crop=test_set.crop)
+    return evaluate_dataset(
+        gts, [np.ones_like(gt) for gt in gts], test_set.dynamic_masks, crop=test_set.crop
+    )
 
 
 def _middle_frames(entries) -> dict:
@@ -628,9 +640,12 @@ def write_figures(log_dir, data_path, device, masks_settings: dict | None = None
     stage2 = iter_depth(nets["inconsistent"], loader, "multi_frame", device=device)
     for (sequence, index), (batch, multi) in zip(middle.items(), stage2, strict=True):
         d_c, d_i, manydepth, K3 = inconsistency.mask_inputs(
-            nets["teacher"], batch, multi, device=device,
+            nets["teacher"],
+            batch,
+            multi,
+            device=device,
             inconsistent_depth=settings["inconsistent_depth"],
-        )  # fmt: skip
+        )
         masks = depth_inconsistency_mask(d_i, d_c, K3, alignment=settings["alignment"])
         d_f = batch_depth(nets["final"], batch, "multi_frame", device=device)["depth"].cpu()
         image = batch[("color", 0, 0)]
@@ -699,8 +714,15 @@ def _row(label: str, results: dict, prefix: str, names=METRIC_NAMES) -> str:
     return f"| {label} | {cells} |"
 
 
-HEADERS = {"abs_rel": "AbsRel", "sq_rel": "SqRel", "rmse": "RMSE", "rmse_log": "RMSE log",
-           "a1": "δ<1.25", "a2": "δ<1.25²", "a3": "δ<1.25³"}  # fmt: skip
+HEADERS = {
+    "abs_rel": "AbsRel",
+    "sq_rel": "SqRel",
+    "rmse": "RMSE",
+    "rmse_log": "RMSE log",
+    "a1": "δ<1.25",
+    "a2": "δ<1.25²",
+    "a3": "δ<1.25³",
+}
 
 
 def _table(rows: list[str], names=METRIC_NAMES, first: str = "network") -> list[str]:
@@ -867,8 +889,12 @@ def mask_quality_lines(report: dict) -> list[str]:
 
 
 TABLE4 = ("abs_rel", "rmse", "rmse_log", "a1", "a2")
-TABLE4_ROWS = {"manydepth": "ManyDepth", "baseline": "Baseline", "mi": "Baseline + M_i",
-               "final": "Baseline + M_i + M_r"}  # fmt: skip
+TABLE4_ROWS = {
+    "manydepth": "ManyDepth",
+    "baseline": "Baseline",
+    "mi": "Baseline + M_i",
+    "final": "Baseline + M_i + M_r",
+}
 
 
 def _mean_spread(mean: float, spread: float | None) -> str:

@@ -4,10 +4,11 @@ hooks of :mod:`mfdgeo.train.hooks` (log, validation, previews, checkpoints,
 signals). The run's options arrive as a :class:`~mfdgeo.train.config.TrainConfig`;
 what differs between recipes comes from its :class:`~mfdgeo.train.recipes.Recipe`.
 
-What a step computes is ManyDepth's (see DESIGN.md, Training): loss poses
-from the colour-augmented frames, the cost volume's poses from a second pose
-pass without gradients, per-sample matching augmentation, the teacher's depth
-for the adaptive depth range, and the recipe's loss (``mfdgeo.train.objectives``).
+What a step computes is ManyDepth's (docs/design.md, "The data flow of one
+training step"): loss poses from the colour-augmented frames, the cost
+volume's poses from a second pose pass without gradients, per-sample matching
+augmentation, the teacher's depth for the adaptive depth range, and the
+recipe's loss (``mfdgeo.train.objectives``).
 """
 
 from __future__ import annotations
@@ -29,13 +30,13 @@ import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import write_text_atomic
+from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import use_bfloat16
 
 from . import checkpoint, hooks
 from .config import TrainConfig
 from .data import build_dataset, data_motion_masks, find_split_folder
 from .datasets import read_split
-from .evaluation import score
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
 from .mask_store import open_for_split
 from .networks import Networks, build_networks, disparity_to_depth, iter_depth, matching_poses
@@ -211,8 +212,8 @@ class Trainer:
             if any(PARTS[name][0] == "teacher" for name in copied):
                 self.pretrained_teacher = True
             if loaded.depth is not None and self.nets.depth is not None:
-                self.depth_range.min_depth = loaded.min_depth_bin
-                self.depth_range.max_depth = loaded.max_depth_bin
+                self.depth_range.min_depth_bin = loaded.min_depth_bin
+                self.depth_range.max_depth_bin = loaded.max_depth_bin
         self.nets.to(self.device)
 
     def _dataset(self, lines: str, is_train: bool, load_depth: bool = False):
@@ -360,8 +361,8 @@ class Trainer:
             lookups,
             out.K[:, :3, :3],
             T,
-            self.depth_range.min_depth,
-            self.depth_range.max_depth,
+            self.depth_range.min_depth_bin,
+            self.depth_range.max_depth_bin,
         )
         size = (opt.height, opt.width)
         out.disps = {s: outputs[("disp", s)] for s in opt.scales}
@@ -439,8 +440,8 @@ class Trainer:
         --checkpoint_steps."""
         if self.rank:
             return
-        self.nets.min_depth_bin = self.depth_range.min_depth
-        self.nets.max_depth_bin = self.depth_range.max_depth
+        self.nets.min_depth_bin = self.depth_range.min_depth_bin
+        self.nets.max_depth_bin = self.depth_range.max_depth_bin
         models = self.run_dir / "models"
         optimizer = self.optimizer if self.opt.save_optimizer else None
         checkpoint.save_weights(models / name, self.nets, self.options, optimizer)
@@ -505,7 +506,10 @@ class Trainer:
         ]
         start = AdaptiveDepthRange(floor=self.opt.min_depth, momentum=0.0)
         start.update(torch.cat(depths) if depths else torch.empty(0, 1))
-        self.depth_range.min_depth, self.depth_range.max_depth = start.min_depth, start.max_depth
+        self.depth_range.min_depth_bin, self.depth_range.max_depth_bin = (
+            start.min_depth_bin,
+            start.max_depth_bin,
+        )
         self.nets.teacher.train(was_training)
 
     # --- validation and previews -----------------------------------------------
@@ -518,8 +522,8 @@ class Trainer:
             return {}
         modes = {name: net.training for name, net in self.nets.modules().items()}
         self.nets.eval()
-        self.nets.min_depth_bin = self.depth_range.min_depth
-        self.nets.max_depth_bin = self.depth_range.max_depth
+        self.nets.min_depth_bin = self.depth_range.min_depth_bin
+        self.nets.max_depth_bin = self.depth_range.max_depth_bin
         gts, preds = [], []
         images = torch.utils.data.Subset(
             self.val_set, range(min(len(self.val_set), self.opt.num_val_images))
@@ -538,7 +542,7 @@ class Trainer:
             masks = [masks[i] for i in range(len(gts))]
         if not any((gt > 0).any() for gt in gts):
             return {}  # e.g. a val split without ground truth
-        metrics = score(gts, preds, masks, crop=crop, max_depth=80.0)
+        metrics = evaluate_dataset(gts, preds, masks, crop=crop, max_depth=80.0)
         return {f"val/{k}": v for k, v in metrics.items() if isinstance(v, float)}
 
     def write_preview(self) -> None:
@@ -622,8 +626,8 @@ class Trainer:
                 self.last = {
                     **terms,
                     "lr": self.optimizer.param_groups[0]["lr"],
-                    "min_depth_bin": self.depth_range.min_depth,
-                    "max_depth_bin": self.depth_range.max_depth,
+                    "min_depth_bin": self.depth_range.min_depth_bin,
+                    "max_depth_bin": self.depth_range.max_depth_bin,
                     "samples_per_s": rate,
                 }
                 self._call("after_step")
@@ -654,8 +658,8 @@ class Trainer:
             "rank": self.rank,
             "step": self.step,
             "weights_sha256": digest.hexdigest(),
-            "min_depth_bin": self.depth_range.min_depth,
-            "max_depth_bin": self.depth_range.max_depth,
+            "min_depth_bin": self.depth_range.min_depth_bin,
+            "max_depth_bin": self.depth_range.max_depth_bin,
         }
         write_text_atomic(folder / f"rank{self.rank}.json", json.dumps(record))
 

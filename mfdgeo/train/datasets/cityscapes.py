@@ -29,8 +29,17 @@ class CityscapesTripletDataset(FrameDataset):
     1024 x 384) and ``<name>_cam.txt`` the 9 comma-separated entries of their
     3 x 3 intrinsics. Trained at 512 x 192; keys as :class:`KITTIRawDataset`."""
 
-    def __init__(self, data_path, split, height=192, width=512, num_scales=4, is_train=False,
-                 img_ext=".jpg", seed=0):  # fmt: skip
+    def __init__(
+        self,
+        data_path,
+        split,
+        height=192,
+        width=512,
+        num_scales=4,
+        is_train=False,
+        img_ext=".jpg",
+        seed=0,
+    ):
         super().__init__(height, width, num_scales, is_train, seed)
         self.data_path = str(data_path)
         self.entries = (

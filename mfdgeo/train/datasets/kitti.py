@@ -81,11 +81,21 @@ class KITTIRawDataset(FrameDataset):
     """
 
     def __init__(
-        self, data_path, split, height: int = 192, width: int = 640, frame_idxs=(0, -1, 1),
-        num_scales: int = 4, is_train: bool = False, img_ext: str = ".png",
-        intrinsics: str = "calibration", load_depth: bool = False,
-        load_dynamic_mask: bool = False, seed: int = 0, inconsistency_masks=None,
-    ):  # fmt: skip
+        self,
+        data_path,
+        split,
+        height: int = 192,
+        width: int = 640,
+        frame_idxs=(0, -1, 1),
+        num_scales: int = 4,
+        is_train: bool = False,
+        img_ext: str = ".png",
+        intrinsics: str = "calibration",
+        load_depth: bool = False,
+        load_dynamic_mask: bool = False,
+        seed: int = 0,
+        inconsistency_masks=None,
+    ):
         if intrinsics not in ("calibration", "manydepth"):
             raise ValueError(
                 "KITTIRawDataset: 'intrinsics' must be 'calibration' or 'manydepth', "
@@ -151,8 +161,9 @@ class KITTIRawDataset(FrameDataset):
             inputs["depth_gt"] = (depth.flip(-1) if flip else depth)[None]
         if self.inconsistency_masks is not None:
             mask = self.inconsistency_masks[(folder, side, frame)]
-            inputs["inconsistency_mask"] = resize_mask(mask.flip(-1) if flip else mask,
-                                                       self.height, self.width)  # fmt: skip
+            inputs["inconsistency_mask"] = resize_mask(
+                mask.flip(-1) if flip else mask, self.height, self.width
+            )
         if self.load_dynamic_mask:
             path = os.path.join(
                 self.data_path,
