@@ -105,6 +105,7 @@ def main() -> None:
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     sys.path.insert(0, str(ROOT))
+    from mfdgeo.train.recipes import get_recipe
     from mfdgeo.train.scenes import generate
 
     records = []
@@ -128,8 +129,11 @@ def main() -> None:
                 recipes.insert(0, "teacher")  # its teacher
             for recipe in recipes:
                 name = f"{recipe}_{width}"
-                extra = ["--mono_weights_folder", str(teacher)] if recipe == "inconsistent" else []
-                extra += ["--no_inconsistency_mask"] if recipe == "final" else []
+                spec = get_recipe(recipe)
+                extra = (
+                    ["--mono_weights_folder", str(teacher)] if spec.needs_teacher_weights else []
+                )
+                extra += ["--no_inconsistency_mask"] if spec.reads_masks else []
                 extra += args.extra.split()
                 seconds, child_out = run(
                     train_args(
@@ -146,7 +150,7 @@ def main() -> None:
                         args.num_workers,
                     )
                 )
-                if recipe == "teacher":
+                if not spec.multi_frame:  # the teacher run, for those that need one
                     teacher = tmp / name / "models" / "weights_0"
                 records.append(
                     {

@@ -19,6 +19,7 @@ def trainer_options(
     them (``extra``: more arguments). ``final`` runs without its M_i loader
     (``--no_inconsistency_mask``): :func:`synthetic_batch` brings M_i."""
     from mfdgeo.train.options import apply_recipe, build_parser
+    from mfdgeo.train.recipes import get_recipe
 
     argv = [
         "--recipe",
@@ -37,7 +38,7 @@ def trainer_options(
         ".",
         *extra,
     ]
-    if recipe == "final":
+    if get_recipe(recipe).reads_masks:  # random M_i in the batch instead of stage 3's
         argv.append("--no_inconsistency_mask")
     return apply_recipe(build_parser().parse_args(argv))
 
