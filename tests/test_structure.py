@@ -118,6 +118,20 @@ def test_the_training_library_never_imports_a_command_line():
         assert not imports_of(name) & COMMAND_LINES, name
 
 
+def test_every_command_line_runs_as_a_module():
+    """``python -m mfdgeo.train.<name>`` runs main(): each command line ends
+    with the __main__ guard (a test calling main() directly would not see it
+    missing)."""
+    for name in COMMAND_LINES - {"mfdgeo.train.console"}:
+        tree = ast.parse(MODULES[name].read_text())
+        guards = [
+            node
+            for node in tree.body
+            if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test)
+        ]
+        assert guards and "main()" in ast.unparse(guards[-1]), name
+
+
 def test_the_training_library_is_layered():
     for name in MODULES:
         if not name.startswith("mfdgeo.train.") or name in COMMAND_LINES:

@@ -170,3 +170,7 @@ def main(argv=None) -> dict:
         return run(args)
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
+
+
+if __name__ == "__main__":
+    main()
