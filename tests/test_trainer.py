@@ -19,7 +19,8 @@ import torch
 
 from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import load_manydepth
-from mfdgeo.train import checkpoint
+from mfdgeo.train import checkpoint, hooks
+from mfdgeo.train.config import parse_config
 from mfdgeo.train.data import data_motion_masks
 from mfdgeo.train.evaluate import main as evaluate_main
 from mfdgeo.train.evaluation import evaluate, load_test_set
@@ -27,6 +28,7 @@ from mfdgeo.train.logging import read_metrics
 from mfdgeo.train.make_masks import main as make_masks_main
 from mfdgeo.train.networks import build_networks, disparity_to_depth
 from mfdgeo.train.train import main
+from mfdgeo.train.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -545,3 +547,77 @@ def test_final_without_masks_for_the_split_is_one_line_before_training(tmp_path,
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no mask for 6 of 6 training frames" in err[0]
+
+
+# --- non-finite losses and updates (--non_finite) ---------------------------------
+
+
+class Corrupt(hooks.Hook):
+    """A fault: one parameter becomes NaN after step ``at`` (before the
+    checkpoint hook sees the step)."""
+
+    def __init__(self, at: int):
+        self.at = at
+
+    def after_step(self, trainer) -> None:
+        if trainer.step == self.at:
+            with torch.no_grad():
+                next(trainer.nets.pose.parameters()).view(-1)[0] = float("nan")
+
+
+def test_an_infinite_learning_rate_stops_in_one_line_and_saves_nothing(tmp_path, data, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(args(data, tmp_path, "inf", "--learning_rate", "inf", "--max_steps", "2"))
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    err = [line for line in err if not line.startswith("epoch ")]  # the progress bar's
+    assert len(err) == 1, err
+    assert err[0].startswith("python -m mfdgeo.train.train: error: step 1: parameter ")
+    assert "is not finite after the update" in err[0]
+    assert "the last good checkpoint stays (none yet)" in err[0]
+    run = tmp_path / "inf"
+    assert not (run / "models").exists() and not (run / checkpoint.RESUME).exists()
+
+
+def test_a_broken_model_is_never_checkpointed_and_the_last_good_one_stays(tmp_path, data):
+    config = parse_config(
+        args(data, tmp_path, "bad", "--checkpoint_steps", "1", "--max_steps", "3")
+    )
+    trainer = Trainer(config, hooks_=[Corrupt(at=2), *hooks.default_hooks()])
+    with pytest.raises(checkpoint.NonFiniteError) as error:
+        trainer.train()
+    message = str(error.value)
+    assert message.startswith("step 2: parameter pose.") and "is not finite" in message
+    assert "resume.pt, step 1" in message
+    run = tmp_path / "bad"
+    state = checkpoint.load_resume(run)
+    assert state["step"] == 1
+    assert all(
+        torch.isfinite(v).all() for v in state["models"]["pose"].values() if v.is_floating_point()
+    )
+    assert sorted(p.name for p in (run / "models").iterdir()) == ["weights_step_1"]
+
+
+def test_skip_undoes_a_non_finite_update_and_counts_it(tmp_path, data, monkeypatch):
+    config = parse_config(args(data, tmp_path, "skip", "--non_finite", "skip", "--max_steps", "2"))
+    trainer = Trainer(config)
+    step = trainer.optimizer_step
+    before = {}
+
+    def corrupting_step(out, teacher_trains):
+        if trainer.step == 1:  # the second update (the counter moves after it)
+            before.update({k: v.clone() for k, v in trainer.nets.pose.state_dict().items()})
+        step(out, teacher_trains)
+        if trainer.step == 1:
+            with torch.no_grad():
+                next(trainer.nets.pose.parameters()).view(-1)[0] = float("inf")
+
+    monkeypatch.setattr(trainer, "optimizer_step", corrupting_step)
+    last = trainer.train()
+    assert trainer.skipped_steps == 1 and last["skipped_steps"] == 1
+    assert trainer.first_non_finite() is None
+    after = trainer.nets.pose.state_dict()
+    assert all(torch.equal(after[k], v) for k, v in before.items())  # the update undone
+    lines = read_metrics(tmp_path / "skip" / "metrics.jsonl")
+    assert [line.get("skipped_steps") for line in lines if "loss" in line] == [0, 1]
+    assert checkpoint.load_resume(tmp_path / "skip")["skipped_steps"] == 1

@@ -42,6 +42,11 @@ RESUME, PREVIOUS_RESUME = "resume.pt", "resume.prev.pt"
 EPOCH_PREFIX, STEP_PREFIX = "weights_", "weights_step_"
 
 
+class NonFiniteError(FloatingPointError):
+    """A non-finite loss, parameter, optimiser state or validation metric:
+    the run stops (--non_finite stop) and its last good checkpoint stays."""
+
+
 def epoch_weights_name(epoch: int) -> str:
     return f"{EPOCH_PREFIX}{epoch}"
 

@@ -94,6 +94,7 @@ class TrainConfig:
     precision: str
     channels_last: bool
     adam: str
+    non_finite: str  # "stop" or "skip"
 
     @classmethod
     def from_options(cls, opt) -> TrainConfig:

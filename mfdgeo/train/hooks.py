@@ -16,6 +16,7 @@ every --save_frequency epochs) lives in its hook.
 
 from __future__ import annotations
 
+import math
 import signal
 import sys
 
@@ -50,6 +51,10 @@ class ValidationHook(Hook):
 
     def _validate(self, trainer) -> None:
         metrics = trainer.validate()
+        broken = {k: v for k, v in metrics.items() if not math.isfinite(v)}
+        if broken:
+            name, value = next(iter(broken.items()))
+            raise checkpoint.NonFiniteError(f"step {trainer.step}: validation's {name} is {value}")
         if metrics:
             trainer.logger.log_scalars(trainer.step, metrics, epoch=trainer.epoch)
 

@@ -258,6 +258,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="Adam's implementation: one fused kernel (default), foreach, or torch's per-tensor "
         "loop (ManyDepth's); the same update up to float rounding",
     )
+    add(
+        "--non_finite",
+        choices=["stop", "skip"],
+        default="stop",
+        help="a non-finite loss or update: stop with one line naming the step and the first "
+        "non-finite tensor, the last good checkpoint kept (default), or skip the step (its "
+        "update undone) and go on, the skips counted in the log",
+    )
     return p
 
 

@@ -13,6 +13,7 @@ recipe's loss (``mfdgeo.train.objectives``).
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import math
@@ -34,6 +35,7 @@ from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import use_bfloat16
 
 from . import checkpoint, hooks
+from .checkpoint import NonFiniteError
 from .config import TrainConfig
 from .data import build_dataset, data_motion_masks, find_split_folder
 from .datasets import read_split
@@ -179,6 +181,7 @@ class Trainer:
         self.preview = None
         self._saved_at = None
         self.last = {}  # the last step's terms
+        self.skipped_steps = 0  # --non_finite skip: steps whose update was undone
         self.batches_per_epoch = 0
         self._bar = None
 
@@ -425,12 +428,113 @@ class Trainer:
             self.depth_range.update(out.teacher_depths[0])
 
     def train_step(self, batch: dict) -> dict:
+        """One update, unless the loss or the update is not finite: then the
+        run stops (NonFiniteError) before anything is saved, or, with
+        --non_finite skip, the step leaves the networks, the optimiser and the
+        depth range as they were and is counted in ``skipped_steps``."""
         result = self.compute_loss(batch)
+        loss = float(result.loss.detach())
+        terms = {"loss": loss, **{k: float(v) for k, v in result.terms.items()}}
+        if not self._all_ranks(math.isfinite(loss)):
+            return self._non_finite(f"the loss is {loss}", terms)
+        snapshot = self._snapshot() if self.opt.non_finite == "skip" else None
         self.backward(result.loss)
         self.optimizer_step(result.outputs, result.teacher_trains)
+        if not self._all_ranks(self._finite()):
+            bad = self.first_non_finite()
+            if snapshot is not None:
+                self._restore(snapshot)
+            return self._non_finite(f"{bad} is not finite after the update", terms)
         self.preview = (result.outputs, result.masks)
-        terms = {k: float(v) for k, v in result.terms.items()}
-        return {"loss": float(result.loss.detach()), **terms}
+        if self.opt.non_finite == "skip":
+            terms["skipped_steps"] = self.skipped_steps
+        return terms
+
+    # --- non-finite values --------------------------------------------------------
+
+    def _all_ranks(self, ok: bool) -> bool:
+        """``ok`` on every rank (one rank's NaN must not leave the others
+        waiting in the gradients' all-reduce)."""
+        if self.world == 1:
+            return ok
+        flag = torch.tensor([1.0 if ok else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MIN)
+        return bool(flag.item())
+
+    def _state_tensors(self) -> list:
+        tensors = [t for net in self.nets.modules().values() for t in net.state_dict().values()]
+        tensors += [v for state in self.optimizer.state.values() for v in state.values()]
+        return [t for t in tensors if torch.is_tensor(t) and t.is_floating_point() and t.numel()]
+
+    def _finite(self) -> bool:
+        """Every parameter, buffer and optimiser state finite: one max-abs norm
+        per tensor (NaN and inf survive it), one synchronisation."""
+        tensors = self._state_tensors()
+        if not tensors:
+            return True
+        norms = torch._foreach_norm(tensors, float("inf"))
+        bounds = (self.depth_range.min_depth_bin, self.depth_range.max_depth_bin)
+        return bool(torch.stack(norms).isfinite().all()) and all(map(math.isfinite, bounds))
+
+    def first_non_finite(self) -> str | None:
+        """The first parameter, buffer, optimiser state or depth-range bound
+        that is not finite, by name; None when all are."""
+        names = {}
+        for net_name, net in self.nets.modules().items():
+            for name, tensor in [*net.named_parameters(), *net.named_buffers()]:
+                names[id(tensor)] = f"{net_name}.{name}"
+                if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                    return f"parameter {net_name}.{name}"
+        for param, state in self.optimizer.state.items():
+            for key, value in state.items():
+                if torch.is_tensor(value) and value.is_floating_point():
+                    if not bool(torch.isfinite(value).all()):
+                        return f"Adam's {key} of {names.get(id(param), 'a parameter')}"
+        bounds = (self.depth_range.min_depth_bin, self.depth_range.max_depth_bin)
+        if not all(math.isfinite(b) for b in bounds):
+            return f"the depth range {bounds}"
+        return None
+
+    def require_finite(self) -> None:
+        """NonFiniteError naming the step and the first non-finite tensor: a
+        save never writes a broken model over a good one."""
+        bad = self.first_non_finite()
+        if bad is not None:
+            raise NonFiniteError(
+                f"step {self.step}: {bad} is not finite; nothing saved, the last good "
+                f"checkpoint stays ({self._last_good()})"
+            )
+
+    def _last_good(self) -> str:
+        if self._saved_at is None:
+            return "none yet"
+        epoch, step = self._saved_at
+        return f"{self.run_dir / checkpoint.RESUME}, step {step}"
+
+    def _non_finite(self, what: str, terms: dict) -> dict:
+        if self.opt.non_finite != "skip":
+            raise NonFiniteError(
+                f"step {self.step + 1}: {what}; nothing saved, the last good checkpoint "
+                f"stays ({self._last_good()}); --non_finite skip goes on without the step"
+            )
+        self.skipped_steps += 1
+        self.optimizer.zero_grad(set_to_none=True)
+        return {**terms, "skipped_steps": self.skipped_steps}
+
+    def _snapshot(self) -> dict:
+        return {
+            "models": {
+                n: copy.deepcopy(net.state_dict()) for n, net in self.nets.modules().items()
+            },
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
+            "depth_range": self.depth_range.state_dict(),
+        }
+
+    def _restore(self, snapshot: dict) -> None:
+        for name, net in self.nets.modules().items():
+            net.load_state_dict(snapshot["models"][name])
+        self.optimizer.load_state_dict(snapshot["optimizer"])
+        self.depth_range.load_state_dict(snapshot["depth_range"])
 
     # --- checkpoints and resume ----------------------------------------------
 
@@ -438,6 +542,7 @@ class Trainer:
         """ManyDepth's layout under models/: ``weights_{epoch}`` at the end of
         an epoch (or at --max_steps), ``weights_step_{step}`` every
         --checkpoint_steps."""
+        self.require_finite()
         if self.rank:
             return
         self.nets.min_depth_bin = self.depth_range.min_depth_bin
@@ -461,12 +566,14 @@ class Trainer:
             "batch_in_epoch": self.batch_in_epoch,
             "depth_range": self.depth_range.state_dict(),
             "rng": checkpoint.capture_rng(self.generator, self.seed),
+            "skipped_steps": self.skipped_steps,
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
     def save_resume(self) -> None:
         # Once per position: a second save would make resume.prev.pt a copy of resume.pt.
         position = (self.epoch, self.step)
+        self.require_finite()
         if self.rank == 0 and position != self._saved_at:
             checkpoint.save_resume(self.run_dir, self.resume_state())
         self._saved_at = position
@@ -479,6 +586,7 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.epoch, self.step = state["epoch"], state["step"]
         self.batch_in_epoch = state["batch_in_epoch"]
+        self.skipped_steps = state.get("skipped_steps", 0)
         self.depth_range.load_state_dict(state["depth_range"])
         # Lines a killed run logged after its resume file are logged again now.
         metrics = self.run_dir / "metrics.jsonl"
@@ -619,8 +727,6 @@ class Trainer:
                 self.step += 1
                 self.batch_in_epoch += 1
                 rate = opt.batch_size * self.world / max(time.perf_counter() - tick, 1e-9)
-                if not math.isfinite(terms["loss"]):
-                    raise FloatingPointError(f"step {self.step}: the loss is {terms['loss']}")
                 self._bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
                 self._bar.update(1)
                 self.last = {
@@ -673,7 +779,11 @@ def run_training(config) -> dict:
     except (FileNotFoundError, ValueError) as error:
         print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-    return trainer.train()
+    try:
+        return trainer.train()
+    except NonFiniteError as error:  # a failed run: exit 1
+        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 def matching_augmentation(lookups, T, target, generator, probability: float = 0.25):
