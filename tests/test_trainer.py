@@ -572,8 +572,9 @@ def test_an_infinite_learning_rate_stops_in_one_line_and_saves_nothing(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     err = [line for line in err if not line.startswith("epoch ")]  # the progress bar's
     assert len(err) == 1, err
-    assert err[0].startswith("python -m mfdgeo.train.train: error: step 1: parameter ")
-    assert "is not finite after the update" in err[0]
+    # Step 1's update breaks the networks; step 2 finds it before its own update.
+    assert err[0].startswith("python -m mfdgeo.train.train: error: step 2: parameter ")
+    assert "is not finite; nothing saved" in err[0]
     assert "the last good checkpoint stays (none yet)" in err[0]
     run = tmp_path / "inf"
     assert not (run / "models").exists() and not (run / checkpoint.RESUME).exists()

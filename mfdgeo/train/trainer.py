@@ -432,7 +432,14 @@ class Trainer:
         run stops (NonFiniteError) before anything is saved, or, with
         --non_finite skip, the step leaves the networks, the optimiser and the
         depth range as they were and is counted in ``skipped_steps``."""
-        result = self.compute_loss(batch)
+        try:
+            result = self.compute_loss(batch)
+        except ValueError:
+            # A non-finite pose reaches the ops' input checks first.
+            bad = self.first_non_finite()
+            if bad is None:
+                raise
+            return self._non_finite(f"{bad} is not finite", {"loss": float("nan")})
         loss = float(result.loss.detach())
         terms = {"loss": loss, **{k: float(v) for k, v in result.terms.items()}}
         if not self._all_ranks(math.isfinite(loss)):
@@ -440,10 +447,12 @@ class Trainer:
         snapshot = self._snapshot() if self.opt.non_finite == "skip" else None
         self.backward(result.loss)
         self.optimizer_step(result.outputs, result.teacher_trains)
-        if not self._all_ranks(self._finite()):
+        # Checked after every update only when it can be undone (0.45 s a step
+        # for the final recipe's 38 M parameters at 192 x 64, 1 thread); without
+        # --non_finite skip, the next step's loss and inputs and every save catch it.
+        if snapshot is not None and not self._all_ranks(self._finite()):
             bad = self.first_non_finite()
-            if snapshot is not None:
-                self._restore(snapshot)
+            self._restore(snapshot)
             return self._non_finite(f"{bad} is not finite after the update", terms)
         self.preview = (result.outputs, result.masks)
         if self.opt.non_finite == "skip":
