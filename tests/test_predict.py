@@ -208,14 +208,42 @@ def test_synthetic_frames_written_beside_the_target(folders, loaded, tmp_path, c
     assert teacher.shape == (64, 128) and np.all(np.isfinite(teacher)) and teacher.min() > 0
 
 
+@pytest.fixture(scope="module")
+def odd_weights(folders, module_tmp):
+    """Weights folders whose opt.json does not fit them: the project folder's
+    weights (linked, 160 MB) read as this project's format, which they are
+    not, and an opt.json another program could have written."""
+    root = module_tmp("odd_weights")
+    made = {}
+    for name, opt in (
+        (
+            "misfit",
+            {**json.loads((folders["project"] / "opt.json").read_text()), "format": "mfdgeo"},
+        ),
+        ("foreign", [1, 2, 3]),
+    ):
+        made[name] = root / name
+        made[name].mkdir()
+        for weights in folders["project"].glob("*.pth"):
+            (made[name] / weights.name).symlink_to(weights)
+        (made[name] / "opt.json").write_text(json.dumps(opt))
+    return made
+
+
 @pytest.fixture
-def bad_inputs(tmp_path, motorcycle, folders):
+def bad_inputs(tmp_path, motorcycle, folders, odd_weights):
     def write(name, content):
         path = tmp_path / name
         path.write_text(content)
         return path
 
+    blocked = tmp_path / "blocked"
+    (blocked / "left_depth_multi.npy").mkdir(parents=True)  # where the depth goes
     return {
+        **odd_weights,
+        "blocked": blocked,
+        "K_nan": write("Knan.json", "[[null, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]"),
+        "K_negative": write("Kneg.json", json.dumps([[-0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]])),
         "target": motorcycle["target"],
         "source": motorcycle["source"],
         "K": motorcycle["K"],
@@ -239,7 +267,24 @@ CASES = {  # the argument changed and its value, then what the message must name
     "intrinsics 2x3": ([INTRINSICS, "{K_2x3}"], INTRINSICS, "3x3", "{K_2x3}"),
     "intrinsics not JSON": ([INTRINSICS, "{K_text}"], INTRINSICS, "{K_text}"),
     "intrinsics in pixels": ([INTRINSICS, "{K_pixels}"], INTRINSICS, "pixels", "{K_pixels}"),
+    # The matrix as a list, on one line (numpy's repr takes three).
+    "intrinsics not finite": (
+        [INTRINSICS, "{K_nan}"],
+        INTRINSICS,
+        "{K_nan}",
+        "[[nan, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]]",
+    ),
+    "intrinsics with fx < 0": (
+        [INTRINSICS, "{K_negative}"],
+        INTRINSICS,
+        "[[-0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]]",
+    ),
     "model folder missing": ([MODEL, "{missing}"], MODEL, "{missing}"),
+    # torch's report of the mismatch, a line for each kind of key, joined.
+    "weights unlike their opt.json": ([MODEL, "{misfit}"], MODEL, "{misfit}", "Missing key(s)"),
+    "opt.json of another program": ([MODEL, "{foreign}"], MODEL, "{foreign}", "opt.json"),
+    "output folder is a file": (["--output_dir", "{target}"], "--output_dir", "{target}"),
+    "output file is a folder": (["--output_dir", "{blocked}"], "--output_dir", "{blocked}"),
     "multi without source": ([SOURCE, None], SOURCE, "--mode multi"),
     "multi without intrinsics": ([INTRINSICS, None], INTRINSICS, "--mode multi"),
 }

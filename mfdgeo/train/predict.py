@@ -72,6 +72,12 @@ def build_parser() -> OneLineParser:
     return parser
 
 
+def joined_lines(error: Exception) -> str:
+    """An error's message on one line: torch's load_state_dict report, for
+    one, puts each mismatch on a line of its own."""
+    return " ".join(line.strip() for line in str(error).splitlines() if line.strip())
+
+
 def problems(args) -> list[str]:
     """What is wrong with the flags before any file is read, each a line
     naming the flag or file."""
@@ -98,7 +104,7 @@ def main(argv=None) -> dict:
         try:
             return reader(path)
         except ValueError as error:
-            parser.error(f"--{option}: {error}")
+            parser.error(f"--{option}: {joined_lines(error)}")
 
     target = read("target_image_path", open_image, args.target_image_path)
     source = None
@@ -121,7 +127,12 @@ def main(argv=None) -> dict:
     try:
         nets = load_networks(args.model_path, resolve_device(args.device))
     except (FileNotFoundError, ValueError) as error:
-        parser.error(f"--model_path: {error}")
+        parser.error(f"--model_path: {joined_lines(error)}")
+    except (AttributeError, KeyError, TypeError) as error:  # an opt.json another program wrote
+        parser.error(
+            f"--model_path: cannot build the networks that '{args.model_path}' describes "
+            f"(is its opt.json this project's?): {type(error).__name__}: {joined_lines(error)}"
+        )
     if args.mode in ("multi", "mono") and (nets.depth is None or nets.pose is None):
         parser.error(
             f"--model_path: '{args.model_path}' has no multi-frame network for --mode "
@@ -131,7 +142,10 @@ def main(argv=None) -> dict:
         parser.error(f"--model_path: '{args.model_path}' has no teacher for --mode teacher")
 
     depth = predict_frames(nets, target, source, K, PREDICT_MODES[args.mode])
-    paths = write_depth(depth, output_dir, Path(args.target_image_path).stem, args.mode)
+    try:
+        paths = write_depth(depth, output_dir, Path(args.target_image_path).stem, args.mode)
+    except OSError as error:
+        parser.error(f"--output_dir: cannot write into '{output_dir}': {joined_lines(error)}")
     for path in paths.values():
         print(path)
     return paths

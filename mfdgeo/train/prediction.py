@@ -82,12 +82,16 @@ def read_intrinsics(path) -> np.ndarray:
         K = np.array(json.loads(path.read_text(encoding="utf-8")), dtype=np.float64)
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ValueError(f"'{path}' is not JSON: {error}") from error
+    except OSError as error:  # e.g. no permission to read it
+        raise ValueError(f"cannot read '{path}': {error}") from error
     except (TypeError, ValueError) as error:
         raise ValueError(f"'{path}' must hold a 3x3 list of lists of numbers") from error
     if K.shape != (3, 3):
         raise ValueError(f"'{path}' must hold a 3x3 list of lists, got shape {list(K.shape)}")
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"'{path}': fx and fy must be positive and every entry finite, got {K}")
+        raise ValueError(  # a list's repr: numpy prints a matrix over three lines
+            f"'{path}': fx and fy must be positive and every entry finite, got {K.tolist()}"
+        )
     if not np.allclose(K[2], (0.0, 0.0, 1.0)):
         raise ValueError(f"'{path}': the last row must be [0, 0, 1], got {K[2].tolist()}")
     if abs(K[0, 2]) > 2 or abs(K[1, 2]) > 2:

@@ -72,6 +72,21 @@ KINDS = ("same_direction", "oncoming", "crossing", "parked")
 LANE = 3.4  # metres between lane centres (traffic layout)
 # Relative speed histogram edges, metres per frame.
 SPEED_EDGES = tuple(round(0.25 * i, 2) for i in range(13))
+# The least value of each integer argument of generate.
+MINIMUMS = {
+    "sequences": 1,  # a drive for the train split
+    "frames": 3,  # a split line is a frame with a neighbour on either side
+    "width": 1,
+    "height": 1,
+    "static": 0,
+    "moving": 0,
+    "seed": 0,  # numpy's seed sequences take no negative numbers
+    "workers": 1,
+}
+# A 32-bit seed: the drives' and surfaces' seeds (seed x 100 000 + a few hundred) stay
+# far below 2**64, the most torch takes.
+MAX_SEED = 2**32 - 1
+MAX_CARS = 255  # per drive: the instance masks are 8-bit, 0 for no car
 
 
 @dataclass
@@ -447,10 +462,6 @@ def render_sequence(job: dict) -> int:
     scene = Scene(
         rng, frames, job["static"], job["moving"], job["seed"] * 100 + job["index"], job["layout"]
     )
-    if len(scene.boxes) > 255:
-        raise ValueError(
-            f"at most 255 cars per drive (8-bit instance masks), got {len(scene.boxes)}"
-        )
     with open(os.path.join(root, "poses.txt"), "w") as handle:
         for pose in scene.poses:
             handle.write(" ".join(f"{x:.9e}" for x in pose[:3].reshape(-1)) + "\n")
@@ -527,6 +538,54 @@ def motion_statistics(drive_roots) -> dict:
     }
 
 
+def argument_problems(
+    *,
+    sequences,
+    frames,
+    width,
+    height,
+    static,
+    moving,
+    seed,
+    workers,
+    layout,
+    spell=lambda name: f"argument '{name}'",
+) -> list[str]:
+    """What is wrong with :func:`generate`'s arguments (``moving`` None: the
+    layout's), each a line naming the argument as ``spell(name)`` writes it:
+    generate's "argument 'frames'", the command line's "--frames". Checked
+    before anything is written."""
+    if layout not in LAYOUTS:  # it decides the default of moving
+        return [f"{spell('layout')} must be one of {LAYOUTS}, got {layout!r}"]
+    moving = DEFAULT_MOVING[layout] if moving is None else moving
+    values = {
+        "sequences": sequences,
+        "frames": frames,
+        "width": width,
+        "height": height,
+        "static": static,
+        "moving": moving,
+        "seed": seed,
+        "workers": workers,
+    }
+    found = []
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            found.append(f"{spell(name)} must be an integer, got {value!r}")
+        elif value < MINIMUMS[name]:
+            found.append(f"{spell(name)} must be >= {MINIMUMS[name]}, got {value}")
+    if found:  # the sums and bounds below need valid integers
+        return found
+    if seed > MAX_SEED:
+        found.append(f"{spell('seed')} must be <= {MAX_SEED}, got {seed}")
+    if static + moving > MAX_CARS:
+        found.append(
+            f"{spell('static')} + {spell('moving')} must be <= {MAX_CARS} (8-bit instance "
+            f"masks), got {static} + {moving}"
+        )
+    return found
+
+
 def generate(
     out: str,
     sequences: int = 3,
@@ -544,9 +603,22 @@ def generate(
     """Writes the dataset with ``workers`` processes (one thread each; a
     drive per task); ``moving`` defaults to the layout's (DEFAULT_MOVING).
     Returns {"frames": n, "seconds": t, "split_dir": path, "motion":
-    :func:`motion_statistics`} (also written to ``out/motion.json``)."""
-    if layout not in LAYOUTS:
-        raise ValueError(f"generate: 'layout' must be one of {LAYOUTS}, got {layout!r}")
+    :func:`motion_statistics`} (also written to ``out/motion.json``). A bad
+    argument raises ValueError naming it (:func:`argument_problems`) before
+    anything is written."""
+    found = argument_problems(
+        sequences=sequences,
+        frames=frames,
+        width=width,
+        height=height,
+        static=static,
+        moving=moving,
+        seed=seed,
+        workers=workers,
+        layout=layout,
+    )
+    if found:
+        raise ValueError(f"generate: {found[0]}")
     moving = DEFAULT_MOVING[layout] if moving is None else moving
     K = intrinsics(width, height)
     date_dir = os.path.join(out, date)

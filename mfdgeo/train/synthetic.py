@@ -5,10 +5,10 @@ KITTI raw layout. The scenes, the layouts and the output:
 
 from __future__ import annotations
 
-import argparse
 import os
 
-from .scenes import DEFAULT_MOVING, LAYOUTS, generate
+from .options import OneLineParser
+from .scenes import DEFAULT_MOVING, LAYOUTS, argument_problems, generate
 
 DESCRIPTION = (
     "Synthetic dynamic driving sequences with exact ground truth, in the KITTI raw layout "
@@ -16,13 +16,26 @@ DESCRIPTION = (
 )
 
 
+def problems(args) -> list[str]:
+    """What is wrong with the flags, each a line naming one; nothing is
+    written before they are checked."""
+    found = []
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        found.append(f"--out: '{args.out}' is a file, not a folder")
+    values = {name: value for name, value in vars(args).items() if name != "out"}
+    return found + argument_problems(**values, spell=lambda name: f"--{name}")
+
+
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(
-        prog="python -m mfdgeo.train.synthetic", description=DESCRIPTION
-    )
+    parser = OneLineParser(prog="python -m mfdgeo.train.synthetic", description=DESCRIPTION)
     parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
     parser.add_argument("--sequences", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=40, help="frames per sequence")
+    parser.add_argument(
+        "--frames",
+        type=int,
+        default=40,
+        help="frames per sequence (>= 3: a split line has a neighbour on either side)",
+    )
     parser.add_argument("--width", type=int, default=416)
     parser.add_argument("--height", type=int, default=128)
     parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
@@ -42,7 +55,7 @@ def main(argv=None) -> None:
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
-    args = parser.parse_args(argv)
+    args = parser.parse_checked(argv, problems)
     result = generate(
         args.out,
         args.sequences,
