@@ -82,6 +82,25 @@ def resize_depth(pred_depth, height: int, width: int) -> np.ndarray:
     return (1.0 / disp[0, 0]).numpy()
 
 
+def evaluated_pixels(
+    gt_depth, *, min_depth: float = 1e-3, max_depth: float = 80.0, crop: str | None = "eigen"
+) -> np.ndarray:
+    """[H, W] bool: the pixels of ground truth [H, W] that the protocol scores
+    (depth in (min_depth, max_depth), inside the crop; NaN is never scored)."""
+    gt = np.asarray(gt_depth)
+    H, W = gt.shape
+    mask = (gt > min_depth) & (gt < max_depth)
+    if crop == "eigen":
+        mask &= eigen_crop_mask(H, W)
+    elif crop == "cityscapes":
+        mask &= cityscapes_crop_mask(H, W)
+    elif crop is not None:
+        raise ValueError(
+            f"evaluate_depth: argument 'crop' must be 'eigen', 'cityscapes' or None, got {crop!r}"
+        )
+    return mask
+
+
 def evaluate_depth(
     gt_depth,
     pred_depth,
@@ -116,15 +135,7 @@ def evaluate_depth(
     pred = resize_depth(
         pred_depth.detach().cpu() if isinstance(pred_depth, torch.Tensor) else pred_depth, H, W
     )
-    mask = (gt > min_depth) & (gt < max_depth)
-    if crop == "eigen":
-        mask &= eigen_crop_mask(H, W)
-    elif crop == "cityscapes":
-        mask &= cityscapes_crop_mask(H, W)
-    elif crop is not None:
-        raise ValueError(
-            f"evaluate_depth: argument 'crop' must be 'eigen', 'cityscapes' or None, got {crop!r}"
-        )
+    mask = evaluated_pixels(gt, min_depth=min_depth, max_depth=max_depth, crop=crop)
     if region_mask is not None:
         mask &= np.asarray(region_mask, dtype=bool)
     if not mask.any():
@@ -156,7 +167,8 @@ def evaluate_dataset(
 ) -> dict:
     """Mean metrics over images (each weighs the same, as ManyDepth), each
     image by :func:`evaluate_depth`: the seven metric names, ``images`` (with
-    a pixel to evaluate), ``skipped`` (without one), ``ratio_median``,
+    a pixel to evaluate), ``skipped`` (without one) and ``skipped_indices``
+    (theirs, in order), ``ratio_median``,
     ``ratio_std`` (of ratios / median) and, with
     ``dynamic_masks`` ([H, W] bool per image), the same metrics and
     ``images`` for its regions:
@@ -180,6 +192,7 @@ def evaluate_dataset(
         )
     regions = REGIONS if dynamic_masks is not None else ("",)
     found = {prefix: ([], []) for prefix in regions}
+    skipped = []
     for i in range(len(gt_depths)):
         gt, mask = gt_depths[i], None
         if dynamic_masks is not None:
@@ -207,6 +220,8 @@ def evaluate_dataset(
             )
             if prefix == "":
                 image_ratio = ratio
+                if errors is None:
+                    skipped.append(i)
             if errors is not None:
                 found[prefix][0].append(errors)
                 found[prefix][1].append(ratio)
@@ -218,7 +233,8 @@ def evaluate_dataset(
             results[prefix + name] = float(np.mean([e[name] for e in errors])) if errors else None
         results[prefix + "images"] = len(errors)
         if prefix == "":
-            results["skipped"] = len(gt_depths) - len(errors)
+            results["skipped"] = len(skipped)
+            results["skipped_indices"] = skipped
             results["ratio_median"] = float(np.median(ratios))
             results["ratio_std"] = float(np.std(np.asarray(ratios) / np.median(ratios)))
     return results

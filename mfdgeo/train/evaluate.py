@@ -27,9 +27,12 @@ as a black frame, as ManyDepth loads it, and counted. Region metrics come
 from ``--dynamic_masks`` or, for KITTI-layout data, the data's own
 ``dynamic_mask/image_0X`` masks: ``dynamic_`` / ``static_`` with the whole
 image's median scale, ``dynamic_region_scaled_`` / ``static_region_scaled_``
-with each region's own (see :func:`mfdgeo.metrics.evaluate_dataset`). Errors
-are one line: bad flags and missing inputs exit with code 2, a file that cannot
-be read during evaluation with code 1.
+with each region's own (see :func:`mfdgeo.metrics.evaluate_dataset`). A test
+image without a valid ground-truth pixel is left out of the means and said
+so (``skipped``, ``skipped_indices`` in the JSON), or with ``--strict_gt``
+is an error before predicting. Errors are one line: bad flags and missing
+or unusable inputs exit with code 2, a file that cannot be read during
+evaluation with code 1.
 """
 
 from __future__ import annotations
@@ -87,6 +90,12 @@ def build_parser() -> OneLineParser:
     )
     add("--json", default=None, help="write the metrics to this file as a flat JSON object")
     add("--png", action="store_true", help="the KITTI images are .png (else .jpg)")
+    add(
+        "--strict_gt",
+        action="store_true",
+        help="a test image without a valid ground-truth pixel (empty, all NaN or out of "
+        "range in the crop) is an error (exit 2) instead of being left out of the means",
+    )
     add("--batch_size", type=int, default=4)
     add("--num_workers", type=int, default=2)
     add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")
@@ -154,6 +163,7 @@ def run(args) -> dict:
         num_workers=args.num_workers,
         device=resolve_device(args.device),
         save_pred_disps=args.save_pred_disps,
+        strict_gt=args.strict_gt,
     )
     results["mode"] = "mono" if args.eval_teacher else "multi"
     print(evaluation.report(results, median_scaling))
@@ -168,6 +178,8 @@ def main(argv=None) -> dict:
     args = parser.parse_checked(argv, problems)
     try:
         return run(args)
+    except evaluation.MissingGroundTruthError as error:
+        parser.exit(2, f"{PROG}: error: {one_line(error)}\n")
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
 

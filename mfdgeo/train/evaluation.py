@@ -20,14 +20,14 @@ Ground truth and protocol per split:
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
+from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluated_pixels
 
 from .checkpoint import load_networks
 from .data import (
@@ -53,13 +53,20 @@ class EvalSet:
     """A test split ready to evaluate: ``dataset`` items hold ManyDepth's keys
     ("color", i, 0) [3, h, w], ("K", 0) [4, 4] and ("missing", i);
     ``gt_depths[i]`` [H, W] metres (0 where none); ``dynamic_masks[i]``
-    [H, W] bool or None; ``crop`` as :func:`mfdgeo.metrics.evaluate_depth`."""
+    [H, W] bool or None; ``crop`` as :func:`mfdgeo.metrics.evaluate_depth`;
+    ``gt_file(i)`` names where ``gt_depths[i]`` comes from, for messages."""
 
     name: str
     dataset: torch.utils.data.Dataset
     gt_depths: Sequence
     dynamic_masks: Sequence | None
     crop: str | None
+    gt_file: Callable[[int], str] = "ground truth {}".format
+
+
+class MissingGroundTruthError(ValueError):
+    """Test images without a ground-truth pixel to evaluate, where they must
+    not be left out (``--strict_gt``): bad input, exit code 2."""
 
 
 def find_split_folder(data_path, split: str) -> Path:
@@ -109,7 +116,8 @@ def _cityscapes(data_path, folder: Path, height: int, width: int, frames):
         raise FileNotFoundError(
             f"missing Cityscapes ground truth folder {candidates[0]} (or {candidates[1]})"
         )
-    return dataset, Lazy(len(dataset), functools.partial(load_cityscapes_gt, gt_dir))
+    gts = Lazy(len(dataset), functools.partial(load_cityscapes_gt, gt_dir))
+    return dataset, gts, lambda i: str(gt_dir / f"{i:03d}_depth.npy")
 
 
 def _kitti(data_path, split: str, folder: Path, height: int, width: int, frames, png: bool):
@@ -120,12 +128,13 @@ def _kitti(data_path, split: str, folder: Path, height: int, width: int, frames,
     )
     check_images(data_path, dataset.entries, dataset.img_ext, lines)
     if split != "synthetic":
-        return dataset, _read_gt_npz(folder / "gt_depths.npz", len(dataset))
+        npz = folder / "gt_depths.npz"
+        return dataset, _read_gt_npz(npz, len(dataset)), lambda i: f"{npz}, map {i}"
     paths = [kitti_file(data_path, "proj_depth/groundtruth", e) for e in dataset.entries]
     missing = [p for p in paths if not Path(p).is_file()]
     if missing:
         raise FileNotFoundError(f"missing dense ground truth {missing[0]}")
-    return dataset, Lazy(len(paths), lambda i: load_dense_depth(paths[i]))
+    return dataset, Lazy(len(paths), lambda i: load_dense_depth(paths[i])), paths.__getitem__
 
 
 def load_test_set(
@@ -148,16 +157,36 @@ def load_test_set(
         raise ValueError(f"--eval_split must be one of {', '.join(SPLITS)}, got {split!r}")
     folder = find_split_folder(data_path, split)
     if split == "cityscapes":
-        dataset, gts = _cityscapes(data_path, folder, height, width, frames)
+        dataset, gts, gt_file = _cityscapes(data_path, folder, height, width, frames)
     else:
-        dataset, gts = _kitti(data_path, split, folder, height, width, frames, png)
+        dataset, gts, gt_file = _kitti(data_path, split, folder, height, width, frames, png)
     if dynamic_masks is not None:
         if not Path(dynamic_masks).is_dir():
             raise FileNotFoundError(f"--dynamic_masks: no such folder {dynamic_masks}")
         masks = Lazy(len(gts), lambda i: load_dynamic_mask(dynamic_masks, i, gts[i].shape))
     else:
         masks = None if split == "cityscapes" else data_motion_masks(data_path, dataset.entries)
-    return EvalSet(split, dataset, gts, masks, CROPS[split])
+    return EvalSet(split, dataset, gts, masks, CROPS[split], gt_file)
+
+
+def images_without_ground_truth(test_set: EvalSet) -> list[int]:
+    """The indices of the test images with no ground-truth pixel the
+    protocol scores (all NaN, zero or out of range inside the crop), which
+    :func:`mfdgeo.metrics.evaluate_dataset` leaves out."""
+    gts, crop = test_set.gt_depths, test_set.crop
+    return [
+        i
+        for i in range(len(gts))
+        if not evaluated_pixels(gts[i], min_depth=MIN_DEPTH, max_depth=MAX_DEPTH, crop=crop).any()
+    ]
+
+
+def describe_skipped(test_set: EvalSet, skipped: Sequence[int]) -> str:
+    """One line: how many test images have no ground-truth pixel, and the first."""
+    return (
+        f"{len(skipped)} of {len(test_set.gt_depths)} test images have no valid ground-truth "
+        f"pixel (the first: index {skipped[0]}, {test_set.gt_file(skipped[0])})"
+    )
 
 
 @torch.no_grad()
@@ -226,15 +255,24 @@ def evaluate(
         device=device,
         progress=progress,
     )
-    results = evaluate_dataset(
+    results = score(test_set, depths, median_scaling, scale_factor)
+    return {**results, "mode": mode, "missing_source_frames": incomplete}
+
+
+def score(test_set: EvalSet, depths, median_scaling: bool, scale_factor: float) -> dict:
+    """:func:`mfdgeo.metrics.evaluate_dataset` of ``depths`` by the split's
+    protocol; images without a ground-truth pixel are left out and listed
+    (``skipped``, ``skipped_indices``)."""
+    return evaluate_dataset(
         test_set.gt_depths,
         depths,
         test_set.dynamic_masks,
         crop=test_set.crop,
+        min_depth=MIN_DEPTH,
+        max_depth=MAX_DEPTH,
         median_scaling=median_scaling,
         fixed_scale=scale_factor,
     )
-    return {**results, "mode": mode, "missing_source_frames": incomplete}
 
 
 def disparity_file_tag(mode: str, source_offset: int = -1) -> str:
@@ -287,6 +325,7 @@ def evaluate_folder(
     num_workers: int = 0,
     device="cpu",
     save_pred_disps: bool = False,
+    strict_gt: bool = False,
     progress: bool = True,
     log=print,
 ) -> dict:
@@ -294,7 +333,9 @@ def evaluate_folder(
     written through ``log``: loads the weights folder (this project's or
     ManyDepth's) at its resolution, predicts the test split in ``mode``,
     saves the disparities (1 / depth, [N, h, w]) in the folder when
-    ``save_pred_disps``, and returns :func:`evaluate`'s flat dict."""
+    ``save_pred_disps``, and returns :func:`evaluate`'s flat dict. Test
+    images without a ground-truth pixel are left out and said so, or with
+    ``strict_gt`` raise :class:`MissingGroundTruthError` before predicting."""
     folder = Path(folder)
     log(f"-> Loading weights from {folder}")
     nets = load_networks(folder, device)
@@ -312,6 +353,10 @@ def evaluate_folder(
         png,
         dynamic_masks,
     )
+    if strict_gt:
+        skipped = images_without_ground_truth(test_set)
+        if skipped:
+            raise MissingGroundTruthError(f"--strict_gt: {describe_skipped(test_set, skipped)}")
     log(
         f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
         f"images) at {nets.height}x{nets.width}"
@@ -339,14 +384,12 @@ def evaluate_folder(
         path = folder / f"{disparity_file_tag(mode, source_offset)}_{split}_split.npy"
         log(f"-> Saving predicted disparities to {path}")
         np.save(path, 1.0 / depths)
-    results = evaluate_dataset(
-        test_set.gt_depths,
-        depths,
-        test_set.dynamic_masks,
-        crop=test_set.crop,
-        median_scaling=median_scaling,
-        fixed_scale=scale_factor,
-    )
+    results = score(test_set, depths, median_scaling, scale_factor)
+    if results["skipped"]:
+        log(
+            f"   {describe_skipped(test_set, results['skipped_indices'])}: left out, the "
+            f"metrics are over {results['images']} images"
+        )
     return {**results, "mode": mode, "missing_source_frames": incomplete}
 
 
