@@ -257,7 +257,8 @@ COST_VOLUME_BAD = [
     ({"K": torch.randn(B_, 3, 4)}, "K", "[2, 3, 3] or [2, 4, 4]", "[2, 3, 4]"),
     ({"K": torch.eye(3).expand(B_ + 1, 3, 3)}, "K", "[2, 3, 3]", "[3, 3, 3]"),
     ({"K": [[5.0, 0, 4], [0, 5, 3], [0, 0, 1]]}, "K", "torch.Tensor", "list"),
-    ({"K": torch.zeros(3, 3)}, "K", "singular", ""),
+    # Singular with focal lengths that pass the focal-length check (a zero K fails that first).
+    ({"K": torch.tensor([[5.0, 5, 4], [5, 5, 3], [0, 0, 1]])}, "K", "singular", ""),
     (
         {"K_source": torch.eye(3).expand(B_, S_ + 1, 3, 3)},
         "K_source",
@@ -417,7 +418,8 @@ WARP_BAD = [
     ({"depth": torch.rand(2, 1, 6, 9)}, "depth", "[2, 1, 6, 8]", "[2, 1, 6, 9]"),
     ({"depth": torch.rand(2, 1, 6, 8, dtype=torch.float64)}, "depth", "dtype", "torch.float64"),
     ({"K": torch.randn(2, 2, 3)}, "K", "[2, 3, 3] or [2, 4, 4]", "[2, 2, 3]"),
-    ({"K": torch.zeros(3, 3)}, "K", "singular", ""),
+    # Singular with focal lengths that pass the focal-length check (a zero K fails that first).
+    ({"K": torch.tensor([[5.0, 5, 4], [5, 5, 3], [0, 0, 1]])}, "K", "singular", ""),
     ({"K_source": torch.eye(3).expand(3, 3, 3)}, "K_source", "[2, 3, 3]", "[3, 3, 3]"),
     ({"T": torch.eye(4).expand(2, 1, 4, 4)}, "T", "[2, 4, 4]", "[2, 1, 4, 4]"),
     ({"T": torch.eye(4)}, "T", "[2, 4, 4]", "[4, 4]"),

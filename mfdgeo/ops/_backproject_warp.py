@@ -60,11 +60,13 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
 
     Args:
         source: [B, C, H, W] source-view image or features.
-        depth: [B, 1, H, W] depth of every target pixel (a non-finite depth
-            marks a pixel without a position: it reads nothing, is invalid
-            and passes no gradient).
-        K: [B, 3, 3] or [B, 4, 4] target intrinsics (or [3, 3] / [4, 4] shared), finite.
-        T: [B, 4, 4] target-to-source transform, finite.
+        depth: [B, 1, H, W] depth of every target pixel, in [-1e6, 1e6] (a
+            non-finite depth marks a pixel without a position: it reads
+            nothing, is invalid and passes no gradient).
+        K: [B, 3, 3] or [B, 4, 4] target intrinsics (or [3, 3] / [4, 4]
+            shared), finite, entries in [-1e6, 1e6] and focal lengths
+            K[0, 0], K[1, 1] of magnitude >= 1e-6.
+        T: [B, 4, 4] target-to-source transform, finite, entries in [-1e6, 1e6].
         K_source: source intrinsics like ``K``; default ``K``.
         padding: ``"border"`` (Monodepth2's default) or ``"zeros"``, as
             ``grid_sample``'s ``padding_mode``.

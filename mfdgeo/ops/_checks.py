@@ -20,6 +20,21 @@ KERNEL_DTYPES = (torch.float32, torch.float64)
 # The kernels index with int64 sums of sizes and the border: bound it well inside.
 MAX_BORDER = 2**31 - 1
 
+# Bounds on the geometry. The kernels project in float64, the reference (and
+# the chunked cost volume) in the features' dtype, float32 for float32
+# features: past float32's range the two disagree on which matches are valid
+# (a depth of 1e38, or a float64 1e300 cast to float32, is inf in the
+# reference and a point near the vanishing point in the kernel; so is a
+# translation of 1e38 once K_source multiplies it; a float64 focal length of
+# 1e39 is inf in float32, one of 1e-40 has an inf inverse there). Each bound is
+# orders of magnitude outside any camera or scene (depths of 0.1 .. 100 m,
+# focal lengths of 1 .. 1e4 px, translations of metres) and keeps every term
+# of a pinhole projection (K^-1 entries <= 1e12, points <= 1e18,
+# K_source X' <= 1e31) inside float32's range.
+MAX_DEPTH = 1e6  # depth_bins and backproject_warp's finite depths, in magnitude
+MAX_ENTRY = 1e6  # every entry of K, K_source and T, in magnitude
+MIN_FOCAL = 1e-6  # K[0, 0] and K[1, 1] of K and K_source, in magnitude
+
 
 def shape_str(shape: Sequence[int | str]) -> str:
     return "[" + ", ".join(str(s) for s in shape) + "]"
@@ -72,16 +87,51 @@ def require_device(
         )
 
 
+def first_bad(values: torch.Tensor, good: torch.Tensor) -> tuple[int, float]:
+    """(batch index, value) of the first False of `good` [B, ...]."""
+    position = (~good).flatten(1).any(dim=1).nonzero()[0, 0]
+    return int(position), values[position][~good[position]][0].item()
+
+
 def require_finite_matrices(op: str, name: str, matrices: torch.Tensor) -> None:
-    """[B, ...] matrices without NaN or inf: a non-finite K or T would give an
-    empty volume or an all-invalid warp that looks like a legitimate answer."""
+    """[B, ...] matrices without NaN or inf, with entries of magnitude at most
+    MAX_ENTRY: a non-finite K or T would give an empty volume or an
+    all-invalid warp that looks like a legitimate answer, and a huge one
+    overflows float32 in the reference only."""
     if not has_values(matrices) or matrices.numel() == 0:
         return
-    finite = torch.isfinite(matrices.detach()).flatten(1).all(dim=1)
+    matrices = matrices.detach()
+    finite = torch.isfinite(matrices)
     if not bool(finite.all()):
-        index = int((~finite).nonzero()[0, 0])
+        index, _ = first_bad(matrices, finite)
         raise ValueError(
             f"{op}: argument '{name}' must be finite, got NaN or inf at batch index {index}"
+        )
+    bounded = matrices.abs() <= MAX_ENTRY
+    if not bool(bounded.all()):
+        index, bad = first_bad(matrices, bounded)
+        raise ValueError(
+            f"{op}: argument '{name}' must have entries in [-{MAX_ENTRY:g}, {MAX_ENTRY:g}], "
+            f"got {bad:g} at batch index {index}"
+        )
+
+
+def require_camera(op: str, name: str, K: torch.Tensor) -> None:
+    """[B, ..., 3, 3] intrinsics: finite, bounded (require_finite_matrices) and
+    with focal lengths of magnitude at least MIN_FOCAL: a tiny one makes K^-1
+    huge (1e30 for 1e-30), and projecting then cancels terms of that size
+    down to pixel coordinates, which the kernels' folded float64 matrix and
+    the reference's float32 steps round to different answers."""
+    require_finite_matrices(op, name, K)
+    if not has_values(K) or K.numel() == 0:
+        return
+    focal = K.detach().diagonal(dim1=-2, dim2=-1)[..., :2]
+    large = focal.abs() >= MIN_FOCAL
+    if not bool(large.all()):
+        index, bad = first_bad(focal, large)
+        raise ValueError(
+            f"{op}: argument '{name}' must have focal lengths {name}[0, 0] and {name}[1, 1] "
+            f"of magnitude >= {MIN_FOCAL:g}, got {bad:g} at batch index {index}"
         )
 
 
@@ -94,7 +144,7 @@ def intrinsics(op: str, name: str, K, batch: int, ref: torch.Tensor) -> torch.Te
     if K.dim() != 3 or K.shape[0] != batch or K.shape[1] != K.shape[2] or K.shape[1] not in (3, 4):
         fail_shape(op, name, f"[{batch}, 3, 3] or [{batch}, 4, 4] (or [3, 3] / [4, 4])", K)
     K = K[:, :3, :3]
-    require_finite_matrices(op, name, K)
+    require_camera(op, name, K)
     return K
 
 
@@ -115,7 +165,7 @@ def source_intrinsics(op: str, K_source, K: torch.Tensor, views: int, ref) -> to
                 op, "K_source", f"[{batch}, {views}, 3, 3] or [{batch}, {views}, 4, 4]", K_source
             )
         K_source = K_source[:, :, :3, :3]
-        require_finite_matrices(op, "K_source", K_source)
+        require_camera(op, "K_source", K_source)
         return K_source
     return intrinsics(op, "K_source", K_source, batch, ref)[:, None].expand(batch, views, 3, 3)
 
@@ -134,13 +184,31 @@ def poses(
     return T
 
 
-def require_positive(op: str, name: str, values: torch.Tensor) -> None:
+def require_depths(op: str, name: str, values: torch.Tensor) -> None:
+    """Finite depths in (0, MAX_DEPTH]."""
     if has_values(values) and values.numel():
-        good = torch.isfinite(values) & (values > 0)
+        values = values.detach()
+        # isfinite too: in float16, MAX_DEPTH itself rounds to inf.
+        good = torch.isfinite(values) & (values > 0) & (values <= MAX_DEPTH)
         if not bool(good.all()):
             bad = values[~good][0].item()
             raise ValueError(
-                f"{op}: argument '{name}' must be positive and finite, got a value {bad}"
+                f"{op}: argument '{name}' must be positive and at most {MAX_DEPTH:g}, "
+                f"got a value {bad}"
+            )
+
+
+def require_bounded_where_finite(op: str, name: str, values: torch.Tensor) -> None:
+    """Finite values of magnitude at most MAX_DEPTH; non-finite ones pass (they
+    mark pixels without a position)."""
+    if has_values(values) and values.numel():
+        values = values.detach()
+        huge = (values.abs() > MAX_DEPTH) & torch.isfinite(values)
+        if bool(huge.any()):
+            bad = values[huge][0].item()
+            raise ValueError(
+                f"{op}: argument '{name}' must lie in [-{MAX_DEPTH:g}, {MAX_DEPTH:g}] where "
+                f"finite, got a value {bad}"
             )
 
 
@@ -194,7 +262,7 @@ def cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     depth_bins = given.expand(B, -1) if given.dim() == 1 else given
     if depth_bins.dim() != 2 or depth_bins.shape[0] != B or depth_bins.shape[1] < 1:
         fail_shape(op, "depth_bins", f"[D] or [{B}, D] with D >= 1", given)
-    require_positive(op, "depth_bins", depth_bins)
+    require_depths(op, "depth_bins", depth_bins)
     border = border_width(op, border)
     rules = choice(op, "rules", rules, COST_VOLUME_RULES)
     return target, sources, K, K_source, T, depth_bins, border, rules
@@ -216,6 +284,7 @@ def backproject_warp_args(source, depth, K, T, K_source, padding):
     if tuple(depth.shape) != (B, 1, H, W):
         fail_shape(op, "depth", f"[{B}, 1, {H}, {W}]", depth)
     require_like(op, "depth", depth, "source", source)
+    require_bounded_where_finite(op, "depth", depth)
     K = intrinsics(op, "K", K, B, source)
     K_source = K if K_source is None else intrinsics(op, "K_source", K_source, B, source)
     T = require_tensor(op, "T", T)

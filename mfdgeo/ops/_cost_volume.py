@@ -91,9 +91,11 @@ def cost_volume(
         target: [B, C, H, W] target-view features.
         sources: [B, S, C, H, W] source-view features ([B, C, H, W] for S = 1).
         K: [B, 3, 3] or [B, 4, 4] intrinsics at this resolution (or [3, 3] /
-            [4, 4] shared by the batch), finite.
-        T: [B, S, 4, 4] target-to-source transforms ([B, 4, 4] for S = 1), finite.
-        depth_bins: [D] or [B, D] positive depth hypotheses.
+            [4, 4] shared by the batch), finite, entries in [-1e6, 1e6] and
+            focal lengths K[0, 0], K[1, 1] of magnitude >= 1e-6.
+        T: [B, S, 4, 4] target-to-source transforms ([B, 4, 4] for S = 1),
+            finite, entries in [-1e6, 1e6].
+        depth_bins: [D] or [B, D] depth hypotheses in (0, 1e6].
         K_source: intrinsics of the source views, like ``K`` or [B, S, 3, 3];
             default ``K``.
         border: matches and target pixels within ``border`` pixels of the
@@ -143,7 +145,7 @@ def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
     """ManyDepth's post-processing of a cost volume.
 
     Args:
-        cost: [B, D, H, W] from :func:`cost_volume`.
+        cost: [B, D, H, W] from :func:`cost_volume`, D >= 1.
         count: [B, D, H, W] integer tensor from :func:`cost_volume`, on the
             device of ``cost``.
         depth_bins: [D] or [B, D], the bins the volume was built with.
@@ -164,6 +166,8 @@ def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
     cost = _checks.require_tensor(op, "cost", cost)
     if cost.dim() != 4:
         _checks.fail_shape(op, "cost", "[B, D, H, W]", cost)
+    if cost.shape[1] < 1:  # no bin to take the largest cost or the lowest-cost depth from
+        _checks.fail_shape(op, "cost", "[B, D, H, W] with D >= 1", cost)
     if not isinstance(count, torch.Tensor) or tuple(count.shape) != tuple(cost.shape):
         got = _checks.shape_str(count.shape) if isinstance(count, torch.Tensor) else type(count)
         raise ValueError(
