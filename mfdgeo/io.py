@@ -1,35 +1,170 @@
-"""Atomic file writes: a reader, or a run killed mid-write, never sees half a file
-under the real name (write a temporary file beside it, fsync, rename)."""
+"""Files of a run, written so that a fault never leaves half of one behind and
+read so that a damaged one is named.
+
+Every write is atomic (a temporary file beside the target, flushed, fsynced,
+then renamed): a reader, or a run killed mid-write, never sees half a file
+under the real name, and a failed write (a full disk) leaves the file before
+it in place. Every tensor file is read with ``weights_only=True``.
+"""
 
 from __future__ import annotations
 
+import errno
 import os
+import re
+import shutil
 from pathlib import Path
 
 import torch
 
+# ".<name>.tmp<pid>": the temporary file (or folder) a writer with that pid
+# renames to <name> when it is complete.
+TEMPORARY = re.compile(r"^\..+\.tmp(\d+)$")
 
-def write_atomic(path, write) -> None:
-    """Calls ``write(handle)`` on a binary temporary file beside ``path``,
-    flushes and fsyncs it, then renames it to ``path``; the temporary file
-    is removed if ``write`` fails."""
+
+class NoSpaceError(OSError):
+    """A write failed for want of space (ENOSPC); names the file and the
+    space it needed."""
+
+    def __init__(self, path, needed_bytes: int | None = None):
+        size = "" if needed_bytes is None else f" (needs about {_megabytes(needed_bytes)} MB)"
+        super().__init__(errno.ENOSPC, f"no space left on device: {path}{size}")
+
+    def __str__(self) -> str:
+        return self.strerror
+
+
+def _megabytes(size: int) -> str:
+    return f"{size / 1e6:.1f}" if size < 1e7 else f"{size / 1e6:.0f}"
+
+
+def temporary_path(path) -> Path:
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    return path.with_name(f".{path.name}.tmp{os.getpid()}")
+
+
+class _Recorder:
+    """A binary file that remembers the first OSError of its writes: torch's
+    serialiser turns a failed write into its own ``RuntimeError: ...
+    unexpected pos``, which hides the ENOSPC."""
+
+    def __init__(self, handle):
+        self.handle, self.error = handle, None
+
+    def write(self, data) -> int:
+        try:
+            return self.handle.write(data)
+        except OSError as error:
+            self.error = self.error or error
+            raise
+
+    def __getattr__(self, name):  # read, seek, tell, ...: numpy and zipfile use them
+        return getattr(self.handle, name)
+
+
+def write_atomic(path, write, previous=None, size_hint: int | None = None) -> None:
+    """Calls ``write(handle)`` on a binary temporary file beside ``path``,
+    flushes and fsyncs it, then renames it to ``path``; the temporary file is
+    removed if ``write`` fails. ``previous``: the file ``path`` becomes once
+    the new one is complete (so a failed write keeps both). A full disk
+    raises :class:`NoSpaceError` naming ``path`` and ``size_hint`` bytes."""
+    path = Path(path)
+    tmp = temporary_path(path)
+    handle = None
     try:
-        with open(tmp, "wb") as handle:
+        with open(tmp, "wb") as raw:
+            handle = _Recorder(raw)
             write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
+            raw.flush()
+            os.fsync(raw.fileno())
+        if previous is not None and path.exists():
+            os.replace(path, previous)
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as error:
+        cause = (handle.error if handle is not None else None) or error
+        if isinstance(cause, OSError) and cause.errno == errno.ENOSPC:
+            raise NoSpaceError(path, size_hint) from cause
+        if cause is not error:
+            raise cause from error
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
 
 
-def save_atomic(obj, path) -> None:
-    """``torch.save(obj)`` to ``path``, atomically."""
-    write_atomic(path, lambda handle: torch.save(obj, handle))
+def tensor_bytes(obj) -> int:
+    """The bytes of the tensors in a nested dict / list (a save's size, near enough)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.element_size() * obj.nelement()
+    if isinstance(obj, dict):
+        return sum(tensor_bytes(v) for v in obj.values())
+    if isinstance(obj, (list, tuple)):
+        return sum(tensor_bytes(v) for v in obj)
+    return 0
+
+
+def save_atomic(obj, path, previous=None) -> None:
+    """``torch.save(obj)`` to ``path``, atomically (:func:`write_atomic`)."""
+    write_atomic(
+        path, lambda handle: torch.save(obj, handle), previous, size_hint=tensor_bytes(obj)
+    )
 
 
 def write_text_atomic(path, text: str) -> None:
-    write_atomic(path, lambda handle: handle.write(text.encode()))
+    data = text.encode()
+    write_atomic(path, lambda handle: handle.write(data), size_hint=len(data))
+
+
+def remove_stale_temporaries(folder, depth: int = 3) -> list[Path]:
+    """Removes the ``.<name>.tmp<pid>`` files and folders under ``folder`` (to
+    ``depth`` levels) that a killed writer left: those of processes that no
+    longer run. Returns what it removed."""
+    removed = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for level in range(depth):
+        for path in folder.glob("/".join(["*"] * level + [".*.tmp*"])):
+            match = TEMPORARY.match(path.name)
+            if match is None or _running(int(match.group(1))):
+                continue
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
+            removed.append(path)
+    return removed
+
+
+def _running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def load_tensors(path, what: str, remedy: str) -> object:
+    """``torch.load(path, weights_only=True)`` on the CPU. A file that cannot
+    be read raises one ValueError naming it, saying it should be ``what`` and
+    how to get a good one (``remedy``); torch's own advice to retry with
+    ``weights_only=False`` is not passed on: that would run code from a file
+    nobody checked. FileNotFoundError when it is absent."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"missing {what} {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # torch raises several types for damaged files
+        text = str(error)
+        if "Weights only load failed" in text or "weights_only" in text:
+            problem = "it holds objects other than tensors and plain values, which are not loaded"
+        elif path.stat().st_size == 0:
+            problem = "it is empty (0 bytes)"
+        else:
+            problem = "it is truncated or not a torch file"
+        raise ValueError(f"cannot read {path}: {problem}; it should be {what}: {remedy}") from error

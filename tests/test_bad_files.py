@@ -162,10 +162,12 @@ def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp
         f"python -m mfdgeo.train.train: error: calibration file {calibration}: P_rect_02 "
         "has focal lengths fx 0,"
     )
+    assert not (tmp_path / "logs" / "run" / "metrics.jsonl").exists()  # before the first step
 
 
 def test_training_on_a_corrupt_velodyne_file_stops_in_one_line(data_copy, tmp_path, capsys):
-    # Validation's ground truth comes from the velodyne points: validate after step 1.
+    # Validation's ground truth comes from the velodyne points; the check before
+    # the first step finds the damaged scan.
     scan = data_copy / VAL_DRIVE / "velodyne_points" / "data" / "0000000001.bin"
     scan.write_bytes(scan.read_bytes()[:17])
     with pytest.raises(SystemExit) as exit_info:
@@ -176,6 +178,7 @@ def test_training_on_a_corrupt_velodyne_file_stops_in_one_line(data_copy, tmp_pa
     assert err[0].startswith(
         f"python -m mfdgeo.train.train: error: velodyne file {scan}: 17 bytes, not a whole"
     )
+    assert not (tmp_path / "logs" / "run" / "metrics.jsonl").exists()  # before the first step
 
 
 # --- evaluation: test images without ground truth ---------------------------------

@@ -122,12 +122,32 @@ def test_split_files_come_from_the_data_before_the_repository(data):
         (["--recipe", "final", "--inconsistency_masks", "/no/such"], "no such folder /no/such"),
         (["--dataset", "nuscenes"], "argument --dataset: invalid choice"),
         (["--no_such_option"], "unrecognized arguments: --no_such_option"),
+        (["--scheduler_step_size", "0"], "--scheduler_step_size must be >= 1 (epochs), got 0"),
+        (["--learning_rate", "-1"], "--learning_rate must be positive and finite, got -1.0"),
+        (["--learning_rate", "0"], "--learning_rate must be positive and finite, got 0.0"),
+        (["--learning_rate", "inf"], "--learning_rate must be positive and finite, got inf"),
+        (["--learning_rate", "nan"], "--learning_rate must be positive and finite, got nan"),
+        (["--disparity_smoothness", "nan"], "--disparity_smoothness must be >= 0 and finite"),
+        (["--disparity_smoothness=-1e-3"], "--disparity_smoothness must be >= 0 and finite"),
+        (["--freeze_teacher_step", "-2"], "--freeze_teacher_step must be >= 0, or -1 for never"),
     ],
 )
 def test_bad_options_give_one_line_and_exit_2(capsys, data, argv, names):
     line = error_of(capsys, data, *argv)
     assert line.startswith("python -m mfdgeo.train.train: error: ")
     assert names in line
+
+
+def test_a_log_dir_that_is_a_file_is_named(capsys, data, tmp_path):
+    (tmp_path / "runs").write_text("not a folder")
+    line = error_of(capsys, data, "--log_dir", str(tmp_path / "runs"))
+    assert line.endswith(f"error: --log_dir: {tmp_path / 'runs'} is a file, not a folder")
+    (tmp_path / "logs").mkdir()
+    (tmp_path / "logs" / "mdp").write_text("")
+    line = error_of(capsys, data, "--log_dir", str(tmp_path / "logs"), "--model_name", "mdp")
+    assert line.endswith(
+        f"error: --model_name: {tmp_path / 'logs' / 'mdp'} is a file, not a folder"
+    )
 
 
 def test_missing_files_are_named(capsys, data):

@@ -565,9 +565,10 @@ class Corrupt(hooks.Hook):
                 next(trainer.nets.pose.parameters()).view(-1)[0] = float("nan")
 
 
-def test_an_infinite_learning_rate_stops_in_one_line_and_saves_nothing(tmp_path, data, capsys):
+def test_an_overflowing_update_stops_in_one_line_and_saves_nothing(tmp_path, data, capsys):
+    # A finite learning rate whose step (lr x about 1 in Adam) overflows float32.
     with pytest.raises(SystemExit) as exit_info:
-        main(args(data, tmp_path, "inf", "--learning_rate", "inf", "--max_steps", "2"))
+        main(args(data, tmp_path, "inf", "--learning_rate", "1e39", "--max_steps", "2"))
     assert exit_info.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()
     err = [line for line in err if not line.startswith("epoch ")]  # the progress bar's

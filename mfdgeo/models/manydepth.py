@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from mfdgeo.io import save_atomic
+from mfdgeo.io import load_tensors, save_atomic
 
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
@@ -81,10 +81,11 @@ POSE_FILES = {
 
 
 def _read(path: Path) -> dict:
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # truncated, corrupt or not a weights-only file
-        raise ValueError(f"load_manydepth: cannot read '{path}': {error}") from error
+    state = load_tensors(
+        path,
+        "a state dict of a ManyDepth network",
+        "copy it again from the weights folder ManyDepth wrote, or retrain",
+    )
     if not isinstance(state, dict):
         raise ValueError(f"load_manydepth: '{path}' must hold a state dict, got {type(state)}")
     return state

@@ -8,6 +8,8 @@ import os
 import torch
 from torch import nn
 
+from mfdgeo.io import load_tensors
+
 from .layers import IMAGENET_MEAN, IMAGENET_STD, check_size, residual_layer
 
 
@@ -53,7 +55,11 @@ class ResNet18Encoder(nn.Module):
         as Monodepth2 does."""
         state = state_dict_or_path
         if isinstance(state, (str, os.PathLike)):
-            state = torch.load(state, map_location="cpu", weights_only=True)
+            state = load_tensors(
+                state,
+                "a torchvision resnet18 state dict",
+                "download torchvision's ResNet18_Weights.IMAGENET1K_V1 file again",
+            )
         state = {k: v for k, v in state.items() if not k.startswith("fc.")}
         conv1 = state.get("conv1.weight")
         n = self.num_input_images

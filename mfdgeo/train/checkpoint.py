@@ -17,13 +17,21 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import warnings
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from mfdgeo.io import save_atomic, write_text_atomic
+from mfdgeo.io import (
+    NoSpaceError,
+    load_tensors,
+    save_atomic,
+    temporary_path,
+    tensor_bytes,
+    write_text_atomic,
+)
 from mfdgeo.models import load_manydepth, save_manydepth
 
 from .networks import Networks, architecture, build_networks
@@ -75,15 +83,17 @@ def last_weights_folder(run_dir) -> Path:
 
 
 def read_state(path) -> dict:
-    """``torch.load(path, weights_only=True)``; ValueError naming the file
-    when it is truncated or corrupt, FileNotFoundError when absent."""
+    """``torch.load(path, weights_only=True)``; ValueError naming the file,
+    what it should hold and how to regenerate it when it is truncated or
+    corrupt, FileNotFoundError when absent."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"missing checkpoint file {path}")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # torch raises several types for damaged files
-        raise ValueError(f"cannot read checkpoint file {path}: {error}") from error
+    if path.name in (RESUME, PREVIOUS_RESUME):
+        what = "a resume file written by mfdgeo.train.train"
+        remedy = "rerun the stage without --resume, or restore the file"
+    else:
+        what = "a state dict of tensors written by mfdgeo.train.train (or ManyDepth)"
+        remedy = "copy the weights folder again or retrain the stage that wrote it"
+    return load_tensors(path, what, remedy)
 
 
 def is_manydepth_network(arch: dict) -> bool:
@@ -113,8 +123,30 @@ def save_weights(folder, nets: Networks, options: dict, optimizer=None) -> None:
     """Writes ``nets`` to ``folder`` with ManyDepth's file names, the depth
     range and image size in ``encoder.pth`` as ManyDepth stores them, the
     optimiser (when given) as ``adam.pth`` and the options as ``opt.json``."""
+    # Written beside the target and renamed when complete: a failed write
+    # (a full disk) leaves the folder as it was.
     folder = Path(folder)
+    final, folder = folder, temporary_path(folder)
     folder.mkdir(parents=True, exist_ok=True)
+    try:
+        try:
+            _write_weights(folder, nets, options, optimizer)
+        except NoSpaceError:  # named by the folder it was for, with all it needs
+            needed = sum(tensor_bytes(net.state_dict()) for net in nets.modules().values())
+            raise NoSpaceError(final, needed) from None
+        if final.exists():
+            old = final.with_name(final.name + ".old")
+            os.replace(final, old)
+            os.replace(folder, final)
+            shutil.rmtree(old)
+        else:
+            os.replace(folder, final)
+    finally:
+        if folder.exists():
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _write_weights(folder: Path, nets: Networks, options: dict, optimizer) -> None:
     arch = architecture(options)
     meta = {
         "height": nets.height,
@@ -208,10 +240,9 @@ def save_resume(run_dir, state: dict) -> None:
     fallback when the newest cannot be read."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
-    current = run_dir / RESUME
-    if current.is_file():
-        os.replace(current, run_dir / PREVIOUS_RESUME)
-    save_atomic(state, current)
+    # The new file is complete before the old one moves: a failed write
+    # leaves resume.pt and resume.prev.pt as they were.
+    save_atomic(state, run_dir / RESUME, previous=run_dir / PREVIOUS_RESUME)
 
 
 def load_resume(run_dir) -> dict:

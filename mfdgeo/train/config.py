@@ -95,6 +95,8 @@ class TrainConfig:
     channels_last: bool
     adam: str
     non_finite: str  # "stop" or "skip"
+    no_image_check: bool
+    debug: bool
 
     @classmethod
     def from_options(cls, opt) -> TrainConfig:
@@ -164,6 +166,43 @@ class TrainConfig:
             multi_frame_automask=self.multi_frame_automask,
             stage2_augmented=self.stage2_augmented,
         )
+
+
+# Options a resumed run may change: they are applied from the step it resumes
+# at. Every other option (the recipe, the networks, the image size, the bins,
+# the batch, the data, the seed, the loss, the initial weights) must be what
+# the run began with, or the resumed run would not be the run it continues.
+# (--log_dir and --model_name may change: a run folder copied elsewhere.)
+RESUMABLE = frozenset(
+    {
+        "resume", "log_dir", "model_name", "num_epochs", "max_steps", "learning_rate",
+        "scheduler_step_size", "log_frequency", "save_frequency", "checkpoint_steps",
+        "keep_step_checkpoints", "save_optimizer", "num_val_images", "val_steps",
+        "num_workers", "device", "threads", "precision", "channels_last", "adam",
+        "non_finite", "no_image_check", "debug",
+    }
+)  # fmt: skip
+
+
+def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
+    """The options that differ between a resume file's (``saved``) and
+    ``config``, as {name: (saved, given)}: (those that cannot change,
+    those :data:`RESUMABLE` applies). Options the file does not record (a
+    file of an older version) are not compared."""
+    given = config.as_dict()
+    fixed, applied = {}, {}
+    for name in sorted(set(saved) & set(given)):
+        before, now = saved[name], given[name]
+        if isinstance(before, tuple):
+            before = list(before)
+        if before != now:
+            (applied if name in RESUMABLE else fixed)[name] = (before, now)
+    return fixed, applied
+
+
+def describe_changes(changes: dict) -> str:
+    """``--batch_size 4 -> 2, --recipe teacher -> final``."""
+    return ", ".join(f"--{name} {before} -> {now}" for name, (before, now) in changes.items())
 
 
 def parse_config(argv=None) -> TrainConfig:

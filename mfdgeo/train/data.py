@@ -16,8 +16,20 @@ from PIL import Image
 from tqdm import tqdm
 
 from .datasets.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
-from .datasets.kitti import SIDE_TO_CAMERA, KITTIRawDataset, load_dense_depth, read_split
-from .kitti_format import frame_name, generate_depth_map
+from .datasets.kitti import (
+    SIDE_TO_CAMERA,
+    KITTIRawDataset,
+    load_dense_depth,
+    read_split,
+    velodyne_path,
+)
+from .kitti_format import (
+    camera_calibration,
+    check_velodyne_size,
+    frame_name,
+    generate_depth_map,
+    velo_to_camera,
+)
 
 # Relative to the working directory, as ManyDepth runs from its clone.
 SPLITS_ROOT = Path("splits")
@@ -121,6 +133,55 @@ def check_images(data_path, entries, img_ext: str, lines=None) -> None:
             )
 
 
+def _sample_files(dataset, index: int) -> list[tuple[str, bool]]:
+    """(path, required) of every file that item ``index`` of a training
+    dataset reads: a KITTI-layout neighbour may be missing (ManyDepth puts
+    zeros in its place), the target frame and Cityscapes' files may not."""
+    if isinstance(dataset, KITTIRawDataset):
+        folder, frame, side = dataset.entries[index]
+        files = [(dataset.image_path(folder, frame + i, side), i == 0) for i in dataset.frame_idxs]
+        if dataset.load_depth:
+            files.append((dataset.velodyne_path(folder, frame), True))
+        return files
+    if isinstance(dataset, CityscapesTripletDataset):
+        city, name = dataset.entries[index]
+        stem = os.path.join(dataset.data_path, city, name)
+        return [(stem + dataset.img_ext, True), (stem + "_cam.txt", True)]
+    raise ValueError(f"check_dataset_images: no file list for {type(dataset).__name__}")
+
+
+def check_dataset_images(dataset, lines=None, progress: bool = False) -> tuple[int, str | None]:
+    """Before training, not mid-epoch in a loader worker: FileNotFoundError
+    naming the first file of ``dataset`` (and its split file ``lines``) that
+    is missing, ValueError for one of 0 bytes or a calibration file that
+    does not parse (kitti_format's checks). One ``os.stat`` a file (about
+    1 s for 100,000 files). Returns (number of missing neighbour images, the
+    first one's path): ManyDepth loads zeros in their place."""
+    where = "" if lines is None else f" (of {lines})"
+    missing, first = 0, None
+    if isinstance(dataset, KITTIRawDataset):  # each drive's calibration, read once
+        for drive, side in {(folder.split("/")[0], side) for folder, _, side in dataset.entries}:
+            dataset.normalized_intrinsics(drive, side)
+            if dataset.load_depth:  # the velodyne ground truth's projection
+                camera_calibration(os.path.join(dataset.data_path, drive), SIDE_TO_CAMERA[side])
+                velo_to_camera(os.path.join(dataset.data_path, drive))
+    for index in tqdm(range(len(dataset)), desc="checking images", disable=not progress):
+        for path, required in _sample_files(dataset, index):
+            try:
+                size = os.stat(path).st_size
+            except FileNotFoundError:
+                if required:
+                    raise FileNotFoundError(f"missing file {path}{where}") from None
+                missing += 1
+                first = first or path
+                continue
+            if size == 0:
+                raise ValueError(f"empty file (0 bytes) {path}{where}")
+            if path.endswith(".bin"):
+                check_velodyne_size(path, size)
+    return missing, first
+
+
 def kitti_file(data_path, kind: str, entry) -> str:
     """``<data_path>/<folder>/<kind>/image_0X/<frame>.png`` of a split line
     (folder, frame, side)."""
@@ -213,9 +274,7 @@ def export_ground_truth(
             depths.append(load_dense_depth(path))
         else:
             calib_dir = os.path.join(data_path, folder.split("/")[0])
-            velo = os.path.join(
-                data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin")
-            )
+            velo = velodyne_path(data_path, folder, frame)
             if not os.path.isfile(velo):
                 raise FileNotFoundError(f"missing velodyne points {velo}")
             depths.append(generate_depth_map(calib_dir, velo, camera).astype(np.float32))

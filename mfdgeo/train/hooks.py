@@ -6,8 +6,9 @@ order of :func:`default_hooks`:
 - ``after_step(trainer)`` after every step (``trainer.last`` holds its
   terms, ``trainer.step`` counts it);
 - ``end_epoch(trainer)`` when an epoch's batches are done, before the epoch
-  counter moves (the LR schedule has stepped);
-- ``new_epoch(trainer)`` once the counter has moved: the resume point;
+  counter moves (the LR schedule has stepped and the resume file is written:
+  a run resumed from it runs the ``end_epoch`` hooks again);
+- ``new_epoch(trainer)`` once the counter has moved;
 - ``end_train(trainer)`` when the run stops at --max_steps or --num_epochs.
 
 Each cadence (every --log_frequency, --val_steps, --checkpoint_steps steps,
@@ -16,6 +17,7 @@ every --save_frequency epochs) lives in its hook.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
@@ -50,7 +52,13 @@ class ValidationHook(Hook):
     last step (but not at an epoch's last batch, which has its own)."""
 
     def _validate(self, trainer) -> None:
-        metrics = trainer.validate()
+        try:
+            metrics = trainer.validate()
+        except Exception:
+            # The steps since the last checkpoint are kept (the model is checked first).
+            with contextlib.suppress(checkpoint.NonFiniteError):
+                trainer.save_resume()
+            raise
         broken = {k: v for k, v in metrics.items() if not math.isfinite(v)}
         if broken:
             name, value = next(iter(broken.items()))
@@ -79,8 +87,9 @@ class PreviewHook(Hook):
 class CheckpointHook(Hook):
     """Weights and the resume file: ``weights_step_{N}`` and the resume file
     every --checkpoint_steps steps; ``weights_{epoch}`` every --save_frequency
-    epochs and at the last one; the resume file at every new epoch; at
-    --max_steps, ``weights_{epoch}`` and the resume file."""
+    epochs and at the last one; at --max_steps, ``weights_{epoch}`` and the
+    resume file. (The trainer writes the resume file at every epoch's end,
+    before validation.)"""
 
     def after_step(self, trainer) -> None:
         every = trainer.config.checkpoint_steps
@@ -92,9 +101,6 @@ class CheckpointHook(Hook):
         config, done = trainer.config, trainer.epoch + 1
         if done % config.save_frequency == 0 or done == config.num_epochs:
             trainer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
-
-    def new_epoch(self, trainer) -> None:
-        trainer.save_resume()
 
     def end_train(self, trainer) -> None:
         if trainer.reached_max_steps():

@@ -148,6 +148,15 @@ def camera_calibration(calib_dir, cam: int = 2):
     return P, R_rect, (int(height), int(width))
 
 
+def check_velodyne_size(path, size: int) -> None:
+    """ValueError naming a velodyne file of ``size`` bytes that is not whole points."""
+    if size % VELODYNE_POINT_BYTES:
+        raise ValueError(
+            f"velodyne file {path}: {size} bytes, not a whole number of "
+            f"{VELODYNE_POINT_BYTES}-byte points (float32 x, y, z, reflectance)"
+        )
+
+
 def load_velodyne_points(path) -> np.ndarray:
     """[N, 4] points (x, y, z, 1) of a velodyne .bin file (float32 x, y, z,
     reflectance per point)."""
@@ -156,11 +165,7 @@ def load_velodyne_points(path) -> np.ndarray:
         points = np.fromfile(path, dtype=np.float32)
     except OSError as error:
         raise FileNotFoundError(f"cannot read velodyne file {path}: {error}") from error
-    if size % VELODYNE_POINT_BYTES:
-        raise ValueError(
-            f"velodyne file {path}: {size} bytes, not a whole number of "
-            f"{VELODYNE_POINT_BYTES}-byte points (float32 x, y, z, reflectance)"
-        )
+    check_velodyne_size(path, size)
     points = points.reshape(-1, 4).astype(np.float64)
     # A scan holds only measured points: a non-finite coordinate means a
     # damaged file, and dropping it would hide the damage in the ground truth.

@@ -10,6 +10,7 @@ the option or the file and exit code 2 (argparse's convention).
 from __future__ import annotations
 
 import argparse
+import math
 import os
 from pathlib import Path
 
@@ -266,6 +267,18 @@ def build_parser() -> argparse.ArgumentParser:
         "non-finite tensor, the last good checkpoint kept (default), or skip the step (its "
         "update undone) and go on, the skips counted in the log",
     )
+    add(
+        "--no_image_check",
+        action="store_true",
+        help="do not check before training that every image of the train split exists and is "
+        "not empty (one stat a file; a missing one is otherwise found mid-epoch)",
+    )
+    add(
+        "--debug",
+        action="store_true",
+        help="an error ends the run with its traceback instead of one line (the traceback "
+        "is always written to <log_dir>/<model_name>/error.log)",
+    )
     return p
 
 
@@ -315,6 +328,23 @@ def problems(opt: argparse.Namespace) -> list[str]:
     for name in ("batch_size", "num_epochs", "num_depth_bins", "save_frequency", "log_frequency"):
         if getattr(opt, name) < 1:
             found.append(f"--{name} must be >= 1, got {getattr(opt, name)}")
+    if opt.scheduler_step_size < 1:
+        found.append(f"--scheduler_step_size must be >= 1 (epochs), got {opt.scheduler_step_size}")
+    if not 0 < opt.learning_rate < math.inf:
+        found.append(f"--learning_rate must be positive and finite, got {opt.learning_rate}")
+    if not 0 <= opt.disparity_smoothness < math.inf:
+        found.append(
+            f"--disparity_smoothness must be >= 0 and finite, got {opt.disparity_smoothness}"
+        )
+    for name in ("freeze_teacher_epoch", "freeze_teacher_step"):
+        if getattr(opt, name) < -1:
+            found.append(f"--{name} must be >= 0, or -1 for never, got {getattr(opt, name)}")
+    run_dir = Path(opt.log_dir) / opt.model_name
+    for path, name in ((Path(opt.log_dir), "--log_dir"), (run_dir, "--model_name")):
+        blocking = next((p for p in (path, *path.parents) if p.exists()), None)
+        if blocking is not None and not blocking.is_dir():
+            found.append(f"{name}: {blocking} is a file, not a folder")
+            break
     for name in ("num_workers", "num_matching_frames"):
         if getattr(opt, name) < 0:
             found.append(f"--{name} must be >= 0, got {getattr(opt, name)}")

@@ -22,6 +22,7 @@ import random
 import shutil
 import sys
 import time
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,19 +31,20 @@ import torch
 import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
-from mfdgeo.io import write_text_atomic
+from mfdgeo.io import remove_stale_temporaries, write_text_atomic
 from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import use_bfloat16
 
 from . import checkpoint, hooks
 from .checkpoint import NonFiniteError
-from .config import TrainConfig
-from .data import build_dataset, data_motion_masks, find_split_folder
+from .config import TrainConfig, describe_changes, resume_changes
+from .data import build_dataset, check_dataset_images, data_motion_masks, find_split_folder
 from .datasets import read_split
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
 from .mask_store import open_for_split
 from .networks import Networks, build_networks, disparity_to_depth, iter_depth, matching_poses
 from .objectives import StepOutputs, identity_errors, upsample_nearest
+from .options import one_line
 from .recipes import ALWAYS, SCHEDULE
 
 # --models_to_load names -> (network, which half: its body or its decoder)
@@ -53,6 +55,11 @@ PARTS = {
 }  # fmt: skip
 MONO_MODELS = ("mono_encoder", "mono_depth", "pose_encoder", "pose")  # ManyDepth's load_mono_model
 RANGE_INIT_BATCHES = 4  # batches of a pre-trained teacher's depth that start the depth range
+PROGRAM = "python -m mfdgeo.train.train"
+# Exit codes of run_training (argparse's 2 for bad options too; a signal: 128 + its number).
+EXIT_FAILED, EXIT_BAD_INPUT = 1, 2
+# A file or an option that does not fit (exit 2); any other error is a failed run (exit 1).
+BAD_INPUT = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
 
 
 class SkippingSampler(torch.utils.data.DistributedSampler):
@@ -168,6 +175,9 @@ class Trainer:
             self.optimizer, opt.scheduler_step_size, 0.1
         )
         self.epoch, self.step, self.batch_in_epoch = 0, 0, 0
+        # True from an epoch's last batch (its schedule stepped) until the epoch
+        # counter moves: a resume file written then resumes at the epoch's end.
+        self.epoch_trained = False
         self.pretrained_teacher = False
         self._load_initial_weights()
         self.val_motion_masks = None
@@ -242,6 +252,8 @@ class Trainer:
     def _datasets(self):
         folder = find_split_folder(self.opt.data_path, self.opt.split)
         train = self._dataset(folder / "train_files.txt", is_train=True)
+        if not self.opt.no_image_check:
+            self._check_images(train, folder / "train_files.txt")
         if len(train) < self.opt.batch_size * self.world:
             raise ValueError(
                 f"{folder / 'train_files.txt'}: {len(train)} samples, fewer than one batch "
@@ -250,9 +262,24 @@ class Trainer:
         has_gt = self.opt.dataset != "cityscapes_preprocessed"
         val = self._dataset(folder / "val_files.txt", is_train=False, load_depth=has_gt)
         val = val if has_gt and len(val) else None
+        if val is not None and not self.opt.no_image_check:
+            self._check_images(val, folder / "val_files.txt")
         if val is not None and self.opt.dataset in ("kitti", "synthetic"):
             self.val_motion_masks = data_motion_masks(self.opt.data_path, val.entries)
         return train, val
+
+    def _check_images(self, dataset, lines: Path) -> None:
+        """Every file of the split before the first step (a missing one
+        would otherwise end the run mid-epoch); missing neighbours, which
+        load as zeros as in ManyDepth, are counted and named once."""
+        progress = self.rank == 0 and len(dataset) > 5000
+        missing, first = check_dataset_images(dataset, lines, progress=progress)
+        if missing and self.rank == 0:
+            print(
+                f"{PROGRAM}: warning: {lines}: {missing} neighbour images are missing and load "
+                f"as zeros, as in ManyDepth; the first: {first}",
+                file=sys.stderr,
+            )
 
     def loader(self, epoch: int, skip_batches: int = 0):
         self.sampler.set_epoch(epoch)
@@ -517,8 +544,7 @@ class Trainer:
     def _last_good(self) -> str:
         if self._saved_at is None:
             return "none yet"
-        epoch, step = self._saved_at
-        return f"{self.run_dir / checkpoint.RESUME}, step {step}"
+        return f"{self.run_dir / checkpoint.RESUME}, step {self._saved_at[1]}"
 
     def _non_finite(self, what: str, terms: dict) -> dict:
         if self.opt.non_finite != "skip":
@@ -576,12 +602,13 @@ class Trainer:
             "depth_range": self.depth_range.state_dict(),
             "rng": checkpoint.capture_rng(self.generator, self.seed),
             "skipped_steps": self.skipped_steps,
+            "epoch_trained": self.epoch_trained,
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
     def save_resume(self) -> None:
         # Once per position: a second save would make resume.prev.pt a copy of resume.pt.
-        position = (self.epoch, self.step)
+        position = (self.epoch, self.step, self.epoch_trained)
         self.require_finite()
         if self.rank == 0 and position != self._saved_at:
             checkpoint.save_resume(self.run_dir, self.resume_state())
@@ -589,20 +616,57 @@ class Trainer:
 
     def load_resume(self) -> None:
         state = checkpoint.load_resume(self.run_dir)
+        self._compare_options(state.get("options", {}))
         for name, net in self.nets.modules().items():
             net.load_state_dict(state["models"][name])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
+        self._apply_learning_rate()
         self.epoch, self.step = state["epoch"], state["step"]
         self.batch_in_epoch = state["batch_in_epoch"]
+        self.epoch_trained = state.get("epoch_trained", False)
         self.skipped_steps = state.get("skipped_steps", 0)
         self.depth_range.load_state_dict(state["depth_range"])
-        # Lines a killed run logged after its resume file are logged again now.
+        # Lines a killed run logged after its resume file are logged again now,
+        # and so is the validation of an epoch that resumes at its end.
         metrics = self.run_dir / "metrics.jsonl"
         if self.rank == 0 and metrics.is_file():
-            kept = [line for line in read_metrics(metrics) if line.get("step", 0) <= self.step]
+            kept = [line for line in read_metrics(metrics) if self._logged_before(line)]
             write_text_atomic(metrics, "".join(json.dumps(line) + "\n" for line in kept))
         checkpoint.restore_rng(state["rng"], self.generator)
+
+    def _logged_before(self, line: dict) -> bool:
+        step = line.get("step", 0)
+        if self.epoch_trained and step == self.step:
+            return not any(key.startswith("val/") for key in line)
+        return step <= self.step
+
+    def _compare_options(self, saved: dict) -> None:
+        """A resume file continues the run it was written by: options that
+        cannot change raise one ValueError naming them all; those that may
+        (config.RESUMABLE) are applied, and said so."""
+        fixed, applied = resume_changes(saved, self.config)
+        if fixed:
+            raise ValueError(
+                f"--resume: {self.run_dir / checkpoint.RESUME} continues a run with other "
+                f"options, which cannot change: {describe_changes(fixed)} (give the run's "
+                "values, or a new --model_name for a new run)"
+            )
+        applied.pop("resume", None)
+        if applied and self.rank == 0:
+            print(f"resume: applying {describe_changes(applied)}", file=sys.stderr)
+
+    def _apply_learning_rate(self) -> None:
+        """--learning_rate and --scheduler_step_size as given (the loaded
+        schedule holds the run's first values): StepLR's closed form at the
+        epoch it resumes at."""
+        scheduler, opt = self.scheduler, self.opt
+        scheduler.step_size = opt.scheduler_step_size
+        scheduler.base_lrs = [opt.learning_rate] * len(self.optimizer.param_groups)
+        rate = opt.learning_rate * scheduler.gamma ** (scheduler.last_epoch // scheduler.step_size)
+        for group in self.optimizer.param_groups:
+            group["initial_lr"], group["lr"] = opt.learning_rate, rate
+        scheduler._last_lr = [rate] * len(self.optimizer.param_groups)
 
     # --- the depth range of a pre-trained teacher ------------------------------
 
@@ -703,6 +767,7 @@ class Trainer:
             self.init_depth_range()
         self.logger = RunLogger(self.run_dir, enabled=self.rank == 0)
         if self.rank == 0:
+            remove_stale_temporaries(self.run_dir)
             text = json.dumps(self.options, indent=2, default=str)
             write_text_atomic(self.run_dir / "opt.json", text)
         signals = [h for h in self.hooks if isinstance(h, hooks.SignalHook)]
@@ -723,41 +788,52 @@ class Trainer:
         """Steps and the hooks' events (module mfdgeo.train.hooks)."""
         opt = self.opt
         while self.epoch < opt.num_epochs:
-            loader = self.loader(self.epoch, self.batch_in_epoch)
-            self.batches_per_epoch = len(loader) + self.batch_in_epoch
-            self._bar = self.logger.progress(
-                total=self.batches_per_epoch,
-                initial=self.batch_in_epoch,
-                desc=f"epoch {self.epoch}",
-            )
-            tick = time.perf_counter()
-            for batch in loader:
-                terms = self.train_step(batch)
-                self.step += 1
-                self.batch_in_epoch += 1
-                rate = opt.batch_size * self.world / max(time.perf_counter() - tick, 1e-9)
-                self._bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
-                self._bar.update(1)
-                self.last = {
-                    **terms,
-                    "lr": self.optimizer.param_groups[0]["lr"],
-                    "min_depth_bin": self.depth_range.min_depth_bin,
-                    "max_depth_bin": self.depth_range.max_depth_bin,
-                    "samples_per_s": rate,
-                }
-                self._call("after_step")
-                if self.reached_max_steps():
-                    self.close_progress()
+            if not self.epoch_trained:
+                if self._train_epoch():
                     self._call("end_train")
                     return
-                tick = time.perf_counter()  # the next rate without the hooks' time
-            self.close_progress()
-            self.scheduler.step()
+                self.scheduler.step()
+                self.epoch_trained = True
+                self.save_resume()  # before validation: a failing one loses nothing
             self._call("end_epoch")
             self.epoch += 1
             self.batch_in_epoch = 0
+            self.epoch_trained = False
             self._call("new_epoch")
         self._call("end_train")
+
+    def _train_epoch(self) -> bool:
+        """The epoch's remaining batches; True when the run stops at --max_steps."""
+        opt = self.opt
+        loader = self.loader(self.epoch, self.batch_in_epoch)
+        self.batches_per_epoch = len(loader) + self.batch_in_epoch
+        self._bar = self.logger.progress(
+            total=self.batches_per_epoch,
+            initial=self.batch_in_epoch,
+            desc=f"epoch {self.epoch}",
+        )
+        tick = time.perf_counter()
+        for batch in loader:
+            terms = self.train_step(batch)
+            self.step += 1
+            self.batch_in_epoch += 1
+            rate = opt.batch_size * self.world / max(time.perf_counter() - tick, 1e-9)
+            self._bar.set_postfix(loss=f"{terms['loss']:.4f}", samples_s=f"{rate:.1f}")
+            self._bar.update(1)
+            self.last = {
+                **terms,
+                "lr": self.optimizer.param_groups[0]["lr"],
+                "min_depth_bin": self.depth_range.min_depth_bin,
+                "max_depth_bin": self.depth_range.max_depth_bin,
+                "samples_per_s": rate,
+            }
+            self._call("after_step")
+            if self.reached_max_steps():
+                self.close_progress()
+                return True
+            tick = time.perf_counter()  # the next rate without the hooks' time
+        self.close_progress()
+        return False
 
     def _write_rank_digest(self) -> None:
         """Each rank writes a digest of its weights and its depth range, so that
@@ -781,18 +857,34 @@ class Trainer:
 
 def run_training(config) -> dict:
     """Trains one run (a TrainConfig, or parsed options); returns its last log
-    line. Data or weights that do not fit end it before the first step with
-    one line naming the file and exit code 2."""
+    line. An error ends it with one line, ``python -m mfdgeo.train.train:
+    error: <file or option>: <what>``, and exit code 2 for a file or an
+    option that does not fit (BAD_INPUT), 1 for a failed run (a non-finite
+    model, a full disk, any other error); the traceback goes to the run's
+    ``error.log``, or to the terminal with --debug."""
+    config = TrainConfig.from_options(config)
     try:
-        trainer = Trainer(config)
-    except (FileNotFoundError, ValueError) as error:
-        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
+        return Trainer(config).train()
+    except Exception as error:
+        if config.debug:
+            raise
+        code = EXIT_BAD_INPUT if isinstance(error, BAD_INPUT) else EXIT_FAILED
+        where = _write_traceback(Path(config.log_dir) / config.model_name)
+        print(f"{PROGRAM}: error: {one_line(error)}{where}", file=sys.stderr)
+        raise SystemExit(code) from None
+
+
+def _write_traceback(run_dir: Path) -> str:
+    """Writes the error being handled to ``run_dir/error.log``; returns the
+    note that says where (nothing when it cannot be written: a full disk)."""
+    path = run_dir / "error.log"
     try:
-        return trainer.train()
-    except NonFiniteError as error:  # a failed run: exit 1
-        print(f"python -m mfdgeo.train.train: error: {error}", file=sys.stderr)
-        raise SystemExit(1) from None
+        if run_dir.is_dir():
+            path.write_text(traceback.format_exc())
+            return f" (traceback: {path})"
+    except OSError:
+        pass
+    return ""
 
 
 def matching_augmentation(lookups, T, target, generator, probability: float = 0.25):

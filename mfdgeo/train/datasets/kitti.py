@@ -24,6 +24,11 @@ def read_split(path) -> list[tuple[str, int, str]]:
     return [(folder, int(frame), side) for folder, frame, side in lines]
 
 
+def velodyne_path(data_path, folder: str, frame: int) -> str:
+    """A frame's velodyne scan, ``<folder>/velodyne_points/data/<frame>.bin``."""
+    return os.path.join(data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin"))
+
+
 def load_image(path) -> torch.Tensor:
     """[3, H, W] float32 in [0, 1]; errors name the file."""
     if not os.path.isfile(path):
@@ -122,6 +127,9 @@ class KITTIRawDataset(FrameDataset):
             self.data_path, folder, f"image_0{camera}", "data", frame_name(frame, self.img_ext)
         )
 
+    def velodyne_path(self, folder: str, frame: int) -> str:
+        return velodyne_path(self.data_path, folder, frame)
+
     def normalized_intrinsics(self, folder: str, side: str) -> np.ndarray:
         """3 x 3 K divided by the raw image size (fx / W, cx / W, fy / H, cy / H)."""
         if self.intrinsics == "manydepth":
@@ -150,9 +158,7 @@ class KITTIRawDataset(FrameDataset):
         inputs = self.assemble(frames, self.normalized_intrinsics(folder, side), flip, params)
         if self.load_depth:
             calib_dir = os.path.join(self.data_path, folder.split("/")[0])
-            velo = os.path.join(
-                self.data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin")
-            )
+            velo = self.velodyne_path(folder, frame)
             if not os.path.isfile(velo):
                 raise FileNotFoundError(f"missing velodyne points {velo}")
             depth = torch.from_numpy(

@@ -1,0 +1,326 @@
+"""Faults injected into real training runs (tiny synthetic runs): each ends
+in one line with a documented exit code and loses no finished work.
+
+A failing validation, a missing or empty train image, missing neighbours,
+resume with changed options, a full disk, stale temporary files and corrupt
+weights. (NaN updates: tests/test_trainer.py; corrupt calibration and
+velodyne files: tests/test_bad_files.py.)"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from mfdgeo import io
+from mfdgeo.train import checkpoint
+from mfdgeo.train.datasets import read_split
+from mfdgeo.train.datasets.kitti import KITTIRawDataset
+from mfdgeo.train.logging import read_metrics
+from mfdgeo.train.train import main
+from mfdgeo.train.trainer import Trainer
+
+TINY = [
+    "--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
+    "--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1",
+    "--log_frequency", "1", "--num_val_images", "2",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def data(synthetic_data):
+    # Read only: 6 training lines, 3 batches of 2 per epoch.
+    return synthetic_data(sequences=3, frames=8, width=128, height=64, layout="sparse")
+
+
+def args(data, log_dir, name, *extra):
+    return [
+        *TINY,
+        "--data_path",
+        str(data),
+        "--log_dir",
+        str(log_dir),
+        "--model_name",
+        name,
+        *extra,
+    ]
+
+
+def fails(capsys, argv, code):
+    """Runs the trainer, which must exit with ``code`` and one stderr line
+    (the progress bars aside); returns the line."""
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == code
+    lines = [
+        line
+        for line in capsys.readouterr().err.splitlines()
+        if line.strip() and not line.startswith(("epoch ", "checking images"))
+    ]
+    assert len(lines) == 1, lines
+    assert lines[0].startswith("python -m mfdgeo.train.train: error: ")
+    return lines[0]
+
+
+def weights_of(folder):
+    return {f.name: torch.load(f, weights_only=True) for f in sorted(folder.glob("*.pth"))}
+
+
+def same_weights(a, b) -> bool:
+    wa, wb = weights_of(a), weights_of(b)
+    return wa.keys() == wb.keys() and all(
+        wa[f].keys() == wb[f].keys()
+        and all(torch.equal(torch.as_tensor(wa[f][k]), torch.as_tensor(wb[f][k])) for k in wa[f])
+        for f in wa
+    )
+
+
+def dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+# --- a failing validation -----------------------------------------------------------
+
+
+def test_a_failing_validation_loses_no_training_and_resumes_at_the_epochs_end(
+    tmp_path, data, capsys, monkeypatch
+):
+    # A schedule that steps every epoch: resuming must not step it twice.
+    extra = ("--num_epochs", "2", "--scheduler_step_size", "1")
+    main(args(data, tmp_path, "whole", *extra))
+    validate = Trainer.validate
+    calls = []
+
+    def failing_once(self):
+        calls.append(self.step)
+        if len(calls) == 1:
+            raise ValueError("missing velodyne points /data/x.bin")
+        return validate(self)
+
+    monkeypatch.setattr(Trainer, "validate", failing_once)
+    line = fails(capsys, args(data, tmp_path, "cut", *extra), 2)
+    assert line.startswith(
+        "python -m mfdgeo.train.train: error: missing velodyne points /data/x.bin"
+    )
+    assert line.endswith(f"(traceback: {tmp_path / 'cut' / 'error.log'})")
+    assert "ValueError" in (tmp_path / "cut" / "error.log").read_text()
+    state = checkpoint.load_resume(tmp_path / "cut")
+    assert (state["epoch"], state["step"], state["epoch_trained"]) == (0, 3, True)
+    main(args(data, tmp_path, "cut", *extra, "--resume"))
+    assert calls == [3, 3, 6]  # epoch 0's validation again, no step trained twice
+    for epoch in ("weights_0", "weights_1"):
+        assert same_weights(
+            tmp_path / "whole" / "models" / epoch, tmp_path / "cut" / "models" / epoch
+        )
+    lines = read_metrics(tmp_path / "cut" / "metrics.jsonl")
+    assert [line["step"] for line in lines if "val/abs_rel" in line] == [3, 6]
+    assert [line["step"] for line in lines if "loss" in line] == [1, 2, 3, 4, 5, 6]
+
+
+# --- train images -------------------------------------------------------------------
+
+
+def split_files(data):
+    """(the first train line's target image, a neighbour image that no line targets)."""
+    entries = read_split(data / "splits" / "synthetic" / "train_files.txt")
+    probe = KITTIRawDataset(data, [], 32, 32, img_ext=".png")
+    targets = {probe.image_path(f, i, s) for f, i, s in entries}
+    neighbours = sorted(probe.image_path(f, i + d, s) for f, i, s in entries for d in (-1, 1))
+    return probe.image_path(*entries[0]), next(p for p in neighbours if p not in targets)
+
+
+def test_a_missing_or_empty_train_image_stops_the_run_before_its_first_step(
+    tmp_path, synthetic_data, capsys
+):
+    data = synthetic_data(
+        into=tmp_path / "data", sequences=3, frames=8, width=128, height=64, layout="sparse"
+    )
+    target, _ = split_files(data)
+    lines = data / "splits" / "synthetic" / "train_files.txt"
+    original = open(target, "rb").read()
+    open(target, "wb").close()
+    line = fails(capsys, args(data, tmp_path, "empty"), 2)
+    assert line.endswith(f"error: empty file (0 bytes) {target} (of {lines})")
+    assert not (tmp_path / "empty" / "metrics.jsonl").exists()  # no step ran
+    os.remove(target)
+    line = fails(capsys, args(data, tmp_path, "missing"), 2)
+    assert line.endswith(f"error: missing file {target} (of {lines})")
+    assert not (tmp_path / "missing" / "metrics.jsonl").exists()
+    # --no_image_check: the loader finds it, mid-epoch, still in one line.
+    line = fails(capsys, args(data, tmp_path, "unchecked", "--no_image_check"), 2)
+    assert f"missing image {target}" in line
+    open(target, "wb").write(original)
+
+
+def test_missing_neighbours_load_as_zeros_and_are_counted_once(tmp_path, synthetic_data, capsys):
+    data = synthetic_data(
+        into=tmp_path / "data", sequences=3, frames=8, width=128, height=64, layout="sparse"
+    )
+    _, neighbour = split_files(data)
+    os.remove(neighbour)
+    main(args(data, tmp_path, "run", "--max_steps", "1"))
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    lines = data / "splits" / "synthetic" / "train_files.txt"
+    assert warnings == [
+        f"python -m mfdgeo.train.train: warning: {lines}: 1 neighbour images are missing and "
+        f"load as zeros, as in ManyDepth; the first: {neighbour}"
+    ]
+
+
+# --- resume with changed options -------------------------------------------------------
+
+
+def test_resume_refuses_options_that_cannot_change_and_applies_the_others(tmp_path, data, capsys):
+    main(args(data, tmp_path, "run", "--max_steps", "2"))
+    capsys.readouterr()
+    before = checkpoint.load_resume(tmp_path / "run")
+    line = fails(
+        capsys,
+        args(data, tmp_path, "run", "--resume", "--batch_size", "3", "--num_depth_bins", "8"),
+        2,
+    )
+    assert "options, which cannot change: --batch_size 2 -> 3, --num_depth_bins 16 -> 8" in line
+    line = fails(capsys, args(data, tmp_path, "run", "--resume", "--recipe", "manydepth"), 2)
+    assert "which cannot change: " in line and "--recipe teacher -> manydepth" in line
+    # Nothing was written by the refused runs.
+    after = checkpoint.load_resume(tmp_path / "run")
+    assert after["step"] == before["step"] == 2
+    main(
+        args(
+            data,
+            tmp_path,
+            "run",
+            "--resume",
+            "--max_steps",
+            "3",
+            "--learning_rate",
+            "3e-5",
+            "--log_frequency",
+            "3",
+        )
+    )
+    err = capsys.readouterr().err
+    assert (
+        "resume: applying --learning_rate 0.0001 -> 3e-05, --log_frequency 1 -> 3, "
+        "--max_steps 2 -> 3" in err
+    )
+    lines = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert [(line["step"], line["lr"]) for line in lines if "loss" in line] == [
+        (1, 1e-4), (2, 1e-4), (3, 3e-5)
+    ]  # fmt: skip
+    recorded = json.loads((tmp_path / "run" / "opt.json").read_text())
+    assert recorded["learning_rate"] == 3e-5 and recorded["max_steps"] == 3
+    assert checkpoint.load_resume(tmp_path / "run")["options"]["learning_rate"] == 3e-5
+
+
+def test_resume_without_a_resume_file_is_one_line_and_debug_shows_the_traceback(
+    tmp_path, data, capsys
+):
+    line = fails(capsys, args(data, tmp_path, "none", "--resume"), 2)
+    assert f"--resume: no readable resume file in {tmp_path / 'none'}" in line
+    with pytest.raises(FileNotFoundError, match="no readable resume file"):
+        main(args(data, tmp_path, "none", "--resume", "--debug"))
+
+
+# --- a full disk, stale temporaries -----------------------------------------------------
+
+
+def test_a_full_disk_keeps_the_last_good_pair_and_says_what_it_needs(
+    tmp_path, data, capsys, monkeypatch
+):
+    run = tmp_path / "run"
+    write = io._Recorder.write
+    full = {"from_step": 3, "step": 0}
+
+    def no_space_from_step_3(self, chunk):
+        if full["step"] >= full["from_step"]:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(self, chunk)
+
+    step = Trainer.train_step
+
+    def counting_step(self, batch):
+        full["step"] = self.step + 1
+        return step(self, batch)
+
+    monkeypatch.setattr(io._Recorder, "write", no_space_from_step_3)
+    monkeypatch.setattr(Trainer, "train_step", counting_step)
+    line = fails(
+        capsys, args(data, tmp_path, "run", "--checkpoint_steps", "1", "--max_steps", "4"), 1
+    )
+    assert (
+        f"error: no space left on device: {run / 'models' / 'weights_step_3'} (needs about " in line
+    )
+    assert line.split("(needs about ")[1].split(" MB)")[0].replace(".", "").isdigit()
+    # The pair before the fault is intact, the folders before it too, and no temporary is left.
+    assert torch.load(run / "resume.pt", weights_only=True)["step"] == 2
+    assert torch.load(run / "resume.prev.pt", weights_only=True)["step"] == 1
+    models = sorted(p.name for p in (run / "models").iterdir())
+    assert models == ["weights_step_1", "weights_step_2"]
+    assert not [p for p in run.rglob("*") if ".tmp" in p.name]
+    # Writing the resume file itself fails too: resume.pt and resume.prev.pt stay as they were.
+    with pytest.raises(io.NoSpaceError, match=f"no space left on device: {run / 'resume.pt'}"):
+        checkpoint.save_resume(run, {"step": 99, "x": torch.zeros(1000)})
+    assert torch.load(run / "resume.pt", weights_only=True)["step"] == 2
+    assert torch.load(run / "resume.prev.pt", weights_only=True)["step"] == 1
+    monkeypatch.undo()
+
+    # A killed writer's temporaries: removed when the next run starts, but not those
+    # of a process that still runs (this one's).
+    pid = dead_pid()
+    stale_file = run / f".resume.pt.tmp{pid}"
+    stale_file.write_bytes(b"half a file")
+    stale_folder = run / "models" / f".weights_step_9.tmp{pid}"
+    stale_folder.mkdir()
+    (stale_folder / "encoder.pth").write_bytes(b"half")
+    (run / "models" / "weights_step_1" / f".depth.pth.tmp{pid}").write_bytes(b"half")
+    live = run / f".notes.txt.tmp{os.getpid()}"
+    live.write_bytes(b"being written")
+    main(args(data, tmp_path, "run", "--checkpoint_steps", "1", "--max_steps", "4", "--resume"))
+    left = sorted(p.name for p in run.rglob("*") if ".tmp" in p.name)
+    assert left == [live.name]
+    assert torch.load(run / "resume.pt", weights_only=True)["step"] == 4
+
+
+# --- corrupt weights ------------------------------------------------------------------
+
+
+class NotATensor:
+    pass
+
+
+@pytest.mark.parametrize(
+    "content,problem",
+    [
+        (b"", "it is empty (0 bytes)"),
+        (b"PK\x03\x04 not really a zip", "it is truncated or not a torch file"),
+        ("object", "it holds objects other than tensors and plain values, which are not loaded"),
+    ],
+)
+def test_corrupt_weights_are_named_without_torchs_unsafe_advice(tmp_path, content, problem):
+    path = tmp_path / "encoder.pth"
+    if content == "object":
+        torch.save({"conv.weight": torch.zeros(2), "extra": NotATensor()}, path)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ValueError) as error:
+        checkpoint.read_state(path)
+    message = str(error.value)
+    assert message.startswith(
+        f"cannot read {path}: {problem}; it should be a state dict of tensors"
+    )
+    assert "retrain the stage" in message
+    assert "weights_only=False" not in message and "\n" not in message
+    resume = tmp_path / "resume.pt"
+    resume.write_bytes(b"garbage")
+    with pytest.raises(
+        ValueError, match="it should be a resume file written by mfdgeo.train.train"
+    ):
+        checkpoint.read_state(resume)
