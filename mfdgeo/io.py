@@ -17,14 +17,16 @@ from pathlib import Path
 
 import torch
 
+# A full disk, or a full quota (common on shared clusters).
+FULL = (errno.ENOSPC, errno.EDQUOT)
 # ".<name>.tmp<pid>": the temporary file (or folder) a writer with that pid
 # renames to <name> when it is complete.
 TEMPORARY = re.compile(r"^\..+\.tmp(\d+)$")
 
 
 class NoSpaceError(OSError):
-    """A write failed for want of space (ENOSPC); names the file and the
-    space it needed."""
+    """A write failed for want of space (ENOSPC, EDQUOT); names the file and
+    the space it needed."""
 
     def __init__(self, path, needed_bytes: int | None = None):
         size = "" if needed_bytes is None else f" (needs about {_megabytes(needed_bytes)} MB)"
@@ -82,8 +84,10 @@ def write_atomic(path, write, previous=None, size_hint: int | None = None) -> No
         os.replace(tmp, path)
     except (OSError, RuntimeError) as error:
         cause = (handle.error if handle is not None else None) or error
-        if isinstance(cause, OSError) and cause.errno == errno.ENOSPC:
+        if isinstance(cause, OSError) and cause.errno in FULL:
             raise NoSpaceError(path, size_hint) from cause
+        if isinstance(cause, OSError) and cause.filename is None:  # a failed write names no file
+            raise type(cause)(cause.errno, cause.strerror, str(path)) from cause
         if cause is not error:
             raise cause from error
         raise

@@ -19,9 +19,11 @@ import torch
 
 from mfdgeo import io
 from mfdgeo.train import checkpoint
+from mfdgeo.train.config import parse_config
 from mfdgeo.train.datasets import read_split
 from mfdgeo.train.datasets.kitti import KITTIRawDataset
 from mfdgeo.train.logging import read_metrics
+from mfdgeo.train.networks import build_networks
 from mfdgeo.train.train import main
 from mfdgeo.train.trainer import Trainer
 
@@ -124,6 +126,56 @@ def test_a_failing_validation_loses_no_training_and_resumes_at_the_epochs_end(
     assert [line["step"] for line in lines if "loss" in line] == [1, 2, 3, 4, 5, 6]
 
 
+def test_a_failing_mid_epoch_validation_is_redone_on_resume(tmp_path, data, capsys, monkeypatch):
+    # Validation and a checkpoint due at step 2 of 3 in the epoch.
+    extra = ("--max_steps", "4", "--val_steps", "2", "--checkpoint_steps", "2")
+    main(args(data, tmp_path, "whole", *extra))
+    validate = Trainer.validate
+    calls = []
+
+    def failing_once(self):
+        calls.append(self.step)
+        if len(calls) == 1:
+            raise FileNotFoundError("missing image /data/x.png")
+        return validate(self)
+
+    monkeypatch.setattr(Trainer, "validate", failing_once)
+    fails(capsys, args(data, tmp_path, "cut", *extra), 2)
+    state = checkpoint.load_resume(tmp_path / "cut")
+    assert (state["step"], state["step_hooks_pending"]) == (2, True)
+    assert not (tmp_path / "cut" / "models" / "weights_step_2").exists()
+    main(args(data, tmp_path, "cut", *extra, "--resume"))
+    assert calls == [2, 2, 3, 4]  # step 2's validation again, then the epoch's end and step 4's
+    models = tmp_path / "whole" / "models"
+    for name in ("weights_step_2", "weights_step_4", "weights_1"):
+        assert same_weights(models / name, tmp_path / "cut" / "models" / name)
+    lines = read_metrics(tmp_path / "cut" / "metrics.jsonl")
+    assert [line["step"] for line in lines if "val/abs_rel" in line] == [2, 3, 4]
+
+
+def test_a_resumed_learning_rate_is_the_schedules_to_the_last_bit(data, tmp_path):
+    def trainer(*extra):
+        return Trainer(
+            parse_config(args(data, tmp_path, "lr", "--scheduler_step_size", "1", *extra)),
+            load_data=False,
+        )
+
+    run = trainer("--learning_rate", "1e-3")
+    for _ in range(2):  # 1e-3 x 0.1 x 0.1, as StepLR multiplies
+        run.optimizer.step()
+        run.scheduler.step()
+    rate = run.optimizer.param_groups[0]["lr"]
+    assert rate != 1e-3 * 0.1**2  # the closed form differs in the last bit
+    for given, expected in (("1e-3", rate), ("3e-4", 3e-4 * 0.1 * 0.1)):
+        resumed = trainer("--learning_rate", given)
+        resumed.optimizer.load_state_dict(run.optimizer.state_dict())
+        resumed.scheduler.load_state_dict(run.scheduler.state_dict())
+        resumed._apply_learning_rate()
+        assert resumed.optimizer.param_groups[0]["lr"] == expected
+        resumed.scheduler.step()
+        assert resumed.optimizer.param_groups[0]["lr"] == expected * 0.1
+
+
 # --- train images -------------------------------------------------------------------
 
 
@@ -179,6 +231,13 @@ def test_missing_neighbours_load_as_zeros_and_are_counted_once(tmp_path, synthet
 
 def test_resume_refuses_options_that_cannot_change_and_applies_the_others(tmp_path, data, capsys):
     main(args(data, tmp_path, "run", "--max_steps", "2"))
+    first = weights_of(tmp_path / "run" / "models" / "weights_0")
+    # The same options (the data's path spelled otherwise): a finished run trains no more.
+    main(args(f"{data}/.", tmp_path, "run", "--max_steps", "2", "--resume"))
+    lines = read_metrics(tmp_path / "run" / "metrics.jsonl")
+    assert [line["step"] for line in lines if "loss" in line] == [1, 2]
+    again = weights_of(tmp_path / "run" / "models" / "weights_0")
+    assert all(torch.equal(first["pose.pth"][k], v) for k, v in again["pose.pth"].items())
     capsys.readouterr()
     before = checkpoint.load_resume(tmp_path / "run")
     line = fails(
@@ -287,6 +346,23 @@ def test_a_full_disk_keeps_the_last_good_pair_and_says_what_it_needs(
     left = sorted(p.name for p in run.rglob("*") if ".tmp" in p.name)
     assert left == [live.name]
     assert torch.load(run / "resume.pt", weights_only=True)["step"] == 4
+
+
+def test_a_weights_folder_is_replaced_whole_even_after_a_killed_replacement(data, tmp_path):
+    nets = build_networks(parse_config(args(data, tmp_path, "w")))
+    folder = tmp_path / "models" / "weights_0"
+    checkpoint.save_weights(folder, nets, {"recipe": "teacher"})
+    # What a write killed between its two renames leaves, under this process's pid.
+    old = tmp_path / "models" / f".weights_0.old.tmp{os.getpid()}"
+    old.mkdir()
+    (old / "depth.pth").write_bytes(b"stale")
+    with torch.no_grad():
+        next(nets.teacher.parameters()).add_(1.0)
+    checkpoint.save_weights(folder, nets, {"recipe": "teacher"})
+    assert sorted(p.name for p in (tmp_path / "models").iterdir()) == ["weights_0"]
+    saved = checkpoint.read_state(folder / "mono_encoder.pth")
+    name, value = next(iter(nets.teacher.state_dict().items()))
+    assert torch.equal(saved[name], value)
 
 
 # --- corrupt weights ------------------------------------------------------------------

@@ -124,21 +124,25 @@ def save_weights(folder, nets: Networks, options: dict, optimizer=None) -> None:
     range and image size in ``encoder.pth`` as ManyDepth stores them, the
     optimiser (when given) as ``adam.pth`` and the options as ``opt.json``."""
     # Written beside the target and renamed when complete: a failed write
-    # (a full disk) leaves the folder as it was.
-    folder = Path(folder)
-    final, folder = folder, temporary_path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    # (a full disk) leaves the folder as it was. Both temporaries are named
+    # as mfdgeo.io's, so the next run removes them if this one is killed.
+    final = Path(folder)
+    folder, old = temporary_path(final), temporary_path(final.with_name(final.name + ".old"))
+    for stale in (folder, old):
+        shutil.rmtree(stale, ignore_errors=True)
+    folder.mkdir(parents=True)
     try:
         try:
             _write_weights(folder, nets, options, optimizer)
-        except NoSpaceError:  # named by the folder it was for, with all it needs
+        except NoSpaceError as error:  # named by the folder it was for, with all it needs
             needed = sum(tensor_bytes(net.state_dict()) for net in nets.modules().values())
-            raise NoSpaceError(final, needed) from None
+            if optimizer is not None:
+                needed += tensor_bytes(optimizer.state_dict())
+            raise NoSpaceError(final, needed) from error
         if final.exists():
-            old = final.with_name(final.name + ".old")
             os.replace(final, old)
             os.replace(folder, final)
-            shutil.rmtree(old)
+            shutil.rmtree(old, ignore_errors=True)
         else:
             os.replace(folder, final)
     finally:

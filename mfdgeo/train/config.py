@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -172,16 +173,21 @@ class TrainConfig:
 # at. Every other option (the recipe, the networks, the image size, the bins,
 # the batch, the data, the seed, the loss, the initial weights) must be what
 # the run began with, or the resumed run would not be the run it continues.
-# (--log_dir and --model_name may change: a run folder copied elsewhere.)
+# (--log_dir and --model_name may change: a run folder copied elsewhere.
+# --device and --adam may not: the generator's state and Adam's kind of
+# update are those of the run, in the resume file.) Paths compare resolved.
 RESUMABLE = frozenset(
     {
         "resume", "log_dir", "model_name", "num_epochs", "max_steps", "learning_rate",
         "scheduler_step_size", "log_frequency", "save_frequency", "checkpoint_steps",
         "keep_step_checkpoints", "save_optimizer", "num_val_images", "val_steps",
-        "num_workers", "device", "threads", "precision", "channels_last", "adam",
-        "non_finite", "no_image_check", "debug",
+        "num_workers", "threads", "precision", "channels_last", "non_finite",
+        "no_image_check", "debug",
     }
 )  # fmt: skip
+
+
+PATHS = ("data_path", "load_weights_folder", "mono_weights_folder", "inconsistency_masks")
 
 
 def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
@@ -195,7 +201,11 @@ def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
         before, now = saved[name], given[name]
         if isinstance(before, tuple):
             before = list(before)
-        if before != now:
+        if name in PATHS and before is not None and now is not None:
+            same = os.path.realpath(before) == os.path.realpath(now)
+        else:
+            same = before == now
+        if not same:
             (applied if name in RESUMABLE else fixed)[name] = (before, now)
     return fixed, applied
 

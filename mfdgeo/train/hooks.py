@@ -9,7 +9,9 @@ order of :func:`default_hooks`:
   counter moves (the LR schedule has stepped and the resume file is written:
   a run resumed from it runs the ``end_epoch`` hooks again);
 - ``new_epoch(trainer)`` once the counter has moved;
-- ``end_train(trainer)`` when the run stops at --max_steps or --num_epochs.
+- ``end_train(trainer)`` when the run stops at --max_steps or --num_epochs;
+- ``resume_step(trainer)`` once, when a run resumes from the resume file that
+  a failing validation wrote: what ``after_step`` did not finish for that step.
 
 Each cadence (every --log_frequency, --val_steps, --checkpoint_steps steps,
 every --save_frequency epochs) lives in its hook.
@@ -17,7 +19,6 @@ every --save_frequency epochs) lives in its hook.
 
 from __future__ import annotations
 
-import contextlib
 import math
 import signal
 import sys
@@ -38,6 +39,9 @@ class Hook:
     def end_train(self, trainer) -> None:
         pass
 
+    def resume_step(self, trainer) -> None:
+        pass
+
 
 class LogHook(Hook):
     """The step's terms every --log_frequency steps, and the first step's."""
@@ -54,10 +58,14 @@ class ValidationHook(Hook):
     def _validate(self, trainer) -> None:
         try:
             metrics = trainer.validate()
-        except Exception:
-            # The steps since the last checkpoint are kept (the model is checked first).
-            with contextlib.suppress(checkpoint.NonFiniteError):
+        except Exception as error:
+            # The steps since the last checkpoint are kept (the model is checked
+            # first); a resumed run validates and checkpoints this step again.
+            trainer.step_hooks_pending = not trainer.epoch_trained
+            try:
                 trainer.save_resume()
+            except checkpoint.NonFiniteError as broken:  # a broken model, not bad data
+                raise broken from error
             raise
         broken = {k: v for k, v in metrics.items() if not math.isfinite(v)}
         if broken:
@@ -74,6 +82,9 @@ class ValidationHook(Hook):
             self._validate(trainer)
 
     def end_epoch(self, trainer) -> None:
+        self._validate(trainer)
+
+    def resume_step(self, trainer) -> None:
         self._validate(trainer)
 
 
@@ -95,7 +106,12 @@ class CheckpointHook(Hook):
         every = trainer.config.checkpoint_steps
         if every and trainer.step % every == 0:
             trainer.save_weights(checkpoint.step_weights_name(trainer.step))
-            trainer.save_resume()
+            # An epoch's last batch: the trainer's own resume file follows.
+            if trainer.batch_in_epoch < trainer.batches_per_epoch or trainer.reached_max_steps():
+                trainer.save_resume()
+
+    def resume_step(self, trainer) -> None:
+        self.after_step(trainer)
 
     def end_epoch(self, trainer) -> None:
         config, done = trainer.config, trainer.epoch + 1

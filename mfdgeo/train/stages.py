@@ -534,7 +534,8 @@ def run_stage(stage: str, preset: dict, data_path, log_dir, data_id: str, system
     resume, previous_seconds = False, 0.0
     if status == "resume" and base_stage(stage) in TRAINING_STAGES:
         step = _resume_step(folder)
-        resume = step is not None and step < schedule["steps"]
+        # At the last step but unmarked: its end (validation, weights) is redone.
+        resume = step is not None and step <= schedule["steps"]
         status = "resume" if resume else "fresh"
     elif status == "resume":  # make_masks resumes, unless it had finished (marker deleted)
         summary = _read_json(folder / MASKS_SUMMARY) or {}

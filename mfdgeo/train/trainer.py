@@ -178,6 +178,9 @@ class Trainer:
         # True from an epoch's last batch (its schedule stepped) until the epoch
         # counter moves: a resume file written then resumes at the epoch's end.
         self.epoch_trained = False
+        # True in a resume file written when step `step`'s validation failed: a
+        # run resumed from it validates and checkpoints that step again first.
+        self.step_hooks_pending = False
         self.pretrained_teacher = False
         self._load_initial_weights()
         self.val_motion_masks = None
@@ -603,12 +606,13 @@ class Trainer:
             "rng": checkpoint.capture_rng(self.generator, self.seed),
             "skipped_steps": self.skipped_steps,
             "epoch_trained": self.epoch_trained,
+            "step_hooks_pending": self.step_hooks_pending,
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
     def save_resume(self) -> None:
         # Once per position: a second save would make resume.prev.pt a copy of resume.pt.
-        position = (self.epoch, self.step, self.epoch_trained)
+        position = (self.epoch, self.step, self.epoch_trained, self.step_hooks_pending)
         self.require_finite()
         if self.rank == 0 and position != self._saved_at:
             checkpoint.save_resume(self.run_dir, self.resume_state())
@@ -625,6 +629,8 @@ class Trainer:
         self.epoch, self.step = state["epoch"], state["step"]
         self.batch_in_epoch = state["batch_in_epoch"]
         self.epoch_trained = state.get("epoch_trained", False)
+        self.step_hooks_pending = state.get("step_hooks_pending", False)
+        self._saved_at = (self.epoch, self.step, self.epoch_trained, self.step_hooks_pending)
         self.skipped_steps = state.get("skipped_steps", 0)
         self.depth_range.load_state_dict(state["depth_range"])
         # Lines a killed run logged after its resume file are logged again now,
@@ -657,13 +663,21 @@ class Trainer:
             print(f"resume: applying {describe_changes(applied)}", file=sys.stderr)
 
     def _apply_learning_rate(self) -> None:
-        """--learning_rate and --scheduler_step_size as given (the loaded
-        schedule holds the run's first values): StepLR's closed form at the
-        epoch it resumes at."""
+        """A changed --learning_rate or --scheduler_step_size (the loaded
+        schedule holds the run's own): the rate StepLR would have reached by
+        the epoch it resumes at, multiplied as StepLR multiplies. Unchanged
+        options leave the loaded rate alone, to the last bit."""
         scheduler, opt = self.scheduler, self.opt
+        if (scheduler.base_lrs[0], scheduler.step_size) == (
+            opt.learning_rate,
+            opt.scheduler_step_size,
+        ):
+            return
         scheduler.step_size = opt.scheduler_step_size
         scheduler.base_lrs = [opt.learning_rate] * len(self.optimizer.param_groups)
-        rate = opt.learning_rate * scheduler.gamma ** (scheduler.last_epoch // scheduler.step_size)
+        rate = opt.learning_rate
+        for _ in range(scheduler.last_epoch // scheduler.step_size):
+            rate *= scheduler.gamma
         for group in self.optimizer.param_groups:
             group["initial_lr"], group["lr"] = opt.learning_rate, rate
         scheduler._last_lr = [rate] * len(self.optimizer.param_groups)
@@ -787,7 +801,12 @@ class Trainer:
     def _loop(self) -> None:
         """Steps and the hooks' events (module mfdgeo.train.hooks)."""
         opt = self.opt
+        if self.step_hooks_pending:  # resumed where a step's validation failed
+            self.step_hooks_pending = False
+            self._call("resume_step")
         while self.epoch < opt.num_epochs:
+            if self.reached_max_steps():  # resumed at --max_steps
+                break
             if not self.epoch_trained:
                 if self._train_epoch():
                     self._call("end_train")
@@ -877,7 +896,8 @@ def run_training(config) -> dict:
 def _write_traceback(run_dir: Path) -> str:
     """Writes the error being handled to ``run_dir/error.log``; returns the
     note that says where (nothing when it cannot be written: a full disk)."""
-    path = run_dir / "error.log"
+    rank = os.environ.get("RANK", "0")  # under torchrun, each rank its own
+    path = run_dir / ("error.log" if rank == "0" else f"error.rank{rank}.log")
     try:
         if run_dir.is_dir():
             path.write_text(traceback.format_exc())
