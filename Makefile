@@ -37,14 +37,19 @@ setup: $(DEPS_STAMP)
 
 build: $(BUILD_STAMP)
 
-test: $(BUILD_STAMP)
-	$(PY) -m pytest -q tests
+# One test process per core (at most 4: each holds torch and its data), each
+# test file in one process (its module fixtures are made once), one thread
+# each: two processes of two OpenMP threads on two cores run far slower than
+# two of one. Tests that time or compare thread counts set their own.
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(min(4, os.cpu_count() or 1))')
+PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
-# The suite without the tests marked slow (tests/conftest.py's SLOW list):
-# 901 of 1011 tests, 3 min 9 s against 15 min 15 s for `make test` (both
-# measured on 2 cores shared with other work).
+test: $(BUILD_STAMP)
+	$(PYTEST) tests
+
+# The suite without the tests marked slow (tests/conftest.py's SLOW list).
 test-fast: $(BUILD_STAMP)
-	$(PY) -m pytest -q -m "not slow" tests
+	$(PYTEST) -m "not slow" tests
 
 # The paper's four stages on synthetic data (generated if missing), with a
 # report: a short run, 5 to 9 minutes on 2 cores (measured on one machine,

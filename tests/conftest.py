@@ -31,7 +31,11 @@ def pytest_configure(config):
 # test would move the fixture's cost to the next one).
 SLOW = (
     "test_benchmarks.py",  # 11 benchmark scripts in subprocesses, 310 s
-    "test_trainer.py",  # 262 s
+    "test_trainer.py",  # 200 s
+    "test_trainer_resume.py",  # SIGKILL, torchrun: 180 s
+    "test_faults.py",  # fault injection into tiny runs: 100 s
+    "test_bad_files.py::test_training_on_a_corrupt_calibration_file_stops_in_one_line",
+    "test_bad_files.py::test_training_on_a_corrupt_velodyne_file_stops_in_one_line",
     "test_make_masks.py",  # 52 s
     "test_evaluate.py",  # 45 s
     "test_pipeline.py::test_report_holds_every_stage_and_table",  # the 4 stages: 37 s

@@ -236,3 +236,36 @@ def benchmark_module(name: str):
     finally:
         sys.path[:] = saved
     return module
+
+
+# --- tiny training runs ---------------------------------------------------------------
+
+# The trainer tests' data: the sparse layout (few moving pixels, so that a few
+# steps of every recipe visibly lower the loss); 6 training lines, 3 batches
+# of 2 per epoch at TINY_RUN's batch size.
+SPARSE_DATA = {"sequences": 3, "frames": 8, "width": 128, "height": 64, "layout": "sparse"}
+TINY_RUN = [
+    "--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
+    "--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1",
+    "--log_frequency", "1", "--num_val_images", "2",
+]  # fmt: skip
+
+
+def tiny_run(data, log_dir, name, *extra) -> list[str]:
+    """The command line of a tiny run of ``python -m mfdgeo.train.train``."""
+    return [
+        *TINY_RUN,
+        *("--data_path", str(data), "--log_dir", str(log_dir), "--model_name", name),
+        *extra,
+    ]
+
+
+def losses(run) -> list[float]:
+    """The logged training losses of a run folder, step by step."""
+    from mfdgeo.train.logging import read_metrics
+
+    return [line["loss"] for line in read_metrics(Path(run) / "metrics.jsonl") if "loss" in line]
+
+
+def mean(values):
+    return sum(values) / len(values)

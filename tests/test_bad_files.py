@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import architecture_options
+from helpers import SPARSE_DATA, architecture_options, tiny_run
 from PIL import Image
 
 from mfdgeo.metrics import evaluate_dataset
@@ -122,22 +122,10 @@ def test_a_non_finite_velodyne_point_is_an_error_not_a_dropped_point(calibrated)
 # --- the trainer on a copied synthetic run ----------------------------------------
 
 
-def tiny_run(data, log_dir, *extra) -> list[str]:
-    # The arguments of test_trainer.py's TINY run.
-    return [
-        *("--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96"),
-        *("--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1"),
-        *("--log_frequency", "1", "--num_val_images", "2", "--max_steps", "1"),
-        *("--data_path", str(data), "--log_dir", str(log_dir), "--model_name", "run", *extra),
-    ]
-
-
 @pytest.fixture
 def data_copy(synthetic_data, tmp_path):
-    # test_trainer.py's data (rendered once a session), copied to corrupt.
-    return synthetic_data(
-        into=tmp_path / "data", sequences=3, frames=8, width=W, height=H, layout="sparse"
-    )
+    # The trainer tests' data (rendered once a session), copied to corrupt.
+    return synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
 
 
 def error_lines(capsys) -> list[str]:
@@ -154,7 +142,7 @@ def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp
     calibration = data_copy / DATE / CAM
     set_field(calibration, "P_rect_02", p_rect(fx=0))
     with pytest.raises(SystemExit) as exit_info:
-        train_main(tiny_run(data_copy, tmp_path / "logs"))
+        train_main(tiny_run(data_copy, tmp_path / "logs", "run", "--max_steps", "1"))
     assert exit_info.value.code == 2
     err = error_lines(capsys)
     assert len(err) == 1, err
@@ -171,7 +159,9 @@ def test_training_on_a_corrupt_velodyne_file_stops_in_one_line(data_copy, tmp_pa
     scan = data_copy / VAL_DRIVE / "velodyne_points" / "data" / "0000000001.bin"
     scan.write_bytes(scan.read_bytes()[:17])
     with pytest.raises(SystemExit) as exit_info:
-        train_main(tiny_run(data_copy, tmp_path / "logs", "--val_steps", "1"))
+        train_main(
+            tiny_run(data_copy, tmp_path / "logs", "run", "--max_steps", "1", "--val_steps", "1")
+        )
     assert exit_info.value.code == 2
     err = error_lines(capsys)
     assert len(err) == 1, err

@@ -16,6 +16,8 @@ import sys
 
 import pytest
 import torch
+from helpers import SPARSE_DATA
+from helpers import tiny_run as args
 
 from mfdgeo import io
 from mfdgeo.train import checkpoint
@@ -27,30 +29,10 @@ from mfdgeo.train.networks import build_networks
 from mfdgeo.train.train import main
 from mfdgeo.train.trainer import Trainer
 
-TINY = [
-    "--dataset", "synthetic", "--split", "synthetic", "--height", "64", "--width", "96",
-    "--batch_size", "2", "--num_workers", "0", "--num_depth_bins", "16", "--threads", "1",
-    "--log_frequency", "1", "--num_val_images", "2",
-]  # fmt: skip
-
 
 @pytest.fixture(scope="module")
 def data(synthetic_data):
-    # Read only: 6 training lines, 3 batches of 2 per epoch.
-    return synthetic_data(sequences=3, frames=8, width=128, height=64, layout="sparse")
-
-
-def args(data, log_dir, name, *extra):
-    return [
-        *TINY,
-        "--data_path",
-        str(data),
-        "--log_dir",
-        str(log_dir),
-        "--model_name",
-        name,
-        *extra,
-    ]
+    return synthetic_data(**SPARSE_DATA)  # read only
 
 
 def fails(capsys, argv, code):
@@ -91,22 +73,29 @@ def dead_pid() -> int:
 # --- a failing validation -----------------------------------------------------------
 
 
-def test_a_failing_validation_loses_no_training_and_resumes_at_the_epochs_end(
-    tmp_path, data, capsys, monkeypatch
-):
-    # A schedule that steps every epoch: resuming must not step it twice.
-    extra = ("--num_epochs", "2", "--scheduler_step_size", "1")
-    main(args(data, tmp_path, "whole", *extra))
+def fail_first_validation(monkeypatch, error: Exception) -> list[int]:
+    """The trainer's first validation raises ``error``; returns the steps of
+    every validation, as they happen."""
     validate = Trainer.validate
     calls = []
 
     def failing_once(self):
         calls.append(self.step)
         if len(calls) == 1:
-            raise ValueError("missing velodyne points /data/x.bin")
+            raise error
         return validate(self)
 
     monkeypatch.setattr(Trainer, "validate", failing_once)
+    return calls
+
+
+def test_a_failing_validation_loses_no_training_and_resumes_at_the_epochs_end(
+    tmp_path, data, capsys, monkeypatch
+):
+    # A schedule that steps every epoch: resuming must not step it twice.
+    extra = ("--num_epochs", "2", "--scheduler_step_size", "1")
+    main(args(data, tmp_path, "whole", *extra))
+    calls = fail_first_validation(monkeypatch, ValueError("missing velodyne points /data/x.bin"))
     line = fails(capsys, args(data, tmp_path, "cut", *extra), 2)
     assert line.startswith(
         "python -m mfdgeo.train.train: error: missing velodyne points /data/x.bin"
@@ -130,16 +119,7 @@ def test_a_failing_mid_epoch_validation_is_redone_on_resume(tmp_path, data, caps
     # Validation and a checkpoint due at step 2 of 3 in the epoch.
     extra = ("--max_steps", "4", "--val_steps", "2", "--checkpoint_steps", "2")
     main(args(data, tmp_path, "whole", *extra))
-    validate = Trainer.validate
-    calls = []
-
-    def failing_once(self):
-        calls.append(self.step)
-        if len(calls) == 1:
-            raise FileNotFoundError("missing image /data/x.png")
-        return validate(self)
-
-    monkeypatch.setattr(Trainer, "validate", failing_once)
+    calls = fail_first_validation(monkeypatch, FileNotFoundError("missing image /data/x.png"))
     fails(capsys, args(data, tmp_path, "cut", *extra), 2)
     state = checkpoint.load_resume(tmp_path / "cut")
     assert (state["step"], state["step_hooks_pending"]) == (2, True)
@@ -191,9 +171,7 @@ def split_files(data):
 def test_a_missing_or_empty_train_image_stops_the_run_before_its_first_step(
     tmp_path, synthetic_data, capsys
 ):
-    data = synthetic_data(
-        into=tmp_path / "data", sequences=3, frames=8, width=128, height=64, layout="sparse"
-    )
+    data = synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
     target, _ = split_files(data)
     lines = data / "splits" / "synthetic" / "train_files.txt"
     original = open(target, "rb").read()
@@ -212,9 +190,7 @@ def test_a_missing_or_empty_train_image_stops_the_run_before_its_first_step(
 
 
 def test_missing_neighbours_load_as_zeros_and_are_counted_once(tmp_path, synthetic_data, capsys):
-    data = synthetic_data(
-        into=tmp_path / "data", sequences=3, frames=8, width=128, height=64, layout="sparse"
-    )
+    data = synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
     _, neighbour = split_files(data)
     os.remove(neighbour)
     main(args(data, tmp_path, "run", "--max_steps", "1"))
