@@ -7,6 +7,7 @@ from .layers import use_bfloat16
 from .manydepth import load_manydepth, save_manydepth
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
+from .pretrained import imagenet_state, init_from_imagenet
 from .resnet import ResNet18Encoder
 from .teacher import SingleFrameDepthNet
 
@@ -19,6 +20,8 @@ __all__ = [
     "PoseNet",
     "ResNet18Encoder",
     "SingleFrameDepthNet",
+    "imagenet_state",
+    "init_from_imagenet",
     "load_manydepth",
     "save_manydepth",
     "use_bfloat16",

@@ -82,6 +82,18 @@ class HRNet18Encoder(nn.Module):
     features at 1/2 (the stem's first conv, 64 channels), 1/4, 1/8, 1/16 and
     1/32 (the final branches): ``num_ch_enc`` = [64, 18, 36, 72, 144], the
     layout Monodepth2's depth decoder takes.
+
+    ImageNet weights: the structure (and every tensor shape) is timm's
+    ``hrnet_w18`` = the official HRNet image-classification release's
+    HRNetV2-W18 (``hrnetv2_w18_imagenet_pretrained.pth``; timm's
+    ``hrnetv2_w18-8cb57bb9.pth`` has the same keys) without the
+    classification head, but the module names differ: ``conv1.0``/``conv1.1``
+    are their ``conv1``/``bn1`` (``conv2.*`` likewise ``conv2``/``bn2``),
+    ``transitions.<s>`` their ``transition<s+1>`` (a new branch one level
+    deeper: ``transition<s+1>.<b>.0.*``), ``stages.<s>`` their
+    ``stage<s+2>`` and ``fuse.paths`` their ``fuse_layers``;
+    :func:`mfdgeo.models.pretrained.hrnet_key_map` is the map and
+    :func:`~mfdgeo.models.pretrained.init_from_imagenet` loads such a file.
     """
 
     num_ch_enc = (64,) + WIDTHS

@@ -38,6 +38,12 @@ class MultiFrameDepthNet(nn.Module):
     Monodepth2's decoder, whose 1/4-resolution skip is the pre-matching F_2
     (ManyDepth hands its decoder ``layer1``'s output).
 
+    ImageNet initialisation (:func:`mfdgeo.models.pretrained.init_from_imagenet`
+    of this network) fills ``encoder`` (conv1, bn1, layer1 before the cost
+    volume, layer2 .. layer4 after it) from one torchvision ResNet-18 file,
+    as ManyDepth's ``ResnetEncoderMatching``; ``reduce`` (its
+    ``reduce_conv``), ``fusion`` and ``decoder`` stay random.
+
     Args:
         fusion_channels: widths of F_12 and F_32 (F_ms has 64 + their sum).
         cost_volume_grad: let gradients flow through the cost volume into the

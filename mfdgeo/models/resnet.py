@@ -8,9 +8,8 @@ import os
 import torch
 from torch import nn
 
-from mfdgeo.io import load_tensors
-
 from .layers import IMAGENET_MEAN, IMAGENET_STD, check_size, residual_layer
+from .pretrained import init_from_imagenet, read_checkpoint
 
 
 class ResNet18Encoder(nn.Module):
@@ -50,22 +49,14 @@ class ResNet18Encoder(nn.Module):
 
     def load_pretrained(self, state_dict_or_path) -> None:
         """Loads a torchvision ``resnet18`` state dict (or a local file of one;
-        never a download). ``fc.*`` is dropped; for several input images the
-        3-channel ``conv1`` weights are repeated and divided by their number,
-        as Monodepth2 does."""
-        state = state_dict_or_path
+        never a download) with :func:`mfdgeo.models.pretrained.init_from_imagenet`:
+        ``fc.*`` is dropped; for several input images the 3-channel ``conv1``
+        weights are repeated and divided by their number, as Monodepth2 does;
+        a partial or wrong file is refused (ValueError naming the keys)."""
+        state, source = state_dict_or_path, None
         if isinstance(state, (str, os.PathLike)):
-            state = load_tensors(
-                state,
-                "a torchvision resnet18 state dict",
-                "download torchvision's ResNet18_Weights.IMAGENET1K_V1 file again",
-            )
-        state = {k: v for k, v in state.items() if not k.startswith("fc.")}
-        conv1 = state.get("conv1.weight")
-        n = self.num_input_images
-        if conv1 is not None and conv1.shape[1] == 3 and n > 1:
-            state["conv1.weight"] = torch.cat([conv1] * n, dim=1) / n
-        self.load_state_dict(state)
+            state, source = read_checkpoint(state), str(state)
+        init_from_imagenet(self, state, source)
 
     def stem(self, images: torch.Tensor) -> torch.Tensor:
         """The 1/2-resolution feature (conv1, bn1, relu) of normalised images."""

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import nn
 
 from .decoders import DepthDecoder
 from .hrnet import HRNet18Encoder
 from .layers import bfloat16_region
+from .pretrained import init_from_imagenet, read_checkpoint
 from .resnet import ResNet18Encoder
 
 
@@ -15,7 +18,9 @@ class SingleFrameDepthNet(nn.Module):
     """Monodepth2's depth network with a ``"resnet18"`` encoder (the paper's
     ablation, ManyDepth's teacher; disparities at scales 0-3) or an
     ``"hrnet18"`` encoder (the paper's consistent teacher; single-scale
-    disparity, as the paper trains it).
+    disparity, as the paper trains it). ``weights``: an ImageNet state dict
+    or file of the encoder (torchvision's resnet18, timm's hrnet_w18;
+    :mod:`mfdgeo.models.pretrained`).
 
     forward(images [B, 3, H, W]) -> {("disp", s): [B, 1, H / 2**s, W / 2**s]}.
     """
@@ -26,9 +31,12 @@ class SingleFrameDepthNet(nn.Module):
             self.encoder = ResNet18Encoder(weights=weights)
             scales = (0, 1, 2, 3) if scales is None else scales
         elif backbone == "hrnet18":
-            if weights is not None:
-                raise ValueError("SingleFrameDepthNet: 'weights' are supported for resnet18 only")
             self.encoder = HRNet18Encoder()
+            if weights is not None:  # timm's / the official HRNet-W18 ImageNet layout
+                source = None
+                if isinstance(weights, (str, os.PathLike)):
+                    weights, source = read_checkpoint(weights), str(weights)
+                init_from_imagenet(self.encoder, weights, source)
             scales = (0,) if scales is None else scales
         else:
             raise ValueError(

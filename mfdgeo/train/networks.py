@@ -6,6 +6,7 @@ that all of them compute depth the same way."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -264,3 +265,80 @@ def iter_depth(
             yield batch, batch_depth(nets, batch, mode, device=device, offsets=offsets)
 
     return batches()
+
+
+# --- ImageNet initialisation (--weights_init pretrained) ---------------------
+
+WEIGHTS_INIT = ("pretrained", "scratch")
+
+
+def initialise_encoders(nets: Networks, weights_init: str, encoder_weights=None) -> dict:
+    """ManyDepth's ``--weights_init``: ``"scratch"`` leaves the networks as
+    built; ``"pretrained"`` copies ImageNet weights into every encoder of the
+    run, in place (call it right after :func:`build_networks`, before the
+    networks move to a device and before any weights folder or resume state
+    is loaded, so that those win; build_networks never calls it):
+    the pose encoder, the multi-frame encoder (conv1 .. layer4, ManyDepth's
+    ``ResnetEncoderMatching``) and a ResNet-18 teacher from torchvision's
+    resnet18 file, an HRNet-18 teacher from timm's hrnet_w18 file
+    (:mod:`mfdgeo.models.pretrained`). Decoders, the reduce convolution and
+    the fusion block stay random.
+
+    ``encoder_weights``: None, one path or a list of paths (at most one per
+    kind, told apart by their keys); a kind without a path comes from torch's
+    hub cache, else a download. A path of a kind no network uses is refused.
+
+    Returns {network name: what it got}, e.g. {"pose": "resnet18 ImageNet
+    weights from <file> (102 encoder tensors)"} or "scratch" for each.
+    """
+    from mfdgeo.models.pretrained import (
+        detect_kind,
+        imagenet_source,
+        imagenet_state,
+        init_from_imagenet,
+        read_checkpoint,
+    )
+
+    if weights_init not in WEIGHTS_INIT:
+        raise ValueError(f"--weights_init must be one of {WEIGHTS_INIT}, got {weights_init!r}")
+    modules = nets.modules()
+    if weights_init == "scratch":
+        return {name: "scratch" for name in modules}
+    kinds = {name: "resnet18" for name in modules}
+    if nets.teacher is not None:
+        kinds["teacher"] = nets.teacher.backbone
+    paths = encoder_weights
+    if paths is None:
+        paths = []
+    elif isinstance(paths, (str, bytes)) or not isinstance(paths, (list, tuple)):
+        paths = [paths]
+    given = {}
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"--encoder_weights: no file {path}")
+        state = read_checkpoint(path)
+        kind = detect_kind(state)
+        if kind is None:
+            raise ValueError(
+                f"--encoder_weights: {path} is neither torchvision's resnet18 nor timm's "
+                f"hrnet_w18 ImageNet checkpoint (no layer4.* or stage2.* keys)"
+            )
+        if kind in given:
+            raise ValueError(f"--encoder_weights: two {kind} files, {given[kind][0]} and {path}")
+        if kind not in kinds.values():
+            raise ValueError(f"--encoder_weights: {path} is a {kind} file, no network uses one")
+        given[kind] = (str(path), state)
+    states = {}
+    for kind in sorted(set(kinds.values())):
+        if kind in given:
+            states[kind] = (given[kind][1], given[kind][0])
+        else:
+            state = imagenet_state(kind)
+            states[kind] = (state, imagenet_source(state))
+    report = {}
+    for name, net in modules.items():
+        state, source = states[kinds[name]]
+        loaded = init_from_imagenet(net, state, source)
+        tensors = f"{len(loaded)} encoder tensors"
+        report[name] = f"{kinds[name]} ImageNet weights from {source} ({tensors})"
+    return report
