@@ -4,6 +4,7 @@ random-weight networks saved as this project's checkpoints and as a ManyDepth
 folder; the files written, the inputs the networks get, and bad input."""
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -81,30 +82,65 @@ def motorcycle(module_tmp):
     }
 
 
-def run(target, model, out, mode="multi", source=None, K=None):
+def run(target, model, out, mode="multi", source=None, K=None, *extra):
     argv = [TARGET, str(target), MODEL, str(model), "--mode", mode, "--output_dir", str(out)]
     argv += [SOURCE, str(source)] if source is not None else []
     argv += [INTRINSICS, str(K)] if K is not None else []
-    return predict.main(argv)
+    return predict.main(argv + list(extra))
 
 
 @pytest.mark.parametrize("kind", ["project", "manydepth"])
 def test_motorcycle_depth_files(kind, folders, loaded, motorcycle, tmp_path, capsys):
+    """ManyDepth's test_simple files: the sigmoid disparity at the network's
+    resolution as .npy, magma .jpeg of it at the image's size and of the cost
+    volume's lowest-cost depth at a quarter of the network's."""
     m = motorcycle
     paths = run(m["target"], folders[kind], tmp_path, "multi", m["source"], m["K"])
     assert paths == {
-        "npy": tmp_path / "left_depth_multi.npy",
-        "png": tmp_path / "left_depth_multi.png",
+        "disp_npy": tmp_path / "left_disp_multi.npy",
+        "disp_jpeg": tmp_path / "left_disp_multi.jpeg",
+        "costvol_min_jpeg": tmp_path / "left_costvol_min_multi.jpeg",
     }
-    assert capsys.readouterr().out.split() == [str(paths["npy"]), str(paths["png"])]
-    depth = np.load(paths["npy"])
+    assert capsys.readouterr().out.split() == [str(path) for path in paths.values()]
+    assert sorted(tmp_path.iterdir()) == sorted(paths.values())  # no depth without --save_depth
+    disp = np.load(paths["disp_npy"])
+    assert disp.dtype == np.float32 and disp.shape == (1, 1, 64, 96)
+    assert np.all(np.isfinite(disp)) and disp.min() >= 0 and disp.max() <= 1
+    for name, size in (("disp_jpeg", (741, 500)), ("costvol_min_jpeg", (96 // 4, 64 // 4))):
+        with Image.open(paths[name]) as picture:
+            assert picture.format == "JPEG" and picture.size == size and picture.mode == "RGB"
+    # The file holds what the function gives in-process on the same frames,
+    # the disparity that disp_to_depth maps to its depth.
+    outputs = prediction.predict_outputs(
+        loaded[kind], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi_frame"
+    )
+    assert np.array_equal(disp, outputs["disp"])
+    nets = loaded[kind]
+    scaled = 1 / nets.max_depth + (1 / nets.min_depth - 1 / nets.max_depth) * disp
+    depth = 1.0 / torch.nn.functional.interpolate(
+        torch.from_numpy(scaled), size=(500, 741), mode="bilinear", align_corners=False
+    )
+    assert np.allclose(depth[0, 0].numpy(), outputs["depth"], rtol=1e-4)
+    assert outputs["lowest_cost"].shape == (16, 24)
+    assert nets.min_depth_bin <= outputs["lowest_cost"].min() <= outputs["lowest_cost"].max()
+
+
+def test_save_depth_keeps_the_depth_files(folders, loaded, motorcycle, tmp_path, capsys):
+    m = motorcycle
+    paths = run(
+        m["target"], folders["project"], tmp_path, "multi", m["source"], m["K"], "--save_depth"
+    )
+    assert paths["depth_npy"] == tmp_path / "left_depth_multi.npy"
+    assert paths["depth_png"] == tmp_path / "left_depth_multi.png"
+    assert list(paths) == ["disp_npy", "disp_jpeg", "costvol_min_jpeg", "depth_npy", "depth_png"]
+    assert capsys.readouterr().out.split() == [str(path) for path in paths.values()]
+    depth = np.load(paths["depth_npy"])
     assert depth.dtype == np.float32 and depth.shape == m["size"] == (500, 741)
     assert np.all(np.isfinite(depth)) and depth.min() > 0
-    with Image.open(paths["png"]) as picture:
+    with Image.open(paths["depth_png"]) as picture:
         assert picture.size == (741, 500) and picture.mode == "RGB"
-    # The file holds what the function gives in-process on the same frames.
     expected = prediction.predict_frames(
-        loaded[kind], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi_frame"
+        loaded["project"], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K
     )
     assert np.array_equal(depth, expected)
 
@@ -113,9 +149,11 @@ def test_motorcycle_mono_needs_no_source_and_differs_from_multi(
     folders, loaded, motorcycle, tmp_path
 ):
     m = motorcycle
-    paths = run(m["target"], folders["project"], tmp_path, "mono")
-    assert paths["png"] == tmp_path / "left_depth_mono.png" and paths["png"].is_file()
-    mono = np.load(paths["npy"])
+    paths = run(m["target"], folders["project"], tmp_path, "mono", None, None, "--save_depth")
+    assert paths["disp_jpeg"] == tmp_path / "left_disp_mono.jpeg" and paths["disp_jpeg"].is_file()
+    assert (tmp_path / "left_costvol_min_mono.jpeg").is_file()  # ManyDepth writes it in mono too
+    assert np.load(paths["disp_npy"]).shape == (1, 1, 64, 96)
+    mono = np.load(paths["depth_npy"])
     assert mono.shape == (500, 741) and np.all(np.isfinite(mono)) and mono.min() > 0
     multi = prediction.predict_frames(loaded["project"], m["target"], m["source"], MOTORCYCLE_K)
     assert np.abs(mono - multi).max() > 1e-6
@@ -196,7 +234,9 @@ def test_synthetic_frames_written_beside_the_target(folders, loaded, tmp_path, c
     K.write_text(json.dumps([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]))  # the generator's
     target, source = frames / "0000000001.png", frames / "0000000000.png"
     model = folders["manydepth"]
-    predict.main([TARGET, str(target), SOURCE, str(source), INTRINSICS, str(K), MODEL, str(model)])
+    argv = [TARGET, str(target), SOURCE, str(source), INTRINSICS, str(K), MODEL, str(model)]
+    predict.main(argv + ["--save_depth"])
+    assert (frames / "0000000001_disp_multi.jpeg").is_file()
     depth = np.load(frames / "0000000001_depth_multi.npy")
     assert depth.shape == (64, 128) and np.all(np.isfinite(depth)) and depth.min() > 0
     assert (frames / "0000000001_depth_multi.png").is_file()
@@ -238,7 +278,7 @@ def bad_inputs(tmp_path, motorcycle, folders, odd_weights):
         return path
 
     blocked = tmp_path / "blocked"
-    (blocked / "left_depth_multi.npy").mkdir(parents=True)  # where the depth goes
+    (blocked / "left_disp_multi.npy").mkdir(parents=True)  # where the depth goes
     return {
         **odd_weights,
         "blocked": blocked,
@@ -301,7 +341,10 @@ def test_bad_input_is_one_line_and_exit_code_2(case, bad_inputs, capsys):
     with pytest.raises(SystemExit) as exit_info:
         predict.main(argv)
     assert exit_info.value.code == 2
-    err = capsys.readouterr().err
+    # The start-up and aspect lines come before an error found in writing.
+    lines = capsys.readouterr().err.splitlines(keepends=True)
+    assert all(line.startswith("predict: ") for line in lines[:-1])
+    err = lines[-1]
     assert err.count("\n") == 1 and err.startswith("python -m mfdgeo.train.predict: error: ")
     for name in names:
         assert name.format(**bad_inputs) in err
@@ -313,9 +356,16 @@ def test_command_line(folders, motorcycle, tmp_path):
     command += [str(tmp_path), TARGET, str(motorcycle["target"]), MODEL, str(folders["manydepth"])]
     done = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
-    npy, png = tmp_path / "left_depth_mono.npy", tmp_path / "left_depth_mono.png"
-    assert done.stdout.split() == [str(npy), str(png)]
-    assert np.load(npy).shape == (500, 741) and png.is_file()
+    names = ["left_disp_mono.npy", "left_disp_mono.jpeg", "left_costvol_min_mono.jpeg"]
+    assert done.stdout.split() == [str(tmp_path / name) for name in names]
+    assert np.load(tmp_path / names[0]).shape == (1, 1, 64, 96)
+    # One line of start-up, one of the aspect ratio (741 x 500 into 96 x 64).
+    startup, aspect = done.stderr.splitlines()
+    assert re.fullmatch(
+        r"predict: start-up \d+\.\d s \(imports \d+\.\d s, the model on c(pu|uda) \d+\.\d s\)",
+        startup,
+    )
+    assert aspect.startswith("predict: warning: the image is 741x500 (1.48:1)")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message without CUDA")
@@ -334,3 +384,184 @@ def test_cuda_without_a_device(folders, motorcycle, capsys):
             ]
         )
     assert exit_info.value.code == 2 and "--device cuda" in capsys.readouterr().err
+
+
+def magma(value: float) -> np.ndarray:
+    from matplotlib import colormaps
+
+    return np.array(colormaps["magma"](value)[:3]) * 255
+
+
+def test_jpeg_colours_are_manydepths_magma(tmp_path):
+    """Three bands of disparity 1, 2 and 3 (a third of the pixels each): vmin is
+    the minimum (1), vmax the 95th percentile (3), so the bands are magma at 0,
+    0.5 and 1; the cost volume's image colours its depth itself, not the
+    inverse (ManyDepth normalises lowest_cost as it is)."""
+    disp_bands = np.repeat(np.array([1.0, 2.0, 3.0]), 32)[None].repeat(48, axis=0)
+    outputs = {
+        "depth": (1.0 / disp_bands).astype(np.float32),
+        "disp": np.zeros((1, 1, 4, 4), dtype=np.float32),
+        "lowest_cost": disp_bands.astype(np.float32),  # depth 1, 2, 3: far is bright
+    }
+    paths = prediction.write_outputs(outputs, tmp_path, "bands", "multi")
+    for name in ("disp_jpeg", "costvol_min_jpeg"):
+        with Image.open(paths[name]) as picture:
+            pixels = np.asarray(picture.convert("RGB")).astype(float)
+        assert pixels.shape == (48, 96, 3)
+        for band, value in enumerate((0.0, 0.5, 1.0)):
+            inside = pixels[8:40, band * 32 + 8 : band * 32 + 24].reshape(-1, 3)
+            assert np.abs(inside - magma(value)).max() <= 8, (name, band)  # JPEG's loss
+    assert not (tmp_path / "bands_depth_multi.npy").exists()
+
+
+def test_no_cost_volume_image_for_the_teacher(folders, motorcycle, tmp_path):
+    paths = run(motorcycle["target"], folders["project"], tmp_path, "teacher")
+    assert list(paths) == ["disp_npy", "disp_jpeg"]
+    assert paths["disp_npy"] == tmp_path / "left_disp_teacher.npy"
+    assert np.load(paths["disp_npy"]).shape == (1, 1, 64, 96)
+    assert not list(tmp_path.glob("*costvol_min*"))
+
+
+def test_aspect_warning_only_for_another_ratio(folders, motorcycle, tmp_path, capsys):
+    run(motorcycle["target"], folders["project"], tmp_path / "a", "mono")
+    lines = capsys.readouterr().err.splitlines()
+    warnings = [line for line in lines if "warning" in line]
+    assert warnings == [
+        "predict: warning: the image is 741x500 (1.48:1), the network takes 96x64 (1.50:1): "
+        "stretched to fit; --keep_aspect pads it instead"
+    ]
+    same = tmp_path / "same.png"  # 3:2, the network's 96 x 64
+    Image.fromarray(np.full((128, 192, 3), 90, dtype=np.uint8)).save(same)
+    run(same, folders["project"], tmp_path / "b", "mono")
+    assert "warning" not in capsys.readouterr().err
+
+
+def test_keep_aspect_pads_and_maps_back_to_the_image(loaded, monkeypatch, tmp_path):
+    """A square 100 x 100 image in the 96 x 64 network: scaled to 64 x 64,
+    columns 16-80, the edges repeated into the padding; the intrinsics follow;
+    a fake network's depth (2 on the image's left half, 8 on its right, 100 in
+    the padding) comes back at 100 x 100 without the padding."""
+    calls = []
+
+    def fake_predict_depth(nets, target, K, previous=None, mode="multi_frame", **flags):
+        calls.append({"target": target, "K": K, "previous": previous})
+        depth = torch.full((1, 1, 64, 96), 100.0)
+        depth[..., 16:48] = 2.0
+        depth[..., 48:80] = 8.0
+        lowest = torch.full((1, 1, 16, 24), 50.0)
+        lowest[..., 4:12], lowest[..., 12:20] = 3.0, 5.0
+        return {"depth": depth, "lowest_cost": lowest}
+
+    monkeypatch.setattr(networks, "predict_depth", fake_predict_depth)
+    nets = loaded["project"]
+    image = np.zeros((100, 100, 3), dtype=np.uint8)
+    image[:, :50, 0] = 255  # red left half, blue right half
+    image[:, 50:, 2] = 255
+    K = [[0.5, 0.0, 0.5], [0.0, 0.8, 0.5], [0.0, 0.0, 1.0]]
+    out = prediction.predict_outputs(nets, image, image, K, "multi_frame", keep_aspect=True)
+    (call,) = calls
+    seen = call["target"][0]
+    assert list(seen.shape) == [3, 64, 96]
+    assert torch.allclose(seen[:, :, :16], torch.tensor([1.0, 0, 0])[:, None, None])  # left edge
+    assert torch.allclose(seen[:, :, 80:], torch.tensor([0, 0, 1.0])[:, None, None])  # right edge
+    expected_K = torch.tensor([[32.0, 0, 48, 0], [0, 51.2, 32, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    assert torch.allclose(call["K"][0], expected_K)
+    depth = out["depth"]
+    assert depth.shape == (100, 100) and depth.max() < 9  # the padding's 100 is cut off
+    assert np.allclose(depth[:, :45], 2.0) and np.allclose(depth[:, 55:], 8.0)
+    assert out["disp"].shape == (1, 1, 100, 100)
+    lowest = out["lowest_cost"]
+    assert lowest.shape == (100, 100) and set(np.unique(lowest)) == {3.0, 5.0}
+    # Stretched (no keep_aspect), the network's whole frame is the image.
+    calls.clear()
+    out = prediction.predict_outputs(nets, image, image, K, "multi_frame")
+    assert out["depth"].max() == pytest.approx(100.0) and out["disp"].shape == (1, 1, 64, 96)
+    assert torch.allclose(calls[0]["K"][0, 0, :3], torch.tensor([48.0, 0, 48]))
+
+
+def test_keep_aspect_outputs_at_the_image_size(folders, motorcycle, tmp_path, capsys):
+    m = motorcycle
+    paths = run(
+        m["target"], folders["project"], tmp_path, "multi", m["source"], m["K"], "--keep_aspect"
+    )
+    assert np.load(paths["disp_npy"]).shape == (1, 1, 500, 741)
+    for name in ("disp_jpeg", "costvol_min_jpeg"):
+        with Image.open(paths[name]) as picture:
+            assert picture.size == (741, 500), name
+    assert "padded to fit (--keep_aspect)" in capsys.readouterr().err
+
+
+@pytest.fixture
+def sequence(tmp_path):
+    generate(str(tmp_path), sequences=1, frames=3, width=96, height=64, progress=False)
+    frames = tmp_path / "2011_01_01" / "2011_01_01_drive_0001_sync" / "image_02" / "data"
+    K = tmp_path / "K.json"
+    K.write_text(json.dumps([[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]))
+    return frames, K
+
+
+def test_sequence_loads_once_and_writes_every_frame(folders, loaded, sequence, monkeypatch, capsys):
+    frames, K = sequence
+    names = sorted(path.name for path in frames.iterdir())
+    assert names == ["0000000000.png", "0000000001.png", "0000000002.png"]
+    loads = []
+
+    def counting_load(path, device):
+        loads.append(device)
+        return loaded["project"]
+
+    monkeypatch.setattr(predict, "load_networks", counting_load)
+    argv = ["--sequence", str(frames), INTRINSICS, str(K), MODEL, str(folders["project"])]
+    written = predict.main(argv)
+    assert len(loads) == 1 and len(written) == 3
+    captured = capsys.readouterr()
+    assert "3/3" in captured.err  # tqdm's bar
+    for paths, name in zip(written, names, strict=True):
+        stem = name[:-4]
+        assert paths["disp_npy"] == frames / f"{stem}_disp_multi.npy"  # beside the frame
+        assert paths["disp_jpeg"].is_file() and paths["costvol_min_jpeg"].is_file()
+    assert len(captured.out.split()) == 9
+    # Each frame with the one before as its source; the first with a black one.
+    nets, Kn = loaded["project"], json.loads(K.read_text())
+    black = np.zeros((64, 96, 3), dtype=np.uint8)
+    for index, paths in enumerate(written):
+        source = frames / names[index - 1] if index else black
+        expected = prediction.predict_outputs(nets, frames / names[index], source, Kn)["disp"]
+        assert np.array_equal(np.load(paths["disp_npy"]), expected), index
+    # Run again over the same folder (a glob this time): the outputs are not frames.
+    loads.clear()
+    written = predict.main(["--sequence", str(frames / "*"), *argv[2:], "--mode", "mono"])
+    assert len(loads) == 1 and [paths["disp_npy"].name[:10] for paths in written] == [
+        name[:10] for name in names
+    ]
+
+
+def test_sequence_errors(folders, sequence, tmp_path, capsys):
+    frames, K = sequence
+    base = [INTRINSICS, str(K), MODEL, str(folders["project"])]
+    for argv, message in (
+        (["--sequence", str(tmp_path / "none*.png")], "--sequence: no frames"),
+        (["--sequence", str(frames), SOURCE, str(frames / "0000000000.png")], SOURCE),
+        (["--sequence", str(frames), TARGET, str(frames / "0000000000.png")], "not allowed"),
+    ):
+        with pytest.raises(SystemExit) as exit_info:
+            predict.main(argv + base)
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and err.count("\n") == 1 and message in err, err
+
+
+@pytest.mark.parametrize("cuda", [False, True])
+def test_device_is_cuda_when_available(cuda, folders, loaded, motorcycle, monkeypatch, tmp_path):
+    devices = []
+
+    def recording_load(path, device):
+        devices.append(device)
+        return loaded["project"]  # on the CPU: the test needs no GPU
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    monkeypatch.setattr(predict, "load_networks", recording_load)
+    run(motorcycle["target"], folders["project"], tmp_path, "mono")
+    assert devices == ["cuda" if cuda else "cpu"]
+    devices.clear()
+    run(motorcycle["target"], folders["project"], tmp_path, "mono", None, None, "--device", "cpu")
+    assert devices == ["cpu"]
