@@ -2,24 +2,34 @@
 previews, the disabled logger of the ranks that do not log, and a run
 without TensorBoard or matplotlib."""
 
+import io
 import json
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from helpers import SPARSE_DATA
+from helpers import tiny_run as args
 from matplotlib import colormaps
 from PIL import Image
 
+from mfdgeo.train import hooks
+from mfdgeo.train.config import parse_config
 from mfdgeo.train.logging import (
     RunLogger,
     colorize_depth,
     colorize_mask,
+    mask_stats,
+    plot_frames,
     preview_panel,
     read_metrics,
+    tensorboard_tag,
 )
+from mfdgeo.train.trainer import Trainer
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:
@@ -148,9 +158,14 @@ def test_tensorboard_events_hold_the_scalars_and_images(tmp_path):
     assert len(events) == 1
     accumulator = EventAccumulator(str(events[0]), size_guidance={"images": 0, "scalars": 0})
     accumulator.Reload()
-    assert {"loss", "loss/photometric"} <= set(accumulator.Tags()["scalars"])
-    assert [(e.step, e.value) for e in accumulator.Scalars("loss")] == [(10, 0.5), (20, 0.375)]
-    assert [(e.step, e.value) for e in accumulator.Scalars("loss/photometric")] == [(10, 0.25)]
+    assert {"train/loss", "train/loss/photometric"} <= set(accumulator.Tags()["scalars"])
+    assert [(e.step, e.value) for e in accumulator.Scalars("train/loss")] == [
+        (10, 0.5),
+        (20, 0.375),
+    ]
+    assert [(e.step, e.value) for e in accumulator.Scalars("train/loss/photometric")] == [
+        (10, 0.25)
+    ]
     (preview,) = accumulator.Images("preview")
     assert (preview.step, preview.width, preview.height) == (20, 12, 8)
     (tensor_image,) = accumulator.Images("input")
@@ -223,3 +238,152 @@ def test_preview_png_has_the_panel_size(tmp_path):
     assert path == tmp_path / "previews" / "epoch_003.png"
     with Image.open(path) as picture:
         assert picture.size == (W, 4 * H) and picture.mode == "RGB"
+
+
+def scalar_tags(run_dir) -> set:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tags = set()
+    for events in (Path(run_dir) / "tensorboard").glob("events.out.tfevents.*"):
+        accumulator = EventAccumulator(str(events), size_guidance={"scalars": 0})
+        accumulator.Reload()
+        tags |= set(accumulator.Tags()["scalars"])
+    return tags
+
+
+def test_tensorboard_tags_are_grouped_and_metrics_keep_their_names(tmp_path):
+    scalars = {
+        "loss": 0.5,
+        "teacher_photometric": 0.25,
+        "photometric": 0.0,
+        "lr": 1e-4,
+        "min_depth_bin": 0.1,
+        "max_depth_bin": 10.0,
+        "samples_per_s": 3.0,
+        "val/abs_rel": 0.3,
+    }
+    with RunLogger(tmp_path) as logger:
+        logger.log_scalars(1, scalars, epoch=0, tensorboard_skip=("photometric",))
+    assert scalar_tags(tmp_path) == {
+        "train/loss",
+        "train/teacher_photometric",
+        "lr/lr",
+        "depth_range/min_depth_bin",
+        "depth_range/max_depth_bin",
+        "train/samples_per_s",
+        "val/abs_rel",
+    }
+    (line,) = read_metrics(tmp_path)
+    assert {k: line[k] for k in scalars} == scalars  # metrics.jsonl: the plain names, all
+    assert tensorboard_tag("val/dynamic_abs_rel") == "val/dynamic_abs_rel"
+    assert tensorboard_tag("loss/photometric") == "train/loss/photometric"
+
+
+def test_mask_stats_coverage_and_iou():
+    mask = np.zeros((4, 5), dtype=bool)
+    mask[0, :4] = True  # 4 pixels
+    truth = np.zeros((4, 5), dtype=bool)
+    truth[0, 2:] = True  # 3 pixels, 2 shared: union 5
+    assert mask_stats(mask, truth) == {"coverage": pytest.approx(4 / 20), "iou": 0.4}
+    assert mask_stats(mask) == {"coverage": pytest.approx(0.2), "iou": None}
+    assert mask_stats(np.zeros((4, 5)), np.zeros((4, 5)))["iou"] is None
+
+
+def fake_frame(seed: int, H: int = 64, W: int = 192) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    depth = 1 + 9 * torch.rand(H, W, generator=g)
+    motion = torch.rand(H, W, generator=g) > 0.7
+    masks = {"M_i": torch.rand(H, W, generator=g) > 0.5, "true motion": motion}
+    return {
+        "name": f"frame {seed}",
+        "image": torch.rand(3, H, W, generator=g),
+        "gt": depth,
+        "depths": {"D_c": depth * 1.1, "D_i": depth * 0.9, "final": depth},
+        "error": torch.rand(H, W, generator=g) * 0.3,
+        "masks": masks,
+        "mask_stats": {k: mask_stats(m, motion) for k, m in masks.items()},
+    }
+
+
+def test_frame_panel_has_a_row_per_frame_and_is_small(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    made = []
+    original = matplotlib.figure.Figure.savefig
+
+    def savefig(self, *args, **kwargs):
+        made.append(self)
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
+    path = plot_frames([fake_frame(i) for i in range(3)], tmp_path / "frames.png")
+    assert path.is_file() and path.stat().st_size < 300_000
+    (figure,) = made
+    images = [axis for axis in figure.axes if axis.get_images()]
+    # Per frame: image, truth, 3 depths, error, 2 masks; one depth colour bar and one
+    # error colour bar per frame (the colour bars hold no image).
+    assert len(images) == 3 * 8
+    titles = [axis.get_title() for axis in images]
+    assert sum(t.startswith("image") for t in titles) == 3
+    assert sum("IoU 1.00" in t for t in titles) == 3  # the true motion against itself
+    depth_scales = {axis.get_images()[0].get_clim() for axis in images[1:5]}
+    assert len(depth_scales) == 1  # truth and the depths of a frame: one colour scale
+    assert len(figure.axes) == 3 * 8 + 3 * 2
+
+
+@pytest.fixture(scope="module")
+def teacher_run(synthetic_data, tmp_path_factory):
+    """Two epochs of the teacher recipe (3 steps each); the previews' images
+    and the stderr it printed."""
+    data = synthetic_data(**SPARSE_DATA)
+    log_dir = tmp_path_factory.mktemp("teacher_run")
+    argv = args(data, log_dir, "teacher", "--recipe", "teacher", "--num_epochs", "2")
+    trainer = Trainer(parse_config(argv))
+    previews = []
+    original = RunLogger.write_preview
+
+    def record(self, epoch, image, depths, masks=None):
+        previews.append((epoch, image.clone()))
+        return original(self, epoch, image, depths, masks)
+
+    stderr = io.StringIO()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(RunLogger, "write_preview", record)
+        patch.setattr(sys, "stderr", stderr)
+        trainer.train()
+    return trainer, previews, stderr.getvalue()
+
+
+def test_preview_is_the_same_val_frame_every_epoch(teacher_run):
+    trainer, previews, _ = teacher_run
+    assert [epoch for epoch, _ in previews] == [0, 1]
+    val_image = trainer.val_set[0][("color", 0, 0)]
+    for _, image in previews:
+        assert torch.equal(image, val_image)
+    train_images = [trainer.train_set[i][("color", 0, 0)] for i in range(len(trainer.train_set))]
+    assert not any(torch.equal(previews[0][1], image) for image in train_images)
+    for epoch in (0, 1):
+        assert (trainer.run_dir / "previews" / f"epoch_{epoch:03d}.png").is_file()
+
+
+def test_one_validation_line_per_epoch_on_stderr(teacher_run):
+    trainer, _, stderr = teacher_run
+    lines = [line for line in stderr.splitlines() if " val: " in line]
+    assert [line.split(" (")[0] for line in lines] == ["epoch 0", "epoch 1"]
+    logged = [line for line in read_metrics(trainer.run_dir) if "val/abs_rel" in line]
+    for line, record in zip(lines, logged, strict=True):
+        assert f"AbsRel {record['val/abs_rel']:.4f}" in line
+        assert f"static {record['val/static_abs_rel']:.4f}" in line
+        assert f"dynamic {record['val/dynamic_abs_rel']:.4f}" in line
+
+
+def test_teacher_run_logs_no_multi_frame_terms_to_tensorboard(teacher_run):
+    trainer, _, _ = teacher_run
+    tags = scalar_tags(trainer.run_dir)
+    assert {"train/loss", "train/teacher_photometric", "lr/lr", "val/abs_rel"} <= tags
+    assert not {f"train/{term}" for term in hooks.MULTI_FRAME_TERMS} & tags
+    groups = {tag.split("/")[0] for tag in tags}
+    assert groups <= {"train", "val", "lr", "depth_range"}
+    # metrics.jsonl keeps every recipe's columns
+    first = read_metrics(trainer.run_dir)[0]
+    assert set(hooks.MULTI_FRAME_TERMS) <= set(first)

@@ -1,6 +1,7 @@
 """``python -m mfdgeo.train.pipeline`` end to end at a tiny size: the four stages on
 generated data, report.json equal to ``mfdgeo.train.evaluate`` of the stage folders,
-one figure per test sequence; a second run skips every stage, a deleted
+a report that embeds its figures (a panel of several test frames, the learning
+curves), the "stage k/N" lines' ETA; a second run skips every stage, a deleted
 marker redoes only its stage, an interrupted stage resumes; the full preset's
 ablation runs get their switches and initialisation, and its Table-4
 analogue is written."""
@@ -8,11 +9,13 @@ analogue is written."""
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
@@ -137,17 +140,82 @@ def test_report_numbers_are_those_of_evaluate(run):
     assert report["teacher"]["abs_rel"] != report["final"]["abs_rel"]
 
 
+# (The name is the older test's, kept for conftest.SLOW: the report now has one panel
+# of several test frames.)
 def test_one_figure_per_test_sequence(run):
     data, log_dir, report = run
-    lines = (data / "splits" / "synthetic" / "test_files.txt").read_text().split("\n")
-    sequences = sorted({Path(line.split()[0]).name for line in lines if line.strip()})
     figures = sorted((log_dir / "figures").glob("*.png"))
-    assert [f.stem for f in figures] == sequences
+    assert [f.name for f in figures] == ["learning_curves.png", pipeline_stages.PANEL_FILE]
     assert sorted(report["figures"]) == [str(f) for f in figures]
-    with Image.open(figures[0]) as image:
-        # eight tiles (image; teacher, truth, D_i*, final; M_i, ManyDepth's mask, motion)
-        # of 2 x 64 rows
-        assert image.size == (192, 8 * 128)
+    assert all(f.stat().st_size < 300_000 for f in figures)
+    lines = (data / "splits" / "synthetic" / "test_files.txt").read_text().split("\n")
+    entries = [line.split() for line in lines if line.strip()]
+    frames = pipeline_stages.panel_frames(log_dir, data, torch.device("cpu"), TINY["masks"])
+    # 4 test lines: each its own row, in order
+    assert [f["index"] for f in frames] == [0, 1, 2, 3] == pipeline_stages.panel_indices(4)
+    assert [f["name"] for f in frames] == [f"{Path(e[0]).name} {int(e[1])}" for e in entries]
+    for frame in frames:
+        assert list(frame["depths"]) == [
+            "D_c (teacher, stage 1)",
+            "D_i* (stage 2)",
+            "final (stage 4)",
+        ]
+        assert list(frame["masks"]) == ["M_i (stages 2, 1)", "ManyDepth's mask", "true motion"]
+        motion = frame["masks"]["true motion"]
+        for title, mask in frame["masks"].items():
+            stats = frame["mask_stats"][title]
+            assert stats["coverage"] == pytest.approx(float(mask.float().mean()))
+            if motion.any():
+                union = (mask | motion).sum()
+                assert stats["iou"] == pytest.approx(float((mask & motion).sum() / union))
+        assert frame["mask_stats"]["true motion"]["iou"] in (None, 1.0)
+        assert frame["image"].shape == (3, 64, 96) and frame["error"].shape == (64, 96)
+
+
+def test_panel_indices_spread_over_the_split():
+    assert pipeline_stages.panel_indices(28) == [0, 9, 18, 27]
+    assert pipeline_stages.panel_indices(3) == [0, 1, 2]
+    assert pipeline_stages.panel_indices(0) == []
+
+
+def test_report_embeds_its_figures_with_links_to_existing_files(run):
+    data, log_dir, report = run
+    text = (log_dir / "report.md").read_text()
+    links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
+    assert sorted(links) == ["figures/learning_curves.png", f"figures/{pipeline_stages.PANEL_FILE}"]
+    for link in links:
+        assert not Path(link).is_absolute() and (log_dir / link).is_file()
+        assert f"File: `{log_dir / link}`" in text  # where the file is
+
+
+def test_figure_lines_link_each_figure_relative_to_the_report(tmp_path):
+    report = {"figures": [str(tmp_path / "figures" / "test_frames.png"), "/x/figures/other.png"]}
+    text = "\n".join(pipeline_stages.figure_lines(report))
+    assert re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text) == [
+        "figures/test_frames.png",
+        "figures/other.png",
+    ]
+    assert pipeline_stages.figure_lines({"figures": []}) == []
+
+
+def test_stage_lines_count_the_stages_and_estimate_from_the_steps_timed():
+    preset = {"stages": ["teacher", "inconsistent", "masks", "final"],
+              "steps": {"teacher": 100, "inconsistent": 50, "final": 50}}  # fmt: skip
+    progress = pipeline_stages.StageProgress(preset)
+    assert progress.line(1, "teacher") == (
+        "== stage 1/4: teacher (100 steps); ETA after the first timed training stage"
+    )
+    now = time.time()
+    progress.done("teacher", {"seconds": 200.0, "finished": now + 1}, now)  # 2 s a step
+    assert progress.eta() == pytest.approx(200.0)  # 100 steps left
+    assert progress.line(2, "inconsistent").startswith(
+        "== stage 2/4: inconsistent (50 steps); ETA 200 s for the 100 steps left (2.00 s"
+    )
+    # a stage finished before this run (skipped) and the masks count no time
+    progress.done("inconsistent", {"seconds": 9999.0, "finished": now - 100}, now)
+    progress.done("masks", {"seconds": 30.0, "finished": now + 2}, now)
+    assert progress.eta() == pytest.approx(100.0)
+    assert progress.line(4, "final").startswith("== stage 4/4: final (50 steps); ETA 100 s")
 
 
 def test_reruns_skip_redo_and_resume(run, monkeypatch):
@@ -354,6 +422,31 @@ def test_learning_curves_are_the_runs_validation_lines(tmp_path):
         {"step": 50, "val/abs_rel": 0.6, "val/dynamic_abs_rel": 0.3},
         {"step": 100, "val/abs_rel": 0.3, "val/dynamic_abs_rel": 0.15},
     ]
+    training = pipeline_stages.training_curves(tmp_path, markers_)
+    # The training lines' loss; a term that is 0 on every line is left out.
+    assert training["final"] == [{"step": 1, "loss": 0.2}]
+    path = pipeline_stages.plot_learning_curves(curves, tmp_path, training=training)
+    # one training panel (final, its seed dashed in it) beside the two val panels
+    with Image.open(path) as image:
+        assert image.size == (1080, 340)
     path = pipeline_stages.plot_learning_curves(curves, tmp_path)
     with Image.open(path) as image:
-        assert image.size == (1100, 400)
+        assert image.size == (720, 340)
+
+
+def test_training_curves_keep_the_loss_terms_and_leave_out_the_rest(tmp_path):
+    (tmp_path / "teacher").mkdir()
+    lines = [
+        {"step": s, "epoch": 0, "loss": 1.0 / s, "teacher_photometric": 0.5 / s,
+         "photometric": 0.0, "lr": 1e-4, "min_depth_bin": 0.1, "samples_per_s": 2.0}
+        for s in (1, 2)
+    ] + [{"step": 2, "epoch": 0, "val/abs_rel": 0.3}]  # fmt: skip
+    text = "".join(json.dumps(line) + "\n" for line in lines)
+    (tmp_path / "teacher" / "metrics.jsonl").write_text(text)
+    curves = pipeline_stages.training_curves(tmp_path, {"teacher": {}})
+    assert curves == {
+        "teacher": [
+            {"step": 1, "loss": 1.0, "teacher_photometric": 0.5},
+            {"step": 2, "loss": 0.5, "teacher_photometric": 0.25},
+        ]
+    }

@@ -43,19 +43,44 @@ class Hook:
         pass
 
 
+# Terms of the multi-frame network that a single-frame recipe's objective
+# returns as 0: metrics.jsonl keeps them (its columns stay those of every
+# recipe), TensorBoard leaves them out.
+MULTI_FRAME_TERMS = ("photometric", "distillation", "smoothness")
+
+
 class LogHook(Hook):
-    """The step's terms every --log_frequency steps, and the first step's."""
+    """The step's terms every --log_frequency steps, and the first step's
+    (TensorBoard without the multi-frame terms in a single-frame run)."""
 
     def after_step(self, trainer) -> None:
         if trainer.step % trainer.config.log_frequency == 0 or trainer.step == 1:
-            trainer.logger.log_scalars(trainer.step, trainer.last, epoch=trainer.epoch)
+            skip = () if trainer.multi_frame else MULTI_FRAME_TERMS
+            trainer.logger.log_scalars(
+                trainer.step, trainer.last, epoch=trainer.epoch, tensorboard_skip=skip
+            )
+
+
+def validation_line(epoch: int, step: int, metrics: dict) -> str:
+    """The epoch's one line on stderr: AbsRel of the full image, the static
+    and the dynamic regions (those the validation measured)."""
+    parts = [
+        f"{label} {metrics[key]:.4f}"
+        for key, label in (
+            ("val/abs_rel", "AbsRel"),
+            ("val/static_abs_rel", "static"),
+            ("val/dynamic_abs_rel", "dynamic"),
+        )
+        if key in metrics
+    ]
+    return f"epoch {epoch} (step {step}) val: " + ", ".join(parts)
 
 
 class ValidationHook(Hook):
     """Validation at every epoch's end, and every --val_steps steps and at the
     last step (but not at an epoch's last batch, which has its own)."""
 
-    def _validate(self, trainer) -> None:
+    def _validate(self, trainer) -> dict:
         try:
             metrics = trainer.validate()
         except Exception as error:
@@ -73,6 +98,7 @@ class ValidationHook(Hook):
             raise checkpoint.NonFiniteError(f"step {trainer.step}: validation's {name} is {value}")
         if metrics:
             trainer.logger.log_scalars(trainer.step, metrics, epoch=trainer.epoch)
+        return metrics
 
     def after_step(self, trainer) -> None:
         every = trainer.config.val_steps
@@ -82,14 +108,17 @@ class ValidationHook(Hook):
             self._validate(trainer)
 
     def end_epoch(self, trainer) -> None:
-        self._validate(trainer)
+        metrics = self._validate(trainer)
+        if metrics:  # tqdm.write: safe beside a progress bar
+            trainer.logger.write_line(validation_line(trainer.epoch, trainer.step, metrics))
 
     def resume_step(self, trainer) -> None:
         self._validate(trainer)
 
 
 class PreviewHook(Hook):
-    """The panel of the epoch's last batch."""
+    """The epoch's panel of a fixed, un-augmented val frame
+    (:meth:`Trainer.write_preview <mfdgeo.train.trainer.Trainer.write_preview>`)."""
 
     def end_epoch(self, trainer) -> None:
         trainer.write_preview()

@@ -3,8 +3,11 @@
 ``RunLogger(run_dir)`` writes, for the rank that logs (``enabled=True``)::
 
     run_dir/metrics.jsonl            one JSON object a line: {"step", "epoch", "time", **scalars}
-    run_dir/tensorboard/events.*     the same scalars, and images, for TensorBoard
-    run_dir/previews/epoch_NNN.png   a panel per epoch: image, depths, masks
+    run_dir/tensorboard/events.*     the same scalars, and images, for TensorBoard,
+                                     tagged in groups: train/, val/, lr/, depth_range/
+    run_dir/previews/epoch_NNN.png   a panel per epoch (a fixed val frame): image, depths, masks
+
+``plot_frames`` draws the pipeline report's panel of several test frames.
 
 ``metrics.jsonl`` is appended to (a resumed run continues it) and flushed
 after every line, so a killed run keeps every line it wrote; ``read_metrics``
@@ -20,6 +23,7 @@ bright, far is dark; pixels without depth are black).
 
 from __future__ import annotations
 
+import io
 import json
 import sys
 import time
@@ -36,6 +40,24 @@ from mfdgeo.io import write_atomic
 
 METRICS_FILE = "metrics.jsonl"
 RESERVED_KEYS = ("step", "epoch", "time")
+# TensorBoard's tag groups (metrics.jsonl keeps the plain names): a name that
+# starts with a group keeps it; the learning rate goes to lr/, the cost
+# volume's depth bins to depth_range/, everything else to train/.
+TAG_GROUPS = ("train", "val", "lr", "depth_range")
+DEPTH_RANGE_KEYS = ("min_depth_bin", "max_depth_bin")
+
+
+def tensorboard_tag(name: str) -> str:
+    """The TensorBoard tag of a logged scalar: ``val/abs_rel`` stays,
+    ``lr`` -> ``lr/lr``, ``min_depth_bin`` -> ``depth_range/min_depth_bin``,
+    ``loss`` -> ``train/loss``."""
+    if name.split("/", 1)[0] in TAG_GROUPS and "/" in name:
+        return name
+    if name == "lr":
+        return "lr/lr"
+    if name in DEPTH_RANGE_KEYS:
+        return f"depth_range/{name}"
+    return f"train/{name}"
 
 
 def _to_numpy(x) -> np.ndarray:
@@ -260,10 +282,13 @@ class RunLogger:
             file=sys.stderr,
         )
 
-    def log_scalars(self, step: int, scalars: dict, epoch: int | None = None) -> None:
+    def log_scalars(
+        self, step: int, scalars: dict, epoch: int | None = None, tensorboard_skip=()
+    ) -> None:
         """Appends {"step", "epoch", "time" (unix seconds), **scalars} to
         ``metrics.jsonl`` (values as floats: one-element tensors and numpy
-        numbers are converted) and adds each to TensorBoard under its name."""
+        numbers are converted) and adds each but those named in
+        ``tensorboard_skip`` to TensorBoard under :func:`tensorboard_tag`."""
         if not self.enabled:
             return
         clash = [key for key in scalars if key in RESERVED_KEYS]
@@ -276,7 +301,10 @@ class RunLogger:
         self._metrics.flush()
         if self.writer is not None:
             for name, value in values.items():
-                self.writer.add_scalar(name, value, global_step=int(step), walltime=now)
+                if name in tensorboard_skip:
+                    continue
+                tag = tensorboard_tag(name)
+                self.writer.add_scalar(tag, value, global_step=int(step), walltime=now)
 
     def log_images(self, step: int, images: dict) -> None:
         """Adds each {name: uint8 [H, W, 3] array or float [3, H, W] tensor in
@@ -308,6 +336,11 @@ class RunLogger:
         write_atomic(path, lambda handle: Image.fromarray(panel).save(handle, format="PNG"))
         return path
 
+    def write_line(self, text: str) -> None:
+        """One line on stderr that does not break a tqdm bar (tqdm.write)."""
+        if self.enabled:
+            tqdm.write(text, file=sys.stderr)
+
     def flush(self) -> None:
         if self._metrics is not None:
             self._metrics.flush()
@@ -329,3 +362,91 @@ class RunLogger:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def mask_stats(mask, truth=None) -> dict:
+    """{"coverage": share of pixels set, "iou": IoU with ``truth`` (None
+    without it, or when both are empty)} of a bool [H, W] mask."""
+    mask = _squeeze_to(_to_numpy(mask), 2, "mask_stats: 'mask'").astype(bool)
+    stats = {"coverage": float(mask.mean()), "iou": None}
+    if truth is not None:
+        truth = _squeeze_to(_to_numpy(truth), 2, "mask_stats: 'truth'").astype(bool)
+        union = np.logical_or(mask, truth).sum()
+        if union:
+            stats["iou"] = float(np.logical_and(mask, truth).sum() / union)
+    return stats
+
+
+def _mask_title(title: str, stats: dict) -> str:
+    text = f"{title}\ncov {100 * stats['coverage']:.0f} %"
+    return text if stats.get("iou") is None else f"{text}, IoU {stats['iou']:.2f}"
+
+
+def plot_frames(frames: list[dict], path, max_error: float = 0.5):
+    """The report's per-frame panel: one row per frame of ``frames``, each
+    {"name": str, "image": [3, H, W] in [0, 1], "gt": [H, W] depth (0: none),
+    "depths": {title: [H, W]} (D_c first; all on D_c's disparity scale, one
+    colour bar), "error": [H, W] AbsRel of the final depth (NaN: no ground
+    truth), "masks": {title: bool [H, W]}, "mask_stats": {title:
+    :func:`mask_stats`}}. Columns: image, ground truth, the depths, the error
+    (0 to ``max_error``, its own colour bar), the masks (coverage and IoU in
+    their titles). Saved as a small PNG at ``path``; returns it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not frames:
+        raise ValueError("plot_frames: no frames")
+    names = ["image", "ground truth", *frames[0]["depths"], "AbsRel error", *frames[0]["masks"]]
+    H, W = _to_numpy(frames[0]["gt"]).shape[-2:]
+    cols, rows = len(names), len(frames)
+    cell = 1.7  # inches a column; a row: the frame's height at that width, and its titles
+    figure, axes = plt.subplots(
+        rows, cols, figsize=(cols * cell, rows * (cell * H / W + 0.4)), squeeze=False
+    )
+    for r, frame in enumerate(frames):
+        row = axes[r]
+        row[0].imshow(_image_tile(frame["image"]))
+        row[0].set_title(f"image\n{frame.get('name', '')}", fontsize=5)
+        depths = {"ground truth": frame["gt"], **frame["depths"]}
+        first = next(iter(frame["depths"].values()))
+        scale = disparity_range(first) or (0.0, 1.0)
+        image = None
+        for c, (title, depth) in enumerate(depths.items(), start=1):
+            d = _squeeze_to(_to_numpy(depth).astype(np.float64), 2, "plot_frames: depth")
+            disp = np.where(np.isfinite(d) & (d > 0), 1.0 / np.where(d > 0, d, 1.0), np.nan)
+            image = row[c].imshow(disp, cmap="magma", vmin=scale[0], vmax=scale[1])
+            row[c].set_facecolor("black")
+            row[c].set_title(title, fontsize=5)
+        bar = figure.colorbar(image, ax=row[len(depths)], fraction=0.05, pad=0.02)
+        bar.ax.tick_params(labelsize=4)
+        bar.set_label("1 / depth", fontsize=4, labelpad=1)
+        c = len(depths) + 1
+        error = _squeeze_to(_to_numpy(frame["error"]).astype(np.float64), 2, "plot_frames: error")
+        shown = row[c].imshow(error, cmap="viridis", vmin=0.0, vmax=max_error)
+        row[c].set_facecolor("black")
+        valid = np.isfinite(error)
+        mean = float(error[valid].mean()) if valid.any() else float("nan")
+        row[c].set_title(f"AbsRel error\nmean {mean:.3f}", fontsize=5)
+        bar = figure.colorbar(shown, ax=row[c], fraction=0.05, pad=0.02)
+        bar.ax.tick_params(labelsize=4)
+        for k, (title, mask) in enumerate(frame["masks"].items(), start=c + 1):
+            m = _squeeze_to(_to_numpy(mask), 2, "plot_frames: mask").astype(bool)
+            row[k].imshow(m, cmap="gray", vmin=0, vmax=1)
+            row[k].set_title(_mask_title(title, frame["mask_stats"][title]), fontsize=5)
+        for axis in row:
+            axis.set_xticks([])
+            axis.set_yticks([])
+    figure.tight_layout(pad=0.3, w_pad=0.2, h_pad=0.3)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    figure.savefig(buffer, format="png", dpi=110)
+    plt.close(figure)
+    buffer.seek(0)
+    # 256 colours (an adaptive palette): a third of the RGB file's size.
+    with Image.open(buffer) as picture:
+        small = picture.convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT)
+    write_atomic(path, lambda handle: small.save(handle, format="PNG", optimize=True))
+    return path

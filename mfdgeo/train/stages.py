@@ -43,7 +43,8 @@ image's median scale and each region scaled on its own), measures M_i's
 ceiling on the training frames (benchmarks/mask_oracle.py's ideal D_i), how
 much the multi-frame networks use their cost volume (the change of their
 static depth when it is zeroed), and writes ``L/report.json``,
-``L/report.md``, ``L/figures/<sequence>.png`` and ``L/figures/masks_<sequence>.png``.
+``L/report.md`` (which embeds the figures), ``L/figures/test_frames.png`` (a
+panel of four test frames) and ``L/figures/learning_curves.png``.
 
 ``--steps_scale`` / ``--max_steps_per_stage`` shorten the schedules (tests,
 smoke runs); ``--threads`` defaults to the cores but one (see
@@ -65,7 +66,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 
 from mfdgeo.io import write_atomic, write_text_atomic
 from mfdgeo.masks import depth_inconsistency_mask, scale_align
@@ -75,7 +75,7 @@ from . import checkpoint, inconsistency, motion_truth, scenes
 from .config import parse_config
 from .datasets.kitti import read_split
 from .evaluation import evaluate, load_test_set, predict
-from .logging import preview_panel, read_metrics
+from .logging import mask_stats, plot_frames, read_metrics
 from .mask_store import SUMMARY as MASKS_SUMMARY
 from .networks import batch_depth, iter_depth, resolve_device
 from .options import to_argv
@@ -607,23 +607,36 @@ def constant_depth(test_set) -> dict:
     )
 
 
-def _middle_frames(entries) -> dict:
-    """{sequence folder: index of its middle test line}."""
-    by_folder = {}
-    for index, (folder, frame, _side) in enumerate(entries):
-        by_folder.setdefault(folder, []).append((frame, index))
-    return {f: sorted(rows)[len(rows) // 2][1] for f, rows in sorted(by_folder.items())}
+PANEL_FRAMES = 4
+PANEL_FILE = "test_frames.png"
+
+
+def panel_indices(count: int, frames: int = PANEL_FRAMES) -> list[int]:
+    """``frames`` test lines spread evenly over the split (its first and last
+    included; all of them when it has fewer)."""
+    if count <= 0:
+        return []
+    return sorted({int(round(i)) for i in np.linspace(0, count - 1, min(frames, count))})
+
+
+def _to_size(x, size, dtype=torch.float64):
+    x = torch.as_tensor(np.asarray(x), dtype=dtype)
+    return F.interpolate(x[None, None], size=size, mode="nearest")[0, 0]
 
 
 @torch.no_grad()
-def write_figures(log_dir, data_path, device, masks_settings: dict | None = None) -> list[str]:
-    """One PNG per test sequence (its middle frame), every depth in the
-    teacher's colour scale: the image; the ground truth, the teacher's depth
-    D_c (stage 1), D_i* of stage 2 and the final network's depth (stage 4),
-    each scaled onto D_c; M_i of stages 2 and 1 on this frame, ManyDepth's
-    inconsistency mask of the stage-2 cost volume against D_c, and the true
-    motion mask. D_i and M_i are made as stage 3 makes them
-    (``masks_settings``: the preset's ``alignment`` and ``inconsistent_depth``)."""
+def panel_frames(
+    log_dir, data_path, device, masks_settings: dict | None = None, frames: int = PANEL_FRAMES
+) -> list[dict]:
+    """The data of the report's per-frame panel (:func:`mfdgeo.train.logging.plot_frames`)
+    for ``frames`` test frames (:func:`panel_indices`): the image; the ground
+    truth, the teacher's depth D_c (stage 1), D_i* of stage 2 and the final
+    network's depth (stage 4), each scaled onto D_c; the final depth's AbsRel
+    error (median-scaled to the ground truth); M_i of stages 2 and 1 on this
+    frame, ManyDepth's inconsistency mask of the stage-2 cost volume against
+    D_c and the true motion mask, each with its coverage and IoU against the
+    true motion. D_i and M_i are made as stage 3 makes them (``masks_settings``:
+    the preset's ``alignment`` and ``inconsistent_depth``)."""
     settings = {"alignment": "mode", "inconsistent_depth": "network", **(masks_settings or {})}
     log_dir = Path(log_dir)
     nets = {
@@ -632,14 +645,14 @@ def write_figures(log_dir, data_path, device, masks_settings: dict | None = None
     }
     h, w = nets["final"].height, nets["final"].width
     test_set = load_test_set(data_path, SPLIT, h, w, frames=(0, -1))
-    folder = log_dir / "figures"
-    folder.mkdir(parents=True, exist_ok=True)
-    written = []
-    middle = _middle_frames(test_set.dataset.entries)
-    frames = torch.utils.data.Subset(test_set.dataset, list(middle.values()))
-    loader = torch.utils.data.DataLoader(frames, batch_size=1)
+    entries = test_set.dataset.entries
+    indices = panel_indices(len(entries), frames)
+    loader = torch.utils.data.DataLoader(
+        torch.utils.data.Subset(test_set.dataset, indices), batch_size=1
+    )
     stage2 = iter_depth(nets["inconsistent"], loader, "multi_frame", device=device)
-    for (sequence, index), (batch, multi) in zip(middle.items(), stage2, strict=True):
+    result = []
+    for index, (batch, multi) in zip(indices, stage2, strict=True):
         d_c, d_i, manydepth, K3 = inconsistency.mask_inputs(
             nets["teacher"],
             batch,
@@ -649,29 +662,47 @@ def write_figures(log_dir, data_path, device, masks_settings: dict | None = None
         )
         masks = depth_inconsistency_mask(d_i, d_c, K3, alignment=settings["alignment"])
         d_f = batch_depth(nets["final"], batch, "multi_frame", device=device)["depth"].cpu()
-        image = batch[("color", 0, 0)]
-        gt = torch.as_tensor(test_set.gt_depths[index], dtype=torch.float64)
-        gt = F.interpolate(gt[None, None], size=(h, w), mode="nearest")
-        scale = max(1, math.ceil(128 / h))
-        shown = F.interpolate(image.cpu(), scale_factor=scale, mode="bilinear", align_corners=False)
-        depths = {
-            "teacher D_c (stage 1)": d_c[0, 0],
-            "ground truth": scale_align(gt, d_c.double(), "median")[0, 0],
-            "D_i* (stage 2)": masks.aligned[0, 0],
-            "final (stage 4)": scale_align(d_f, d_c, settings["alignment"])[0, 0],
-        }
+        gt = _to_size(test_set.gt_depths[index], (h, w))
+        valid = gt > 0
+        final = d_f[0, 0].double()
+        error = torch.full((h, w), float("nan"), dtype=torch.float64)
+        if valid.any():
+            ratio = torch.median(gt[valid]) / torch.median(final[valid])
+            error[valid] = (final[valid] * ratio - gt[valid]).abs() / gt[valid]
         tiles = {
-            "M_i (stages 2, 1)": masks.inconsistent[0, 0],
-            "ManyDepth's mask (stage 2)": manydepth[0, 0],
+            "M_i (stages 2, 1)": masks.inconsistent[0, 0].bool(),
+            "ManyDepth's mask": manydepth[0, 0].bool(),
         }
+        motion = None
         if test_set.dynamic_masks is not None:
-            motion = torch.as_tensor(np.asarray(test_set.dynamic_masks[index]))
-            tiles["motion (ground truth)"] = motion
-        panel = preview_panel(shown[0], depths, tiles, shared_scale=True)
-        path = folder / f"{Path(sequence).name}.png"
-        write_atomic(path, lambda handle, p=panel: Image.fromarray(p).save(handle, format="PNG"))
-        written.append(str(path))
-    return written
+            motion = _to_size(test_set.dynamic_masks[index], (h, w), torch.float32) > 0.5
+            tiles["true motion"] = motion
+        folder, frame, _side = entries[index]
+        result.append(
+            {
+                "name": f"{Path(folder).name} {frame}",
+                "index": index,
+                "image": batch[("color", 0, 0)][0].cpu(),
+                "gt": scale_align(gt[None, None], d_c.double(), "median")[0, 0],
+                "depths": {
+                    "D_c (teacher, stage 1)": d_c[0, 0],
+                    "D_i* (stage 2)": masks.aligned[0, 0],
+                    "final (stage 4)": scale_align(d_f, d_c, settings["alignment"])[0, 0],
+                },
+                "error": error,
+                "masks": tiles,
+                "mask_stats": {k: mask_stats(m, motion) for k, m in tiles.items()},
+            }
+        )
+    return result
+
+
+def write_figures(log_dir, data_path, device, masks_settings: dict | None = None) -> list[str]:
+    """``figures/test_frames.png``: :func:`panel_frames` drawn by
+    :func:`mfdgeo.train.logging.plot_frames`."""
+    frames = panel_frames(log_dir, data_path, device, masks_settings)
+    path = plot_frames(frames, Path(log_dir) / "figures" / PANEL_FILE)
+    return [str(path)]
 
 
 @torch.no_grad()
@@ -810,12 +841,7 @@ def report_markdown(report: dict) -> str:
                 f"{'yes' if e['beyond_spread'] else 'no'} |"
             )
         lines.append("")
-    if report.get("learning_curves"):
-        lines += [
-            "Learning curves (validation on the val split while training): "
-            "`figures/learning_curves.png`.",
-            "",
-        ]
+    lines += figure_lines(report)
     lines += ["## Stage times", "", "| stage | seconds |", "|---|---|"]
     for stage, seconds in report["stage_seconds"].items():
         resumed = " (resumed)" if stage in report["resumed"] else ""
@@ -828,6 +854,42 @@ def report_markdown(report: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+FIGURE_CAPTIONS = {
+    PANEL_FILE: (
+        "Test frames",
+        "Each row a test frame: the image; the ground truth, the teacher's D_c, the "
+        "inconsistent network's D_i* and the final network's depth on D_c's colour scale "
+        "(one colour bar, 1 / depth); the final depth's AbsRel error (median-scaled to the "
+        "ground truth); M_i, ManyDepth's mask and the true motion, each with its coverage and "
+        "its IoU against the true motion.",
+    ),
+    "learning_curves.png": (
+        "Learning curves",
+        "The training loss and its terms (metrics.jsonl's training lines, log scale) of each "
+        "training stage, beside the validation AbsRel on the val split (full image, dynamic "
+        "regions).",
+    ),
+}
+
+
+def figure_lines(report: dict) -> list[str]:
+    """Markdown that embeds each of ``report["figures"]`` (links relative to
+    report.md, which lies beside figures/) and says where its file is."""
+    lines = ["## Figures", ""] if report.get("figures") else []
+    for figure in report.get("figures", []):
+        name = Path(figure).name
+        title, caption = FIGURE_CAPTIONS.get(name, (Path(name).stem, ""))
+        lines += [
+            f"### {title}",
+            "",
+            f"![{title}](figures/{name})",
+            "",
+            f"{caption} File: `{figure}`.".strip(),
+            "",
+        ]
+    return lines
 
 
 REPORT_REGIONS = (
@@ -983,18 +1045,71 @@ def learning_curves(log_dir, markers: dict) -> dict:
     return curves
 
 
-def plot_learning_curves(curves: dict, log_dir) -> str:
-    """figures/learning_curves.png: val AbsRel (full image, dynamic regions)
-    against the step, one line per run."""
+# The step's terms that are not loss terms (metrics.jsonl's training lines).
+NOT_LOSS_TERMS = ("lr", "min_depth_bin", "max_depth_bin", "samples_per_s", "skipped_steps")
+
+
+def training_curves(log_dir, markers: dict) -> dict:
+    """{training stage: [{"step", "loss", <term>: v, ...}]} from each run's
+    metrics.jsonl (its training lines: those with "loss"), without the
+    terms that are not loss terms and those that are 0 on every line (the
+    teacher recipe's multi-frame terms)."""
+    curves = {}
+    for stage in markers:
+        path = Path(log_dir) / stage / "metrics.jsonl"
+        if base_stage(stage) not in TRAINING_STAGES or not path.is_file():
+            continue
+        lines = [line for line in read_metrics(path) if "loss" in line]
+        terms = [
+            k
+            for k in dict.fromkeys(k for line in lines for k in line)
+            if k not in ("step", "epoch", "time", *NOT_LOSS_TERMS)
+            and "/" not in k
+            and any(line.get(k) for line in lines)
+        ]
+        points = [
+            {"step": line["step"], **{k: line[k] for k in terms if k in line}} for line in lines
+        ]
+        if points:
+            curves[stage] = points
+    return curves
+
+
+def plot_learning_curves(curves: dict, log_dir, training: dict | None = None) -> str:
+    """figures/learning_curves.png: the training loss and its terms, one
+    panel per training stage (``training``: :func:`training_curves`; a
+    stage's seeds dashed in its panel), beside val AbsRel (full image,
+    dynamic regions) against the step, one line per run."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    training = training or {}
+    train_bases = list(dict.fromkeys(base_stage(stage) for stage in training))
     panels = (("val/abs_rel", "full image"), ("val/dynamic_abs_rel", "dynamic regions"))
-    figure, axes = plt.subplots(1, 2, figsize=(11, 4))
+    count = len(train_bases) + len(panels)
+    figure, axes = plt.subplots(1, count, figsize=(3.6 * count, 3.4), squeeze=False)
+    axes = list(axes[0])
+    for axis, base in zip(axes, train_bases, strict=False):
+        for stage, points in training.items():
+            if base_stage(stage) != base:
+                continue
+            style = "--" if SEED_SUFFIX in stage else "-"
+            terms = [k for k in dict.fromkeys(k for p in points for k in p) if k != "step"]
+            for i, term in enumerate(terms):
+                xs = [p["step"] for p in points if p.get(term, 0) > 0]
+                ys = [p[term] for p in points if p.get(term, 0) > 0]
+                if xs:
+                    label = term if style == "-" else None
+                    axis.plot(xs, ys, style, color=f"C{i % 10}", lw=1, label=label)
+        axis.set_yscale("log")
+        axis.set_title(f"train loss terms, {base}", fontsize=9)
+        axis.set_xlabel("step")
+        axis.grid(alpha=0.3)
+        axis.legend(fontsize=6)
     bases = list(dict.fromkeys(base_stage(stage) for stage in curves))
-    for axis, (key, title) in zip(axes, panels, strict=True):
+    for axis, (key, title) in zip(axes[len(train_bases) :], panels, strict=True):
         for stage, points in curves.items():
             xs = [p["step"] for p in points if key in p]
             if xs:  # a stage's seeds share its colour, dashed
@@ -1008,10 +1123,11 @@ def plot_learning_curves(curves: dict, log_dir) -> str:
                     color=colour,
                     label=stage,
                 )
-        axis.set_title(f"val AbsRel, {title}")
+        axis.set_title(f"val AbsRel, {title}", fontsize=9)
         axis.set_xlabel("step")
         axis.grid(alpha=0.3)
-    axes[1].legend(fontsize=7)
+    if axes[-1].get_legend_handles_labels()[0]:
+        axes[-1].legend(fontsize=7)
     figure.tight_layout()
     path = Path(log_dir) / "figures" / "learning_curves.png"
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -1067,9 +1183,14 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     report["data"] = data
     add_ablation(report)
     report["learning_curves"] = learning_curves(log_dir, markers)
+    report["training_curves"] = training_curves(log_dir, markers)
     report["figures"] = write_figures(log_dir, data_path, device, preset.get("masks"))
-    if report["learning_curves"]:
-        report["figures"].append(plot_learning_curves(report["learning_curves"], log_dir))
+    if report["learning_curves"] or report["training_curves"]:
+        report["figures"].append(
+            plot_learning_curves(
+                report["learning_curves"], log_dir, training=report["training_curves"]
+            )
+        )
     report["report_seconds"] = time.perf_counter() - start
     _write_json(log_dir / "report.json", report)
     write_text_atomic(log_dir / "report.md", report_markdown(report))
@@ -1106,10 +1227,69 @@ def run_pipeline(
     }
     data = ensure_data(data_path, log_dir, preset)
     markers = {}
-    for stage in preset["stages"]:
+    progress = StageProgress(preset)
+    for k, stage in enumerate(preset["stages"], start=1):
+        print(progress.line(k, stage), flush=True)
+        started = time.time()
         markers[stage] = run_stage(stage, preset, data_path, log_dir, data["id"], system)
+        progress.done(stage, markers[stage], started)
     device = resolve_device(device)
     return write_report(log_dir, data_path, preset, markers, data, device)
+
+
+class StageProgress:
+    """The pipeline's "stage k/N" lines with an overall ETA.
+
+    The ETA is the elapsed time per training step so far (of the stages that
+    this invocation ran, not those it skipped) times the training steps
+    left. Steps are what a stage's time grows with, and stages of one preset
+    share the resolution and batch, so one rate fits them to within ~30 %
+    (demo, 2 cores: teacher 1.6 s, stage 2 1.5 s, stage 4 2.1 s a step).
+    Stage 3 (masks) counts as no step: it is ~5 % of the demo's time. Before
+    a step was timed there is no ETA."""
+
+    def __init__(self, preset: dict):
+        self.steps = {
+            s: (0 if s == "masks" else int(preset["steps"][base_stage(s)]))
+            for s in preset["stages"]
+        }
+        self.count = len(self.steps)
+        self.left = dict(self.steps)
+        self.seconds, self.timed_steps = 0.0, 0
+
+    def eta(self) -> float | None:
+        """Seconds left, or None before a training stage was timed."""
+        if not self.timed_steps:
+            return None
+        return self.seconds / self.timed_steps * sum(self.left.values())
+
+    def line(self, k: int, stage: str) -> str:
+        steps = f" ({self.steps[stage]} steps)" if self.steps[stage] else ""
+        eta = self.eta()
+        if eta is None:
+            when = "ETA after the first timed training stage"
+        else:
+            rate = self.seconds / self.timed_steps
+            when = (
+                f"ETA {_duration(eta)} for the {sum(self.left.values())} steps left "
+                f"({rate:.2f} s a step so far)"
+            )
+        return f"== stage {k}/{self.count}: {stage}{steps}; {when}"
+
+    def done(self, stage: str, marker: dict, started: float) -> None:
+        """Counts a stage's time and steps unless it was finished before."""
+        steps = self.left.pop(stage, 0)
+        if marker.get("finished", 0) >= started and steps and not marker.get("resumed"):
+            self.seconds += marker["seconds"]
+            self.timed_steps += steps
+
+
+def _duration(seconds: float) -> str:
+    if seconds < 600:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def default_threads() -> int:

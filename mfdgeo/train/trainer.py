@@ -42,7 +42,14 @@ from .data import build_dataset, check_dataset_images, data_motion_masks, find_s
 from .datasets import read_split
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
 from .mask_store import open_for_split
-from .networks import Networks, build_networks, disparity_to_depth, iter_depth, matching_poses
+from .networks import (
+    Networks,
+    batch_depth,
+    build_networks,
+    disparity_to_depth,
+    iter_depth,
+    matching_poses,
+)
 from .objectives import StepOutputs, identity_errors, upsample_nearest
 from .options import one_line
 from .recipes import ALWAYS, SCHEDULE
@@ -740,22 +747,73 @@ class Trainer:
         metrics = evaluate_dataset(gts, preds, masks, crop=crop, max_depth=80.0)
         return {f"val/{k}": v for k, v in metrics.items() if isinstance(v, float)}
 
+    # The preview's frame: the first val frame, un-augmented (the val set never
+    # augments), read without any random draw, so the data order and every
+    # generator stay as they were (bitwise resume).
+    PREVIEW_INDEX = 0
+
+    def preview_batch(self) -> dict | None:
+        """The preview's frame as a batch of one: val frame PREVIEW_INDEX (the
+        same every epoch); None without a val split."""
+        if self.val_set is None or len(self.val_set) == 0:
+            return None
+        return torch.utils.data.default_collate([self.val_set[self.PREVIEW_INDEX]])
+
+    @torch.no_grad()
+    def _preview_outputs(self, batch: dict) -> tuple[dict, dict]:
+        """(depths, masks) of the preview's val frame, the networks in eval mode
+        as in validation (their modes are restored)."""
+        modes = {name: net.training for name, net in self.nets.modules().items()}
+        self.nets.eval()
+        self.nets.min_depth_bin = self.depth_range.min_depth_bin
+        self.nets.max_depth_bin = self.depth_range.max_depth_bin
+        try:
+            teacher = batch_depth(self.nets, batch, "teacher", device=self.device)
+            depths = {"teacher": teacher["depth"][0, 0].cpu()}
+            masks = {}
+            if self.multi_frame:
+                multi = batch_depth(self.nets, batch, "multi_frame", device=self.device)
+                depths = {
+                    "depth": multi["depth"][0, 0].cpu(),
+                    **depths,
+                    "lowest cost": multi["lowest_cost"][0, 0].cpu(),
+                }
+                masks["confident"] = multi["confidence"][0, 0].cpu().float() > 0.5
+        finally:
+            for name, net in self.nets.modules().items():
+                net.train(modes[name])
+        if self.val_motion_masks is not None:
+            masks["motion (truth)"] = torch.as_tensor(
+                np.asarray(self.val_motion_masks[self.PREVIEW_INDEX])
+            )
+        return depths, masks
+
     def write_preview(self) -> None:
-        if self.preview is None or self.rank:
+        """The epoch's panel: the fixed val frame (:meth:`preview_batch`); the
+        last training sample only for a run without a val split."""
+        if self.rank:
             return
-        out, masks = self.preview
-        depths = {"teacher": out.teacher_depths[0][0, 0].detach()}
-        if out.depths:
-            depths = {
-                "depth": out.depths[0][0, 0].detach(),
-                **depths,
-                "lowest cost": out.lowest_cost[0, 0],
-            }
-        shown = {name: m[0, 0] for name, m in masks.items()}
-        self.logger.write_preview(self.epoch, out.target[0].cpu(), depths, shown)
-        images = {"input": out.target[0].cpu()}
-        images.update({f"depth/{k}": colorize_depth(v.cpu()) for k, v in depths.items()})
-        images.update({f"mask/{k}": colorize_mask(v.cpu()) for k, v in shown.items()})
+        batch = self.preview_batch()
+        if batch is not None:
+            image = batch[("color", 0, 0)][0]
+            depths, shown = self._preview_outputs(batch)
+        elif self.preview is not None:
+            out, masks = self.preview
+            image = out.target[0].cpu()
+            depths = {"teacher": out.teacher_depths[0][0, 0].detach()}
+            if out.depths:
+                depths = {
+                    "depth": out.depths[0][0, 0].detach(),
+                    **depths,
+                    "lowest cost": out.lowest_cost[0, 0],
+                }
+            shown = {name: m[0, 0] for name, m in masks.items()}
+        else:
+            return
+        self.logger.write_preview(self.epoch, image, depths, shown)
+        images = {"preview/input": image}
+        images.update({f"preview/depth/{k}": colorize_depth(v.cpu()) for k, v in depths.items()})
+        images.update({f"preview/mask/{k}": colorize_mask(v.cpu()) for k, v in shown.items()})
         self.logger.log_images(self.step, images)
 
     # --- the loop ---------------------------------------------------------------
