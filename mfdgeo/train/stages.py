@@ -191,7 +191,8 @@ DEMO_NOTE = (
 # depth where it is confident. Chosen on the demo's data and networks (M_i
 # IoU on the training frames against the true motion, 100 stage-2 steps):
 # bins to 1x / 4x / 8x the range (linear) and 4x (inverse), D_i from the
-# network or the lowest cost; README, "How the settings were chosen".
+# network or the lowest cost; docs/results.md, "How stage 2's bins and
+# stage 3's D_i were chosen".
 STAGE2 = {"max_depth_bin_scale": 4}
 MASKS = {"alignment": "mode", "inconsistent_depth": "lowest_cost"}
 PRESETS = {
