@@ -470,3 +470,96 @@ def test_manydepths_flag_names_map_to_the_library_modes_in_one_place():
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="--device cuda was requested"):
             networks.resolve_device("cuda")
+
+
+# --- --post_process and --ext_disp_to_eval (Monodepth2's flags) --------------------
+
+
+def mirrored_reference_depths(nets, root, mode="multi_frame") -> np.ndarray:
+    """[N, H, W] depth of the test frames seen by a mirrored camera (every
+    frame flipped left-right, cx -> W - 1 - cx), not flipped back."""
+    target = torch.stack([read_image(root, f) for f in FRAMES]).flip(-1)
+    previous = {-1: torch.stack([read_image(root, f - 1) for f in FRAMES]).flip(-1)}
+    K = torch.eye(4).repeat(len(FRAMES), 1, 1)
+    K[:, :3, :3] = CAMERA * torch.tensor([[W], [H], [1.0]])
+    K[:, 0, 2] = W - 1 - K[:, 0, 2]
+    out = predict_depth(nets, target, K, None if mode == "teacher" else previous, mode)
+    return out["depth"][:, 0].numpy()
+
+
+def hand_blend(depth: np.ndarray, mirrored: np.ndarray) -> np.ndarray:
+    """Monodepth2's post-processing, written out: disparities d (the image's)
+    and e (the mirror image's, flipped back); d near the right border, e near
+    the left one (ramps over the outer 5 - 10 % of the width), their mean between."""
+    d, e = 1 / depth, (1 / mirrored)[:, :, ::-1]
+    x = np.linspace(0, 1, depth.shape[-1])[None, None, :]
+    left = 1 - np.clip(20 * (x - 0.05), 0, 1)  # 1 on the left 5 %, 0 from 10 %
+    right = left[:, :, ::-1]
+    return 1 / (right * d + left * e + (1 - left - right) * (d + e) / 2)
+
+
+@pytest.mark.parametrize("mode", ["teacher", "multi_frame"])
+def test_post_process_blends_the_prediction_with_its_mirror_images(data, fused, mode):
+    nets, _ = fused
+    frames = evaluation.matching_frames(mode, -1)
+    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=frames)
+    found, _ = evaluation.predict(
+        nets, test_set.dataset, mode=mode, batch_size=4, progress=False, post_process=True
+    )
+    plain = reference_depths(nets, data, mode)
+    wanted = hand_blend(plain, mirrored_reference_depths(nets, data, mode))
+    np.testing.assert_allclose(found, wanted, rtol=1e-5, atol=0)
+    assert np.abs(found - plain).max() > 1e-3  # the mirror image's prediction counts
+    # The middle of the image is the mean of the two disparities, the borders one each.
+    mirrored = mirrored_reference_depths(nets, data, mode)[:, :, ::-1]
+    np.testing.assert_allclose(1 / found[:, :, 0], 1 / mirrored[:, :, 0], rtol=1e-5)
+    np.testing.assert_allclose(1 / found[:, :, -1], 1 / plain[:, :, -1], rtol=1e-5)
+
+
+def test_the_post_process_flag_evaluates_the_blend(data, fused, tmp_path, capsys):
+    nets, folder = fused
+    args = ["--data_path", str(data), "--eval_split", "synthetic"]
+    result = cli(tmp_path, "--load_weights_folder", str(folder), *args, "--post_process")
+    assert "Post-processing" in capsys.readouterr().out
+    blended = hand_blend(reference_depths(nets, data), mirrored_reference_depths(nets, data))
+    for key, value in expected(data, blended).items():
+        assert result[key] == pytest.approx(value, rel=1e-4, abs=1e-7), key
+
+
+def test_ext_disp_to_eval_scores_a_disparity_file(data, default, tmp_path, capsys):
+    depths, wanted = default
+    path = tmp_path / "disps.npy"
+    np.save(path, 1 / depths)
+    result = cli(tmp_path, "--ext_disp_to_eval", str(path), "--data_path", str(data),
+                 "--eval_split", "synthetic")  # fmt: skip
+    assert result["mode"] == "external"
+    assert "-> Loading predictions from" in capsys.readouterr().out
+    for key, value in wanted.items():
+        assert result[key] == pytest.approx(value, rel=1e-5, abs=1e-7), key
+    np.save(path, (1 / depths)[:, None])  # [N, 1, H, W] as well
+    assert cli(tmp_path, "--ext_disp_to_eval", str(path), "--data_path", str(data),
+               "--eval_split", "synthetic")["abs_rel"] == result["abs_rel"]  # fmt: skip
+
+
+def test_a_disparity_file_that_does_not_fit_is_one_line_exit_2(data, tmp_path, capsys):
+    args = ["--data_path", str(data), "--eval_split", "synthetic"]
+    path = tmp_path / "disps.npy"
+    cases = [
+        (np.ones((4, H)), "must hold disparities [N, H, W], got float64 [4, 64]"),
+        (np.ones((3, H, W)), "holds 3 disparities for the 4 test images of synthetic"),
+        (np.zeros((4, H, W)), "holds a disparity that is not positive and finite (image 0)"),
+    ]
+    for disps, message in cases:
+        np.save(path, disps)
+        code, err = fails(capsys, "--ext_disp_to_eval", str(path), *args)
+        assert code == 2 and message in err and str(path) in err, err
+    path.write_bytes(b"not numpy")
+    code, err = fails(capsys, "--ext_disp_to_eval", str(path), *args)
+    assert code == 2 and f"cannot read {path} as .npy" in err
+    code, err = fails(capsys, "--ext_disp_to_eval", str(tmp_path / "none.npy"), *args)
+    assert code == 2 and "--ext_disp_to_eval: no such file" in err
+    np.save(path, np.ones((4, H, W)))
+    code, err = fails(capsys, "--ext_disp_to_eval", str(path), "--post_process", *args)
+    assert code == 2 and "--post_process needs a network" in err
+    code, err = fails(capsys, *args)
+    assert code == 2 and "give --load_weights_folder DIR (or --ext_disp_to_eval FILE)" in err

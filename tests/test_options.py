@@ -240,7 +240,13 @@ def test_a_config_round_trips_through_its_command_line(data, recipe):
         stage2_augmented="distill",
         max_depth_bin_scale=4.0,
         max_steps=3,
+        no_ssim=True,
+        no_cuda=True,
+        weights_init="pretrained",
+        encoder_weights=(str(data / "imagenet.pth"), str(data / "hrnet.pth")),
     )
+    (data / "imagenet.pth").write_bytes(b"weights")
+    (data / "hrnet.pth").write_bytes(b"weights")
     assert config_module.parse_config(changed.to_argv()) == changed
     with pytest.raises(ValueError, match="unknown option 'nope'"):
         options.to_argv({"nope": 1})
@@ -264,3 +270,149 @@ def test_recipes_are_one_table():
         assert callable(recipe.objective_fn())
     with pytest.raises(ValueError, match="--recipe must be one of final, inconsistent"):
         recipes.get_recipe("stage5")
+
+
+# --- ManyDepth's flags of issue 21 ---------------------------------------------
+
+
+def test_manydepths_model_flags_parse_into_the_config(data):
+    config = config_module.TrainConfig.from_options(parse(data))
+    assert (config.num_layers, config.weights_init, config.encoder_weights) == (18, "scratch", None)
+    assert not config.no_ssim and not config.loss.no_ssim and not config.no_cuda
+    (data / "resnet18.pth").write_bytes(b"weights")
+    config = config_module.TrainConfig.from_options(
+        parse(
+            data,
+            "--num_layers", "18", "--weights_init", "pretrained",
+            "--encoder_weights", str(data / "resnet18.pth"), "--no_ssim",
+        )
+    )  # fmt: skip
+    assert config.weights_init == "pretrained"
+    assert config.encoder_weights == (str(data / "resnet18.pth"),)
+    assert config.no_ssim and config.loss.no_ssim
+    assert config_module.TrainConfig.from_options(parse(data, "--weights_init", "pretrained"))
+
+
+def test_no_cuda_trains_on_the_cpu(data, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    base = ["--data_path", str(data / "data"), "--split", "synthetic"]
+    assert options.parse_options(base).device == "cuda"
+    opt = options.parse_options([*base, "--no_cuda"])
+    assert opt.device == "cpu" and opt.no_cuda
+    assert options.parse_options([*base, "--no_cuda", "--device", "cpu"]).device == "cpu"
+
+
+@pytest.mark.parametrize(
+    "argv, line",
+    [
+        (
+            ["--num_layers", "50"],
+            "--num_layers 50 is not supported: only 18 (ResNet-18 encoders; ResNet-50 would "
+            "need a bottleneck ResNet, which is not built here)",
+        ),
+        (["--num_layers", "34"], "--num_layers 34 is not supported: only 18"),
+        (
+            ["--no_cuda", "--device", "cuda"],
+            "--no_cuda (train on the CPU) contradicts --device cuda",
+        ),
+        (["--weights_init", "imagenet"], "argument --weights_init: invalid choice: 'imagenet'"),
+        (
+            ["--weights_init", "pretrained", "--encoder_weights", "/no/such.pth"],
+            "--encoder_weights: no such file /no/such.pth",
+        ),
+    ],
+)
+def test_manydepths_flags_are_refused_in_one_line(capsys, data, argv, line):
+    found = error_of(capsys, data, *argv)
+    assert found.startswith("python -m mfdgeo.train.train: error: ")
+    assert line in found
+
+
+def test_encoder_weights_need_pretrained(capsys, data):
+    (data / "resnet18.pth").write_bytes(b"weights")
+    line = error_of(capsys, data, "--encoder_weights", str(data / "resnet18.pth"))
+    assert line.endswith("--encoder_weights is read only with --weights_init pretrained")
+
+
+def test_help_groups_the_options_and_shows_every_default(capsys):
+    with pytest.raises(SystemExit) as stop:
+        options.parse_options(["--help"])
+    assert stop.value.code == 0
+    text = capsys.readouterr().out
+    for group in ("data:", "networks and the cost volume:", "method (the recipe and the loss):",
+                  "schedule:", "initial weights, checkpoints, validation and logs:",
+                  "system and speed:"):  # fmt: skip
+        assert "\n" + group + "\n" in text, group
+    parser = options.build_parser()
+    for action in parser._actions:
+        if action.dest == "help":
+            continue
+        assert action.help, action.dest  # every option says what it is
+        if action.nargs != 0:  # switches are off unless given
+            formatted = parser.formatter_class("p")._get_help_string(action)
+            assert "default" in formatted.lower(), action.dest
+    assert "(default: scratch; ManyDepth's default is pretrained" in " ".join(text.split())
+
+
+def tiny_step(no_ssim: bool):
+    """A 2 x 3 x 8 x 8 step whose poses are the identity: each source warps
+    onto itself, so the photometric error compares the target and the source."""
+    from mfdgeo.train.objectives import StepOutputs
+
+    g = torch.Generator().manual_seed(3)
+    target = torch.rand(2, 3, 8, 8, generator=g)
+    sources = {f: torch.rand(2, 3, 8, 8, generator=g) for f in (-1, 1)}
+    K = torch.eye(4).repeat(2, 1, 1)
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 10.0, 10.0, 3.5, 3.5
+    depth = torch.full((2, 1, 8, 8), 2.0)
+    return StepOutputs(
+        target=target,
+        colors={0: target},
+        sources=sources,
+        poses={f: torch.eye(4).repeat(2, 1, 1) for f in sources},
+        K=K,
+        teacher_disps={0: 1 / depth},
+        teacher_depths={0: depth},
+        identity=None,
+        teacher_trains=False,
+        no_ssim=no_ssim,
+    )
+
+
+def test_no_ssim_makes_the_photometric_error_the_l1(data):
+    """ManyDepth's --no_ssim: reprojection_loss = mean over the channels of
+    |target - reconstructed|; the default keeps Monodepth2's 0.85 SSIM + 0.15 L1."""
+    from mfdgeo.losses import reprojection_error
+    from mfdgeo.train.objectives import identity_errors, teacher_terms
+
+    config = config_module.TrainConfig.from_options(parse(data, "--no_ssim"))
+    step = tiny_step(no_ssim=config.loss.no_ssim)
+    l1 = torch.stack([(step.target - s).abs().mean(1) for s in step.sources.values()], 1)
+    got = teacher_terms(step, 0, monodepth2=True)["teacher_photometric"]
+    torch.testing.assert_close(got, l1.min(1, keepdim=True).values, atol=1e-6, rtol=1e-5)
+    # The automask's identity errors are made alike.
+    noiseless = identity_errors(step.target, step.sources, no_ssim=True) - l1
+    assert noiseless.abs().max() < 1e-4  # Monodepth2's 1e-5 tie-breaking noise
+
+    default = config_module.TrainConfig.from_options(parse(data))
+    step = tiny_step(no_ssim=default.loss.no_ssim)
+    pe = torch.cat([reprojection_error(step.target, s, 0.85) for s in step.sources.values()], 1)
+    got = teacher_terms(step, 0, monodepth2=True)["teacher_photometric"]
+    torch.testing.assert_close(got, pe.min(1, keepdim=True).values, atol=1e-6, rtol=1e-5)
+    assert (got - l1.min(1, keepdim=True).values).abs().max() > 1e-3
+
+
+def test_a_resumed_run_compares_its_encoder_weights_resolved(data):
+    (data / "resnet18.pth").write_bytes(b"weights")
+    config = config_module.TrainConfig.from_options(
+        parse(data, "--weights_init", "pretrained", "--encoder_weights", str(data / "resnet18.pth"))
+    )
+    saved = config.as_dict()
+    saved["encoder_weights"] = [str(data / "data" / ".." / "resnet18.pth")]
+    assert config_module.resume_changes(saved, config) == ({}, {})
+    saved["encoder_weights"] = [str(data / "other.pth")]
+    fixed, _ = config_module.resume_changes(saved, config)
+    assert list(fixed) == ["encoder_weights"]
+    saved.update(encoder_weights=None, no_cuda=True)
+    fixed, applied = config_module.resume_changes(saved, config)
+    assert list(fixed) == ["encoder_weights"] and list(applied) == ["no_cuda"]

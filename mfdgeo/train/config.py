@@ -28,6 +28,7 @@ class LossConfig:
     robust_mask: bool  # the final recipe's M_r (False: --no_robust_mask)
     multi_frame_automask: bool
     stage2_augmented: str  # "photometric" or "distill"
+    no_ssim: bool = False  # --no_ssim: the photometric error is the L1 alone (ManyDepth's)
 
 
 @dataclass(frozen=True)
@@ -52,6 +53,9 @@ class TrainConfig:
     depth_binning: str
     max_depth_bin_scale: float
     num_matching_frames: int
+    num_layers: int  # the encoders' ResNet depth (18)
+    weights_init: str  # "pretrained" or "scratch"
+    encoder_weights: tuple[str, ...] | None  # ImageNet files for --weights_init pretrained
     # The loss.
     scales: tuple[int, ...]
     disparity_smoothness: float
@@ -62,6 +66,7 @@ class TrainConfig:
     multi_frame_automask: bool
     stage2_augmented: str
     inconsistency_masks: str | None
+    no_ssim: bool
     # Schedule.
     batch_size: int
     learning_rate: float
@@ -90,6 +95,7 @@ class TrainConfig:
     # System and speed.
     num_workers: int
     device: str
+    no_cuda: bool  # ManyDepth's: --device cpu
     threads: int | None
     sync_bn: bool
     precision: str
@@ -166,6 +172,7 @@ class TrainConfig:
             robust_mask=not self.no_robust_mask,
             multi_frame_automask=self.multi_frame_automask,
             stage2_augmented=self.stage2_augmented,
+            no_ssim=self.no_ssim,
         )
 
 
@@ -175,19 +182,23 @@ class TrainConfig:
 # the run began with, or the resumed run would not be the run it continues.
 # (--log_dir and --model_name may change: a run folder copied elsewhere.
 # --device and --adam may not: the generator's state and Adam's kind of
-# update are those of the run, in the resume file.) Paths compare resolved.
+# update are those of the run, in the resume file; --no_cuda may, as it acts
+# through --device.) Paths compare resolved.
 RESUMABLE = frozenset(
     {
         "resume", "log_dir", "model_name", "num_epochs", "max_steps", "learning_rate",
         "scheduler_step_size", "log_frequency", "save_frequency", "checkpoint_steps",
         "keep_step_checkpoints", "save_optimizer", "num_val_images", "val_steps",
         "num_workers", "threads", "precision", "channels_last", "non_finite",
-        "no_image_check", "debug",
+        "no_image_check", "debug", "no_cuda",
     }
 )  # fmt: skip
 
 
-PATHS = ("data_path", "load_weights_folder", "mono_weights_folder", "inconsistency_masks")
+PATHS = (
+    "data_path", "load_weights_folder", "mono_weights_folder", "inconsistency_masks",
+    "encoder_weights",
+)  # fmt: skip
 
 
 def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
@@ -202,7 +213,12 @@ def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
         if isinstance(before, tuple):
             before = list(before)
         if name in PATHS and before is not None and now is not None:
-            same = os.path.realpath(before) == os.path.realpath(now)
+            if isinstance(before, str) != isinstance(now, str):
+                same = False
+            elif isinstance(before, str):
+                same = os.path.realpath(before) == os.path.realpath(now)
+            else:  # --encoder_weights: several files
+                same = [os.path.realpath(p) for p in before] == [os.path.realpath(p) for p in now]
         else:
             same = before == now
         if not same:

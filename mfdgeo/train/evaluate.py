@@ -33,6 +33,19 @@ so (``skipped``, ``skipped_indices`` in the JSON), or with ``--strict_gt``
 is an error before predicting. Errors are one line: bad flags and missing
 or unusable inputs exit with code 2, a file that cannot be read during
 evaluation with code 1.
+
+``--post_process`` is Monodepth2's post-processing: each test image is
+predicted twice, as it is and seen by a mirrored camera (the image flipped
+left-right, and for the multi-frame network the frames it matches against
+flipped with it, cx mirrored), and the two disparities are blended
+(:func:`mfdgeo.train.evaluation.batch_post_process_disparity`). ManyDepth
+accepts the flag but raises NotImplementedError for its multi-frame network
+and ignores it for the teacher. ``--ext_disp_to_eval FILE`` scores the
+disparities [N, H, W] of a .npy file (one per test line, 1 / depth, as
+``--save_pred_disps`` writes them) instead of a network's, as Monodepth2 does.
+
+Only the standard library is imported before the flags are checked: ``--help``
+and a bad flag never import torch.
 """
 
 from __future__ import annotations
@@ -40,22 +53,38 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mfdgeo.io import write_text_atomic
-
-from . import evaluation
-from .networks import evaluation_mode, resolve_device
-from .options import DEFAULT_DATA_PATH, OneLineParser, one_line
+from .options import DEFAULT_DATA_PATH, EVAL_SPLITS, HelpFormatter, OneLineParser, one_line
 
 PROG = "python -m mfdgeo.train.evaluate"
 
 
 def build_parser() -> OneLineParser:
-    p = OneLineParser(prog=PROG, description="Evaluate depth by ManyDepth's protocol.")
+    p = OneLineParser(
+        prog=PROG,
+        description="Evaluate depth by ManyDepth's protocol.",
+        formatter_class=HelpFormatter,
+    )
     add = p.add_argument
-    add("--load_weights_folder", required=True, help="this project's or ManyDepth's weights")
+    add(
+        "--load_weights_folder",
+        default=None,
+        help="this project's or ManyDepth's weights (required unless --ext_disp_to_eval)",
+    )
+    add(
+        "--ext_disp_to_eval",
+        default=None,
+        help="evaluate the disparities [N, H, W] of this .npy file (1 / depth, one per test "
+        "line) instead of a network's (Monodepth2's flag; default: none)",
+    )
     add("--data_path", default=DEFAULT_DATA_PATH, help="the test data")
-    add("--eval_split", default="eigen", choices=evaluation.SPLITS)
+    add("--eval_split", default="eigen", choices=EVAL_SPLITS, help="the test split")
     add("--eval_teacher", action="store_true", help="evaluate the single-frame teacher")
+    add(
+        "--post_process",
+        action="store_true",
+        help="Monodepth2's post-processing: also predict each image seen by a mirrored "
+        "camera (the lookup frames flipped with it) and blend the two disparities",
+    )
     add(
         "--eval_mono",
         action="store_true",
@@ -71,7 +100,7 @@ def build_parser() -> OneLineParser:
         choices=[-1, -2, -3],
         help="the earlier frame the cost volume matches against",
     )
-    add("--disable_median_scaling", action="store_true")
+    add("--disable_median_scaling", action="store_true", help="scale by --pred_depth_scale_factor")
     add(
         "--pred_depth_scale_factor",
         type=float,
@@ -96,16 +125,33 @@ def build_parser() -> OneLineParser:
         help="a test image without a valid ground-truth pixel (empty, all NaN or out of "
         "range in the crop) is an error (exit 2) instead of being left out of the means",
     )
-    add("--batch_size", type=int, default=4)
-    add("--num_workers", type=int, default=2)
+    add("--batch_size", type=int, default=4, help="images per forward pass")
+    add("--num_workers", type=int, default=2, help="loader processes")
     add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")
     return p
 
 
 def problems(args) -> list[str]:
     """What is wrong with the flags, each a line naming the flag or file."""
+    from . import evaluation
+    from .networks import resolve_device
+
     found = []
-    for name in ("load_weights_folder", "data_path"):
+    if args.ext_disp_to_eval is None and args.load_weights_folder is None:
+        found.append("give --load_weights_folder DIR (or --ext_disp_to_eval FILE)")
+    if args.ext_disp_to_eval is not None:
+        if not Path(args.ext_disp_to_eval).is_file():
+            found.append(f"--ext_disp_to_eval: no such file {args.ext_disp_to_eval}")
+        for flag, on in (
+            ("--post_process", args.post_process),
+            ("--save_pred_disps", args.save_pred_disps),
+        ):
+            if on:
+                found.append(f"{flag} needs a network: it does not apply to --ext_disp_to_eval")
+    names = ["data_path"]
+    if args.ext_disp_to_eval is None and args.load_weights_folder is not None:
+        names.insert(0, "load_weights_folder")
+    for name in names:
         if not Path(getattr(args, name)).is_dir():
             found.append(f"--{name}: no such folder {getattr(args, name)}")
     if args.batch_size < 1 or args.num_workers < 0:
@@ -147,8 +193,24 @@ def problems(args) -> list[str]:
 def run(args) -> dict:
     """Evaluates as the parsed flags say, prints ManyDepth's report and
     returns the flat dict of :func:`mfdgeo.train.evaluation.evaluate`, its
-    ``mode`` in ManyDepth's words ("mono" for the teacher, else "multi")."""
+    ``mode`` in ManyDepth's words ("mono" for the teacher, "external" for
+    --ext_disp_to_eval, else "multi")."""
+    from . import evaluation
+    from .networks import evaluation_mode, resolve_device
+
     median_scaling = not args.disable_median_scaling
+    if args.ext_disp_to_eval is not None:
+        results = evaluation.evaluate_disparities(
+            args.ext_disp_to_eval,
+            args.data_path,
+            args.eval_split,
+            median_scaling=median_scaling,
+            scale_factor=args.pred_depth_scale_factor,
+            dynamic_masks=args.dynamic_masks,
+            png=args.png,
+            strict_gt=args.strict_gt,
+        )
+        return _report(args, results, median_scaling)
     results = evaluation.evaluate_folder(
         args.load_weights_folder,
         args.data_path,
@@ -164,8 +226,17 @@ def run(args) -> dict:
         device=resolve_device(args.device),
         save_pred_disps=args.save_pred_disps,
         strict_gt=args.strict_gt,
+        post_process=args.post_process,
     )
     results["mode"] = "mono" if args.eval_teacher else "multi"
+    return _report(args, results, median_scaling)
+
+
+def _report(args, results: dict, median_scaling: bool) -> dict:
+    from mfdgeo.io import write_text_atomic
+
+    from . import evaluation
+
     print(evaluation.report(results, median_scaling))
     if args.json:
         write_text_atomic(args.json, json.dumps(results, indent=2) + "\n")
@@ -176,9 +247,11 @@ def run(args) -> dict:
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
+    from . import evaluation
+
     try:
         return run(args)
-    except evaluation.MissingGroundTruthError as error:
+    except evaluation.BadInputError as error:
         parser.exit(2, f"{PROG}: error: {one_line(error)}\n")
     except (FileNotFoundError, ValueError, OSError) as error:
         parser.exit(1, f"{PROG}: error: {one_line(error)}\n")

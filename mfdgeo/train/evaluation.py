@@ -41,9 +41,10 @@ from .data import (
 from .data import find_split_folder as _find_split_folder
 from .datasets.cityscapes import load_cityscapes_gt, load_dynamic_mask
 from .datasets.kitti import load_dense_depth
-from .networks import Networks, iter_depth, mode_flags
+from .networks import Networks, batch_depth, iter_depth, mode_flags
+from .options import EVAL_SPLITS
 
-SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
+SPLITS = EVAL_SPLITS
 CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
 MIN_DEPTH, MAX_DEPTH = 1e-3, 80.0
 
@@ -64,9 +65,55 @@ class EvalSet:
     gt_file: Callable[[int], str] = "ground truth {}".format
 
 
-class MissingGroundTruthError(ValueError):
+class BadInputError(ValueError):
+    """An input that does not fit (exit code 2), found once the test set is known."""
+
+
+class MissingGroundTruthError(BadInputError):
     """Test images without a ground-truth pixel to evaluate, where they must
     not be left out (``--strict_gt``): bad input, exit code 2."""
+
+
+# --- post-processing (Monodepth2's, ManyDepth's --post_process) ------------------
+
+
+def batch_post_process_disparity(l_disp: np.ndarray, r_disp: np.ndarray) -> np.ndarray:
+    """Monodepth2's blend of a disparity [N, H, W] with the disparity of the
+    mirrored image, mirrored back (``r_disp``): their mean in the middle, and
+    near each side border the prediction whose view saw that side (the ramps
+    of ``l_mask`` / ``r_mask`` over the outer 5-10 % of the width)."""
+    _, h, w = l_disp.shape
+    m_disp = 0.5 * (l_disp + r_disp)
+    grid, _ = np.meshgrid(np.linspace(0, 1, w), np.linspace(0, 1, h))
+    l_mask = (1.0 - np.clip(20 * (grid - 0.05), 0, 1))[None, ...]
+    r_mask = l_mask[:, :, ::-1]
+    return r_mask * l_disp + l_mask * r_disp + (1.0 - l_mask - r_mask) * m_disp
+
+
+def flip_batch(batch: dict) -> dict:
+    """The batch seen by a mirrored camera: every image ("color", f, s) flipped
+    left-right and ("K", 0) with cx -> W - 1 - cx (W the width of ("color", 0,
+    0); a no-op for KITTI's centred cx up to half a pixel); the "missing" flags
+    kept. Only what :func:`mfdgeo.train.networks.batch_depth` reads."""
+    flipped = {}
+    for key, value in batch.items():
+        if isinstance(key, tuple) and key[0] == "color":
+            flipped[key] = torch.flip(value, dims=[-1])
+        elif isinstance(key, tuple) and key[0] == "missing":
+            flipped[key] = value
+    K = batch[("K", 0)].clone()
+    width = batch[("color", 0, 0)].shape[-1]
+    K[..., 0, 2] = (width - 1) - K[..., 0, 2]
+    flipped[("K", 0)] = K
+    return flipped
+
+
+def post_processed_depth(depth: np.ndarray, flipped_depth: np.ndarray) -> np.ndarray:
+    """Depth [N, H, W] from the depth of the images and that of their mirror
+    images (not yet mirrored back): :func:`batch_post_process_disparity` of
+    the disparities (1 / depth), as Monodepth2 blends ``disp_to_depth``'s."""
+    disp = batch_post_process_disparity(1.0 / depth, (1.0 / flipped_depth)[:, :, ::-1])
+    return (1.0 / disp).astype(np.float32)
 
 
 def find_split_folder(data_path, split: str) -> Path:
@@ -200,11 +247,15 @@ def predict(
     num_workers: int = 0,
     device="cpu",
     progress: bool = True,
+    post_process: bool = False,
 ) -> tuple[np.ndarray, int]:
     """Depth of every item of ``dataset`` (frames of :func:`matching_frames`)
     in ``mode`` (:func:`mfdgeo.train.networks.predict_depth`'s), matching frame
-    ``source_offset``. Returns (depths [N, h, w] float32 at the networks'
-    resolution, the number of items whose matching frames were missing and
+    ``source_offset``. ``post_process``: Monodepth2's post-processing, a second
+    prediction of each batch seen by a mirrored camera (:func:`flip_batch`:
+    the target and the frames it matches against flipped together) blended
+    with the first (:func:`post_processed_depth`). Returns (depths [N, h, w]
+    float32 at the networks' resolution, the number of items whose matching frames were missing and
     matched as black frames; none in static_camera mode, which matches the
     target against itself)."""
     earlier = matching_frames(mode, source_offset)[1:]
@@ -225,7 +276,13 @@ def predict(
     for batch, out in batches:
         if counted:
             incomplete += int(torch.stack([batch[("missing", f)] for f in counted]).any(0).sum())
-        depths.append(out["depth"][:, 0].float().cpu().numpy())
+        depth = out["depth"][:, 0].float().cpu().numpy()
+        if post_process:
+            mirrored = batch_depth(
+                nets, flip_batch(batch), mode, device=device, offsets=(source_offset,)
+            )
+            depth = post_processed_depth(depth, mirrored["depth"][:, 0].float().cpu().numpy())
+        depths.append(depth)
     return np.concatenate(depths), incomplete
 
 
@@ -241,6 +298,7 @@ def evaluate(
     num_workers: int = 0,
     device="cpu",
     progress: bool = False,
+    post_process: bool = False,
 ) -> dict:
     """:func:`predict` then :func:`mfdgeo.metrics.evaluate_dataset` with the
     split's protocol: its flat dict plus ``mode`` and ``missing_source_frames``. The
@@ -254,6 +312,7 @@ def evaluate(
         num_workers=num_workers,
         device=device,
         progress=progress,
+        post_process=post_process,
     )
     results = score(test_set, depths, median_scaling, scale_factor)
     return {**results, "mode": mode, "missing_source_frames": incomplete}
@@ -328,6 +387,7 @@ def evaluate_folder(
     strict_gt: bool = False,
     progress: bool = True,
     log=print,
+    post_process: bool = False,
 ) -> dict:
     """What ``python -m mfdgeo.train.evaluate`` does, its progress lines
     written through ``log``: loads the weights folder (this project's or
@@ -361,10 +421,9 @@ def evaluate_folder(
         f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
         f"images) at {nets.height}x{nets.width}"
     )
-    if median_scaling:
-        log("   Mono evaluation - using median scaling")
-    else:
-        log(f"   Median scaling disabled - scaling by {scale_factor}")
+    log_scaling(median_scaling, scale_factor, log)
+    if post_process:
+        log("   Post-processing: each prediction blended with its mirror image's")
     depths, incomplete = predict(
         nets,
         test_set.dataset,
@@ -374,6 +433,7 @@ def evaluate_folder(
         num_workers=num_workers,
         device=device,
         progress=progress,
+        post_process=post_process,
     )
     if incomplete:
         log(
@@ -391,6 +451,80 @@ def evaluate_folder(
             f"metrics are over {results['images']} images"
         )
     return {**results, "mode": mode, "missing_source_frames": incomplete}
+
+
+def log_scaling(median_scaling: bool, scale_factor: float, log=print) -> None:
+    if median_scaling:
+        log("   Mono evaluation - using median scaling")
+    else:
+        log(f"   Median scaling disabled - scaling by {scale_factor}")
+
+
+def read_disparities(path) -> np.ndarray:
+    """A disparity file (Monodepth2's ``--ext_disp_to_eval``: 1 / depth as
+    ``--save_pred_disps`` writes it) as float32 [N, H, W]; [N, 1, H, W] is
+    accepted. ValueError in one line naming the file: unreadable, another
+    shape, or a value that is not a positive finite disparity."""
+    try:
+        disps = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as error:
+        raise BadInputError(f"--ext_disp_to_eval: cannot read {path} as .npy: {error}") from error
+    if disps.ndim == 4 and disps.shape[1] == 1:
+        disps = disps[:, 0]
+    if disps.ndim != 3 or 0 in disps.shape or not np.issubdtype(disps.dtype, np.number):
+        raise BadInputError(
+            f"--ext_disp_to_eval: {path} must hold disparities [N, H, W], got "
+            f"{disps.dtype} {list(disps.shape)}"
+        )
+    disps = disps.astype(np.float32)
+    bad = ~(np.isfinite(disps) & (disps > 0))
+    if bad.any():
+        index = int(np.argwhere(bad)[0][0])
+        raise BadInputError(
+            f"--ext_disp_to_eval: {path} holds a disparity that is not positive and finite "
+            f"(image {index})"
+        )
+    return disps
+
+
+def evaluate_disparities(
+    path,
+    data_path,
+    split: str = "eigen",
+    *,
+    median_scaling: bool = True,
+    scale_factor: float = 1.0,
+    dynamic_masks=None,
+    png: bool = False,
+    strict_gt: bool = False,
+    log=print,
+) -> dict:
+    """``--ext_disp_to_eval``: the metrics of the disparities in a .npy file
+    (:func:`read_disparities`, one per test line, at any resolution) by the
+    split's protocol, instead of a network's: :func:`score` of 1 / disparity,
+    with ``mode`` "external". BadInputError when the file does not fit the split."""
+    log(f"-> Loading predictions from {path}")
+    disps = read_disparities(path)
+    _, height, width = disps.shape
+    test_set = load_test_set(data_path, split, height, width, (0,), png, dynamic_masks)
+    if len(disps) != len(test_set.gt_depths):
+        raise BadInputError(
+            f"--ext_disp_to_eval: {path} holds {len(disps)} disparities for the "
+            f"{len(test_set.gt_depths)} test images of {split}"
+        )
+    if strict_gt:
+        skipped = images_without_ground_truth(test_set)
+        if skipped:
+            raise MissingGroundTruthError(f"--strict_gt: {describe_skipped(test_set, skipped)}")
+    log(f"-> Evaluating {len(disps)} external disparities on {split} at {height}x{width}")
+    log_scaling(median_scaling, scale_factor, log)
+    results = score(test_set, 1.0 / disps, median_scaling, scale_factor)
+    if results["skipped"]:
+        log(
+            f"   {describe_skipped(test_set, results['skipped_indices'])}: left out, the "
+            f"metrics are over {results['images']} images"
+        )
+    return {**results, "mode": "external", "missing_source_frames": 0}
 
 
 def metrics_row(results: dict, prefix: str = "") -> str:

@@ -66,22 +66,43 @@ class StepOutputs:
     multi_frame_automask: bool = False
     # Stage 2's augmented samples: "photometric" (the paper) or "distill" (ManyDepth's L_c).
     stage2_augmented: str = "photometric"
+    # --no_ssim: the photometric error is the L1 alone (ManyDepth's), for the warped
+    # errors; the identity errors (automask) must be made alike (identity_errors).
+    no_ssim: bool = False
+
+    @property
+    def alpha(self) -> float:
+        """The SSIM weight of the photometric error (:func:`photometric_alpha`)."""
+        return photometric_alpha(self.no_ssim)
 
 
-def identity_errors(target, sources: dict, generator=None):
+def photometric_alpha(no_ssim: bool = False) -> float:
+    """The SSIM weight of PE (paper Eq. 1): Monodepth2's 0.85, or 0 with
+    ``--no_ssim`` (ManyDepth's ``reprojection_loss = l1_loss``: the mean over
+    the channels of |I_t - I_s->t|)."""
+    return 0.0 if no_ssim else 0.85
+
+
+def identity_errors(target, sources: dict, generator=None, *, no_ssim: bool = False):
     """[B, S, H, W] photometric errors of the unwarped neighbours (automasking),
-    with Monodepth2's 1e-5 noise drawn once per step from ``generator``."""
+    with Monodepth2's 1e-5 noise drawn once per step from ``generator``;
+    ``no_ssim`` as the warped errors' (``StepOutputs.no_ssim``)."""
     stack = torch.stack([sources[f] for f in sorted(sources)], dim=1)
-    return identity_reprojection(target, stack, generator=generator)
+    return identity_reprojection(
+        target, stack, alpha=photometric_alpha(no_ssim), generator=generator
+    )
 
 
-def reprojections(target, sources: dict, depth, K, poses: dict) -> torch.Tensor:
+def reprojections(
+    target, sources: dict, depth, K, poses: dict, alpha: float = 0.85
+) -> torch.Tensor:
     """[B, S, H, W]: each neighbour warped into the target with ``depth`` and its
-    pose (``backproject_warp``, border padding as Monodepth2), scored by PE."""
+    pose (``backproject_warp``, border padding as Monodepth2), scored by PE
+    (``alpha``: its SSIM weight, 0 for the L1 alone)."""
     errors = []
     for f in sorted(sources):
         warped, _ = ops.backproject_warp(sources[f], depth, K, poses[f], padding="border")
-        errors.append(reprojection_error(target, warped))
+        errors.append(reprojection_error(target, warped, alpha))
     return torch.cat(errors, dim=1)
 
 
@@ -90,7 +111,9 @@ def teacher_terms(out: StepOutputs, scale: int, monodepth2: bool) -> dict:
     scale. ``monodepth2``: Monodepth2's automask (minimum over warped and
     identity errors, averaged over all pixels); else ManyDepth's form (the
     warped minimum, averaged where it beats the identity minimum)."""
-    errors = reprojections(out.target, out.sources, out.teacher_depths[scale], out.K, out.poses)
+    errors = reprojections(
+        out.target, out.sources, out.teacher_depths[scale], out.K, out.poses, out.alpha
+    )
     entry = {}
     if out.identity is None:
         entry["teacher_photometric"] = min_reprojection(errors)
@@ -119,7 +142,7 @@ def _student_errors(out: StepOutputs, scale: int):
     it by ones for the multi-frame network, so that pixels which look static
     (e.g. cars driving with the camera) still pull the depth."""
     detached = {f: T.detach() for f, T in out.poses.items()}
-    errors = reprojections(out.target, out.sources, out.depths[scale], out.K, detached)
+    errors = reprojections(out.target, out.sources, out.depths[scale], out.K, detached, out.alpha)
     automask = None
     if out.multi_frame_automask and out.identity is not None:
         automask = automask_manydepth(errors, out.identity)

@@ -14,12 +14,18 @@ import math
 import os
 from pathlib import Path
 
-from .data import SPLITS_ROOT, find_split_folder
+# Light on purpose: only the standard library and the recipes' table at module
+# level, so that --help and a bad option never import torch (the data and the
+# networks are imported inside the functions that need them).
 from .recipes import RECIPES, get_recipe
 
 # Relative to the working directory, as ManyDepth runs from its clone (its
 # `kitti_data/`; SPLITS_ROOT is its `splits/`). Never the installed package's folder.
 DEFAULT_DATA_PATH = "kitti_data"
+# The test splits of mfdgeo.train.evaluate (mfdgeo.train.evaluation.SPLITS).
+EVAL_SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
+# The encoders' ResNet depths built here (ManyDepth's --num_layers also takes 50).
+NUM_LAYERS = (18,)
 DATASETS = ("kitti", "cityscapes_preprocessed", "synthetic")
 TEACHERS = ("hrnet18", "resnet18")
 MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth")
@@ -52,28 +58,49 @@ def one_line(error: Exception) -> str:
     return lines[-1 if "Original Traceback" in str(error) else 0]
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's default in its help, ``(default: ...)``, except where
+    the help already says it and for switches (off unless given)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (
+            "default" in text.lower()
+            or action.nargs == 0
+            or action.required
+            or action.default is argparse.SUPPRESS
+        ):
+            return text
+        if action.default is None:
+            return text + " (default: none)" if text else "(default: none)"
+        return (text + " " if text else "") + "(default: %(default)s)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(
         prog="python -m mfdgeo.train.train",
-        description="Train a stage of the paper's method (or ManyDepth's recipe).",
+        description="Train a stage of the paper's method (or ManyDepth's recipe). ManyDepth's "
+        "option names and defaults where ManyDepth has the option.",
+        formatter_class=HelpFormatter,
     )
-    add = p.add_argument
-    # Paths (ManyDepth's).
+    data = p.add_argument_group("data")
+    networks = p.add_argument_group("networks and the cost volume")
+    method = p.add_argument_group("method (the recipe and the loss)")
+    schedule = p.add_argument_group("schedule")
+    checkpoints = p.add_argument_group("initial weights, checkpoints, validation and logs")
+    system = p.add_argument_group("system and speed")
+
+    add = data.add_argument
     add("--data_path", default=DEFAULT_DATA_PATH, help="the training data")
-    add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
-    add("--model_name", default="mdp", help="the run's folder under --log_dir")
     add(
         "--split",
         default="eigen_zhou",
         help="split files: <data_path>/splits/<split>/ or the repository's splits/<split>/",
     )
-    add("--dataset", default="kitti", choices=DATASETS)
+    add("--dataset", default="kitti", choices=DATASETS, help="the data's layout")
     add("--png", action="store_true", help="the images are .png (else .jpg)")
-    add("--height", type=int, default=192)
-    add("--width", type=int, default=640)
-    add("--min_depth", type=float, default=0.1)
-    add("--max_depth", type=float, default=100.0)
-    add("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="scales of the loss")
+    add("--height", type=int, default=192, help="input image height (a multiple of 32)")
+    add("--width", type=int, default=640, help="input image width (a multiple of 32)")
     add(
         "--frame_ids",
         type=int,
@@ -82,9 +109,69 @@ def build_parser() -> argparse.ArgumentParser:
         help="the target and the neighbours of the photometric loss (the cost volume's "
         "frames -1 .. -num_matching_frames are loaded besides)",
     )
-    add("--disparity_smoothness", type=float, default=1e-3)
-    # Cost volume (ManyDepth's).
-    add("--num_depth_bins", type=int, default=96)
+
+    add = networks.add_argument
+    add(
+        "--num_layers",
+        type=int,
+        default=18,
+        help="ResNet depth of the encoders (ManyDepth's option; only 18 is built here)",
+    )
+    add(
+        "--weights_init",
+        choices=["pretrained", "scratch"],
+        default="scratch",
+        help="the encoders from ImageNet weights or from scratch (default: scratch; "
+        "ManyDepth's default is pretrained, which downloads the weights: nothing can be "
+        "downloaded on this project's machines, so pretrained reads --encoder_weights or "
+        "torch's hub cache)",
+    )
+    add(
+        "--encoder_weights",
+        nargs="+",
+        default=None,
+        help="the ImageNet weights files (.pth) for --weights_init pretrained, as "
+        "torchvision (resnet18) and timm (hrnet_w18, the HRNet-18 teacher) download them, at "
+        "most one of each (default: none: torch's hub cache)",
+    )
+    add("--teacher", choices=TEACHERS, help="teacher backbone (default: the recipe's)")
+    fusion = networks.add_mutually_exclusive_group()
+    fusion.add_argument(
+        "--no_fusion",
+        dest="no_fusion",
+        action="store_true",
+        default=None,
+        help="match F_2 instead of the fused F_ms (ManyDepth's network)",
+    )
+    fusion.add_argument(
+        "--fusion",
+        dest="no_fusion",
+        action="store_false",
+        help="match the fused F_ms (the default but for --recipe manydepth)",
+    )
+    grad = networks.add_mutually_exclusive_group()
+    grad.add_argument(
+        "--cost_volume_grad",
+        dest="cost_volume_grad",
+        action="store_true",
+        default=None,
+        help="gradients through the cost volume (the default but for the recipes without)",
+    )
+    grad.add_argument(
+        "--no_cost_volume_grad",
+        dest="cost_volume_grad",
+        action="store_false",
+        help="no gradients through the cost volume",
+    )
+    add(
+        "--matching",
+        choices=["mfdgeo", "manydepth"],
+        default=None,
+        help="cost-volume rules (default: the recipe's)",
+    )
+    add("--min_depth", type=float, default=0.1, help="the depth range of the disparity")
+    add("--max_depth", type=float, default=100.0, help="the depth range of the disparity")
+    add("--num_depth_bins", type=int, default=96, help="the cost volume's depth bins")
     add(
         "--depth_binning",
         default="linear",
@@ -99,16 +186,62 @@ def build_parser() -> argparse.ArgumentParser:
         "ManyDepth: 1)",
     )
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
+
+    add = method.add_argument
+    add(
+        "--recipe",
+        default="teacher",
+        choices=sorted(RECIPES),
+        help="what to train: " + "; ".join(f"{r.name}: {r.help}" for r in RECIPES.values()),
+    )
+    add("--scales", type=int, nargs="+", default=[0, 1, 2, 3], help="scales of the loss")
+    add("--disparity_smoothness", type=float, default=1e-3, help="weight of the smoothness term")
+    add(
+        "--no_ssim",
+        action="store_true",
+        help="the photometric error without SSIM: the L1 difference alone (ManyDepth's flag)",
+    )
     add(
         "--no_matching_augmentation",
         action="store_true",
         help="no static-camera or zero-cost-volume augmentation",
     )
-    add("--disable_automasking", action="store_true")
-    # Optimisation and schedules (ManyDepth's).
-    add("--batch_size", type=int, default=12)
-    add("--learning_rate", type=float, default=1e-4)
-    add("--num_epochs", type=int, default=20)
+    add("--disable_automasking", action="store_true", help="no automask (ManyDepth's flag)")
+    add(
+        "--inconsistency_masks",
+        default=None,
+        help="stage 3's masks M_i (mfdgeo.train.make_masks --out), for --recipe final "
+        "(default: none)",
+    )
+    add(
+        "--no_inconsistency_mask",
+        action="store_true",
+        help="final recipe without M_i (the ablation's baseline)",
+    )
+    add(
+        "--no_robust_mask",
+        action="store_true",
+        help="final recipe without M_r: distil augmented samples outside M_i",
+    )
+    add(
+        "--multi_frame_automask",
+        action="store_true",
+        help="also automask the multi-frame network's photometric loss (this project's earlier "
+        "behaviour; ManyDepth's trainer does not, and neither does the default)",
+    )
+    add(
+        "--stage2_augmented",
+        choices=["photometric", "distill"],
+        default="photometric",
+        help="--recipe inconsistent: augmented samples get the plain photometric loss (the "
+        "paper's stage 2, no regularisation; the default) or are distilled from the teacher on "
+        "every pixel (ManyDepth's choice)",
+    )
+
+    add = schedule.add_argument
+    add("--batch_size", type=int, default=12, help="samples per step")
+    add("--learning_rate", type=float, default=1e-4, help="Adam's learning rate")
+    add("--num_epochs", type=int, default=20, help="epochs to train")
     add("--scheduler_step_size", type=int, default=15, help="epochs before lr x 0.1")
     add(
         "--freeze_teacher_epoch",
@@ -118,62 +251,29 @@ def build_parser() -> argparse.ArgumentParser:
         "or the recipe's)",
     )
     add("--freeze_teacher_step", type=int, default=-1, help="or at this step (-1: never)")
-    add("--pytorch_random_seed", type=int, default=None)
-    # System, loading, logging (ManyDepth's).
     add(
-        "--num_workers",
+        "--unfreeze_teacher_epoch",
         type=int,
         default=None,
-        help="loader processes (default: ManyDepth's 12, but at most the cores less 2, so "
-        "that workers and the step's threads do not compete for the cores)",
+        help="unfreeze teacher and pose net (and the depth range) at this epoch (default: never)",
     )
+    add("--max_steps", type=int, default=None, help="stop after this many steps")
+    add("--pytorch_random_seed", type=int, default=None, help="the run's seed")
+
+    add = checkpoints.add_argument
     add("--load_weights_folder", default=None, help="start from these weights")
     add(
         "--models_to_load",
         nargs="+",
         default=["encoder", "depth", "pose_encoder", "pose"],
         choices=MODELS,
+        help="the networks read from --load_weights_folder",
     )
     add("--mono_weights_folder", default=None, help="a trained single-frame teacher")
+    add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
+    add("--model_name", default="mdp", help="the run's folder under --log_dir")
     add("--log_frequency", type=int, default=250, help="steps between log lines")
     add("--save_frequency", type=int, default=1, help="epochs between checkpoints")
-    # This project's.
-    add(
-        "--recipe",
-        default="teacher",
-        choices=sorted(RECIPES),
-        help="what to train: " + "; ".join(f"{r.name}: {r.help}" for r in RECIPES.values()),
-    )
-    add("--teacher", choices=TEACHERS, help="teacher backbone (default: the recipe's)")
-    fusion = p.add_mutually_exclusive_group()
-    fusion.add_argument(
-        "--no_fusion",
-        dest="no_fusion",
-        action="store_true",
-        default=None,
-        help="match F_2 instead of the fused F_ms (ManyDepth's network)",
-    )
-    fusion.add_argument(
-        "--fusion",
-        dest="no_fusion",
-        action="store_false",
-        help="match the fused F_ms (the default but for --recipe manydepth)",
-    )
-    grad = p.add_mutually_exclusive_group()
-    grad.add_argument(
-        "--cost_volume_grad",
-        dest="cost_volume_grad",
-        action="store_true",
-        default=None,
-        help="gradients through the cost volume",
-    )
-    grad.add_argument("--no_cost_volume_grad", dest="cost_volume_grad", action="store_false")
-    add(
-        "--matching",
-        choices=["mfdgeo", "manydepth"],
-        default=None,
-        help="cost-volume rules (default: the recipe's)",
-    )
     add(
         "--checkpoint_steps",
         type=int,
@@ -199,47 +299,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="val images scored each epoch (0: no validation)",
     )
     add("--val_steps", type=int, default=None, help="also validate every N steps (learning curves)")
-    add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
+    add("--resume", action="store_true", help="continue the run from its resume file")
+
+    add = system.add_argument
     add(
-        "--inconsistency_masks",
-        default=None,
-        help="stage 3's masks M_i (mfdgeo.train.make_masks --out), for --recipe final",
-    )
-    add(
-        "--no_inconsistency_mask",
-        action="store_true",
-        help="final recipe without M_i (the ablation's baseline)",
-    )
-    add(
-        "--no_robust_mask",
-        action="store_true",
-        help="final recipe without M_r: distil augmented samples outside M_i",
-    )
-    add(
-        "--multi_frame_automask",
-        action="store_true",
-        help="also automask the multi-frame network's photometric loss (this project's earlier "
-        "behaviour; ManyDepth's trainer does not, and neither does the default)",
-    )
-    add(
-        "--stage2_augmented",
-        choices=["photometric", "distill"],
-        default="photometric",
-        help="--recipe inconsistent: augmented samples get the plain photometric loss (the "
-        "paper's stage 2, no regularisation) or are distilled from the teacher on every "
-        "pixel (ManyDepth's choice)",
-    )
-    add(
-        "--unfreeze_teacher_epoch",
+        "--num_workers",
         type=int,
         default=None,
-        help="unfreeze teacher and pose net (and the depth range) at this epoch",
+        help="loader processes (default: ManyDepth's 12, but at most the cores less 2, so "
+        "that workers and the step's threads do not compete for the cores)",
     )
-    add("--max_steps", type=int, default=None, help="stop after this many steps")
-    add("--resume", action="store_true", help="continue the run from its resume file")
     add("--device", choices=["cpu", "cuda"], default=None, help="default: cuda when available")
+    add("--no_cuda", action="store_true", help="train on the CPU: --device cpu (ManyDepth's flag)")
     add("--threads", type=int, default=None, help="torch threads of the main process")
-    # Speed (benchmarks/train_step.py measured each; README, Performance).
+    add("--sync_bn", action="store_true", help="synchronised BatchNorm across ranks (CUDA)")
+    # Speed (benchmarks/train_step.py measured each; docs/performance.md).
     add(
         "--precision",
         choices=["float32", "bfloat16"],
@@ -307,6 +381,8 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     if opt.freeze_teacher_epoch is None:
         opt.freeze_teacher_epoch = MANYDEPTH_FREEZE_EPOCH
     opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
+    if opt.no_cuda and opt.device is None:
+        opt.device = "cpu"  # ManyDepth's --no_cuda
     if opt.device is None:
         from .networks import resolve_device
 
@@ -316,12 +392,27 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
 
 def split_folder(opt: argparse.Namespace) -> Path | None:
     """Where the split files are (:func:`mfdgeo.train.data.find_split_folder`)."""
+    from .data import find_split_folder
+
     return find_split_folder(opt.data_path, opt.split)
 
 
 def problems(opt: argparse.Namespace) -> list[str]:
     """Everything wrong with the options, each a line naming the option or file."""
     found = []
+    if opt.num_layers not in NUM_LAYERS:
+        found.append(
+            f"--num_layers {opt.num_layers} is not supported: only "
+            f"{', '.join(map(str, NUM_LAYERS))} (ResNet-18 encoders; ResNet-50 would need a "
+            "bottleneck ResNet, which is not built here)"
+        )
+    if opt.no_cuda and opt.device == "cuda":
+        found.append("--no_cuda (train on the CPU) contradicts --device cuda")
+    missing = [path for path in opt.encoder_weights or () if not Path(path).is_file()]
+    if missing:
+        found.append(f"--encoder_weights: no such file {missing[0]}")
+    if opt.encoder_weights is not None and opt.weights_init != "pretrained":
+        found.append("--encoder_weights is read only with --weights_init pretrained")
     for name in ("height", "width"):
         if getattr(opt, name) <= 0 or getattr(opt, name) % 32:
             found.append(f"--{name} must be a positive multiple of 32, got {getattr(opt, name)}")
@@ -426,6 +517,8 @@ def problems(opt: argparse.Namespace) -> list[str]:
         if folder is not None and not Path(folder).is_dir():
             found.append(f"--{name}: no such folder {folder}")
     if Path(opt.data_path).is_dir():
+        from .data import SPLITS_ROOT
+
         folder = split_folder(opt)
         if folder is None:
             found.append(

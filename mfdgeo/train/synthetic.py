@@ -7,18 +7,24 @@ from __future__ import annotations
 
 import os
 
-from .options import OneLineParser
-from .scenes import DEFAULT_MOVING, LAYOUTS, argument_problems, generate
+from .options import HelpFormatter, OneLineParser
 
+PROG = "python -m mfdgeo.train.synthetic"
 DESCRIPTION = (
-    "Synthetic dynamic driving sequences with exact ground truth, in the KITTI raw layout "
-    "(traffic or sparse scenes; see mfdgeo.train.scenes)."
+    "Writes synthetic dynamic driving sequences with exact ground truth (dense depth, "
+    "dynamic-object masks, calibration) in the KITTI raw layout, with their split files: "
+    "traffic or sparse scenes (mfdgeo.train.scenes)."
 )
+# mfdgeo.train.scenes's (which imports torch; --help does not): the tests compare them.
+LAYOUTS = ("traffic", "sparse")
+DEFAULT_MOVING = {"traffic": 8, "sparse": 3}
 
 
 def problems(args) -> list[str]:
     """What is wrong with the flags, each a line naming one; nothing is
     written before they are checked."""
+    from .scenes import argument_problems
+
     found = []
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         found.append(f"--out: '{args.out}' is a file, not a folder")
@@ -27,17 +33,17 @@ def problems(args) -> list[str]:
 
 
 def main(argv=None) -> None:
-    parser = OneLineParser(prog="python -m mfdgeo.train.synthetic", description=DESCRIPTION)
+    parser = OneLineParser(prog=PROG, description=DESCRIPTION, formatter_class=HelpFormatter)
     parser.add_argument("--out", required=True, help="dataset root (KITTI raw layout)")
-    parser.add_argument("--sequences", type=int, default=3)
+    parser.add_argument("--sequences", type=int, default=3, help="drives to write")
     parser.add_argument(
         "--frames",
         type=int,
         default=40,
         help="frames per sequence (>= 3: a split line has a neighbour on either side)",
     )
-    parser.add_argument("--width", type=int, default=416)
-    parser.add_argument("--height", type=int, default=128)
+    parser.add_argument("--width", type=int, default=416, help="image width")
+    parser.add_argument("--height", type=int, default=128, help="image height")
     parser.add_argument("--static", type=int, default=6, help="parked cars per sequence")
     parser.add_argument(
         "--moving",
@@ -53,9 +59,11 @@ def main(argv=None) -> None:
         default="traffic",
         help="traffic (default) or sparse, the first generator's",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="the scenes' random seed")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes")
     args = parser.parse_checked(argv, problems)
+    from .scenes import generate
+
     result = generate(
         args.out,
         args.sequences,

@@ -6,11 +6,14 @@ mfdgeo.train.train ...`` for data parallelism. The options:
 from __future__ import annotations
 
 from .config import parse_config
-from .trainer import run_training
 
 
 def main(argv=None) -> dict:
-    return run_training(parse_config(argv))
+    config = parse_config(argv)
+    # Imported after parsing, so that --help and a bad option never import torch.
+    from .trainer import run_training
+
+    return run_training(config)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,76 @@
+"""``--help`` and a bad option answer at once: the parsers import nothing
+heavy (torch is imported only once the options are checked), so that the
+command lines' help prints in well under a second."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(*argv) -> tuple[subprocess.CompletedProcess, float]:
+    start = time.perf_counter()
+    done = subprocess.run(
+        [sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    return done, time.perf_counter() - start
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "mfdgeo.train.options",
+        "mfdgeo.train.config",
+        "mfdgeo.train.train",
+        "mfdgeo.train.evaluate",
+        "mfdgeo.train.synthetic",
+        "mfdgeo.train.console",
+    ],
+)
+def test_the_parsers_do_not_import_torch(module):
+    done, _ = run("-c", f"import sys, {module}; print('torch' in sys.modules)")
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
+@pytest.mark.parametrize("module", ["train", "evaluate", "synthetic"])
+def test_help_is_quick(module):
+    # Well under 1 s on an idle machine (0.2 s measured); 5 s leaves room for a loaded one.
+    done, seconds = run("-m", f"mfdgeo.train.{module}", "--help")
+    assert done.returncode == 0, done.stderr
+    assert f"python -m mfdgeo.train.{module}" in done.stdout
+    assert seconds < 5, seconds
+
+
+@pytest.mark.parametrize("module", ["train", "evaluate"])
+def test_a_bad_option_is_refused_without_torch(module):
+    code = (
+        "import sys\n"
+        f"from mfdgeo.train import {module} as m\n"
+        "try:\n"
+        "    m.main(['--no_such_option'])\n"
+        "except SystemExit as e:\n"
+        "    print(e.code, 'torch' in sys.modules)\n"
+    )
+    done, _ = run("-c", code)
+    assert done.stdout.split() == ["2", "False"], done.stderr
+    assert "unrecognized arguments: --no_such_option" in done.stderr
+
+
+def test_synthetic_layouts_are_the_scenes():
+    from mfdgeo.train import scenes, synthetic
+
+    assert synthetic.LAYOUTS == scenes.LAYOUTS
+    assert synthetic.DEFAULT_MOVING == scenes.DEFAULT_MOVING
+
+
+def test_the_eval_splits_are_the_librarys():
+    from mfdgeo.train import evaluation, options
+
+    assert evaluation.SPLITS == options.EVAL_SPLITS
