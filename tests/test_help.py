@@ -30,6 +30,7 @@ def run(*argv) -> tuple[subprocess.CompletedProcess, float]:
         "mfdgeo.train.train",
         "mfdgeo.train.evaluate",
         "mfdgeo.train.synthetic",
+        "mfdgeo.train.predict",
         "mfdgeo.train.console",
     ],
 )
@@ -39,7 +40,7 @@ def test_the_parsers_do_not_import_torch(module):
     assert done.stdout.strip() == "False"
 
 
-@pytest.mark.parametrize("module", ["train", "evaluate", "synthetic"])
+@pytest.mark.parametrize("module", ["train", "evaluate", "synthetic", "predict"])
 def test_help_is_quick(module):
     # Well under 1 s on an idle machine (0.2 s measured); 5 s leaves room for a loaded one.
     done, seconds = run("-m", f"mfdgeo.train.{module}", "--help")
@@ -74,3 +75,10 @@ def test_the_eval_splits_are_the_librarys():
     from mfdgeo.train import evaluation, options
 
     assert evaluation.SPLITS == options.EVAL_SPLITS
+
+
+def test_predicts_modes_are_the_libraries():
+    from mfdgeo.train import predict
+    from mfdgeo.train.networks import PREDICT_MODES
+
+    assert predict.MODES == tuple(PREDICT_MODES)

@@ -16,7 +16,7 @@ from helpers import architecture_options
 from PIL import Image
 
 from mfdgeo.models import save_manydepth
-from mfdgeo.train import networks, predict, prediction
+from mfdgeo.train import checkpoint, networks, predict, prediction
 from mfdgeo.train.checkpoint import load_networks, save_weights
 from mfdgeo.train.networks import build_networks
 from mfdgeo.train.scenes import generate
@@ -510,7 +510,7 @@ def test_sequence_loads_once_and_writes_every_frame(folders, loaded, sequence, m
         loads.append(device)
         return loaded["project"]
 
-    monkeypatch.setattr(predict, "load_networks", counting_load)
+    monkeypatch.setattr(checkpoint, "load_networks", counting_load)
     argv = ["--sequence", str(frames), INTRINSICS, str(K), MODEL, str(folders["project"])]
     written = predict.main(argv)
     assert len(loads) == 1 and len(written) == 3
@@ -559,7 +559,7 @@ def test_device_is_cuda_when_available(cuda, folders, loaded, motorcycle, monkey
         return loaded["project"]  # on the CPU: the test needs no GPU
 
     monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
-    monkeypatch.setattr(predict, "load_networks", recording_load)
+    monkeypatch.setattr(checkpoint, "load_networks", recording_load)
     run(motorcycle["target"], folders["project"], tmp_path, "mono")
     assert devices == ["cuda" if cuda else "cpu"]
     devices.clear()

@@ -302,3 +302,25 @@ def test_teacher_weights_argument_takes_an_hrnet_file(hrnet_file):
     names = hrnet_key_map(teacher.encoder)
     for key, value in teacher.encoder.state_dict().items():
         assert torch.equal(value, state[names[key]]), key
+
+
+def test_the_trainer_starts_from_the_file_with_weights_init_pretrained(
+    resnet_file, no_network, synthetic_data, tmp_path
+):
+    from helpers import SPARSE_DATA, tiny_run
+
+    from mfdgeo.train.config import parse_config
+    from mfdgeo.train.trainer import Trainer
+
+    data = synthetic_data(**SPARSE_DATA)
+    path, state = resnet_file
+    argv = tiny_run(data, tmp_path, "run", "--recipe", "manydepth", "--teacher", "resnet18")
+    config = parse_config([*argv, "--weights_init", "pretrained", "--encoder_weights", str(path)])
+    nets = Trainer(config, load_data=False).nets
+    assert_resnet_from(nets.teacher.encoder, state)
+    assert_resnet_from(nets.pose.encoder, state)
+    assert torch.equal(nets.depth.encoder.layer4[1].conv2.weight, state["layer4.1.conv2.weight"])
+    scratch = Trainer(parse_config(argv), load_data=False).nets
+    assert not torch.equal(
+        scratch.depth.encoder.layer4[1].conv2.weight, state["layer4.1.conv2.weight"]
+    )

@@ -75,19 +75,12 @@ import re  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
-from .checkpoint import load_networks  # noqa: E402
-from .networks import PREDICT_MODES, resolve_device  # noqa: E402
 from .options import OneLineParser  # noqa: E402
-from .prediction import (  # noqa: E402
-    aspect_mismatch,
-    open_image,
-    predict_outputs,
-    read_intrinsics,
-    write_outputs,
-)
 
-_IMPORTED = time.perf_counter()
-MODES = tuple(PREDICT_MODES)  # --mode: ManyDepth's names (and the teacher)
+# --mode: ManyDepth's names (and the teacher), networks.PREDICT_MODES' keys
+# (a test checks): torch and the networks are imported after the arguments
+# are parsed, so that --help and a bad flag answer at once.
+MODES = ("multi", "mono", "teacher")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 # What this program writes: not frames of a --sequence.
 SOURCE_AND_K = ("source_image_path", "intrinsics_json_path")
@@ -169,6 +162,8 @@ def problems(args) -> list[str]:
             )
         elif not sequence_frames(args.sequence):
             found.append(f"--sequence: no frames (.png, .jpg, .jpeg) in '{args.sequence}'")
+    from .networks import resolve_device
+
     try:
         resolve_device(args.device)
     except ValueError as error:
@@ -184,6 +179,17 @@ def main(argv=None):
     list of them, one per frame."""
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
+    from .checkpoint import load_networks
+    from .networks import PREDICT_MODES, resolve_device
+    from .prediction import (
+        aspect_mismatch,
+        open_image,
+        predict_outputs,
+        read_intrinsics,
+        write_outputs,
+    )
+
+    imported = time.perf_counter()
 
     def read(option: str, reader, path):
         try:
@@ -243,7 +249,7 @@ def main(argv=None):
     if args.mode == "teacher" and nets.teacher is None:
         parser.error(f"--model_path: '{args.model_path}' has no teacher for --mode teacher")
     done = time.perf_counter()
-    imports = _IMPORTED - _STARTED  # this module's, torch's among them
+    imports = imported - _STARTED  # this module's and the library's, torch's among them
     print(
         f"predict: start-up {imports + done - loading:.1f} s (imports {imports:.1f} s, "
         f"the model on {device} {done - loading:.1f} s)",

@@ -47,6 +47,7 @@ from .networks import (
     batch_depth,
     build_networks,
     disparity_to_depth,
+    initialise_encoders,
     iter_depth,
     matching_poses,
 )
@@ -161,6 +162,11 @@ class Trainer:
         self.run_dir = Path(opt.log_dir) / opt.model_name
         self.options = opt.as_dict()
         self.nets = build_networks(opt)
+        if not opt.resume:  # a resumed run's state replaces every weight
+            initialised = initialise_encoders(self.nets, opt.weights_init, opt.encoder_weights)
+            if opt.weights_init == "pretrained" and self.rank == 0:
+                for name, source in initialised.items():
+                    print(f"{name}: {source}", file=sys.stderr)
         if opt.sync_bn:
             for name, net in self.nets.modules().items():
                 setattr(self.nets, name, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
@@ -377,7 +383,9 @@ class Trainer:
             **vars(opt.loss),
         )
         if not opt.disable_automasking:
-            out.identity = identity_errors(out.target, out.sources, self.generator)
+            out.identity = identity_errors(
+                out.target, out.sources, self.generator, no_ssim=self.opt.loss.no_ssim
+            )
         if self.multi_frame:
             self._multi_frame(batch, color_aug, out)
         return out
