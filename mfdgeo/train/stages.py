@@ -129,7 +129,9 @@ INITIALISATION = (
     "(--mono_weights_folder teacher), the stage-2 pose net (--load_weights_folder inconsistent "
     "--models_to_load pose_encoder pose) and a fresh multi-frame network; stage 2 starts from "
     "the stage-1 teacher (frozen) and pose net; ManyDepth's recipe starts from scratch and "
-    "trains for stage 1 + stage 4 steps. No stage uses ImageNet weights."
+    "trains for stage 1 + stage 4 steps. No stage uses ImageNet weights: every preset trains "
+    "from scratch (--weights_init scratch), because the machines this project runs on cannot "
+    "download them; ManyDepth's and the paper's KITTI numbers start from ImageNet."
 )
 
 
