@@ -155,7 +155,7 @@ def check_dataset_images(dataset, lines=None, progress: bool = False) -> tuple[i
     naming the first file of ``dataset`` (and its split file ``lines``) that
     is missing, ValueError for one of 0 bytes or a calibration file that
     does not parse (kitti_format's checks). One ``os.stat`` a file (about
-    1 s for 100,000 files). Returns (number of missing neighbour images, the
+    1 s for 100,000 files), shared neighbours once. Returns (number of missing neighbour images, the
     first one's path): ManyDepth loads zeros in their place."""
     where = "" if lines is None else f" (of {lines})"
     missing, first = 0, None
@@ -165,8 +165,11 @@ def check_dataset_images(dataset, lines=None, progress: bool = False) -> tuple[i
             if dataset.load_depth:  # the velodyne ground truth's projection
                 camera_calibration(os.path.join(dataset.data_path, drive), SIDE_TO_CAMERA[side])
                 velo_to_camera(os.path.join(dataset.data_path, drive))
+    present = set()  # a neighbour is another line's target: each file is checked once
     for index in tqdm(range(len(dataset)), desc="checking images", disable=not progress):
         for path, required in _sample_files(dataset, index):
+            if path in present:
+                continue
             try:
                 size = os.stat(path).st_size
             except FileNotFoundError:
@@ -179,6 +182,7 @@ def check_dataset_images(dataset, lines=None, progress: bool = False) -> tuple[i
                 raise ValueError(f"empty file (0 bytes) {path}{where}")
             if path.endswith(".bin"):
                 check_velodyne_size(path, size)
+            present.add(path)
     return missing, first
 
 

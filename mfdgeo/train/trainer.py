@@ -13,6 +13,7 @@ recipe's loss (``mfdgeo.train.objectives``).
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import hashlib
 import json
@@ -724,16 +725,26 @@ class Trainer:
 
     # --- validation and previews -----------------------------------------------
 
+    @contextlib.contextmanager
+    def _evaluating(self):
+        """The networks in eval mode with the run's current bins, as in
+        validation and the previews; their modes restored afterwards."""
+        modes = {name: net.training for name, net in self.nets.modules().items()}
+        self.nets.eval()
+        self.nets.min_depth_bin = self.depth_range.min_depth_bin
+        self.nets.max_depth_bin = self.depth_range.max_depth_bin
+        try:
+            yield
+        finally:
+            for name, net in self.nets.modules().items():
+                net.train(modes[name])
+
     @torch.no_grad()
     def validate(self) -> dict:
         """Eigen metrics (median scaling) of the run's main network on the first
         --num_val_images of the val split; the test split is never used here."""
         if self.val_set is None or self.opt.num_val_images == 0 or self.rank:
             return {}
-        modes = {name: net.training for name, net in self.nets.modules().items()}
-        self.nets.eval()
-        self.nets.min_depth_bin = self.depth_range.min_depth_bin
-        self.nets.max_depth_bin = self.depth_range.max_depth_bin
         gts, preds = [], []
         images = torch.utils.data.Subset(
             self.val_set, range(min(len(self.val_set), self.opt.num_val_images))
@@ -741,11 +752,10 @@ class Trainer:
         # One image a batch: the metrics stay those of the unbatched networks.
         loader = torch.utils.data.DataLoader(images, batch_size=1)
         mode = "multi_frame" if self.multi_frame else "teacher"
-        for batch, out in iter_depth(self.nets, loader, mode, device=self.device):
-            gts.append(batch["depth_gt"][0, 0].numpy())
-            preds.append(out["depth"][0, 0].cpu().numpy())
-        for name, net in self.nets.modules().items():
-            net.train(modes[name])
+        with self._evaluating():
+            for batch, out in iter_depth(self.nets, loader, mode, device=self.device):
+                gts.append(batch["depth_gt"][0, 0].numpy())
+                preds.append(out["depth"][0, 0].cpu().numpy())
         crop = "eigen" if self.opt.dataset == "kitti" else None
         masks = self.val_motion_masks
         if masks is not None:  # the synthetic data's motion: static and dynamic regions too
@@ -771,11 +781,7 @@ class Trainer:
     def _preview_outputs(self, batch: dict) -> tuple[dict, dict]:
         """(depths, masks) of the preview's val frame, the networks in eval mode
         as in validation (their modes are restored)."""
-        modes = {name: net.training for name, net in self.nets.modules().items()}
-        self.nets.eval()
-        self.nets.min_depth_bin = self.depth_range.min_depth_bin
-        self.nets.max_depth_bin = self.depth_range.max_depth_bin
-        try:
+        with self._evaluating():
             teacher = batch_depth(self.nets, batch, "teacher", device=self.device)
             depths = {"teacher": teacher["depth"][0, 0].cpu()}
             masks = {}
@@ -787,9 +793,6 @@ class Trainer:
                     "lowest cost": multi["lowest_cost"][0, 0].cpu(),
                 }
                 masks["confident"] = multi["confidence"][0, 0].cpu().float() > 0.5
-        finally:
-            for name, net in self.nets.modules().items():
-                net.train(modes[name])
         if self.val_motion_masks is not None:
             masks["motion (truth)"] = torch.as_tensor(
                 np.asarray(self.val_motion_masks[self.PREVIEW_INDEX])
