@@ -269,3 +269,12 @@ def losses(run) -> list[float]:
 
 def mean(values):
     return sum(values) / len(values)
+
+
+def error_lines(capsys) -> list[str]:
+    """What a run wrote to standard error, without its progress bars."""
+    return [
+        line
+        for line in capsys.readouterr().err.splitlines()
+        if line.strip() and not line.startswith(("epoch ", "checking images"))
+    ]

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import SPARSE_DATA, architecture_options, tiny_run
+from helpers import SPARSE_DATA, architecture_options, error_lines, tiny_run
 from PIL import Image
 
 from mfdgeo.metrics import evaluate_dataset
@@ -126,16 +126,6 @@ def test_a_non_finite_velodyne_point_is_an_error_not_a_dropped_point(calibrated)
 def data_copy(synthetic_data, tmp_path):
     # The trainer tests' data (rendered once a session), copied to corrupt.
     return synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
-
-
-def error_lines(capsys) -> list[str]:
-    """Standard error without the progress bars."""
-    lines = capsys.readouterr().err.splitlines()
-    return [
-        line
-        for line in lines
-        if line.strip() and not line.startswith(("epoch ", "checking images"))
-    ]
 
 
 def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp_path, capsys):

@@ -16,7 +16,7 @@ import sys
 
 import pytest
 import torch
-from helpers import SPARSE_DATA
+from helpers import SPARSE_DATA, error_lines
 from helpers import tiny_run as args
 
 from mfdgeo import io
@@ -41,11 +41,7 @@ def fails(capsys, argv, code):
     with pytest.raises(SystemExit) as stop:
         main(argv)
     assert stop.value.code == code
-    lines = [
-        line
-        for line in capsys.readouterr().err.splitlines()
-        if line.strip() and not line.startswith(("epoch ", "checking images"))
-    ]
+    lines = error_lines(capsys)
     assert len(lines) == 1, lines
     assert lines[0].startswith("python -m mfdgeo.train.train: error: ")
     return lines[0]
