@@ -87,17 +87,20 @@ def read_png(root, kind: str, frame: int) -> np.ndarray:
     return np.asarray(Image.open(root / DRIVE / kind / "image_02" / f"{frame:010d}.png"))
 
 
-def reference_depths(nets, root, mode="multi_frame", offset=-1) -> np.ndarray:
-    """[N, H, W] depth of the test frames, computed here."""
+def reference_depths(nets, root, mode="multi_frame", offset=-1, offsets=None) -> np.ndarray:
+    """[N, H, W] depth of the test frames matched against ``offsets``
+    (default ``[offset]``), computed here."""
+    offsets = offsets or [offset]
     target = torch.stack([read_image(root, f) for f in FRAMES])
     static = mode == "static_camera"
-    previous = {
+    chain = [*range(-1, min(offsets) - 1, -1), *range(1, max(offsets) + 1)]
+    neighbours = {
         o: target if static else torch.stack([read_image(root, f + o) for f in FRAMES])
-        for o in range(-1, offset - 1, -1)
+        for o in chain
     }
     K = torch.eye(4).repeat(len(FRAMES), 1, 1)
     K[:, :3, :3] = CAMERA * torch.tensor([[W], [H], [1.0]])
-    out = predict_depth(nets, target, K, previous, mode, offsets=[offset])
+    out = predict_depth(nets, target, K, neighbours, mode, offsets=offsets)
     return out["depth"][:, 0].numpy()
 
 
@@ -193,11 +196,13 @@ def test_synthetic_metrics_match_an_independent_computation(data, fused, default
         ({"mode": "static_camera"}, {"mode": "static_camera"}),
         ({"source_offset": -2}, {"offset": -2}),
         ({"source_offset": -3}, {"offset": -3}),
+        # ManyDepth's --use_future_frame: frame +1 first, then -1
+        ({"use_future_frame": True}, {"offsets": [1, -1]}),
     ],
 )
 def test_flags_change_what_is_evaluated(data, fused, default, flags, reference):
     nets, _ = fused
-    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2, -3))
+    test_set = evaluation.load_test_set(data, "synthetic", H, W, frames=(0, -1, -2, -3, 1))
     result = evaluation.evaluate(nets, test_set, batch_size=int(BATCH), **flags)
     wanted = expected(data, reference_depths(nets, data, **reference))
     assert_metrics(result, wanted)
@@ -409,12 +414,12 @@ def test_iter_depth_yields_each_batch_with_its_predict_depth(data, fused):
         expected = predict_depth(
             nets, batch[("color", 0, 0)], batch[("K", 0)], previous, "multi_frame", offsets=[-2]
         )
-        assert set(out) == {"depth", "lowest_cost", "confidence", "poses"}
+        assert set(out) == {"depth", "disp", "lowest_cost", "confidence", "poses"}
         for key, value in expected.items():
             assert torch.equal(out[key], value), key
     batch = next(iter(loader))
     teacher = batch_depth(nets, batch, "teacher", device="cpu")
-    assert set(teacher) == {"depth"} and teacher["depth"].shape == (3, 1, H, W)
+    assert set(teacher) == {"depth", "disp"} and teacher["depth"].shape == (3, 1, H, W)
     with pytest.raises(ValueError, match="iter_depth: argument 'mode'"):
         iter_depth(nets, loader, "mono_depth", device="cpu")  # refused before any batch
 

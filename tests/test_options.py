@@ -55,6 +55,7 @@ def test_defaults_are_manydepths(data):
         "num_depth_bins": 96,
         "depth_binning": "linear",
         "num_matching_frames": 1,
+        "use_future_frame": False,
         "pytorch_random_seed": None,
         "log_frequency": 250,
         "save_frequency": 1,

@@ -111,11 +111,18 @@ def test_motorcycle_depth_files(kind, folders, loaded, motorcycle, tmp_path, cap
             assert picture.format == "JPEG" and picture.size == size and picture.mode == "RGB"
     # The file holds what the function gives in-process on the same frames,
     # the disparity that disp_to_depth maps to its depth.
-    outputs = prediction.predict_outputs(
-        loaded[kind], Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi_frame"
-    )
-    assert np.array_equal(disp, outputs["disp"])
     nets = loaded[kind]
+    raw = {}
+    hook = nets.depth.register_forward_hook(lambda module, args, out: raw.update(out))
+    try:
+        outputs = prediction.predict_outputs(
+            nets, Image.open(m["target"]), Image.open(m["source"]), MOTORCYCLE_K, "multi_frame"
+        )
+    finally:
+        hook.remove()
+    assert np.array_equal(disp, outputs["disp"])
+    # ... which is the network's own output, bit for bit, as test_simple saves it.
+    assert np.array_equal(disp, raw[("disp", 0)].numpy())
     scaled = 1 / nets.max_depth + (1 / nets.min_depth - 1 / nets.max_depth) * disp
     depth = 1.0 / torch.nn.functional.interpolate(
         torch.from_numpy(scaled), size=(500, 741), mode="bilinear", align_corners=False
@@ -179,6 +186,11 @@ def test_same_weights_same_single_frame_depth_in_both_formats(loaded, motorcycle
     assert np.abs(teacher - with_source).max() > 1e-6
 
 
+def sigmoid_disparity(depth, min_depth=0.1, max_depth=100.0):
+    """The sigmoid output that Monodepth2's disp_to_depth maps to ``depth``."""
+    return (1 / depth - 1 / max_depth) / (1 / min_depth - 1 / max_depth)
+
+
 def test_the_network_gets_resized_frames_and_pixel_intrinsics(loaded, monkeypatch):
     """predict_depth replaced: it records its inputs and returns depth 2 on the
     left half and 8 on the right half of the network's 96 x 64 image."""
@@ -188,7 +200,7 @@ def test_the_network_gets_resized_frames_and_pixel_intrinsics(loaded, monkeypatc
         calls.append({"target": target, "K": K, "previous": previous, "mode": mode, **flags})
         depth = torch.full((1, 1, 64, 96), 8.0)
         depth[..., :48] = 2.0
-        return {"depth": depth}
+        return {"depth": depth, "disp": sigmoid_disparity(depth)}
 
     monkeypatch.setattr(networks, "predict_depth", fake_predict_depth)
     nets = loaded["project"]
@@ -450,7 +462,7 @@ def test_keep_aspect_pads_and_maps_back_to_the_image(loaded, monkeypatch, tmp_pa
         depth[..., 48:80] = 8.0
         lowest = torch.full((1, 1, 16, 24), 50.0)
         lowest[..., 4:12], lowest[..., 12:20] = 3.0, 5.0
-        return {"depth": depth, "lowest_cost": lowest}
+        return {"depth": depth, "disp": sigmoid_disparity(depth), "lowest_cost": lowest}
 
     monkeypatch.setattr(networks, "predict_depth", fake_predict_depth)
     nets = loaded["project"]

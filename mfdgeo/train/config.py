@@ -16,7 +16,7 @@ import os
 from dataclasses import dataclass
 from functools import cached_property
 
-from .options import parse_options, to_argv
+from .options import matching_offsets, parse_options, to_argv
 from .recipes import Recipe, get_recipe
 
 
@@ -53,6 +53,7 @@ class TrainConfig:
     depth_binning: str
     max_depth_bin_scale: float
     num_matching_frames: int
+    use_future_frame: bool  # ManyDepth's: the cost volume matches frame +1 too
     num_layers: int  # the encoders' ResNet depth (18)
     weights_init: str  # "pretrained" or "scratch"
     encoder_weights: tuple[str, ...] | None  # ImageNet files for --weights_init pretrained
@@ -146,10 +147,13 @@ class TrainConfig:
 
     @property
     def matching_ids(self) -> list[int]:
-        """The cost volume's frames, -1 .. -num_matching_frames (none without one)."""
+        """The cost volume's frames in ManyDepth's order: +1 with
+        --use_future_frame, then -1 .. -num_matching_frames (none without a
+        cost volume)."""
         if not self.spec.multi_frame:
             return []
-        return [-i for i in range(1, self.num_matching_frames + 1)]
+        earlier = [-i for i in range(1, self.num_matching_frames + 1)]
+        return matching_offsets(earlier, self.use_future_frame)
 
     @property
     def loss_ids(self) -> list[int]:

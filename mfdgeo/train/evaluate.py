@@ -100,6 +100,12 @@ def build_parser() -> OneLineParser:
         choices=[-1, -2, -3],
         help="the earlier frame the cost volume matches against",
     )
+    add(
+        "--use_future_frame",
+        action="store_true",
+        help="the cost volume also matches the next frame, as in training with this flag "
+        "(ManyDepth's flag)",
+    )
     add("--disable_median_scaling", action="store_true", help="scale by --pred_depth_scale_factor")
     add(
         "--pred_depth_scale_factor",
@@ -164,12 +170,15 @@ def problems(args) -> list[str]:
             "--zero_cost_volume": args.zero_cost_volume,
             "--static_camera": args.static_camera,
             "--source_offset": args.source_offset != -1,
+            "--use_future_frame": args.use_future_frame,
         }
         used = [flag for flag, on in multi_only.items() if on]
         if used:
             found.append(f"{used[0]} applies to the multi-frame network, not to --eval_teacher")
     if args.eval_split == "cityscapes" and args.source_offset != -1:
         found.append("--source_offset: the Cityscapes test set holds only the previous frame")
+    if args.eval_split == "cityscapes" and args.use_future_frame:
+        found.append("--use_future_frame: the Cityscapes test set holds no later frame")
     try:
         resolve_device(args.device)
     except ValueError as error:
@@ -217,6 +226,7 @@ def run(args) -> dict:
         args.eval_split,
         mode=evaluation_mode(args.eval_teacher, args.zero_cost_volume, args.static_camera),
         source_offset=args.source_offset,
+        use_future_frame=args.use_future_frame,
         median_scaling=median_scaling,
         scale_factor=args.pred_depth_scale_factor,
         dynamic_masks=args.dynamic_masks,

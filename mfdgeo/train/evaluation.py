@@ -41,8 +41,8 @@ from .data import (
 from .data import find_split_folder as _find_split_folder
 from .datasets.cityscapes import load_cityscapes_gt, load_dynamic_mask
 from .datasets.kitti import load_dense_depth
-from .networks import Networks, batch_depth, iter_depth, mode_flags
-from .options import EVAL_SPLITS
+from .networks import Networks, batch_depth, iter_depth, matching_chain, mode_flags
+from .options import EVAL_SPLITS, matching_offsets
 
 SPLITS = EVAL_SPLITS
 CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
@@ -128,13 +128,13 @@ def find_split_folder(data_path, split: str) -> Path:
     return folder
 
 
-def matching_frames(mode: str, source_offset: int) -> list[int]:
+def matching_frames(mode: str, source_offset: int, use_future_frame: bool = False) -> list[int]:
     """The frames a prediction in ``mode`` reads: 0, and in multi-frame modes
     every earlier frame down to ``source_offset`` (the poses are composed
-    frame to frame)."""
+    frame to frame) and with ``use_future_frame`` the next one."""
     if "teacher" in mode_flags(mode, "matching_frames"):
         return [0]
-    return list(range(0, source_offset - 1, -1))
+    return [0, *matching_chain(matching_offsets([source_offset], use_future_frame))]
 
 
 def _read_gt_npz(path: Path, count: int) -> np.ndarray:
@@ -153,8 +153,11 @@ def _read_gt_npz(path: Path, count: int) -> np.ndarray:
 
 
 def _cityscapes(data_path, folder: Path, height: int, width: int, frames):
-    if any(f < -1 for f in frames):
-        raise ValueError("the Cityscapes test set holds one earlier frame: use --source_offset -1")
+    if any(f < -1 or f > 0 for f in frames):
+        raise ValueError(
+            "the Cityscapes test set holds one earlier frame and no later one: use "
+            "--source_offset -1 without --use_future_frame"
+        )
     dataset = build_dataset("cityscapes", data_path, folder / "test_files.txt", height, width)
     # ManyDepth keeps them beside the split file (splits/cityscapes/gt_depths).
     candidates = (folder / "gt_depths", Path(data_path) / "gt_depths")
@@ -248,18 +251,21 @@ def predict(
     device="cpu",
     progress: bool = True,
     post_process: bool = False,
+    use_future_frame: bool = False,
 ) -> tuple[np.ndarray, int]:
     """Depth of every item of ``dataset`` (frames of :func:`matching_frames`)
     in ``mode`` (:func:`mfdgeo.train.networks.predict_depth`'s), matching frame
-    ``source_offset``. ``post_process``: Monodepth2's post-processing, a second
+    ``source_offset``, and the next frame too with ``use_future_frame``
+    (ManyDepth's flag). ``post_process``: Monodepth2's post-processing, a second
     prediction of each batch seen by a mirrored camera (:func:`flip_batch`:
     the target and the frames it matches against flipped together) blended
     with the first (:func:`post_processed_depth`). Returns (depths [N, h, w]
     float32 at the networks' resolution, the number of items whose matching frames were missing and
     matched as black frames; none in static_camera mode, which matches the
     target against itself)."""
-    earlier = matching_frames(mode, source_offset)[1:]
-    counted = earlier if "static_camera" not in mode_flags(mode) else []
+    offsets = matching_offsets([source_offset], use_future_frame)
+    neighbours = matching_frames(mode, source_offset, use_future_frame)[1:]
+    counted = neighbours if "static_camera" not in mode_flags(mode) else []
     loader = torch.utils.data.DataLoader(
         dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
     )
@@ -269,7 +275,7 @@ def predict(
         loader,
         mode,
         device=device,
-        offsets=(source_offset,),
+        offsets=offsets,
         progress=progress,
         desc="predicting",
     )
@@ -278,9 +284,7 @@ def predict(
             incomplete += int(torch.stack([batch[("missing", f)] for f in counted]).any(0).sum())
         depth = out["depth"][:, 0].float().cpu().numpy()
         if post_process:
-            mirrored = batch_depth(
-                nets, flip_batch(batch), mode, device=device, offsets=(source_offset,)
-            )
+            mirrored = batch_depth(nets, flip_batch(batch), mode, device=device, offsets=offsets)
             depth = post_processed_depth(depth, mirrored["depth"][:, 0].float().cpu().numpy())
         depths.append(depth)
     return np.concatenate(depths), incomplete
@@ -299,6 +303,7 @@ def evaluate(
     device="cpu",
     progress: bool = False,
     post_process: bool = False,
+    use_future_frame: bool = False,
 ) -> dict:
     """:func:`predict` then :func:`mfdgeo.metrics.evaluate_dataset` with the
     split's protocol: its flat dict plus ``mode`` and ``missing_source_frames``. The
@@ -313,6 +318,7 @@ def evaluate(
         device=device,
         progress=progress,
         post_process=post_process,
+        use_future_frame=use_future_frame,
     )
     results = score(test_set, depths, median_scaling, scale_factor)
     return {**results, "mode": mode, "missing_source_frames": incomplete}
@@ -334,9 +340,9 @@ def score(test_set: EvalSet, depths, median_scaling: bool, scale_factor: float) 
     )
 
 
-def disparity_file_tag(mode: str, source_offset: int = -1) -> str:
+def disparity_file_tag(mode: str, source_offset: int = -1, use_future_frame: bool = False) -> str:
     """ManyDepth's name for saved disparities ({tag}_{split}_split.npy) of a
-    mode; a non-default source frame is added."""
+    mode; a non-default source frame and the future frame are added."""
     flags = mode_flags(mode, "disparity_file_tag")
     if "teacher" in flags:
         return "teacher"
@@ -352,15 +358,17 @@ def disparity_file_tag(mode: str, source_offset: int = -1) -> str:
         ),
         "multi",
     )
-    return tag + (f"_source{source_offset}" if source_offset != -1 else "")
+    tag += f"_source{source_offset}" if source_offset != -1 else ""
+    return tag + ("_future" if use_future_frame else "")
 
 
-def describe(mode: str, source_offset: int = -1) -> str:
+def describe(mode: str, source_offset: int = -1, use_future_frame: bool = False) -> str:
     """The network a mode evaluates, in words."""
     flags = mode_flags(mode, "describe")
     if "teacher" in flags:
         return "the teacher (single frame)"
     what = f"the multi-frame network, matching frame {source_offset}"
+    what += " and frame +1" if use_future_frame else ""
     words = {
         "zero_cost_volume": "zero cost volume",
         "static_camera": "static camera",
@@ -388,6 +396,7 @@ def evaluate_folder(
     progress: bool = True,
     log=print,
     post_process: bool = False,
+    use_future_frame: bool = False,
 ) -> dict:
     """What ``python -m mfdgeo.train.evaluate`` does, its progress lines
     written through ``log``: loads the weights folder (this project's or
@@ -404,12 +413,18 @@ def evaluate_folder(
         raise ValueError(f"{folder} holds no multi-frame network: evaluate it with --eval_teacher")
     if teacher and nets.teacher is None:
         raise ValueError(f"{folder} holds no teacher (mono_encoder.pth, mono_depth.pth)")
+    trained_with_future = bool(nets.options.get("use_future_frame"))
+    if not teacher and trained_with_future != use_future_frame:
+        log(
+            f"   Note: these weights were trained {'with' if trained_with_future else 'without'} "
+            f"--use_future_frame and are evaluated {'with' if use_future_frame else 'without'} it"
+        )
     test_set = load_test_set(
         data_path,
         split,
         nets.height,
         nets.width,
-        matching_frames(mode, source_offset),
+        matching_frames(mode, source_offset, use_future_frame),
         png,
         dynamic_masks,
     )
@@ -417,9 +432,10 @@ def evaluate_folder(
         skipped = images_without_ground_truth(test_set)
         if skipped:
             raise MissingGroundTruthError(f"--strict_gt: {describe_skipped(test_set, skipped)}")
+    what = describe(mode, source_offset, use_future_frame)
     log(
-        f"-> Evaluating {describe(mode, source_offset)} on {split} ({len(test_set.dataset)} "
-        f"images) at {nets.height}x{nets.width}"
+        f"-> Evaluating {what} on {split} ({len(test_set.dataset)} images) at "
+        f"{nets.height}x{nets.width}"
     )
     log_scaling(median_scaling, scale_factor, log)
     if post_process:
@@ -434,14 +450,17 @@ def evaluate_folder(
         device=device,
         progress=progress,
         post_process=post_process,
+        use_future_frame=use_future_frame,
     )
     if incomplete:
+        later = " or the next frame" if use_future_frame else ""
         log(
-            f"   {incomplete} test images lack an earlier frame down to {source_offset}: "
+            f"   {incomplete} test images lack an earlier frame down to {source_offset}{later}: "
             "matched against black frames, as ManyDepth does"
         )
     if save_pred_disps:
-        path = folder / f"{disparity_file_tag(mode, source_offset)}_{split}_split.npy"
+        tag = disparity_file_tag(mode, source_offset, use_future_frame)
+        path = folder / f"{tag}_{split}_split.npy"
         log(f"-> Saving predicted disparities to {path}")
         np.save(path, 1.0 / depths)
     results = score(test_set, depths, median_scaling, scale_factor)

@@ -101,18 +101,40 @@ def disparity_to_depth(disp: torch.Tensor, size, min_depth: float, max_depth: fl
     return disp_to_depth(disp, min_depth, max_depth)[1]
 
 
+def matching_chain(offsets) -> list[int]:
+    """Every frame a cost volume matching ``offsets`` reads besides the
+    target: its poses are composed frame to frame, so -3 needs -1 and -2
+    too, and +2 needs +1. Earlier frames first (-1, -2, ..., then 1, 2, ...)."""
+    earliest, latest = min(min(offsets), 0), max(max(offsets), 0)
+    return list(range(-1, earliest - 1, -1)) + list(range(1, latest + 1))
+
+
 def matching_poses(pose: PoseNet, frames: dict, offsets) -> torch.Tensor:
-    """T (target -> source) for each earlier frame of ``offsets`` (-1, -2, ...)
-    as ManyDepth builds the cost volume's poses: frame to frame, each step
-    (f + 1 -> f) from the pose net, composed towards the target.
-    ``frames`` {offset: [B, 3, H, W]} holds 0 and every offset down to the
-    earliest. Returns [B, len(offsets), 4, 4]."""
-    composed, out = None, {}
-    for f in range(-1, min(offsets) - 1, -1):
-        step = pose(frames[f + 1], frames[f], -1)  # T_{f+1 -> f}
-        composed = step if composed is None else step @ composed
-        out[f] = composed
+    """T (target -> source) for each frame of ``offsets`` (-1, -2, ... and
+    with --use_future_frame +1) as ManyDepth builds the cost volume's poses:
+    frame to frame, each step (f + 1 -> f for an earlier frame, f - 1 -> f
+    for a later one) from the pose net, composed towards the target.
+    ``frames`` {offset: [B, 3, H, W]} holds 0 and :func:`matching_chain`.
+    Returns [B, len(offsets), 4, 4]."""
+    out = {}
+    for direction in (-1, 1):
+        composed = None
+        for f in (f for f in matching_chain(offsets) if f * direction > 0):
+            step = pose(frames[f - direction], frames[f], direction)  # T_{f-dir -> f}
+            composed = step if composed is None else step @ composed
+            out[f] = composed
     return torch.stack([out[f] for f in offsets], dim=1)
+
+
+def broken_chains(missing: dict, offsets) -> torch.Tensor:
+    """[B, len(offsets)] bool: the pose of each frame of ``offsets`` passes
+    through a missing frame (``missing`` {offset: [B] bool} for the
+    :func:`matching_chain`), so it cannot be composed: ManyDepth zeroes it."""
+    broken = {}
+    for f in matching_chain(offsets):
+        inner = f + 1 if f < 0 else f - 1
+        broken[f] = missing[f] | broken[inner] if inner else missing[f]
+    return torch.stack([broken[f] for f in offsets], dim=1)
 
 
 # --- inference: one path for every tool ---------------------------------------
@@ -177,9 +199,10 @@ def predict_depth(
 
     Args:
         K: [B, 3, 3] or [B, 4, 4] intrinsics of ``target``.
-        previous: {offset: [B, 3, H, W]} earlier frames (multi-frame modes
-            but static_camera), holding every offset from -1 down to the
-            earliest of ``offsets``: the poses are composed frame to frame.
+        previous: {offset: [B, 3, H, W]} the neighbour frames (multi-frame
+            modes but static_camera), holding :func:`matching_chain` of
+            ``offsets`` (every frame from -1 down to the earliest, and up to
+            the latest with +1): the poses are composed frame to frame.
         mode: ``"teacher"`` (the single-frame teacher), ``"multi_frame"``
             (the multi-frame network) or its variants (:func:`mode_flags`):
             ``"zero_cost_volume"`` (ManyDepth's flag: zero poses, an empty
@@ -187,10 +210,13 @@ def predict_depth(
             is the target, before the poses are predicted; ``previous`` is not
             read), ``"lowest_cost"`` (the depth is the cost volume's
             lowest-cost depth, upsampled nearest to the target's size).
-        offsets: the frames matched against (default ``[-1]``).
+        offsets: the frames matched against (default ``[-1]``; ``[1, -1]``
+            is ManyDepth's --use_future_frame).
 
     Returns:
-        {"depth": [B, 1, H, W]} and, in multi-frame modes, the cost volume's
+        {"depth": [B, 1, H, W], "disp": the network's sigmoid disparity
+        ("disp", 0), [B, 1, H, W] (None in mode lowest_cost)} and, in
+        multi-frame modes, the cost volume's
         "lowest_cost" and "confidence" [B, 1, H/4, W/4] and "poses" [B, S, 4, 4].
     """
     flags = mode_flags(mode)
@@ -199,11 +225,12 @@ def predict_depth(
         if nets.teacher is None:
             raise ValueError("predict_depth: mode 'teacher' needs a teacher, this run has none")
         disp = nets.teacher(target)[("disp", 0)]
-        return {"depth": disparity_to_depth(disp, size, nets.min_depth, nets.max_depth)}
+        depth = disparity_to_depth(disp, size, nets.min_depth, nets.max_depth)
+        return {"depth": depth, "disp": disp}
     if nets.depth is None or nets.pose is None:
         raise ValueError(f"predict_depth: mode {mode!r} needs a multi-frame network and a pose net")
     offsets = list(offsets or [-1])
-    chain = range(-1, min(offsets) - 1, -1)
+    chain = matching_chain(offsets)
     if "static_camera" in flags:  # the poses too are predicted between copies of the target
         frames = {0: target, **{f: target for f in chain}}
     else:
@@ -217,11 +244,14 @@ def predict_depth(
         poses = torch.zeros_like(poses)
     K3 = K[..., :3, :3]
     outputs = nets.depth(target, lookups, K3, poses, nets.min_depth_bin, nets.max_depth_bin)
-    depth = disparity_to_depth(outputs[("disp", 0)], size, nets.min_depth, nets.max_depth)
+    disp = outputs[("disp", 0)]
+    depth = disparity_to_depth(disp, size, nets.min_depth, nets.max_depth)
     if "lowest_cost" in flags:
         depth = F.interpolate(outputs["lowest_cost"], size=tuple(size), mode="nearest")
+        disp = None  # the depth is not the network's
     return {
         "depth": depth,
+        "disp": disp,
         "lowest_cost": outputs["lowest_cost"],
         "confidence": outputs["confidence"],
         "poses": poses,
@@ -238,8 +268,7 @@ def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, devic
     target = batch[("color", 0, 0)].to(device)
     previous = None
     if not flags & {"teacher", "static_camera"}:
-        chain = range(-1, min(offsets) - 1, -1)
-        previous = {f: batch[("color", f, 0)].to(device) for f in chain}
+        previous = {f: batch[("color", f, 0)].to(device) for f in matching_chain(offsets)}
     K = batch[("K", 0)].to(device)
     return predict_depth(nets, target, K, previous, mode=mode, offsets=list(offsets))
 

@@ -51,6 +51,13 @@ class OneLineParser(argparse.ArgumentParser):
         return args
 
 
+def matching_offsets(earlier, use_future_frame: bool) -> list[int]:
+    """The frames a cost volume matches, in ManyDepth's order: with
+    --use_future_frame the next frame (+1) first, then ``earlier``
+    (-1, -2, ...)."""
+    return ([1] if use_future_frame else []) + list(earlier)
+
+
 def one_line(error: Exception) -> str:
     """An error's message as one line: its first, or, for an error raised in a
     DataLoader worker (which carries the worker's traceback), its last."""
@@ -186,6 +193,12 @@ def build_parser() -> argparse.ArgumentParser:
         "ManyDepth: 1)",
     )
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
+    add(
+        "--use_future_frame",
+        action="store_true",
+        help="the cost volume also matches the next frame (+1), with a pose composed the "
+        "same way (ManyDepth's flag)",
+    )
 
     add = method.add_argument
     add(

@@ -255,6 +255,12 @@ def main(argv=None):
         f"the model on {device} {done - loading:.1f} s)",
         file=sys.stderr,
     )
+    if args.mode == "multi" and nets.options.get("use_future_frame"):
+        print(
+            "predict: note: the model was trained with --use_future_frame; predict matches "
+            "the previous frame only, as ManyDepth's test_simple",
+            file=sys.stderr,
+        )
     for width, height in sorted({image.size for image in images}):
         mismatch = aspect_mismatch(height, width, nets)
         if mismatch is not None:

@@ -219,8 +219,7 @@ def predict_outputs(
     batch = {("color", 0, 0): current, ("color", -1, 0): source, ("K", 0): K}
     result = batch_depth(nets, batch, mode, device=device)
     inverse = _crop(1.0 / result["depth"], layout)  # Monodepth2's scaled disparity
-    min_disp, max_disp = 1.0 / nets.max_depth, 1.0 / nets.min_depth
-    disp = (inverse - min_disp) / (max_disp - min_disp)  # the sigmoid output
+    disp = _crop(result["disp"], layout)  # the sigmoid output, bit for bit
     upsampled = F.interpolate(inverse, size=size, mode="bilinear", align_corners=False)
     if keep_aspect:
         disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)

@@ -10,6 +10,9 @@ import argparse
 import torch
 import torch.nn.functional as F
 
+from mfdgeo.train.networks import matching_chain
+from mfdgeo.train.options import matching_offsets
+
 
 def trainer_options(
     recipe: str, width: int, height: int, batch: int, bins: int, extra=()
@@ -48,7 +51,9 @@ def synthetic_batch(opt, seed: int = 0) -> dict:
     missing neighbour and an M_i covering about a tenth of the pixels."""
     g = torch.Generator().manual_seed(seed)
     B, H, W = opt.batch_size, opt.height, opt.width
-    frames = sorted(set(opt.frame_ids) | {-i for i in range(1, opt.num_matching_frames + 1)})
+    earlier = [-i for i in range(1, opt.num_matching_frames + 1)]
+    matched = matching_chain(matching_offsets(earlier, opt.use_future_frame))
+    frames = sorted(set(opt.frame_ids) | set(matched))
     K = torch.eye(4).repeat(B, 1, 1)
     K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 0.58 * W, 1.92 * H, 0.5 * W, 0.5 * H
     batch = {("K", 0): K}
@@ -59,7 +64,7 @@ def synthetic_batch(opt, seed: int = 0) -> dict:
             batch[("color", f, s)] = (
                 F.interpolate(image, scale_factor=0.5**s, mode="area") if s else image
             )
-        if f < 0:
+        if f != 0:
             batch[("missing", f)] = torch.zeros(B, dtype=torch.bool)
     batch["inconsistency_mask"] = torch.rand(B, 1, H, W, generator=g) < 0.1
     return batch

@@ -46,14 +46,16 @@ from .mask_store import open_for_split
 from .networks import (
     Networks,
     batch_depth,
+    broken_chains,
     build_networks,
     disparity_to_depth,
     initialise_encoders,
     iter_depth,
+    matching_chain,
     matching_poses,
 )
 from .objectives import StepOutputs, identity_errors, upsample_nearest
-from .options import one_line
+from .options import matching_offsets, one_line
 from .recipes import ALWAYS, SCHEDULE
 
 # --models_to_load names -> (network, which half: its body or its decoder)
@@ -178,6 +180,9 @@ class Trainer:
                 net.to(memory_format=torch.channels_last)
         self.multi_frame = self.recipe.multi_frame
         self.matching_ids = opt.matching_ids
+        # Validation and the previews match the previous frame, and the next
+        # one with --use_future_frame, as ManyDepth's evaluate_depth.
+        self.val_offsets = matching_offsets([-1], opt.use_future_frame)
         self.loss_ids = opt.loss_ids
         self.depth_range = AdaptiveDepthRange(floor=opt.min_depth)
         # The matching augmentation's draws and the automask's noise.
@@ -396,11 +401,11 @@ class Trainer:
         B = out.target.shape[0]
         with torch.no_grad():  # the cost volume's poses: a second pass, no gradients
             T = matching_poses(self.nets.pose, color_aug, self.matching_ids)
-        # A missing neighbour (zeros from the loader) gets a zero pose: no match.
-        missing = torch.stack([batch[("missing", f)] for f in self.matching_ids], 1)
-        for i in range(1, missing.shape[1]):  # a chain through a missing frame is broken too
-            missing[:, i] |= missing[:, i - 1]
-        T = T * (~missing).to(T.dtype)[..., None, None]
+        # A missing neighbour (zeros from the loader) gets a zero pose: no
+        # match; so does a pose composed through one.
+        chain = matching_chain(self.matching_ids)
+        broken = broken_chains({f: batch[("missing", f)] for f in chain}, self.matching_ids)
+        T = T * (~broken).to(T.dtype)[..., None, None]
         lookups = torch.stack([color_aug[f] for f in self.matching_ids], dim=1)
         augmented = torch.zeros(B, dtype=torch.bool, device=self.device)
         if not opt.no_matching_augmentation:
@@ -753,7 +758,10 @@ class Trainer:
         loader = torch.utils.data.DataLoader(images, batch_size=1)
         mode = "multi_frame" if self.multi_frame else "teacher"
         with self._evaluating():
-            for batch, out in iter_depth(self.nets, loader, mode, device=self.device):
+            batches = iter_depth(
+                self.nets, loader, mode, device=self.device, offsets=self.val_offsets
+            )
+            for batch, out in batches:
                 gts.append(batch["depth_gt"][0, 0].numpy())
                 preds.append(out["depth"][0, 0].cpu().numpy())
         crop = "eigen" if self.opt.dataset == "kitti" else None
@@ -786,7 +794,9 @@ class Trainer:
             depths = {"teacher": teacher["depth"][0, 0].cpu()}
             masks = {}
             if self.multi_frame:
-                multi = batch_depth(self.nets, batch, "multi_frame", device=self.device)
+                multi = batch_depth(
+                    self.nets, batch, "multi_frame", device=self.device, offsets=self.val_offsets
+                )
                 depths = {
                     "depth": multi["depth"][0, 0].cpu(),
                     **depths,
