@@ -136,6 +136,27 @@ def test_first_call_inside_torch_compile_loads_the_kernels(tmp_path):
     assert result.stdout.split() == ["cpp", "True"]
 
 
+EAGER_ONLY = """
+import sys
+import torch
+import mfdgeo.ops as ops
+
+ops.photometric_error(torch.rand(1, 3, 8, 8), torch.rand(1, 3, 8, 8))
+print(ops.backend_info().backend, "torch._dynamo" in sys.modules)
+"""
+
+
+@pytest.mark.requires_cpp
+def test_eager_calls_do_not_import_torch_compiles_tracer(tmp_path):
+    """torch._dynamo costs 1-2 s of every tool's start-up (predict, evaluate):
+    an eager program that never compiles must not import it."""
+    result = subprocess.run(
+        [sys.executable, "-c", EAGER_ONLY], cwd=tmp_path, capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.split() == ["cpp", "False"]
+
+
 def test_a_build_for_another_torch_is_refused_with_a_clear_message(monkeypatch):
     import torch
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import re
 import shutil
+import sys
 import warnings
 from dataclasses import dataclass
 
@@ -144,11 +145,26 @@ def info() -> BackendInfo:
     return _state
 
 
-@torch.compiler.assume_constant_result
-def have_extension() -> bool:
-    """Whether the C++ kernels are loaded (loading them on the first call).
-    A constant for torch.compile, which calls it once while tracing."""
+def _have_extension() -> bool:
+    """Whether the C++ kernels are loaded (loading them on the first call)."""
     return info().backend == "cpp"
 
 
-__all__ = ["BackendInfo", "have_extension", "info", "torch_version_mismatch"]
+def __getattr__(name: str):
+    """``have_extension``: :func:`_have_extension`, and once torch.compile is
+    in use a constant for it (``torch.compiler.assume_constant_result``,
+    which torch.compile calls once while tracing). Marking it at import
+    would import torch._dynamo, 1-2 s of every start-up (predict, evaluate)
+    for programs that never compile. torch.compile's tracer reads a module
+    attribute that is not in the module's dict through this hook, so it gets
+    the marked function."""
+    if name != "have_extension":
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    if "torch._dynamo" not in sys.modules:
+        return _have_extension
+    marked = torch.compiler.assume_constant_result(_have_extension)
+    globals()["have_extension"] = marked
+    return marked
+
+
+__all__ = ["BackendInfo", "have_extension", "info", "torch_version_mismatch"]  # noqa: F822 (__getattr__)
