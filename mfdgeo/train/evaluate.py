@@ -255,6 +255,9 @@ def _report(args, results: dict, median_scaling: bool) -> dict:
 
 
 def main(argv=None) -> dict:
+    from .openmp import passive_waiting_by_default
+
+    passive_waiting_by_default()  # before torch starts its OpenMP runtime
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
     from . import evaluation

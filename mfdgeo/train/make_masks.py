@@ -23,7 +23,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mfdgeo.masks import ALIGNMENTS
+from .openmp import passive_waiting_by_default
+
+if __name__ == "__main__":  # before the imports below bring torch, which starts OpenMP
+    passive_waiting_by_default()
+
+from mfdgeo.masks import ALIGNMENTS  # noqa: E402
 
 from . import inconsistency
 from .data import find_split_folder, split_candidates

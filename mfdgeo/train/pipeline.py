@@ -11,7 +11,12 @@ import sys
 import time
 from pathlib import Path
 
-from .stages import DEMO_NOTE, PRESETS, default_threads, run_pipeline
+from .openmp import passive_waiting_by_default
+
+if __name__ == "__main__":  # before stages imports torch, which starts OpenMP
+    passive_waiting_by_default()
+
+from .stages import DEMO_NOTE, PRESETS, default_threads, run_pipeline  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -26,7 +31,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps_scale", type=float, default=1.0, help="scales every stage's steps")
     p.add_argument("--max_steps_per_stage", type=int, default=None, help="caps them")
     p.add_argument(
-        "--threads", type=int, default=default_threads(), help="torch threads (default: cores - 1)"
+        "--threads",
+        type=int,
+        default=default_threads(),
+        help="torch threads (default: all cores, as OpenMP's idle threads sleep here; cores - 1 "
+        "under another OMP_WAIT_POLICY)",
     )
     p.add_argument("--num_workers", type=int, default=0, help="data loader processes")
     p.add_argument("--device", choices=["cpu", "cuda"], default=None)

@@ -177,6 +177,9 @@ def main(argv=None):
     """Runs the command line; returns {kind: path} of what it wrote
     (:func:`mfdgeo.train.prediction.write_outputs`), with ``--sequence`` a
     list of them, one per frame."""
+    from .openmp import passive_waiting_by_default
+
+    passive_waiting_by_default()  # before torch starts its OpenMP runtime
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
     from .checkpoint import load_networks

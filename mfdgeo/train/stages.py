@@ -47,7 +47,7 @@ static depth when it is zeroed), and writes ``L/report.json``,
 panel of four test frames) and ``L/figures/learning_curves.png``.
 
 ``--steps_scale`` / ``--max_steps_per_stage`` shorten the schedules (tests,
-smoke runs); ``--threads`` defaults to the cores but one (see
+smoke runs); ``--threads`` defaults to all cores (see
 :func:`default_threads`).
 """
 
@@ -1296,8 +1296,15 @@ def _duration(seconds: float) -> str:
 
 
 def default_threads() -> int:
-    """All cores but one. On a 2-core machine that another process also
-    uses, 2 OpenMP threads made a training step 10-50x slower than 1 thread
-    (each parallel region waits for the descheduled thread); 1 thread was
-    1.3x slower than 2 on an idle machine."""
-    return max(1, (os.cpu_count() or 1) - 1)
+    """All cores when OpenMP's idle threads sleep (``OMP_WAIT_POLICY=PASSIVE``,
+    which the command lines set unless the user chose a policy:
+    :mod:`mfdgeo.train.openmp`), else all cores but one. Measured on a
+    2-core machine (ManyDepth's step at 192 x 64, B = 4,
+    ``benchmarks/busy_machine.py``): with the passive policy 2 threads took
+    0.80x the time of 1 on an idle machine and 1.34x with one competing
+    process; with libgomp's default spinning, 2 threads took 3.4x their idle
+    time there."""
+    cores = os.cpu_count() or 1
+    if os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE":
+        return cores
+    return max(1, cores - 1)

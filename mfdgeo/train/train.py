@@ -6,9 +6,11 @@ mfdgeo.train.train ...`` for data parallelism. The options:
 from __future__ import annotations
 
 from .config import parse_config
+from .openmp import passive_waiting_by_default
 
 
 def main(argv=None) -> dict:
+    passive_waiting_by_default()  # before torch starts its OpenMP runtime
     config = parse_config(argv)
     # Imported after parsing, so that --help and a bad option never import torch.
     from .trainer import run_training
