@@ -14,6 +14,7 @@
 
 #include "arith.h"
 #include "checks.h"
+#include "parallel_grain.h"
 #include "parallel_scatter.h"
 #include "projection.h"
 
@@ -61,7 +62,9 @@ struct PaddedRowSamples {
   }
 };
 
-template <typename scalar_t>
+// kForBackward: also the positions, rays and the weights' derivatives,
+// which the forward does not read (their stores were a third of its time).
+template <bool kForBackward, typename scalar_t>
 inline void sample_row_padded(const RowRays& rays, const scalar_t* depth, int64_t H, int64_t W,
                               Padding padding, PaddedRowSamples* out) {
   const double x_max = static_cast<double>(W - 1), y_max = static_cast<double>(H - 1);
@@ -91,12 +94,14 @@ inline void sample_row_padded(const RowRays& rays, const scalar_t* depth, int64_
     const double x = (d * r0 + rays.translation[0]) * inv;
     const double y = (d * r1 + rays.translation[1]) * inv;
     const double z = d * rays.ray(3, uu) + rays.translation[3];
-    xs[u] = x;
-    ys[u] = y;
-    inv_pz[u] = inv;
-    ray0[u] = r0;
-    ray1[u] = r1;
-    ray2[u] = r2;
+    if constexpr (kForBackward) {
+      xs[u] = x;
+      ys[u] = y;
+      inv_pz[u] = inv;
+      ray0[u] = r0;
+      ray1[u] = r1;
+      ray2[u] = r2;
+    }
     valid[u] = (z > 0.0) & (x >= 0.0) & (x <= x_max) & (y >= 0.0) & (y <= y_max);
     const bool defined = (x == x) & (y == y);
     // Strictly inside the clamping range: the coordinate keeps its derivative.
@@ -122,8 +127,10 @@ inline void sample_row_padded(const RowRays& rays, const scalar_t* depth, int64_
     for (int k = 0; k < 4; ++k) {
       off[k][u] = idx[k];
       w[k][u] = in[k] ? wk[k] : 0.0;
-      dwx[k][u] = in[k] ? dxk[k] : 0.0;
-      dwy[k][u] = in[k] ? dyk[k] : 0.0;
+      if constexpr (kForBackward) {
+        dwx[k][u] = in[k] ? dxk[k] : 0.0;
+        dwy[k][u] = in[k] ? dyk[k] : 0.0;
+      }
     }
   }
 }
@@ -171,13 +178,13 @@ template <typename scalar_t, int64_t kChannels>
 void forward_kernel(const Dims& n, const scalar_t* source, const scalar_t* depth,
                     const double* projection, scalar_t* warped, bool* valid) {
   const int64_t C = kChannels ? kChannels : n.C;
-  at::parallel_for(0, n.B * n.H, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, n.B * n.H, grain_for(n.W * C), [&](int64_t begin, int64_t end) {
     PaddedRowSamples samples;
     samples.resize(n.W);
     for (int64_t r = begin; r < end; ++r) {
       const int64_t b = r / n.H, v = r % n.H;
       const RowRays rays(projection + b * 16, static_cast<double>(v));
-      sample_row_padded(rays, depth + r * n.W, n.H, n.W, n.padding, &samples);
+      sample_row_padded<false>(rays, depth + r * n.W, n.H, n.W, n.padding, &samples);
       const int64_t plane = n.H * n.W;
       const scalar_t* image = source + b * C * plane;
       scalar_t* out = warped + b * C * plane + v * n.W;
@@ -205,12 +212,12 @@ void backward_kernel(const Dims& n, const scalar_t* grad_warped, const scalar_t*
                      scalar_t* grad_depth, double* grad_projection) {
   const int64_t C = kChannels ? kChannels : n.C;
   const int64_t plane = n.H * n.W, image_numel = C * plane;
-  const int64_t parts = scatter_partitions(n.H);
+  const int64_t parts = scatter_partitions(n.H, n.W * C);
   std::vector<double> partial(static_cast<size_t>(parts * 12));
   for (int64_t b = 0; b < n.B; ++b) {
     const scalar_t* image = source + b * image_numel;
     const scalar_t* grad_out = grad_warped + b * image_numel;
-    parallel_scatter_rows(n.H, grad_source + b * image_numel, image_numel,
+    parallel_scatter_rows(n.H, n.W * C, grad_source + b * image_numel, image_numel,
                           [&](int64_t part, int64_t v_begin, int64_t v_end, scalar_t* grad_image) {
       double grad_p[12] = {};  // d loss / d P[0:3, :], row-major; local: no false sharing
       PaddedRowSamples s;
@@ -218,8 +225,8 @@ void backward_kernel(const Dims& n, const scalar_t* grad_warped, const scalar_t*
       std::vector<double> grad_xs(n.W), grad_ys(n.W);
       for (int64_t v = v_begin; v < v_end; ++v) {
         const int64_t row = (b * n.H + v) * n.W;
-        sample_row_padded(RowRays(projection + b * 16, static_cast<double>(v)), depth + row, n.H,
-                          n.W, n.padding, &s);
+        sample_row_padded<true>(RowRays(projection + b * 16, static_cast<double>(v)), depth + row,
+                                n.H, n.W, n.padding, &s);
         // Pass 1, per pixel: scatter into the source taps, and d loss / d (x, y).
         // All four taps, branch-free: a tap outside the image has weight and
         // derivatives 0 and points at an image pixel (sample_row_padded).

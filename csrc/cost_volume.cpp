@@ -13,6 +13,7 @@
 
 #include "arith.h"
 #include "checks.h"
+#include "parallel_grain.h"
 #include "parallel_scatter.h"
 #include "projection.h"
 
@@ -217,7 +218,7 @@ void forward_kernel(const Dims& n, const scalar_t* target, const scalar_t* sourc
                     const double* projection, const double* bins, scalar_t* cost, int32_t* count) {
   const int64_t u_begin = n.border, u_end = n.W - n.border;  // target columns [u_begin, u_end)
   // One task per (b, d, v) row: parallel over bins and rows, not only batch.
-  at::parallel_for(0, n.B * n.D * n.H, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, n.B * n.D * n.H, grain_for(n.W * n.C * n.S), [&](int64_t begin, int64_t end) {
     std::vector<scalar_t> row_sum(n.W);
     std::vector<int32_t> row_count(n.W);
     WindowSamples samples;
@@ -291,7 +292,7 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
   for (int64_t b = 0; b < n.B; ++b) {
     // Rows of the target are partitioned; grad_target rows belong to exactly
     // one partition, the scatter into the sources goes through buffers.
-    parallel_scatter_rows(n.H, grad_sources + b * batch_numel, batch_numel,
+    parallel_scatter_rows(n.H, n.D * n.W * n.C * n.S, grad_sources + b * batch_numel, batch_numel,
                           [&](int64_t, int64_t v_begin, int64_t v_end, scalar_t* grad_images) {
       std::vector<scalar_t> signed_grad(n.C);
       WindowSamples samples;

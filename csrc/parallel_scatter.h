@@ -15,20 +15,24 @@
 #include <cstring>
 #include <vector>
 
+#include "parallel_grain.h"
+
 namespace mfdgeo {
 
-inline int64_t scatter_partitions(int64_t rows) {
-  return std::max<int64_t>(1, std::min<int64_t>(rows, at::get_num_threads()));
+// One partition per thread, fewer for a small call (parallel_grain.h).
+inline int64_t scatter_partitions(int64_t rows, int64_t work_per_row) {
+  return thread_shares(rows, work_per_row);
 }
 
 // body(partition, row_begin, row_end, buffer) handles rows [row_begin, row_end)
 // and adds into `buffer`, which has `out_numel` elements laid out like `out`.
-// `partition` (0 .. scatter_partitions(rows) - 1) lets the body keep other
-// per-partition sums that the caller reduces in partition order.
+// `partition` (0 .. scatter_partitions(rows, work_per_row) - 1) lets the body
+// keep other per-partition sums that the caller reduces in partition order.
 // `out` must be zero-initialised (or hold values to accumulate onto).
 template <typename scalar_t, typename Body>
-void parallel_scatter_rows(int64_t rows, scalar_t* out, int64_t out_numel, const Body& body) {
-  const int64_t parts = scatter_partitions(rows);
+void parallel_scatter_rows(int64_t rows, int64_t work_per_row, scalar_t* out, int64_t out_numel,
+                           const Body& body) {
+  const int64_t parts = scatter_partitions(rows, work_per_row);
   std::vector<scalar_t> scratch(static_cast<size_t>((parts - 1) * out_numel), scalar_t(0));
   at::parallel_for(0, parts, 1, [&](int64_t part_begin, int64_t part_end) {
     for (int64_t p = part_begin; p < part_end; ++p) {

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "checks.h"
+#include "parallel_grain.h"
 #include "ssim_window.h"
 
 namespace mfdgeo {
@@ -31,7 +32,7 @@ void forward_kernel(const scalar_t* target, const scalar_t* reconstructed, int64
   const scalar_t w_l1 = static_cast<scalar_t>((1.0 - alpha) / C);
   const int64_t plane = H * W;
   // Parallel over (b, v) rows; each task sums the channels of its rows in order.
-  at::parallel_for(0, B * H, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, B * H, grain_for(W * C), [&](int64_t begin, int64_t end) {
     ssim_window::RowSums<scalar_t> sums;
     std::vector<scalar_t> means, loss(static_cast<size_t>(plane));
     for (int64_t r = begin; r < end;) {
@@ -59,7 +60,7 @@ void backward_kernel(const scalar_t* grad, const scalar_t* target, const scalar_
   const scalar_t w_l1 = static_cast<scalar_t>((1.0 - alpha) / C);
   const int64_t plane = H * W;
   // Parallel over (b, c) planes: every plane's gradient is its own.
-  at::parallel_for(0, B * C, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, B * C, grain_for(plane), [&](int64_t begin, int64_t end) {
     std::vector<scalar_t> grad_ssim(static_cast<size_t>(plane));
     for (int64_t bc = begin; bc < end; ++bc) {
       const scalar_t* g = grad + (bc / C) * plane;

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "checks.h"
+#include "parallel_grain.h"
 #include "ssim_window.h"
 
 namespace mfdgeo {
@@ -20,7 +21,7 @@ constexpr const char* kOp = "ssim";
 template <typename scalar_t>
 void forward_kernel(const scalar_t* x, const scalar_t* y, int64_t planes, int64_t H, int64_t W,
                     scalar_t* loss) {
-  at::parallel_for(0, planes * H, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, planes * H, grain_for(W), [&](int64_t begin, int64_t end) {
     ssim_window::RowSums<scalar_t> sums;
     std::vector<scalar_t> means;
     for (int64_t r = begin; r < end;) {
@@ -37,7 +38,7 @@ template <typename scalar_t>
 void backward_kernel(const scalar_t* grad, const scalar_t* x, const scalar_t* y, int64_t planes,
                      int64_t H, int64_t W, scalar_t* grad_x, scalar_t* grad_y) {
   const int64_t plane = H * W;
-  at::parallel_for(0, planes, 1, [&](int64_t begin, int64_t end) {
+  at::parallel_for(0, planes, grain_for(plane), [&](int64_t begin, int64_t end) {
     for (int64_t p = begin; p < end; ++p)
       ssim_window::backward_plane(x + p * plane, y + p * plane, grad + p * plane, H, W,
                                   grad_x + p * plane, grad_y + p * plane);
