@@ -21,9 +21,10 @@ import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import torch
+
+from mfdgeo.models.layers import cpu_has_bfloat16  # noqa: F401 (the benchmarks' import)
 
 
 @dataclass
@@ -133,15 +134,6 @@ def peak_growth_mb(fn: Callable[[], object]) -> float | None:
 # For the processes that measure memory: glibc returns freed blocks at once,
 # so that a peak is that of the measured call, not left over from an earlier one.
 PROMPT_FREE_ENV = {"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_TRIM_THRESHOLD_": "0"}
-
-
-def cpu_has_bfloat16() -> bool:
-    """AMX or AVX-512 BF16: oneDNN runs bfloat16 convolutions natively."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 def compare(records: dict, fast: str, slow: str, ratio: str, value: str, higher_is_faster=False):

@@ -2,13 +2,14 @@
 warps and masks at 4 scales, Adam) on synthetic tensors, in two configurations
 measured in the same run:
 
-- ``mfdgeo``: the C++ ops, the trainer's defaults (fused Adam) and
-  ``--mfdgeo_args`` (default ``auto``: bfloat16 autocast and channels-last
-  where the CPU has bfloat16 instructions);
+- ``mfdgeo``: the C++ ops, the trainer's defaults (float32, fused Adam, the
+  loss pass's poses reused by the cost volume) and ``--mfdgeo_args`` (e.g.
+  ``--precision bfloat16 --channels_last``; ``auto`` adds those where the CPU
+  has bfloat16 instructions);
 - ``manydepth-style``: every op through its pure-torch reference
   (``mfdgeo.ops.use_backend("reference")``) on plain contiguous float32 NCHW
-  tensors, float32, torch's per-tensor Adam: what a user copying ManyDepth
-  runs today.
+  tensors, float32, torch's per-tensor Adam, the pose net run a second time
+  for the cost volume: what a user copying ManyDepth runs today.
 
     python benchmarks/train_step.py [--configs 640x192x2,192x64x4] [--recipes final,...]
                                     [--repeats 5] [--threads 2] [--profile] [--json]
@@ -18,7 +19,10 @@ measured in the same run:
 Every (recipe, size, configuration) runs in fresh processes: one for the
 timings (forward = the networks and the loss, backward, optimiser step;
 median and minimum of --repeats steps after --warmup), one for the peak
-memory (peak RSS growth of one step over the weights and Adam's state, with
+memory. The timing processes of a recipe and size are started together and
+step in turn, one step of each configuration in each round, so that a
+change of the machine's load falls on both; the load average is reported.
+The memory process measures (peak RSS growth of one step over the weights and Adam's state, with
 glibc returning freed blocks at once so that the peak is that of the step
 and not of an earlier one). ``--profile`` adds each part's share of one
 step from the torch profiler: forward ops by the part that called them,
@@ -72,7 +76,10 @@ def make_trainer(args):
         extra = ["--adam", "loop", "--precision", "float32", *shlex.split(args.manydepth_args)]
     opt = trainer_options(args.recipe, args.width, args.height, args.batch, args.bins, extra)
     opt.threads = args.threads
-    return Trainer(opt, load_data=False)
+    trainer = Trainer(opt, load_data=False)
+    # ManyDepth runs the pose net a second time for the cost volume's poses.
+    trainer.reuse_loss_poses = args.worker_mode == "mfdgeo"
+    return trainer
 
 
 def mfdgeo_options(given: str) -> str:
@@ -109,14 +116,7 @@ def one_step(trainer, batch, timings: list | None = None, annotate=contextlib.nu
         )
 
 
-def timing_worker(args) -> dict:
-    trainer = make_trainer(args)
-    batch = synthetic_batch(trainer.opt)
-    timings = []
-    with backend_scope(args.worker_mode):
-        for i in range(args.warmup + args.repeats):
-            one_step(trainer, batch, timings if i >= args.warmup else None)
-        shares = profile_step(trainer, batch) if args.profile else None
+def summarise(timings: list[dict], shares=None) -> dict:
     record = {}
     for key in timings[0]:
         values = [t[key] for t in timings]
@@ -124,6 +124,24 @@ def timing_worker(args) -> dict:
         record[key.replace("_ms", "_min_ms")] = min(values)
     record["shares"] = shares
     return record
+
+
+def interleaved_worker(args) -> None:
+    """Warms up, prints "ready", then times one step for each "step" line on
+    stdin (printing its timings as JSON) and the profile for "profile"."""
+    trainer = make_trainer(args)
+    batch = synthetic_batch(trainer.opt)
+    with backend_scope(args.worker_mode):
+        for _ in range(args.warmup):
+            one_step(trainer, batch)
+        print("ready", flush=True)
+        for line in sys.stdin:
+            if line.strip() == "profile":
+                print(json.dumps(profile_step(trainer, batch)), flush=True)
+                continue
+            timings = []
+            one_step(trainer, batch, timings)
+            print(json.dumps(timings[0]), flush=True)
 
 
 def memory_worker(args) -> dict:
@@ -225,7 +243,7 @@ def profile_step(trainer, batch) -> dict:
 # --- the driver -----------------------------------------------------------------------
 
 
-def run_worker(kind: str, mode: str, recipe: str, size, args) -> dict:
+def worker_argv(kind: str, mode: str, recipe: str, size, args) -> list[str]:
     width, height, batch = size
     argv = [
         sys.executable,
@@ -255,6 +273,43 @@ def run_worker(kind: str, mode: str, recipe: str, size, args) -> dict:
     ]
     if args.profile:
         argv.append("--profile")
+    return argv
+
+
+def run_interleaved(modes, recipe: str, size, args) -> dict:
+    """{mode: timing record}: one process per mode, stepping in turn."""
+    workers = {}
+    try:
+        for mode in modes:
+            argv = worker_argv("interleaved", mode, recipe, size, args)
+            workers[mode] = subprocess.Popen(
+                argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=ROOT
+            )
+        for mode, worker in workers.items():
+            if worker.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"timing worker ({recipe}, {mode}) failed to start")
+        timings = {mode: [] for mode in modes}
+        for _ in range(args.repeats):
+            for mode, worker in workers.items():
+                worker.stdin.write("step\n")
+                worker.stdin.flush()
+                timings[mode].append(json.loads(worker.stdout.readline()))
+        shares = dict.fromkeys(modes)
+        if args.profile:
+            for mode, worker in workers.items():
+                worker.stdin.write("profile\n")
+                worker.stdin.flush()
+                shares[mode] = json.loads(worker.stdout.readline())
+    finally:
+        for worker in workers.values():
+            if worker.stdin:
+                worker.stdin.close()
+            worker.wait()
+    return {mode: summarise(timings[mode], shares[mode]) for mode in modes}
+
+
+def run_worker(kind: str, mode: str, recipe: str, size, args) -> dict:
+    argv = worker_argv(kind, mode, recipe, size, args)
     env = {**os.environ, **(PROMPT_FREE_ENV if kind == "memory" else {})}
     done = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=ROOT)
     if done.returncode:
@@ -307,14 +362,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--no_memory", action="store_true", help="skip the peak-memory processes")
     p.add_argument(
         "--mfdgeo_args",
-        default="auto",
-        help="trainer options of the mfdgeo run (auto: --precision bfloat16 "
-        "--channels_last where the CPU has bfloat16, else none)",
+        default="",
+        help="trainer options of the mfdgeo run (default: none, float32; auto: --precision "
+        "bfloat16 --channels_last where the CPU has bfloat16, else none)",
     )
     p.add_argument("--manydepth_args", default="", help="extra trainer options of the other")
     p.add_argument("--json", action="store_true")
     # One worker's arguments (internal).
-    p.add_argument("--worker", choices=["timing", "memory"], help=argparse.SUPPRESS)
+    p.add_argument("--worker", choices=["memory", "interleaved"], help=argparse.SUPPRESS)
     p.add_argument("--worker_mode", choices=MODES, help=argparse.SUPPRESS)
     p.add_argument("--recipe", help=argparse.SUPPRESS)
     for name in ("width", "height", "batch", "bins"):
@@ -326,18 +381,23 @@ def main(argv=None) -> list[dict]:
     args = parser().parse_args(argv)
     if args.worker:
         torch.set_num_threads(args.threads)
-        work = timing_worker if args.worker == "timing" else memory_worker
-        print(json.dumps(work(args)))
+        if args.worker == "interleaved":
+            interleaved_worker(args)
+            return []
+        print(json.dumps(memory_worker(args)))
         return []
     sizes = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     recipes, modes = args.recipes.split(","), args.modes.split(",")
     bar = tqdm(total=len(sizes) * len(recipes) * len(modes), desc="train_step", unit="run")
     records = []
+    load_before = os.getloadavg()
     for size in sizes:
         for recipe in recipes:
             pair = {}
+            bar.set_postfix_str(f"{recipe} {size[0]}x{size[1]} timing")
+            timed = run_interleaved(modes, recipe, size, args)
             for mode in modes:
-                bar.set_postfix_str(f"{recipe} {size[0]}x{size[1]} {mode}")
+                bar.set_postfix_str(f"{recipe} {size[0]}x{size[1]} {mode} memory")
                 record = {
                     "recipe": recipe,
                     "config": mode,
@@ -347,7 +407,7 @@ def main(argv=None) -> list[dict]:
                     "threads": args.threads,
                     "bins": BINS.get(size[:2], 96),
                 }
-                record.update(run_worker("timing", mode, recipe, size, args))
+                record.update(timed[mode])
                 record["peak_mb"] = None
                 if not args.no_memory:
                     record.update(run_worker("memory", mode, recipe, size, args))
@@ -356,10 +416,17 @@ def main(argv=None) -> list[dict]:
                 bar.update(1)
             compare(pair, "mfdgeo", "manydepth-style", "speedup", "step_ms")
     bar.close()
+    load = {"before": load_before, "after": os.getloadavg()}
+    for record in records:
+        record["load_average"] = load
+        record["omp_wait_policy"] = os.environ.get("OMP_WAIT_POLICY", "default")
     if args.json:
         print(json.dumps(records, indent=2))
     else:
-        print(f"{machine_description()}; {args.threads} threads, median of {args.repeats} steps")
+        print(
+            f"{machine_description()}; {args.threads} threads, median of {args.repeats} steps "
+            f"in turn; load average before {load_before[0]:.2f}, after {load['after'][0]:.2f}"
+        )
         print(format_table(records))
     return records
 

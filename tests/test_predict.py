@@ -152,6 +152,28 @@ def test_save_depth_keeps_the_depth_files(folders, loaded, motorcycle, tmp_path,
     assert np.array_equal(depth, expected)
 
 
+def test_bfloat16_precision_stays_near_float32(
+    folders, loaded, motorcycle, tmp_path, capsys, monkeypatch
+):
+    """--precision bfloat16: the networks under bfloat16 autocast (8 bits of
+    mantissa), so the depth moves by about a percent, not more; a CPU
+    without bfloat16 instructions is named, as it emulates them."""
+    import mfdgeo.models
+
+    monkeypatch.setattr(mfdgeo.models, "cpu_has_bfloat16", lambda: False)
+    m = motorcycle
+    plain = run(m["target"], folders["project"], tmp_path / "f32", "multi", m["source"], m["K"])
+    half = run(
+        m["target"], folders["project"], tmp_path / "bf16", "multi", m["source"], m["K"],
+        "--precision", "bfloat16",
+    )  # fmt: skip
+    a, b = np.load(plain["disp_npy"]), np.load(half["disp_npy"])
+    relative = np.abs(b - a) / a
+    assert 0 < np.median(relative) < 0.01 and relative.max() < 0.1
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "bfloat16" in line]
+    assert len(warnings) == 1 and "no bfloat16 instructions" in warnings[0]
+
+
 def test_motorcycle_mono_needs_no_source_and_differs_from_multi(
     folders, loaded, motorcycle, tmp_path
 ):

@@ -155,3 +155,32 @@ def test_float64_networks_stay_float64():
     assert PoseNet().double()(x, x, -1).dtype == torch.float64
     teacher = SingleFrameDepthNet("resnet18", scales=(0,)).double()
     assert teacher(x)[("disp", 0)].dtype == torch.float64
+
+
+@pytest.mark.parametrize("extra", [(), ("--use_future_frame",)])
+def test_reusing_the_loss_poses_is_the_second_pose_pass(extra):
+    """The cost volume's pose of frame -1 (and +1) is the loss pass's, and its
+    BatchNorm update is replayed: the same step as ManyDepth's second pass."""
+    runs = {}
+    for reuse in (False, True):
+        trainer = make(*extra, recipe="manydepth")
+        trainer.reuse_loss_poses = reuse
+        assert trainer.nets.pose.training
+        passes = []
+        trainer.nets.pose.register_forward_hook(lambda *args, seen=passes: seen.append(1))
+        batch = synthetic_batch(trainer.opt)
+        loss, out = forward(trainer, batch)
+        trainer.backward(loss)
+        runs[reuse] = trainer, loss.detach(), flat_grads(trainer), len(passes)
+    (plain, plain_loss, plain_grads, plain_passes), (fast, loss, grads, passes) = runs.values()
+    assert plain_passes == passes + len(fast.matching_ids) == 2 + len(fast.matching_ids)
+    assert torch.equal(loss, plain_loss) and torch.equal(grads, plain_grads)
+    buffers = dict(plain.nets.pose.named_buffers())
+    moved = 0
+    for name, value in fast.nets.pose.named_buffers():
+        if name.endswith("num_batches_tracked"):
+            assert value == buffers[name] == 3 + len(fast.matching_ids) - 1
+        else:
+            torch.testing.assert_close(value, buffers[name], rtol=1e-6, atol=1e-7)
+            moved += int(not torch.equal(value, torch.zeros_like(value)))
+    assert moved > 0

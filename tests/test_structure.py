@@ -89,7 +89,7 @@ TRAIN_LAYERS = {
     # data: files on disk, datasets, the recipes' table
     "mfdgeo.train.datasets": 0, "mfdgeo.train.kitti_format": 0, "mfdgeo.train.data": 0,
     "mfdgeo.train.mask_store": 0, "mfdgeo.train.motion_truth": 0, "mfdgeo.train.scenes": 0,
-    "mfdgeo.train.logging": 0, "mfdgeo.train.recipes": 0,
+    "mfdgeo.train.logging": 0, "mfdgeo.train.recipes": 0, "mfdgeo.train.openmp": 0,
     # networks, options and configs, checkpoints, losses
     "mfdgeo.train.networks": 1, "mfdgeo.train.checkpoint": 1, "mfdgeo.train.options": 1,
     "mfdgeo.train.config": 1, "mfdgeo.train.objectives": 1, "mfdgeo.train.step_inputs": 1,

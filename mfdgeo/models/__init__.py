@@ -3,7 +3,7 @@
 from .decoders import DepthDecoder, PoseDecoder
 from .fusion import MultiScaleFusion
 from .hrnet import HRNet18Encoder
-from .layers import use_bfloat16
+from .layers import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
 from .manydepth import load_manydepth, save_manydepth
 from .multiframe import MultiFrameDepthNet
 from .pose import PoseNet
@@ -25,4 +25,6 @@ __all__ = [
     "load_manydepth",
     "save_manydepth",
     "use_bfloat16",
+    "cpu_has_bfloat16",
+    "BFLOAT16_WARNING",
 ]

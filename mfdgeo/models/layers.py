@@ -36,6 +36,25 @@ def use_bfloat16(net: nn.Module, enabled: bool = True) -> nn.Module:
     return net
 
 
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 instructions (AMX or AVX-512 BF16), with
+    which oneDNN runs bfloat16 convolutions natively. Without them bfloat16
+    is emulated: ``predict --precision bfloat16`` ran 50x slower than float32
+    on an AVX2 machine."""
+    try:
+        with open("/proc/cpuinfo") as info:
+            flags = info.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+BFLOAT16_WARNING = (
+    "this CPU has no bfloat16 instructions (AMX or AVX-512 BF16): bfloat16 runs emulated, "
+    "tens of times slower than float32"
+)
+
+
 def check_size(name: str, image: torch.Tensor, multiple: int = 32) -> None:
     """Encoders halve the resolution five times: H and W must divide by 32."""
     if image.dim() != 4 or image.shape[-1] % multiple or image.shape[-2] % multiple:

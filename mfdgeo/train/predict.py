@@ -114,6 +114,14 @@ def build_parser() -> OneLineParser:
         "teacher: the single-frame teacher",
     )
     add("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
+    add(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: the convolutions under bfloat16 autocast, the heads and the cost "
+        "volume in float32 (as the trainer's --precision; faster only on CPUs with bfloat16 "
+        "instructions)",
+    )
     add("--output_dir", help="where to write (default: the target image's folder)")
     add(
         "--keep_aspect",
@@ -251,6 +259,14 @@ def main(argv=None):
         )
     if args.mode == "teacher" and nets.teacher is None:
         parser.error(f"--model_path: '{args.model_path}' has no teacher for --mode teacher")
+    if args.precision == "bfloat16":
+        from mfdgeo.models import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
+
+        if device == "cpu" and not cpu_has_bfloat16():
+            print(f"predict: warning: --precision bfloat16: {BFLOAT16_WARNING}", file=sys.stderr)
+
+        for net in nets.modules().values():
+            use_bfloat16(net)
     done = time.perf_counter()
     imports = imported - _STARTED  # this module's and the library's, torch's among them
     print(

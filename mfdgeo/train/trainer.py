@@ -34,7 +34,7 @@ import torch.distributed as dist
 from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import remove_stale_temporaries, write_text_atomic
 from mfdgeo.metrics import evaluate_dataset
-from mfdgeo.models import use_bfloat16
+from mfdgeo.models import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
 
 from . import checkpoint, hooks
 from .checkpoint import NonFiniteError
@@ -174,12 +174,19 @@ class Trainer:
             for name, net in self.nets.modules().items():
                 setattr(self.nets, name, torch.nn.SyncBatchNorm.convert_sync_batchnorm(net))
         self.nets.to(self.device)
+        if opt.precision == "bfloat16" and self.device.type == "cpu" and not cpu_has_bfloat16():
+            if self.rank == 0:
+                print(f"warning: --precision bfloat16: {BFLOAT16_WARNING}", file=sys.stderr)
         for net in self.nets.modules().values():
             use_bfloat16(net, opt.precision == "bfloat16")
             if opt.channels_last:
                 net.to(memory_format=torch.channels_last)
         self.multi_frame = self.recipe.multi_frame
         self.matching_ids = opt.matching_ids
+        # The cost volume's pose of frame +-1 is the loss pass's (ManyDepth
+        # runs the pose net again on the same frames): False runs it again.
+        self.reuse_loss_poses = True
+        self._reused_poses = {}
         # Validation and the previews match the previous frame, and the next
         # one with --use_future_frame, as ManyDepth's evaluate_depth.
         self.val_offsets = matching_offsets([-1], opt.use_future_frame)
@@ -365,8 +372,16 @@ class Trainer:
             f: batch[("color_aug", f, 0)] for f in set(self.loss_ids) | set(self.matching_ids) | {0}
         }
         K = batch[("K", 0)]
+        reusable = set(self.loss_ids) & set(self.matching_ids) if self.reuse_loss_poses else set()
+        self._reused_poses = {}
         with torch.set_grad_enabled(pose_trains):
-            poses = {f: self.nets.pose(color_aug[0], color_aug[f], f) for f in self.loss_ids}
+            poses = {}
+            for f in self.loss_ids:
+                recorder = _BatchNormUpdates(self.nets.pose) if f in reusable else None
+                poses[f] = self.nets.pose(color_aug[0], color_aug[f], f)
+                if recorder is not None and recorder.replayable:
+                    key = (id(color_aug[0]), id(color_aug[f]), f)
+                    self._reused_poses[key] = (poses[f].detach(), recorder.finish())
         with torch.set_grad_enabled(teacher_trains):
             teacher = self.nets.teacher(color_aug[0])
         size = (opt.height, opt.width)
@@ -400,7 +415,8 @@ class Trainer:
         opt = self.opt
         B = out.target.shape[0]
         with torch.no_grad():  # the cost volume's poses: a second pass, no gradients
-            T = matching_poses(self.nets.pose, color_aug, self.matching_ids)
+            pose = _ReusingPoseNet(self.nets.pose, self._reused_poses)
+            T = matching_poses(pose, color_aug, self.matching_ids)
         # A missing neighbour (zeros from the loader) gets a zero pose: no
         # match; so does a pose composed through one.
         chain = matching_chain(self.matching_ids)
@@ -984,6 +1000,62 @@ def _write_traceback(run_dir: Path) -> str:
     except OSError:
         pass
     return ""
+
+
+class _BatchNormUpdates:
+    """What one forward pass of ``net`` does to its BatchNorm layers'
+    running statistics, recorded around the pass (the state before and
+    after), so that :meth:`replay` can make the same update again later
+    without the pass: ManyDepth's second pose pass over the same frames
+    updates them a second time. Each update is linear, r <- (1 - m) r + m s
+    with the batch's statistics s, so replaying it needs only the before and
+    after states: r <- (1 - m) r + (after - (1 - m) before). Not replayable
+    for a layer with ``momentum=None`` (a cumulative average)."""
+
+    def __init__(self, net: torch.nn.Module):
+        self.layers = [
+            m
+            for m in net.modules()
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
+            and m.training
+            and m.track_running_stats
+        ]
+        self.replayable = all(m.momentum is not None for m in self.layers)
+        self.before = [(m.running_mean.clone(), m.running_var.clone()) for m in self.layers]
+
+    def finish(self) -> _BatchNormUpdates:
+        """Call right after the pass."""
+        self.after = [(m.running_mean.clone(), m.running_var.clone()) for m in self.layers]
+        return self
+
+    @torch.no_grad()
+    def replay(self) -> None:
+        for m, before, after in zip(self.layers, self.before, self.after, strict=True):
+            keep = 1.0 - m.momentum
+            for running, r0, r1 in zip((m.running_mean, m.running_var), before, after, strict=True):
+                update = keep * running.double() + (r1.double() - keep * r0.double())
+                # Through .data, as the pass's own update: the backward of the
+                # loss pass saved these buffers, and a version bump would
+                # make it refuse to run.
+                running.data.copy_(update)
+            m.num_batches_tracked.data.add_(1)
+
+
+class _ReusingPoseNet:
+    """The pose net as :func:`matching_poses` calls it, answering the passes
+    that the loss already made (the same frame tensors and offset) with their
+    poses, and replaying their BatchNorm updates in the pass's place."""
+
+    def __init__(self, pose: torch.nn.Module, reused: dict):
+        self.pose, self.reused = pose, reused
+
+    def __call__(self, target, source, offset):
+        hit = self.reused.get((id(target), id(source), offset))
+        if hit is None:
+            return self.pose(target, source, offset)
+        T, updates = hit
+        updates.replay()
+        return T
 
 
 def matching_augmentation(lookups, T, target, generator, probability: float = 0.25):
