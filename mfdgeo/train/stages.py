@@ -1030,16 +1030,21 @@ def ablation_effects(rows: dict) -> list[dict]:
     return effects
 
 
+def _stage_metrics(log_dir, markers: dict, key: str):
+    """(training stage, the lines of its metrics.jsonl that hold ``key``) for
+    each training stage of ``markers`` that has a log."""
+    for stage in markers:
+        path = Path(log_dir) / stage / "metrics.jsonl"
+        if base_stage(stage) in TRAINING_STAGES and path.is_file():
+            yield stage, [line for line in read_metrics(path) if key in line]
+
+
 def learning_curves(log_dir, markers: dict) -> dict:
     """{training stage: [{"step", "val/abs_rel", "val/dynamic_abs_rel", ...}]}
     from each run's metrics.jsonl (its validation lines)."""
     curves = {}
-    for stage in markers:
-        path = Path(log_dir) / stage / "metrics.jsonl"
-        if base_stage(stage) not in TRAINING_STAGES or not path.is_file():
-            continue
-        lines = [line for line in read_metrics(path) if "val/abs_rel" in line]
-        keep = ("val/abs_rel", "val/static_abs_rel", "val/dynamic_abs_rel", "val/a1")
+    keep = ("val/abs_rel", "val/static_abs_rel", "val/dynamic_abs_rel", "val/a1")
+    for stage, lines in _stage_metrics(log_dir, markers, "val/abs_rel"):
         points = [
             {"step": line["step"], **{k: line[k] for k in keep if k in line}} for line in lines
         ]
@@ -1058,11 +1063,7 @@ def training_curves(log_dir, markers: dict) -> dict:
     terms that are not loss terms and those that are 0 on every line (the
     teacher recipe's multi-frame terms)."""
     curves = {}
-    for stage in markers:
-        path = Path(log_dir) / stage / "metrics.jsonl"
-        if base_stage(stage) not in TRAINING_STAGES or not path.is_file():
-            continue
-        lines = [line for line in read_metrics(path) if "loss" in line]
+    for stage, lines in _stage_metrics(log_dir, markers, "loss"):
         terms = [
             k
             for k in dict.fromkeys(k for line in lines for k in line)
