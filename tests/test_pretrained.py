@@ -98,20 +98,22 @@ def fake_checkpoint(keys, seed=0):
     }
 
 
-@pytest.fixture(scope="module")
-def resnet_file(tmp_path_factory):
-    state = fake_checkpoint(resnet18_keys(), 1)
-    path = tmp_path_factory.mktemp("weights") / "resnet18-f37072fd.pth"
+def saved_checkpoint(tmp_path_factory, keys, seed: int, name: str):
+    """(path, state) of a fake checkpoint with ``keys`` saved as ``name``."""
+    state = fake_checkpoint(keys, seed)
+    path = tmp_path_factory.mktemp("weights") / name
     torch.save(state, path)
     return path, state
+
+
+@pytest.fixture(scope="module")
+def resnet_file(tmp_path_factory):
+    return saved_checkpoint(tmp_path_factory, resnet18_keys(), 1, "resnet18-f37072fd.pth")
 
 
 @pytest.fixture(scope="module")
 def hrnet_file(tmp_path_factory):
-    state = fake_checkpoint(hrnet_w18_keys(), 2)
-    path = tmp_path_factory.mktemp("weights") / "hrnetv2_w18-8cb57bb9.pth"
-    torch.save(state, path)
-    return path, state
+    return saved_checkpoint(tmp_path_factory, hrnet_w18_keys(), 2, "hrnetv2_w18-8cb57bb9.pth")
 
 
 @pytest.fixture
