@@ -10,8 +10,7 @@ import argparse
 import torch
 import torch.nn.functional as F
 
-from mfdgeo.train.networks import matching_chain
-from mfdgeo.train.options import matching_offsets
+from mfdgeo.train.config import TrainConfig
 
 
 def trainer_options(
@@ -51,9 +50,8 @@ def synthetic_batch(opt, seed: int = 0) -> dict:
     missing neighbour and an M_i covering about a tenth of the pixels."""
     g = torch.Generator().manual_seed(seed)
     B, H, W = opt.batch_size, opt.height, opt.width
-    earlier = [-i for i in range(1, opt.num_matching_frames + 1)]
-    matched = matching_chain(matching_offsets(earlier, opt.use_future_frame))
-    frames = sorted(set(opt.frame_ids) | set(matched))
+    # The frames the trainer's loader reads (Trainer._dataset).
+    frames = sorted(set(opt.frame_ids) | set(TrainConfig.from_options(opt).matching_ids))
     K = torch.eye(4).repeat(B, 1, 1)
     K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 0.58 * W, 1.92 * H, 0.5 * W, 0.5 * H
     batch = {("K", 0): K}
