@@ -417,3 +417,12 @@ def test_a_resumed_run_compares_its_encoder_weights_resolved(data):
     saved.update(encoder_weights=None, no_cuda=True)
     fixed, applied = config_module.resume_changes(saved, config)
     assert list(fixed) == ["encoder_weights"] and list(applied) == ["no_cuda"]
+
+
+def test_matching_poses_truth_needs_synthetic_data(capsys, data):
+    line = error_of(capsys, data, "--dataset", "kitti", "--matching_poses", "truth")
+    assert line.endswith("--matching_poses truth needs --dataset synthetic (its drives' "
+                         "poses.txt), got --dataset kitti")  # fmt: skip
+    assert parse(data, "--dataset", "synthetic", "--matching_poses", "truth").matching_poses == (
+        "truth"
+    )

@@ -346,3 +346,52 @@ def test_final_without_masks_for_the_split_is_one_line_before_training(tmp_path,
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no mask for 6 of 6 training frames" in err[0]
+
+
+def test_matching_poses_truth_feeds_the_true_poses_to_the_cost_volume(tmp_path, data, monkeypatch):
+    """--matching_poses truth: each step's cost volume gets the drive's true
+    T (metres, from poses.txt) in the pose net's unit, and the saved run's
+    evaluation matches with them too."""
+    import numpy as np
+
+    from mfdgeo.train import networks, trainer
+    from mfdgeo.train.networks import batch_depth
+
+    seen = []
+
+    def recording(true_T, net_T):
+        out = networks.truth_in_network_unit(true_T, net_T)
+        seen.append((true_T.clone(), out.clone()))
+        return out
+
+    monkeypatch.setattr(trainer, "truth_in_network_unit", recording)
+    main(args(data, tmp_path, "o", "--recipe", "manydepth", "--max_steps", "2",
+              "--matching_poses", "truth"))  # fmt: skip
+    assert len(seen) == 2  # once a step
+    for true_T, used in seen:
+        steps = true_T[:, 0, :3, 3].norm(dim=-1)
+        assert ((steps > 0.4) & (steps < 2.0)).all()  # the generator's 0.5-1.5 m a frame
+        torch.testing.assert_close(used[..., :3, :3], true_T[..., :3, :3])
+    folder = tmp_path / "o" / "models" / "weights_0"
+    nets = checkpoint.load_networks(folder)
+    assert nets.options["matching_poses"] == "truth"
+    test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
+    batch = torch.utils.data.default_collate([test_set.dataset[i] for i in range(2)])
+    with_truth = batch_depth(nets, batch, device="cpu")
+    nets.options["matching_poses"] = "pose_net"
+    with_pose_net = batch_depth(nets, batch, device="cpu")
+    assert not torch.allclose(with_truth["poses"], with_pose_net["poses"])
+    np.testing.assert_allclose(
+        with_truth["poses"][:, 0, :3, :3], batch[("true_pose", -1)][:, :3, :3], atol=1e-6
+    )
+
+
+def test_matching_poses_truth_without_poses_is_one_line(tmp_path, synthetic_data, capsys):
+    copy = synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
+    drive = next(copy.glob("*/*_drive_0001_sync"))
+    (drive / "poses.txt").unlink()
+    with pytest.raises(SystemExit) as exit_info:
+        main(args(copy, tmp_path, "p", "--recipe", "manydepth", "--matching_poses", "truth"))
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no true poses" in err[0] and "poses.txt" in err[0], err

@@ -54,6 +54,7 @@ class TrainConfig:
     max_depth_bin_scale: float
     num_matching_frames: int
     use_future_frame: bool  # ManyDepth's: the cost volume matches frame +1 too
+    matching_poses: str  # "pose_net" or "truth" (synthetic data's poses.txt: an oracle)
     num_layers: int  # the encoders' ResNet depth (18)
     weights_init: str  # "pretrained" or "scratch"
     encoder_weights: tuple[str, ...] | None  # ImageNet files for --weights_init pretrained

@@ -65,13 +65,16 @@ def build_dataset(
     seed: int = 0,
     inconsistency_masks=None,
     num_scales: int | None = None,
+    load_true_poses: bool = False,
 ):
     """The dataset of ``kind`` (one of KINDS) for split ``lines`` (a split
     file or its parsed lines) at ``height`` x ``width``.
 
     KITTI-layout kinds load ``frames``, with :func:`image_format`'s extension
     and intrinsics, ``load_depth`` (the velodyne ground truth) and stage 3's
-    ``inconsistency_masks`` (a :class:`mfdgeo.train.mask_store.MaskStore`);
+    ``inconsistency_masks`` (a :class:`mfdgeo.train.mask_store.MaskStore`)
+    and, for the synthetic kind, ``load_true_poses`` (("true_pose", i) from
+    each drive's poses.txt, :mod:`mfdgeo.train.datasets.true_poses`);
     Cityscapes' triplets hold frames -1, 0, 1 and its test set 0 and -1.
     ``num_scales`` defaults to the dataset class's own (4, the test set's 1)."""
     if kind not in KINDS:
@@ -91,10 +94,13 @@ def build_dataset(
             load_depth=load_depth,
             seed=seed,
             inconsistency_masks=inconsistency_masks,
+            load_true_poses=load_true_poses,
             **scales,
         )
     if inconsistency_masks is not None:
         raise ValueError(f"build_dataset: kind {kind!r} has no inconsistency-mask loader")
+    if load_true_poses:
+        raise ValueError(f"build_dataset: kind {kind!r} has no true poses (poses.txt)")
     if kind == "cityscapes_preprocessed":
         return CityscapesTripletDataset(
             data_path, lines, height, width, is_train=is_train, seed=seed, **scales

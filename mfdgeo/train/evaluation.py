@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset, evaluated_pixels
 
@@ -40,7 +41,7 @@ from .data import (
 )
 from .data import find_split_folder as _find_split_folder
 from .datasets.cityscapes import load_cityscapes_gt, load_dynamic_mask
-from .datasets.kitti import load_dense_depth
+from .datasets.kitti import load_dense_depth, read_split
 from .networks import Networks, batch_depth, iter_depth, matching_chain, mode_flags
 from .options import EVAL_SPLITS, matching_offsets
 
@@ -170,11 +171,29 @@ def _cityscapes(data_path, folder: Path, height: int, width: int, frames):
     return dataset, gts, lambda i: str(gt_dir / f"{i:03d}_depth.npy")
 
 
-def _kitti(data_path, split: str, folder: Path, height: int, width: int, frames, png: bool):
-    lines = folder / "test_files.txt"
+def _kitti(
+    data_path, split: str, folder: Path, height: int, width: int, frames, png: bool, part: str
+):
+    lines = folder / f"{part}_files.txt"
+    if not lines.is_file():
+        raise FileNotFoundError(f"no split file {lines}")
     kind = "synthetic" if split == "synthetic" else "kitti"
+    entries = read_split(lines)
+    # Synthetic drives carry their true poses: a run trained with
+    # --matching_poses truth matches with them (batch_depth), others ignore them.
+    true_poses = kind == "synthetic" and all(
+        (Path(data_path) / folder_ / "poses.txt").is_file() for folder_, _, _ in entries
+    )
     dataset = build_dataset(
-        kind, data_path, lines, height, width, frames=frames, num_scales=1, png=png
+        kind,
+        data_path,
+        entries,
+        height,
+        width,
+        frames=frames,
+        num_scales=1,
+        png=png,
+        load_true_poses=true_poses,
     )
     check_images(data_path, dataset.entries, dataset.img_ext, lines)
     if split != "synthetic":
@@ -195,8 +214,10 @@ def load_test_set(
     frames=(0, -1),
     png: bool = False,
     dynamic_masks=None,
+    lines: str = "test",
 ) -> EvalSet:
-    """The test lines of ``split`` with their ground truth, images resized to
+    """The test lines of ``split`` (or, on synthetic data, ``lines`` "val" or
+    "train": that split file's) with their ground truth, images resized to
     ``height`` x ``width`` (the networks' size), ``frames`` loaded (0 and
     the earlier frames matched against, :func:`matching_frames`; a missing
     earlier frame is black, as ManyDepth loads it). ``dynamic_masks``: a
@@ -205,11 +226,16 @@ def load_test_set(
     naming the file."""
     if split not in SPLITS:
         raise ValueError(f"--eval_split must be one of {', '.join(SPLITS)}, got {split!r}")
+    if lines not in ("test", "val", "train") or (lines != "test" and split != "synthetic"):
+        raise ValueError(
+            f"load_test_set: argument 'lines' must be 'test' (or on synthetic data 'val' or "
+            f"'train': their ground truth is dense), got {lines!r} on split {split!r}"
+        )
     folder = find_split_folder(data_path, split)
     if split == "cityscapes":
         dataset, gts, gt_file = _cityscapes(data_path, folder, height, width, frames)
     else:
-        dataset, gts, gt_file = _kitti(data_path, split, folder, height, width, frames, png)
+        dataset, gts, gt_file = _kitti(data_path, split, folder, height, width, frames, png, lines)
     if dynamic_masks is not None:
         if not Path(dynamic_masks).is_dir():
             raise FileNotFoundError(f"--dynamic_masks: no such folder {dynamic_masks}")
@@ -338,6 +364,31 @@ def score(test_set: EvalSet, depths, median_scaling: bool, scale_factor: float) 
         median_scaling=median_scaling,
         fixed_scale=scale_factor,
     )
+
+
+def depth_change(test_set, depth: np.ndarray, changed: np.ndarray) -> dict:
+    """The relative change |changed / depth - 1| of depths [N, h, w] of
+    ``test_set``'s images: ``static_median``, ``static_mean``,
+    ``dynamic_median`` and ``dynamic_mean`` over the pixels with ground
+    truth outside and inside the motion masks (None where there are none)."""
+    key = depth.shape[-2:]
+    change = np.abs(changed / depth - 1)
+    regions = {"static": [], "dynamic": []}
+    for i in range(len(change)):
+        gt = torch.as_tensor(np.asarray(test_set.gt_depths[i], dtype=np.float32))
+        valid = F.interpolate(gt[None, None], size=key, mode="nearest")[0, 0].numpy() > 0
+        moving = np.zeros_like(valid)
+        if test_set.dynamic_masks is not None:
+            m = torch.as_tensor(np.asarray(test_set.dynamic_masks[i])).float()
+            moving = F.interpolate(m[None, None], size=key, mode="nearest")[0, 0].numpy() > 0.5
+        regions["static"].append(change[i][valid & ~moving])
+        regions["dynamic"].append(change[i][valid & moving])
+    out = {}
+    for name, parts in regions.items():
+        values = np.concatenate(parts)
+        out[name + "_median"] = float(np.median(values)) if values.size else None
+        out[name + "_mean"] = float(values.mean()) if values.size else None
+    return out
 
 
 def disparity_file_tag(mode: str, source_offset: int = -1, use_future_frame: bool = False) -> str:

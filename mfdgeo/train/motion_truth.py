@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from .datasets.kitti import SIDE_TO_CAMERA
+from .datasets.true_poses import read_poses
 from .kitti_format import frame_name
 
 MOVING_KINDS = ("same_direction", "oncoming", "crossing")
@@ -131,20 +132,6 @@ class PooledQuality:
 
 
 # --- the ceiling: M_i of ideal depths -------------------------------------------
-
-
-def read_poses(data_path, folder: str) -> np.ndarray:
-    """[N, 4, 4] camera-to-world poses of a drive (poses.txt, 12 numbers a line)."""
-    path = os.path.join(data_path, folder, "poses.txt")
-    try:
-        rows = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except (OSError, ValueError) as error:
-        raise ValueError(f"cannot read {path}: {error}") from error
-    if rows.shape[1] != 12:
-        raise ValueError(f"{path}: expected 12 numbers a line, got {rows.shape[1]}")
-    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
-    poses[:, :3] = rows.reshape(-1, 3, 4)
-    return poses
 
 
 # Depths the ideal matcher searches: 0.1 m to 10 km, 1.5 % apart.

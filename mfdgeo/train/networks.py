@@ -137,6 +137,28 @@ def broken_chains(missing: dict, offsets) -> torch.Tensor:
     return torch.stack([broken[f] for f in offsets], dim=1)
 
 
+# Where the cost volume's poses come from (--matching_poses): the pose net, as
+# in ManyDepth, or the synthetic data's truth (an oracle, for diagnosis).
+MATCHING_POSES = ("pose_net", "truth")
+
+
+def truth_in_network_unit(true_T: torch.Tensor, net_T: torch.Tensor) -> torch.Tensor:
+    """True poses ``true_T`` [B, S, 4, 4] (metres) in the networks' unit of
+    length: their rotation, and their translation scaled by the median over
+    the batch of |t| of the pose net's ``net_T`` over |t| of the truth (the
+    depth bins follow the teacher's depth, whose unit is the pose net's).
+    Pairs without motion (|t| = 0 in either) do not vote."""
+    true_t, net_t = true_T[..., :3, 3], net_T[..., :3, 3].to(true_T.dtype)
+    true_norm, net_norm = true_t.norm(dim=-1), net_t.norm(dim=-1)
+    moving = (true_norm > 0) & (net_norm > 0)
+    scale = true_norm.new_ones(())
+    if moving.any():
+        scale = (net_norm[moving] / true_norm[moving]).median()
+    out = true_T.clone()
+    out[..., :3, 3] = true_t * scale
+    return out
+
+
 # --- inference: one path for every tool ---------------------------------------
 #
 # ManyDepth's flags say "mono" for three different things (the teacher, an
@@ -192,7 +214,13 @@ def resolve_device(name: str | None) -> str:
 
 @torch.no_grad()
 def predict_depth(
-    nets: Networks, target, K, previous=None, mode: str = "multi_frame", offsets=None
+    nets: Networks,
+    target,
+    K,
+    previous=None,
+    mode: str = "multi_frame",
+    offsets=None,
+    true_poses=None,
 ) -> dict:
     """Depth of ``target`` [B, 3, H, W] (at the networks' resolution): the
     per-tensor core of :func:`batch_depth` and :func:`iter_depth`.
@@ -212,6 +240,10 @@ def predict_depth(
             lowest-cost depth, upsampled nearest to the target's size).
         offsets: the frames matched against (default ``[-1]``; ``[1, -1]``
             is ManyDepth's --use_future_frame).
+        true_poses: {offset: [B, 4, 4]} true T target -> source of each
+            offset (the synthetic data's, metres): the cost volume matches
+            with them in the networks' unit (:func:`truth_in_network_unit`)
+            instead of the pose net's (``--matching_poses truth``).
 
     Returns:
         {"depth": [B, 1, H, W], "disp": the network's sigmoid disparity
@@ -239,6 +271,9 @@ def predict_depth(
         if missing:
             raise ValueError(f"predict_depth: argument 'previous' lacks frames {missing}")
     poses = matching_poses(nets.pose, frames, offsets)
+    if true_poses is not None and "static_camera" not in flags:
+        truth = torch.stack([true_poses[f].to(poses) for f in offsets], dim=1)
+        poses = truth_in_network_unit(truth, poses)
     lookups = torch.stack([frames[f] for f in offsets], dim=1)
     if "zero_cost_volume" in flags:
         poses = torch.zeros_like(poses)
@@ -261,7 +296,9 @@ def predict_depth(
 @torch.no_grad()
 def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, device, offsets=(-1,)):
     """:func:`predict_depth` of one batch in the loaders' keys (("color", f, 0),
-    ("K", 0); "missing" flags are the caller's to read), moved to ``device``:
+    ("K", 0); "missing" flags are the caller's to read; ("true_pose", f) where
+    the networks were trained with ``--matching_poses truth`` and the loader
+    has them), moved to ``device``:
     a single batch (predict's frames), or a second network's depth of the
     batch that an :func:`iter_depth` loop yields."""
     flags = mode_flags(mode, "batch_depth")
@@ -270,7 +307,12 @@ def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, devic
     if not flags & {"teacher", "static_camera"}:
         previous = {f: batch[("color", f, 0)].to(device) for f in matching_chain(offsets)}
     K = batch[("K", 0)].to(device)
-    return predict_depth(nets, target, K, previous, mode=mode, offsets=list(offsets))
+    true_poses = None
+    if nets.options.get("matching_poses") == "truth" and ("true_pose", offsets[0]) in batch:
+        true_poses = {f: batch[("true_pose", f)].to(device) for f in offsets}
+    return predict_depth(
+        nets, target, K, previous, mode=mode, offsets=list(offsets), true_poses=true_poses
+    )
 
 
 def iter_depth(

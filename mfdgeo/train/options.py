@@ -194,6 +194,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
     add(
+        "--matching_poses",
+        default="pose_net",
+        choices=["pose_net", "truth"],
+        help="the cost volume's poses: the pose net's (ManyDepth) or, on synthetic data only, "
+        "the true ones from each drive's poses.txt in the pose net's unit (an oracle; "
+        "validation matches with them too)",
+    )
+    add(
         "--use_future_frame",
         action="store_true",
         help="the cost volume also matches the next frame (+1), with a pose composed the "
@@ -462,6 +470,11 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--keep_step_checkpoints must be >= 1, got {opt.keep_step_checkpoints}")
     if opt.num_val_images < 0:
         found.append(f"--num_val_images must be >= 0, got {opt.num_val_images}")
+    if opt.matching_poses == "truth" and opt.dataset != "synthetic":
+        found.append(
+            f"--matching_poses truth needs --dataset synthetic (its drives' poses.txt), got "
+            f"--dataset {opt.dataset}"
+        )
     if not opt.max_depth_bin_scale >= 1:
         found.append(f"--max_depth_bin_scale must be >= 1, got {opt.max_depth_bin_scale}")
     if opt.sync_bn and opt.device != "cuda":

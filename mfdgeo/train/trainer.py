@@ -53,6 +53,7 @@ from .networks import (
     iter_depth,
     matching_chain,
     matching_poses,
+    truth_in_network_unit,
 )
 from .objectives import StepOutputs, identity_errors, upsample_nearest
 from .options import matching_offsets, one_line
@@ -183,6 +184,9 @@ class Trainer:
                 net.to(memory_format=torch.channels_last)
         self.multi_frame = self.recipe.multi_frame
         self.matching_ids = opt.matching_ids
+        # --matching_poses truth: the cost volume matches with the synthetic
+        # data's poses (an oracle), scaled to the pose net's unit.
+        self.true_matching_poses = self.recipe.multi_frame and opt.matching_poses == "truth"
         # The cost volume's pose of frame +-1 is the loss pass's (ManyDepth
         # runs the pose net again on the same frames): False runs it again.
         self.reuse_loss_poses = True
@@ -276,11 +280,20 @@ class Trainer:
             png=opt.png,
             seed=self.seed,
             inconsistency_masks=masks,
+            load_true_poses=self.true_matching_poses,
         )
 
     def _datasets(self):
         folder = find_split_folder(self.opt.data_path, self.opt.split)
         train = self._dataset(folder / "train_files.txt", is_train=True)
+        if self.true_matching_poses:
+            for drive in sorted({entry[0] for entry in train.entries}):
+                path = Path(self.opt.data_path) / drive / "poses.txt"
+                if not path.is_file():
+                    raise FileNotFoundError(
+                        f"--matching_poses truth: no true poses {path} (synthetic data from "
+                        "mfdgeo.train.synthetic writes one per drive)"
+                    )
         if not self.opt.no_image_check:
             self._check_images(train, folder / "train_files.txt")
         if len(train) < self.opt.batch_size * self.world:
@@ -417,6 +430,9 @@ class Trainer:
         with torch.no_grad():  # the cost volume's poses: a second pass, no gradients
             pose = _ReusingPoseNet(self.nets.pose, self._reused_poses)
             T = matching_poses(pose, color_aug, self.matching_ids)
+            if self.true_matching_poses:
+                truth = torch.stack([batch[("true_pose", f)] for f in self.matching_ids], dim=1)
+                T = truth_in_network_unit(truth.to(T), T)
         # A missing neighbour (zeros from the loader) gets a zero pose: no
         # match; so does a pose composed through one.
         chain = matching_chain(self.matching_ids)

@@ -10,6 +10,7 @@ from PIL import Image, UnidentifiedImageError
 
 from ..kitti_format import camera_calibration, frame_name, generate_depth_map
 from .base import FrameDataset, read_split_lines
+from .true_poses import mirrored_pose, read_poses, relative_pose
 
 SIDE_TO_CAMERA = {"l": 2, "r": 3}
 # ManyDepth's / Monodepth2's fixed intrinsics, normalised by the image size.
@@ -100,6 +101,7 @@ class KITTIRawDataset(FrameDataset):
         load_dynamic_mask: bool = False,
         seed: int = 0,
         inconsistency_masks=None,
+        load_true_poses: bool = False,
     ):
         if intrinsics not in ("calibration", "manydepth"):
             raise ValueError(
@@ -116,7 +118,10 @@ class KITTIRawDataset(FrameDataset):
         self.load_dynamic_mask = load_dynamic_mask
         # Stage 3's M_i: a mapping (folder, side, frame) -> bool [h, w] (mask_store.MaskStore).
         self.inconsistency_masks = inconsistency_masks
+        # Synthetic data: ("true_pose", i) [4, 4] target -> frame i from poses.txt.
+        self.load_true_poses = load_true_poses
         self._calibration = {}
+        self._true_poses = {}
 
     def __len__(self) -> int:
         return len(self.entries)
@@ -147,6 +152,25 @@ class KITTIRawDataset(FrameDataset):
             self._calibration[key] = K.astype(np.float32)
         return self._calibration[key]
 
+    def true_poses(self, folder: str, frame: int, flip: bool) -> dict:
+        """{("true_pose", i): [4, 4] float32 T target -> frame i} for every
+        frame i != 0 of ``frame_idxs``, from the drive's poses.txt (the
+        identity for a frame outside the drive: it is missing), mirrored
+        with the images when ``flip``."""
+        if folder not in self._true_poses:
+            self._true_poses[folder] = read_poses(self.data_path, folder)
+        poses, out = self._true_poses[folder], {}
+        for i in self.frame_idxs:
+            if i == 0:
+                continue
+            T = np.eye(4)
+            if 0 <= frame + i < len(poses) and 0 <= frame < len(poses):
+                T = relative_pose(poses, frame, frame + i)
+            out[("true_pose", i)] = torch.from_numpy(
+                (mirrored_pose(T) if flip else T).astype(np.float32)
+            )
+        return out
+
     def __getitem__(self, index: int) -> dict:
         folder, frame, side = self.entries[index]
         flip, params = self.augmentation(index)
@@ -170,6 +194,8 @@ class KITTIRawDataset(FrameDataset):
             inputs["inconsistency_mask"] = resize_mask(
                 mask.flip(-1) if flip else mask, self.height, self.width
             )
+        if self.load_true_poses:
+            inputs.update(self.true_poses(folder, frame, flip))
         if self.load_dynamic_mask:
             path = os.path.join(
                 self.data_path,
