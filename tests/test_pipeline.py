@@ -287,15 +287,20 @@ def test_full_preset_ablation_runs(tmp_path):
         f"{tmp_path}/inconsistent/models/weights_12 --models_to_load pose_encoder pose"
     )
     masks = f"--inconsistency_masks {tmp_path}/masks"
-    for stage in ("final", "baseline", "mi"):
-        assert "--recipe final" in argv[stage] and init in argv[stage]
-        assert f"--model_name {stage}" in argv[stage]
+    for stage in ("final", "baseline", "mi", "manydepth"):  # every Table-4 row starts alike
+        assert init in argv[stage] and f"--model_name {stage}" in argv[stage]
+        assert ("--recipe manydepth" if stage == "manydepth" else "--recipe final") in argv[stage]
     assert masks in argv["final"] and "--no_" not in argv["final"]
     assert argv["baseline"].endswith("--no_inconsistency_mask --no_robust_mask")
     assert masks not in argv["baseline"]
     assert masks in argv["mi"] and argv["mi"].endswith("--no_robust_mask")
-    assert "--recipe manydepth" in argv["manydepth"] and "weights_folder" not in argv["manydepth"]
+    assert argv["manydepth"].endswith("--teacher hrnet18")  # the stage-1 teacher's network
+    assert masks not in argv["manydepth"]
     assert "--freeze_teacher_step 75" in argv["manydepth"]  # 3/4 of its 100 steps
+    full = pipeline_stages.PRESETS["full"]
+    assert {full["steps"][k] for k in pipeline_stages.TABLE4_STAGES} == {200}  # equal steps
+    for row in pipeline_stages.TABLE4_STAGES:  # three seeds of every row
+        assert {row, f"{row}_seed1", f"{row}_seed2"} <= set(full["stages"]), row
     # 580 lines / batch 4 = 145 steps an epoch: 30 steps are one epoch.
     assert "--num_epochs 1 " in argv["final"] and "--max_steps 30 " in argv["final"]
     assert "--val_steps 50" in argv["final"] and "--pytorch_random_seed 0 " in argv["final"]
@@ -314,7 +319,7 @@ def test_full_preset_ablation_runs(tmp_path):
         assert repeat == expected.replace("--pytorch_random_seed 0 ", "--pytorch_random_seed 1 ")
 
 
-def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
+def test_table_4_analogue_lists_the_ablation_with_standard_errors():
     metrics = {
         p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_", "dynamic_")
     }
@@ -329,12 +334,15 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
         "manydepth",
         "final_seed1",
         "baseline_seed1",
+        "manydepth_seed1",
+        "manydepth_seed2",
     ]
     report = {key: dict(metrics) for key in pipeline_stages.evaluated_networks(stages)}
     assert "final_teacher_seed1" in report and "mi_seed1" not in report
     report["baseline"]["dynamic_abs_rel"] = 0.5
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
-    report["manydepth"]["dynamic_abs_rel"] = 0.6
+    for key, value in (("manydepth", 0.6), ("manydepth_seed1", 0.62), ("manydepth_seed2", 0.64)):
+        report[key]["dynamic_abs_rel"] = value
     report["final"]["dynamic_abs_rel"] = 0.1
     report["final_seed1"]["dynamic_abs_rel"] = 0.2
     report["mi"]["dynamic_abs_rel"] = 0.35
@@ -354,20 +362,38 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     )
     pipeline_stages.add_ablation(report)
     assert report["ablation"]["baseline"]["seeds"] == ["baseline", "baseline_seed1"]
-    assert report["ablation"]["mi"]["spread"]["abs_rel"] is None  # one seed
-    # 0.6 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
+    assert report["ablation"]["mi"]["standard_error"]["abs_rel"] is None  # one seed
+    # Standard errors: std (n - 1) / sqrt(n): 0.02 / sqrt(3), 0.1414 / sqrt(2), 0.0707 / sqrt(2).
+    errors = {
+        k: report["ablation"][k]["standard_error"]["abs_rel"]
+        for k in ("manydepth", "baseline", "final")
+    }
+    assert errors == pytest.approx({"manydepth": 0.02 / 3**0.5, "baseline": 0.1, "final": 0.05})
+    # 0.62 >= 0.4 > 0.35 > 0.15: the paper's order, for the means
     assert report["paper_order_holds"]
-    # ... but baseline -> + M_i gains 0.05, within the baseline's seed spread of 0.1.
+    # ManyDepth -> baseline gains 0.22 > 2 x hypot(0.0115, 0.1) = 0.201: real. The steps to
+    # and from + M_i (one seed) have no standard error: not real, however large.
     effects = [
-        (e["from"], e["to"], round(e["improvement"], 6), round(e["spread"], 6), e["beyond_spread"])
+        (e["from"], e["to"], round(e["improvement"], 6), e["combined_standard_error"], e["real"])
         for e in report["ablation_effects"]
     ]
     assert effects == [
-        ("manydepth", "baseline", 0.2, 0.1, True),
-        ("baseline", "mi", 0.05, 0.1, False),
-        ("mi", "final", 0.2, 0.05, True),
+        ("manydepth", "baseline", 0.22, pytest.approx(0.100664, abs=1e-6), True),
+        ("baseline", "mi", 0.05, None, False),
+        ("mi", "final", 0.2, None, False),
     ]
-    assert not report["paper_order_beyond_spread"]
+    assert not report["paper_order_real"]
+    report["baseline_seed1"]["dynamic_abs_rel"] = 0.45  # baseline 0.475 +- 0.025: closer
+    pipeline_stages.add_ablation(report)
+    assert report["ablation_effects"][0]["real"]  # 0.145 > 2 x 0.0276
+    report["baseline_seed1"]["dynamic_abs_rel"] = 0.5
+    report["baseline"]["dynamic_abs_rel"] = 0.7  # worse than ManyDepth: a real loss
+    pipeline_stages.add_ablation(report)
+    first = report["ablation_effects"][0]
+    assert first["improvement"] == pytest.approx(0.02) and not first["real"]  # 0.02 < 2 x 0.1
+    report["baseline"]["dynamic_abs_rel"] = 0.5
+    report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
+    pipeline_stages.add_ablation(report)
     text = pipeline_stages.report_markdown(report)
     table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
     table = table[: next(i for i, line in enumerate(table) if line.startswith("| step |"))]
@@ -383,7 +409,8 @@ def test_table_4_analogue_lists_the_ablation_in_order_with_the_seeds_spread():
     assert rows[2][1].strip() == "2" and rows[2][2].strip() == "0.400 ± 0.100"
     assert rows[3][1].strip() == "1" and rows[3][2].strip() == "0.350"
     assert "holds for the means" in text
-    assert "| Baseline → Baseline + M_i | +0.050 | 0.100 | no |" in text
+    assert "| Baseline → Baseline + M_i | +0.050 | - | no |" in text
+    assert "| ManyDepth → Baseline | +0.220 | 0.101 | yes |" in text
     assert "| baseline + M_i | " in text and "| baseline (no M_i, no M_r), seed 1 |" in text
     assert "| M_i (stage 3) | 0.500 | 0.250 | 0.200 |" in text
     assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text

@@ -11,14 +11,14 @@ Stages, each the output folder under ``L`` it finishes::
     (--preset full only, the ablation from the same stages 1-3)
     baseline      L/baseline      final without M_i and M_r
     mi            L/mi            final without M_r (+ M_i)
-    manydepth     L/manydepth     ManyDepth's recipe from scratch
+    manydepth     L/manydepth     ManyDepth's recipe (its loss, mask, matching, no fusion)
 
-Initialisation of stage 4 (and of baseline and mi): the teacher from stage 1
-(``--mono_weights_folder``), the pose net from stage 2 (``--load_weights_folder
---models_to_load pose_encoder pose``), the multi-frame network fresh.
-ManyDepth's recipe is one run in ManyDepth, so it starts from scratch (no
-ImageNet weights here, as for every stage) and trains for as many steps as our
-final teacher has had (stage 1 + stage 4).
+Initialisation of every Table-4 row (final, baseline, mi and manydepth): the
+teacher from stage 1 (``--mono_weights_folder``; ManyDepth's row keeps that
+HRNet-18 with ``--teacher hrnet18``), the pose net from stage 2
+(``--load_weights_folder --models_to_load pose_encoder pose``), the
+multi-frame network fresh, and the same number of steps, so that the rows
+differ in their method only (no ImageNet weights here, as for every stage).
 
 A stage is finished when ``L/<stage>/.complete`` exists and was written with
 the same schedule and from the same inputs (the markers of the stages it
@@ -74,7 +74,7 @@ from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
 from . import checkpoint, inconsistency, motion_truth, scenes
 from .config import parse_config
 from .datasets.kitti import read_split
-from .evaluation import evaluate, load_test_set, predict
+from .evaluation import depth_change, evaluate, load_test_set, predict
 from .logging import mask_stats, plot_frames, read_metrics
 from .mask_store import SUMMARY as MASKS_SUMMARY
 from .networks import batch_depth, iter_depth, resolve_device
@@ -87,6 +87,7 @@ SPLIT = "synthetic"
 ABLATION_OPTIONS = {
     "baseline": {"no_inconsistency_mask": True, "no_robust_mask": True},
     "mi": {"no_robust_mask": True},
+    "manydepth": {"teacher": "hrnet18"},  # the stage-1 teacher it starts from
 }
 SPLIT_FILES = ("train_files.txt", "val_files.txt", "test_files.txt")
 MARKER, STARTED = ".complete", ".started.json"
@@ -99,8 +100,10 @@ INPUTS = {
     "final": ("teacher", "inconsistent", "masks"),
     "baseline": ("teacher", "inconsistent"),
     "mi": ("teacher", "inconsistent", "masks"),
-    "manydepth": (),
+    "manydepth": ("teacher", "inconsistent"),
 }
+# The Table-4 rows: each starts from the stage-1 teacher and the stage-2 pose net.
+TABLE4_STAGES = ("final", "baseline", "mi", "manydepth")
 # A stage named "<stage>_seed<n>" is <stage> again with seed n (the spread
 # of the ablation's rows); it reads what <stage> reads.
 SEED_SUFFIX = "_seed"
@@ -125,11 +128,12 @@ LABELS = {
     "manydepth": "ManyDepth's recipe",
 }
 INITIALISATION = (
-    "Stage 4 (final, and the ablation's baseline and mi) starts from the stage-1 teacher "
-    "(--mono_weights_folder teacher), the stage-2 pose net (--load_weights_folder inconsistent "
-    "--models_to_load pose_encoder pose) and a fresh multi-frame network; stage 2 starts from "
-    "the stage-1 teacher (frozen) and pose net; ManyDepth's recipe starts from scratch and "
-    "trains for stage 1 + stage 4 steps. No stage uses ImageNet weights: every preset trains "
+    "Every Table-4 row (final, baseline, mi and ManyDepth's recipe) starts from the stage-1 "
+    "teacher (--mono_weights_folder teacher; ManyDepth's recipe with --teacher hrnet18 to take "
+    "it), the stage-2 pose net (--load_weights_folder inconsistent --models_to_load "
+    "pose_encoder pose) and a fresh multi-frame network, and trains for the same steps; stage 2 "
+    "starts from the stage-1 teacher (frozen) and pose net. No stage uses ImageNet weights: "
+    "every preset trains "
     "from scratch (--weights_init scratch), because the machines this project runs on cannot "
     "download them; ManyDepth's and the paper's KITTI numbers start from ImageNet."
 )
@@ -182,10 +186,12 @@ DEMO_NOTE = (
 # sold under the same name took 1.5x its step times, which twice these
 # steps pushed to 16 min 25 s; halved, they should take about 9 minutes
 # there (estimated from its step times, not measured).
-# full, measured once (same machine, the test suite sharing it for 50 min):
-# 1 h 36 min 43 s without ManyDepth's second seed (data 61 s, teacher 520 s,
-# inconsistent 324 s, masks 64 s, stage-4 runs 366-700 s, manydepth 1295 s,
-# report 79 s); with it about 2 h.
+# full, measured once with two seeds and ManyDepth's row at 600 steps from
+# scratch (same machine, the test suite sharing it for 50 min): 1 h 36 min
+# 43 s without ManyDepth's second seed (data 61 s, teacher 520 s, inconsistent
+# 324 s, masks 64 s, stage-4 runs 366-700 s, manydepth 1295 s, report 79 s).
+# Three seeds of four rows at 200 steps each: 12 runs of about 450 s, about
+# 1 h 50 min in all (estimated from those stage times, not yet run).
 #
 # Stage 2's bins reach 4x the frozen teacher's largest depth (linear, Eq. 6's
 # spacing), so that the cost volume can say "much farther" for a car keeping
@@ -216,12 +222,14 @@ PRESETS = {
         "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
         "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
         "val_steps": 50,
-        # Seed 0 of every row first, then a second seed of each Table-4 row.
+        # Seed 0 of every row first, then seeds 1 and 2 of each Table-4 row
+        # (three seeds: a standard error for every row).
         "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
-                   "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1"],
-        # manydepth: teacher + final steps, the updates our final teacher has had.
+                   "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1",
+                   "final_seed2", "baseline_seed2", "mi_seed2", "manydepth_seed2"],
+        # Every Table-4 row: the same steps from the same stage-1 and stage-2 networks.
         "steps": {"teacher": 400, "inconsistent": 260, "final": 200, "baseline": 200,
-                  "mi": 200, "manydepth": 600},
+                  "mi": 200, "manydepth": 200},
         "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
         "stage2": STAGE2, "masks": MASKS,
     },
@@ -336,14 +344,16 @@ def train_options(stage: str, schedule: dict, data_path, log_dir, system: dict) 
     values["val_steps"] = s.get("val_steps")
     if "freeze_teacher_step" in s:
         values.update(freeze_teacher_epoch=-1, freeze_teacher_step=s["freeze_teacher_step"])
-    # Stage 2 starts from the stage-1 teacher (frozen) and pose net; stage 4
-    # from the stage-1 teacher, the stage-2 pose net and a fresh multi-frame network.
-    if recipe.needs_teacher_weights or recipe.reads_masks:
+    # Stage 2 starts from the stage-1 teacher (frozen) and pose net; every
+    # Table-4 row from the stage-1 teacher, the stage-2 pose net and a fresh
+    # multi-frame network.
+    table4 = base_stage(stage) in TABLE4_STAGES
+    if recipe.needs_teacher_weights or table4:
         values["mono_weights_folder"] = str(weights_folder(log_dir / "teacher"))
-    if recipe.reads_masks:
+    if table4:
         values["load_weights_folder"] = str(weights_folder(log_dir / "inconsistent"))
         values["models_to_load"] = ["pose_encoder", "pose"]
-        if not s["options"].get("no_inconsistency_mask"):
+        if recipe.reads_masks and not s["options"].get("no_inconsistency_mask"):
             values["inconsistency_masks"] = str(log_dir / "masks")
     return {**values, **s["options"]}
 
@@ -710,11 +720,9 @@ def write_figures(log_dir, data_path, device, masks_settings: dict | None = None
 
 @torch.no_grad()
 def cost_volume_use(log_dir, data_path, stage: str, test_sets: dict, device) -> dict:
-    """How much a multi-frame network's depth rests on its cost volume: the
-    relative change |D_zeroed / D - 1| of its depth on the test split when
-    the volume is zeroed (ManyDepth's --zero_cost_volume), median and mean
-    over the static and over the dynamic pixels with ground truth. A network
-    that ignores its cost volume changes by ~0."""
+    """How much a multi-frame network's depth rests on its cost volume on the
+    test split: :func:`depth_change` when the volume is zeroed (ManyDepth's
+    --zero_cost_volume). A network that ignores its cost volume changes by ~0."""
     nets = checkpoint.load_networks(weights_folder(Path(log_dir) / stage), device)
     key = (nets.height, nets.width)
     if key not in test_sets:
@@ -724,23 +732,7 @@ def cost_volume_use(log_dir, data_path, stage: str, test_sets: dict, device) -> 
     zeroed, _ = predict(
         nets, test_set.dataset, mode="zero_cost_volume", device=device, progress=False
     )
-    change = np.abs(zeroed / depth - 1)
-    regions = {"static": [], "dynamic": []}
-    for i in range(len(change)):
-        gt = torch.as_tensor(np.asarray(test_set.gt_depths[i], dtype=np.float32))
-        valid = F.interpolate(gt[None, None], size=key, mode="nearest")[0, 0].numpy() > 0
-        moving = np.zeros_like(valid)
-        if test_set.dynamic_masks is not None:
-            m = torch.as_tensor(np.asarray(test_set.dynamic_masks[i])).float()
-            moving = F.interpolate(m[None, None], size=key, mode="nearest")[0, 0].numpy() > 0.5
-        regions["static"].append(change[i][valid & ~moving])
-        regions["dynamic"].append(change[i][valid & moving])
-    out = {}
-    for name, parts in regions.items():
-        values = np.concatenate(parts)
-        out[name + "_median"] = float(np.median(values)) if values.size else None
-        out[name + "_mean"] = float(values.mean()) if values.size else None
-    return out
+    return depth_change(test_set, depth, zeroed)
 
 
 def _row(label: str, results: dict, prefix: str, names=METRIC_NAMES) -> str:
@@ -814,12 +806,14 @@ def report_markdown(report: dict) -> str:
     if report.get("ablation"):
         rows = []
         for key, row in report["ablation"].items():
-            cells = [_mean_spread(row["mean"][n], row["spread"][n]) for n in TABLE4]
+            cells = [_mean_error(row["mean"][n], row["standard_error"][n]) for n in TABLE4]
             rows.append(f"| {TABLE4_ROWS[key]} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
         lines += [
             "## Table 4 analogue: dynamic regions of the test split",
             "",
-            "Mean over seeds ± half their range (one seed: no spread).",
+            "Mean over seeds ± its standard error (standard deviation over seeds / √n; one "
+            "seed: none). Every row starts from the stage-1 teacher and the stage-2 pose net "
+            "and trains for the same steps.",
             "",
             "| method | seeds | " + " | ".join(HEADERS[n] for n in TABLE4) + " |",
             "|" + "---|" * (len(TABLE4) + 2),
@@ -834,14 +828,14 @@ def report_markdown(report: dict) -> str:
             "",
         ]
         lines += [
-            "| step | AbsRel gained | seed spread (sum of half ranges) | beyond it |",
+            "| step | AbsRel gained | combined standard error | real (beyond 2×) |",
             "|---|---|---|---|",
         ]
         for e in report.get("ablation_effects", []):
             lines.append(
                 f"| {TABLE4_ROWS[e['from']]} → {TABLE4_ROWS[e['to']]} | "
-                f"{e['improvement']:+.3f} | {e['spread']:.3f} | "
-                f"{'yes' if e['beyond_spread'] else 'no'} |"
+                f"{e['improvement']:+.3f} | {_cell(e['combined_standard_error'])} | "
+                f"{'yes' if e['real'] else 'no'} |"
             )
         lines.append("")
     lines += figure_lines(report)
@@ -963,14 +957,26 @@ TABLE4_ROWS = {
 }
 
 
-def _mean_spread(mean: float, spread: float | None) -> str:
-    return f"{mean:.3f}" if spread is None else f"{mean:.3f} ± {spread:.3f}"
+def _cell(value: float | None) -> str:
+    return "-" if value is None else f"{value:.3f}"
+
+
+def _mean_error(mean: float, error: float | None) -> str:
+    return f"{mean:.3f}" if error is None else f"{mean:.3f} ± {error:.3f}"
+
+
+def standard_error(values) -> float | None:
+    """The standard error of the mean of ``values``: their standard deviation
+    (n - 1) over sqrt(n); None for a single value."""
+    if len(values) < 2:
+        return None
+    return float(np.std(values, ddof=1) / math.sqrt(len(values)))
 
 
 def ablation(report: dict) -> dict:
     """The Table-4 rows in dynamic regions, over the seeds each ran with:
-    {row: {"seeds": [report keys], "mean": {metric: v}, "spread": {metric:
-    half range or None}}}; empty unless all four rows ran."""
+    {row: {"seeds": [report keys], "mean": {metric: v}, "standard_error":
+    {metric: :func:`standard_error` or None}}}; empty unless all four rows ran."""
     if not all(key in report for key in TABLE4_ROWS):
         return {}
     rows = {}
@@ -980,16 +986,15 @@ def ablation(report: dict) -> dict:
         rows[key] = {
             "seeds": runs,
             "mean": {n: float(np.mean(v)) for n, v in values.items()},
-            "spread": {
-                n: (float(max(v) - min(v)) / 2 if len(v) > 1 else None) for n, v in values.items()
-            },
+            "standard_error": {n: standard_error(v) for n, v in values.items()},
         }
     return rows
 
 
 def add_ablation(report: dict) -> None:
     """Adds ``ablation`` (:func:`ablation`) and, when it ran, its order by
-    mean dynamic AbsRel and whether that is the paper's."""
+    mean dynamic AbsRel, whether that is the paper's, and whether each step
+    of it is real (:func:`ablation_effects`)."""
     report["ablation"] = ablation(report)
     if report["ablation"]:
         means = {k: row["mean"]["abs_rel"] for k, row in report["ablation"].items()}
@@ -1001,30 +1006,31 @@ def add_ablation(report: dict) -> None:
             means["manydepth"] >= means["baseline"] > means["mi"] > means["final"]
         )
         report["ablation_effects"] = ablation_effects(report["ablation"])
-        report["paper_order_beyond_spread"] = bool(
-            report["paper_order_holds"]
-            and all(e["beyond_spread"] for e in report["ablation_effects"])
+        report["paper_order_real"] = bool(
+            report["paper_order_holds"] and all(e["real"] for e in report["ablation_effects"])
         )
 
 
 def ablation_effects(rows: dict) -> list[dict]:
     """Each step of the paper's order (ManyDepth -> baseline -> + M_i ->
     + M_i + M_r) in dynamic AbsRel: the improvement (the earlier row's mean
-    less the later's), the two rows' seed spreads (half ranges, 0 with one
-    seed) and whether the improvement exceeds their sum, i.e. the rows'
-    ranges do not overlap."""
+    less the later's), the combined standard error of the two means
+    (sqrt(se_a^2 + se_b^2); None where a row has one seed) and whether the
+    effect is real: an improvement or a loss beyond twice that error (never
+    without one)."""
     order = ("manydepth", "baseline", "mi", "final")
     effects = []
     for before, after in zip(order, order[1:], strict=False):
         gain = rows[before]["mean"]["abs_rel"] - rows[after]["mean"]["abs_rel"]
-        spread = sum(rows[k]["spread"]["abs_rel"] or 0.0 for k in (before, after))
+        errors = [rows[k]["standard_error"]["abs_rel"] for k in (before, after)]
+        combined = None if None in errors else math.hypot(*errors)
         effects.append(
             {
                 "from": before,
                 "to": after,
                 "improvement": gain,
-                "spread": spread,
-                "beyond_spread": bool(gain > spread),
+                "combined_standard_error": combined,
+                "real": combined is not None and abs(gain) > 2 * combined,
             }
         )
     return effects
