@@ -62,6 +62,11 @@ SLOW = (
     "test_motion_truth.py::test_instance_masks_and_objects_agree_with_the_motion_mask",
     "test_motion_truth.py::test_motion_statistics_are_written_and_add_up",
     "test_motion_truth.py::test_mask_oracle_benchmark_reports_the_ceiling_by_kind",
+    # The diagnosis scripts in subprocesses: 44 s.
+    "test_diagnosis.py::test_matching_ceiling_benchmark_reports_every_row",
+    "test_diagnosis.py::test_the_diagnosis_scripts_fail_in_one_line",
+    "test_diagnosis.py::test_pose_accuracy_benchmark_reports_medians_and_the_ate",
+    "test_diagnosis.py::test_matching_ceiling_with_a_truthful_pose_net",  # 7 s
 )
 
 
