@@ -96,6 +96,7 @@ TRAIN_LAYERS = {
     # what runs the networks: evaluation, stage 3, prediction, training
     "mfdgeo.train.evaluation": 2, "mfdgeo.train.inconsistency": 2,
     "mfdgeo.train.prediction": 2, "mfdgeo.train.hooks": 2, "mfdgeo.train.trainer": 2,
+    "mfdgeo.train.diagnosis": 2,
     # the four stages in order
     "mfdgeo.train.stages": 3,
 }  # fmt: skip
