@@ -10,10 +10,12 @@ import json
 from mfdgeo.train.checkpoint import load_networks
 
 
-def weights_parser(prog: str, description: str, weights_help: str) -> argparse.ArgumentParser:
+def weights_parser(
+    prog: str, description: str, weights_help: str, weights_required: bool = True
+) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.train.synthetic)")
-    p.add_argument("--load_weights_folder", required=True, help=weights_help)
+    p.add_argument("--load_weights_folder", required=weights_required, help=weights_help)
     p.add_argument(
         "--lines",
         choices=["train", "val", "test"],
@@ -25,13 +27,14 @@ def weights_parser(prog: str, description: str, weights_help: str) -> argparse.A
 
 
 def report_main(p: argparse.ArgumentParser, args, compute, table) -> dict:
-    """Loads ``args.load_weights_folder``, prints ``compute(nets, progress)``
-    (with the folder's name) as JSON or ``table`` and returns it."""
+    """Loads ``args.load_weights_folder`` (None where it is not given),
+    prints ``compute(nets, progress)`` (with the folder's name) as JSON or
+    ``table`` and returns it."""
     try:
-        nets = load_networks(args.load_weights_folder)
+        nets = args.load_weights_folder and load_networks(args.load_weights_folder)
         report = compute(nets, not args.json)
     except (FileNotFoundError, ValueError) as error:
         p.exit(2, f"{p.prog}: error: {error}\n")
-    report = {"weights": str(args.load_weights_folder), **report}
+    report = {"weights": args.load_weights_folder and str(args.load_weights_folder), **report}
     print(json.dumps(report, indent=1) if args.json else table(report))
     return report

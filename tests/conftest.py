@@ -67,6 +67,7 @@ SLOW = (
     "test_diagnosis.py::test_the_diagnosis_scripts_fail_in_one_line",
     "test_diagnosis.py::test_pose_accuracy_benchmark_reports_medians_and_the_ate",
     "test_diagnosis.py::test_matching_ceiling_with_a_truthful_pose_net",  # 7 s
+    "test_diagnosis.py::test_matching_ceiling_without_weights_sweeps_the_image_at_any_size",
 )
 
 

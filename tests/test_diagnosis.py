@@ -265,3 +265,40 @@ def test_matching_ceiling_with_a_truthful_pose_net(data):
     assert turned["features_pose_net"]["static_abs_rel"] != pytest.approx(
         truthful["features"]["static_abs_rel"], rel=1e-3
     )
+
+
+def test_matching_ceiling_without_weights_sweeps_the_image_at_any_size(data, tmp_path):
+    args = ("--data_path", str(data), "--height", "64", "--width", "96")
+    report = json.loads(
+        run_benchmark("matching_ceiling.py", *args, "--depth_range", "1,60", "--json")
+    )
+    assert report["weights"] is None and report["settings"]["max_depth_bin"] == 60.0
+    assert set(report["by_depth"]) == set(diagnosis.IMAGE_ROWS)
+    for parts in report["by_depth"].values():
+        assert [(r["from"], r["to"]) for r in parts] == list(
+            zip(diagnosis.DEPTH_EDGES, diagnosis.DEPTH_EDGES[1:], strict=False)
+        )
+        assert sum(r["share"] for r in parts) == pytest.approx(1.0)
+    # The sweep at full size with the true pose is near the truth where its bins reach.
+    assert report["image_full_resolution_static_abs_rel"] < report["image_static_abs_rel"]
+    import subprocess
+    import sys
+
+    from helpers import ROOT
+
+    script = [sys.executable, str(ROOT / "benchmarks" / "matching_ceiling.py")]
+    result = subprocess.run([*script, "--data_path", str(data)], capture_output=True, text=True)
+    assert result.returncode == 2 and "--height and --width" in result.stderr
+
+
+def test_by_true_depth_scores_each_range_by_hand():
+    from types import SimpleNamespace
+
+    gt = np.array([[4.0, 10.0, 20.0, 50.0]])
+    mask = np.array([[False, False, False, True]])  # the 50 m pixel moves: left out
+    test_set = SimpleNamespace(gt_depths=[gt], dynamic_masks=[mask])
+    depth = np.array([[2.0, 5.0, 12.0, 1.0]])  # x2 by the static medians (10 / 5)
+    parts = diagnosis.by_true_depth(test_set, depth[None])
+    assert [p["share"] for p in parts] == pytest.approx([1 / 3, 1 / 3, 1 / 3, 0.0])
+    assert [p["abs_rel"] for p in parts[:3]] == pytest.approx([0.0, 0.0, 0.2])
+    assert parts[3]["abs_rel"] is None

@@ -189,6 +189,60 @@ def lowest_cost_depth(target, source, K, T, bins, rules: str = "mfdgeo") -> torc
     return ops.postprocess_cost_volume(cost, count, bins, rules=rules)[2]
 
 
+# True-depth ranges (metres) of by_true_depth: near the camera, the bulk of
+# the road and walls, and beyond.
+DEPTH_EDGES = (0.0, 8.0, 16.0, 33.0, 80.0)
+
+
+def by_true_depth(test_set, depths: np.ndarray, edges=DEPTH_EDGES) -> list[dict]:
+    """The static-region AbsRel of ``depths`` [N, h, w] (each median-scaled
+    over the image's static pixels with ground truth) in each range of true
+    depth [edges[i], edges[i + 1]): [{"from", "to", "share" of those pixels,
+    "abs_rel" (pixel mean; None without pixels)}]."""
+    size = depths.shape[-2:]
+    errors = [[] for _ in edges[:-1]]
+    for i in range(len(depths)):
+        gt = torch.as_tensor(np.asarray(test_set.gt_depths[i], dtype=np.float32))
+        gt = F.interpolate(gt[None, None], size=size, mode="nearest")[0, 0].numpy()
+        static = (gt > 0) & (gt < edges[-1])
+        if test_set.dynamic_masks is not None:
+            m = torch.as_tensor(np.asarray(test_set.dynamic_masks[i])).float()
+            static &= F.interpolate(m[None, None], size=size, mode="nearest")[0, 0].numpy() <= 0.5
+        if not static.any():
+            continue
+        d = depths[i] * (np.median(gt[static]) / np.median(depths[i][static]))
+        error = np.abs(d - gt) / np.where(static, gt, 1.0)
+        for j in range(len(edges) - 1):
+            errors[j].append(error[static & (gt >= edges[j]) & (gt < edges[j + 1])])
+    counts = [sum(len(e) for e in part) for part in errors]
+    total = max(sum(counts), 1)
+    return [
+        {
+            "from": edges[j],
+            "to": edges[j + 1],
+            "share": counts[j] / total,
+            "abs_rel": float(np.concatenate(errors[j]).mean()) if counts[j] else None,
+        }
+        for j in range(len(edges) - 1)
+    ]
+
+
+def score_rows(test_set, depths: dict, size, result: dict) -> tuple[dict, dict]:
+    """Each row's depths ``depths`` {row: [[B, 1, h, w], ...]} upsampled
+    nearest to ``size``, scored by the evaluation's protocol (median-scaled
+    per image); ``<row>_abs_rel``, ``_static_abs_rel`` and
+    ``_dynamic_abs_rel`` go into ``result``. Returns ({row: the metrics},
+    {row: depths [N, H, W]})."""
+    rows, maps = {}, {}
+    for row, parts in depths.items():
+        depth = torch.cat([F.interpolate(d.float(), size=size, mode="nearest") for d in parts])
+        maps[row] = depth[:, 0].cpu().numpy()
+        rows[row] = score(test_set, maps[row], True, 1.0)
+        for name in ("abs_rel", "static_abs_rel", "dynamic_abs_rel"):
+            result[f"{row}_{name}"] = rows[row].get(name)
+    return rows, maps
+
+
 # The depths matching_ceiling scores, in the order of its table.
 CEILING_ROWS = {
     "teacher": "the single-frame teacher",
@@ -224,7 +278,7 @@ def matching_ceiling(
     with the true poses where it was trained with ``--matching_poses truth``,
     when its cost volume is zeroed: ~0 for a network that ignores it) and
     ``true_poses_change`` (the same between the pose net's and the true
-    poses)."""
+    poses), and ``by_depth`` {row: :func:`by_true_depth`}."""
     if nets.depth is None or nets.pose is None or nets.teacher is None:
         raise ValueError(
             "matching_ceiling: needs a multi-frame run's weights (encoder.pth, pose and teacher)"
@@ -278,14 +332,7 @@ def matching_ceiling(
         )
     size = (nets.height, nets.width)
     result = {"data_path": str(data_path), "lines": lines, "images": len(test_set.dataset)}
-    rows, maps = {}, {}
-    for row, parts in depths.items():
-        depth = torch.cat([F.interpolate(d.float(), size=size, mode="nearest") for d in parts])
-        maps[row] = depth[:, 0].cpu().numpy()
-        metrics = score(test_set, maps[row], True, 1.0)
-        rows[row] = metrics
-        for name in ("abs_rel", "static_abs_rel", "dynamic_abs_rel"):
-            result[f"{row}_{name}"] = metrics.get(name)
+    rows, maps = score_rows(test_set, depths, size, result)
     result["settings"] = {
         "height": nets.height,
         "width": nets.width,
@@ -302,4 +349,63 @@ def matching_ceiling(
         test_set, maps["network"], maps["network_true_poses"]
     )
     result["rows"] = rows
+    result["by_depth"] = {row: by_true_depth(test_set, maps[row]) for row in maps}
+    return result
+
+
+# The depths image_ceiling scores: the image's plane sweep at two sizes.
+IMAGE_ROWS = {
+    "image": "lowest cost, the image pooled to 1/4, true poses",
+    "image_full_resolution": "lowest cost, the full-resolution image, true poses",
+}
+
+
+@torch.no_grad()
+def image_ceiling(
+    data_path,
+    lines: str = "val",
+    *,
+    height: int,
+    width: int,
+    min_depth: float,
+    max_depth: float,
+    num_bins: int = 32,
+    binning: str = "linear",
+    batch_size: int = 4,
+    progress: bool = False,
+) -> dict:
+    """The matching ceiling without a network: the image's plane sweep with
+    the true poses (metres) over ``num_bins`` bins from ``min_depth`` to
+    ``max_depth`` metres, at ``height`` x ``width`` and pooled to 1/4 (the
+    cost volume's size), scored as :func:`matching_ceiling` scores its rows:
+    what matching can give at a size no run was trained at."""
+    _split_file(data_path, lines)
+    test_set = load_test_set(data_path, "synthetic", height, width, frames=(0, -1), lines=lines)
+    if not test_set.dataset.load_true_poses:
+        raise FileNotFoundError(f"--data_path: a drive of {lines}_files.txt has no poses.txt")
+    loader = torch.utils.data.DataLoader(test_set.dataset, batch_size=batch_size, shuffle=False)
+    depths = {row: [] for row in IMAGE_ROWS}
+    for batch in tqdm(loader, desc="matching", unit="batch", disable=not progress):
+        target, source = batch[("color", 0, 0)], batch[("color", -1, 0)]
+        K, T = batch[("K", 0)][:, :3, :3], batch[("true_pose", -1)][:, None]
+        bins = cost_volume_bins(min_depth, max_depth, num_bins, len(target), target, binning)
+        quarter = F.avg_pool2d(torch.cat([target, source]), 4).chunk(2)
+        depths["image"].append(
+            lowest_cost_depth(quarter[0], quarter[1][:, None], scale_intrinsics(K, 0.25), T, bins)
+        )
+        depths["image_full_resolution"].append(
+            lowest_cost_depth(target, source[:, None], K, T, bins)
+        )
+    result = {"data_path": str(data_path), "lines": lines, "images": len(test_set.dataset)}
+    _, maps = score_rows(test_set, depths, (height, width), result)
+    result["settings"] = {
+        "height": height,
+        "width": width,
+        "num_depth_bins": num_bins,
+        "binning": binning,
+        "min_depth_bin": min_depth,
+        "max_depth_bin": max_depth,
+        "matching": "mfdgeo",
+    }
+    result["by_depth"] = {row: by_true_depth(test_set, maps[row]) for row in maps}
     return result
