@@ -47,6 +47,7 @@ NETWORKS = {
     "final": "multi_frame",
     "final_teacher": "teacher",
     "baseline": "multi_frame",
+    "baseline_teacher": "teacher",
 }
 
 
@@ -119,13 +120,28 @@ def test_report_holds_every_stage_and_table(run):
     assert opt["inconsistency_masks"] is None and opt["mono_weights_folder"].endswith("weights_0")
     row = next(line for line in text.splitlines() if line.startswith("| final, stage 4"))
     assert row.split("|")[2].strip() == f"{saved['final']['abs_rel']:.3f}"
+    # Every multi-frame run beside the teacher trained with it, in the report's own numbers.
+    assert set(saved["against_teacher"]) == {"final", "baseline"}
+    for key, row in saved["against_teacher"].items():
+        mine, theirs = saved[key], saved[key + "_teacher"]
+        assert row["static_abs_rel"] == mine["static_abs_rel"]
+        assert row["teacher_static_abs_rel"] == theirs["static_abs_rel"]
+        assert row["teacher_abs_rel"] == theirs["abs_rel"] != mine["abs_rel"]
+        ratio = mine["static_abs_rel"] / theirs["static_abs_rel"]
+        assert row["static_ratio"] == pytest.approx(ratio)
+        assert row["cost_volume_static_median"] == saved["cost_volume_use"][key]["static_median"]
+    assert "against its own teacher" in text
+    table = text.split("against its own teacher")[1].splitlines()
+    line = next(t for t in table if t.startswith("| baseline (no M_i, no M_r) |"))
+    ratio = saved["against_teacher"]["baseline"]["static_ratio"]
+    assert line.split("|")[6].strip() == f"{ratio:.3f}"
 
 
 def test_report_numbers_are_those_of_evaluate(run):
     data, log_dir, report = run
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
     for key, mode in NETWORKS.items():
-        stage = "final" if key == "final_teacher" else key
+        stage = key.removesuffix("_teacher")
         nets = load_networks(pipeline_stages.weights_folder(log_dir / stage))
         expected = evaluate(nets, test_set, mode=mode)
         for name in METRIC_NAMES:
@@ -323,7 +339,7 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
     metrics = {
         p + n: 0.1 * i for i, n in enumerate(METRIC_NAMES) for p in ("", "static_", "dynamic_")
     }
-    metrics.update(images=4, static_images=4, dynamic_images=3)
+    metrics.update(images=4, static_images=4, dynamic_images=3, static_abs_rel=0.2)
     stages = [
         "teacher",
         "inconsistent",
@@ -394,7 +410,22 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
     report["baseline"]["dynamic_abs_rel"] = 0.5
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
     pipeline_stages.add_ablation(report)
+    # Each multi-frame run beside its own teacher (the same seed's), with its cost volume's use.
+    report["baseline_seed1"]["static_abs_rel"] = 0.12
+    report["baseline_teacher_seed1"]["static_abs_rel"] = 0.15
+    use = {"static_median": 0.02, "static_mean": 0.03, "dynamic_median": 0.04, "dynamic_mean": 0.05}
+    report["cost_volume_use"] = {"baseline_seed1": use}
+    report["against_teacher"] = pipeline_stages.against_teacher(report)
+    assert set(report["against_teacher"]) == set(stages[3:])
+    row = report["against_teacher"]["baseline_seed1"]
+    assert row["static_ratio"] == pytest.approx(0.8) and row["cost_volume_static_median"] == 0.02
+    assert report["against_teacher"]["baseline"]["static_ratio"] == pytest.approx(1.0)
+    assert report["against_teacher"]["mi"]["cost_volume_static_median"] is None
     text = pipeline_stages.report_markdown(report)
+    assert (
+        "| baseline (no M_i, no M_r), seed 1 | 0.000 | 0.000 | 0.120 | 0.150 | 0.800 | 2.0 % |"
+        in text.split("against its own teacher")[1]
+    )
     table = text.split("## Table 4 analogue")[1].split("##")[0].splitlines()
     table = table[: next(i for i, line in enumerate(table) if line.startswith("| step |"))]
     rows = [line.split("|")[1:-1] for line in table if line.startswith("| ")]

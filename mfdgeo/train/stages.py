@@ -114,9 +114,14 @@ EVALUATED = {
     "final": ("final", "multi_frame"),
     "final_teacher": ("final", "teacher"),
     "baseline": ("baseline", "multi_frame"),
+    "baseline_teacher": ("baseline", "teacher"),
     "mi": ("mi", "multi_frame"),
+    "mi_teacher": ("mi", "teacher"),
     "manydepth": ("manydepth", "multi_frame"),
+    "manydepth_teacher": ("manydepth", "teacher"),
 }
+# A multi-frame row's own teacher: the single-frame network trained beside it.
+TEACHER_SUFFIX = "_teacher"
 LABELS = {
     "constant_depth": "constant depth (median-scaled)",
     "teacher": "teacher, stage 1 (single frame)",
@@ -124,8 +129,11 @@ LABELS = {
     "final": "final, stage 4 (M_i + M_r)",
     "final_teacher": "final's teacher, stage 4 (single frame)",
     "baseline": "baseline (no M_i, no M_r)",
+    "baseline_teacher": "baseline's teacher (single frame)",
     "mi": "baseline + M_i",
+    "mi_teacher": "baseline + M_i's teacher (single frame)",
     "manydepth": "ManyDepth's recipe",
+    "manydepth_teacher": "ManyDepth's recipe's teacher (single frame)",
 }
 INITIALISATION = (
     "Every Table-4 row (final, baseline, mi and ManyDepth's recipe) starts from the stage-1 "
@@ -803,6 +811,7 @@ def report_markdown(report: dict) -> str:
             ]
             lines.append(f"| {stage} | " + " | ".join(_percent(v) for v in cells) + " |")
         lines.append("")
+    lines += against_teacher_lines(report)
     if report.get("ablation"):
         rows = []
         for key, row in report["ablation"].items():
@@ -851,6 +860,35 @@ def report_markdown(report: dict) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def against_teacher_lines(report: dict) -> list[str]:
+    """Markdown of :func:`against_teacher`: does each multi-frame run beat
+    the single-frame teacher it trained beside, and does it use its cost
+    volume?"""
+    rows = report.get("against_teacher") or {}
+    if not rows:
+        return []
+    lines = [
+        "## Each multi-frame network against its own teacher (test split)",
+        "",
+        "AbsRel of the multi-frame network and of the single-frame teacher trained beside it; "
+        "static ratio: the multi-frame network's static AbsRel over its teacher's (below 1: "
+        "the frames help); cost volume: its static depth's median change when the cost "
+        "volume is zeroed.",
+        "",
+        "| run | full | teacher, full | static | teacher, static | static ratio | cost volume |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key, r in rows.items():
+        cells = [r[k] for k in ("abs_rel", "teacher_abs_rel", "static_abs_rel")]
+        cells += [r["teacher_static_abs_rel"], r["static_ratio"]]
+        lines.append(
+            f"| {network_label(key)} | "
+            + " | ".join(f"{v:.3f}" for v in cells)
+            + f" | {_percent(r['cost_volume_static_median'])} |"
+        )
+    return [*lines, ""]
 
 
 FIGURE_CAPTIONS = {
@@ -1036,6 +1074,30 @@ def ablation_effects(rows: dict) -> list[dict]:
     return effects
 
 
+def against_teacher(report: dict) -> dict:
+    """Each Table-4 run's multi-frame network beside its own teacher on the
+    test split: {run: {abs_rel, teacher_abs_rel, static_abs_rel,
+    teacher_static_abs_rel, static_ratio (multi-frame / teacher; the
+    multi-frame method earns its frames below 1), cost_volume_static_median}}."""
+    rows = {}
+    for key in report:
+        base, suffix, seed = key.partition(SEED_SUFFIX)
+        teacher = base + TEACHER_SUFFIX + suffix + seed
+        if base not in TABLE4_STAGES or teacher not in report:
+            continue
+        mine, theirs = report[key], report[teacher]
+        use = (report.get("cost_volume_use") or {}).get(key, {})
+        rows[key] = {
+            "abs_rel": mine["abs_rel"],
+            "teacher_abs_rel": theirs["abs_rel"],
+            "static_abs_rel": mine["static_abs_rel"],
+            "teacher_static_abs_rel": theirs["static_abs_rel"],
+            "static_ratio": mine["static_abs_rel"] / theirs["static_abs_rel"],
+            "cost_volume_static_median": use.get("static_median"),
+        }
+    return rows
+
+
 def _stage_metrics(log_dir, markers: dict, key: str):
     """(training stage, the lines of its metrics.jsonl that hold ``key``) for
     each training stage of ``markers`` that has a log."""
@@ -1191,6 +1253,7 @@ def write_report(log_dir, data_path, preset: dict, markers: dict, data: dict, de
     report["initialisation"] = INITIALISATION
     report["weights"] = {s: m["output"] for s, m in markers.items()}
     report["data"] = data
+    report["against_teacher"] = against_teacher(report)
     add_ablation(report)
     report["learning_curves"] = learning_curves(log_dir, markers)
     report["training_curves"] = training_curves(log_dir, markers)
