@@ -57,8 +57,8 @@ test-fast: $(BUILD_STAMP)
 demo: $(BUILD_STAMP)
 	$(PY) -m mfdgeo.train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
 
-# The same with longer schedules and the ablation (Table 4), two seeds of
-# every row (measured without ManyDepth's second seed: 1 h 37 min; about 2 h with it).
+# The same with longer schedules and the ablation (Table 4), three seeds of
+# every row (measured: 1 h 24 min on 2 cores, docs/results.md).
 reproduce: $(BUILD_STAMP)
 	$(PY) -m mfdgeo.train.pipeline --preset full --data_path data/full --log_dir runs/full
 

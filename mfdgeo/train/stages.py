@@ -194,12 +194,10 @@ DEMO_NOTE = (
 # sold under the same name took 1.5x its step times, which twice these
 # steps pushed to 16 min 25 s; halved, they should take about 9 minutes
 # there (estimated from its step times, not measured).
-# full, measured once with two seeds and ManyDepth's row at 600 steps from
-# scratch (same machine, the test suite sharing it for 50 min): 1 h 36 min
-# 43 s without ManyDepth's second seed (data 61 s, teacher 520 s, inconsistent
-# 324 s, masks 64 s, stage-4 runs 366-700 s, manydepth 1295 s, report 79 s).
-# Three seeds of four rows at 200 steps each: 12 runs of about 450 s, about
-# 1 h 50 min in all (estimated from those stage times, not yet run).
+# full, three seeds of four rows at 200 steps each, measured once with 2
+# threads on an idle AMD EPYC with 2 cores (AVX-512, avx512_bf16): 1 h 23 min
+# 33 s (data 32 s, teacher 470 s, inconsistent 238 s, masks 58 s, the twelve
+# stage-4 runs 288-397 s each with their evaluation, report 186 s).
 #
 # Stage 2's bins reach 4x the frozen teacher's largest depth (linear, Eq. 6's
 # spacing), so that the cost volume can say "much farther" for a car keeping
