@@ -10,9 +10,13 @@ it in place. Every tensor file is read with ``weights_only=True``.
 from __future__ import annotations
 
 import errno
+import fcntl
+import hashlib
 import os
 import re
 import shutil
+import socket
+import time
 from pathlib import Path
 
 import torch
@@ -64,12 +68,16 @@ class _Recorder:
         return getattr(self.handle, name)
 
 
-def write_atomic(path, write, previous=None, size_hint: int | None = None) -> None:
+def write_atomic(
+    path, write, previous=None, size_hint: int | None = None, before_rename=None
+) -> None:
     """Calls ``write(handle)`` on a binary temporary file beside ``path``,
     flushes and fsyncs it, then renames it to ``path``; the temporary file is
     removed if ``write`` fails. ``previous``: the file ``path`` becomes once
-    the new one is complete (so a failed write keeps both). A full disk
-    raises :class:`NoSpaceError` naming ``path`` and ``size_hint`` bytes."""
+    the new one is complete (so a failed write keeps both). ``before_rename``:
+    called with the complete temporary file's path before any rename (to
+    record its checksum). A full disk raises :class:`NoSpaceError` naming
+    ``path`` and ``size_hint`` bytes."""
     path = Path(path)
     tmp = temporary_path(path)
     handle = None
@@ -79,6 +87,8 @@ def write_atomic(path, write, previous=None, size_hint: int | None = None) -> No
             write(handle)
             raw.flush()
             os.fsync(raw.fileno())
+        if before_rename is not None:
+            before_rename(tmp)
         if previous is not None and path.exists():
             os.replace(path, previous)
         os.replace(tmp, path)
@@ -107,11 +117,67 @@ def tensor_bytes(obj) -> int:
     return 0
 
 
-def save_atomic(obj, path, previous=None) -> None:
+def save_atomic(obj, path, previous=None, before_rename=None) -> None:
     """``torch.save(obj)`` to ``path``, atomically (:func:`write_atomic`)."""
     write_atomic(
-        path, lambda handle: torch.save(obj, handle), previous, size_hint=tensor_bytes(obj)
+        path,
+        lambda handle: torch.save(obj, handle),
+        previous,
+        size_hint=tensor_bytes(obj),
+        before_rename=before_rename,
     )
+
+
+def file_sha256(path) -> str:
+    """The SHA-256 of a file's bytes, in hex (read in 1 MiB blocks)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+# A weights folder's checksums, in ``sha256sum`` format (``sha256sum -c
+# checksums.sha256`` checks them in the folder).
+CHECKSUMS = "checksums.sha256"
+
+
+def write_checksums(folder) -> None:
+    """Writes ``folder/checksums.sha256`` for its tensor files (``*.pth``;
+    not ``opt.json``, which people edit and whose damage does not parse)."""
+    folder = Path(folder)
+    lines = [
+        f"{file_sha256(path)}  {path.name}\n"
+        for path in sorted(folder.glob("*.pth"))
+        if path.is_file() and not TEMPORARY.match(path.name)
+    ]
+    write_text_atomic(folder / CHECKSUMS, "".join(lines))
+
+
+def verify_checksums(folder, names=None) -> bool:
+    """Checks the files of ``folder`` (those in ``names``, or all) against its
+    ``checksums.sha256``: ValueError naming the first damaged or missing
+    file. False when the folder has no checksums (written before them, or by
+    ManyDepth), True when every file checked matches."""
+    folder = Path(folder)
+    listing = folder / CHECKSUMS
+    if not listing.is_file():
+        return False
+    for number, line in enumerate(listing.read_text().splitlines(), 1):
+        expected, _, name = line.partition("  ")
+        if not name or len(expected) != 64:
+            raise ValueError(f"{listing}: line {number} is not '<sha256>  <file>': {line!r}")
+        if names is not None and name not in names:
+            continue
+        path = folder / name
+        if not path.is_file():
+            raise ValueError(f"{listing} lists {name}, which is missing from {folder}")
+        if file_sha256(path) != expected:
+            raise ValueError(
+                f"{path} does not match its checksum in {listing}: the file is damaged "
+                "(copy the weights folder again, or retrain the stage that wrote it)"
+            )
+    return True
 
 
 def write_text_atomic(path, text: str) -> None:
@@ -172,3 +238,48 @@ def load_tensors(path, what: str, remedy: str) -> object:
         else:
             problem = "it is truncated or not a torch file"
         raise ValueError(f"cannot read {path}: {problem}; it should be {what}: {remedy}") from error
+
+
+class FolderInUseError(RuntimeError):
+    """Another process holds the folder's lock (:class:`FolderLock`)."""
+
+
+class FolderLock:
+    """An exclusive lock on a folder, for as long as this process holds it
+    (``with FolderLock(folder): ...``): ``flock`` on ``folder/.lock``, which
+    records the holder's pid, host and start. The kernel drops the lock of a
+    process that dies however it dies, so a dead process's lock file is
+    simply taken over. A second holder gets FolderInUseError naming the
+    first."""
+
+    NAME = ".lock"
+
+    def __init__(self, folder, what: str = "folder"):
+        self.folder, self.what, self.fd = Path(folder), what, None
+
+    def __enter__(self) -> FolderLock:
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.folder / self.NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 512).decode(errors="replace").strip() or "another process"
+            os.close(fd)
+            raise FolderInUseError(
+                f"{self.folder}: the {self.what} is in use by {holder}; wait for it to end "
+                "(or stop it), or choose another folder"
+            ) from None
+        os.ftruncate(fd, 0)
+        started = time.strftime("%Y-%m-%d %H:%M:%S")
+        os.write(fd, f"process {os.getpid()} on {socket.gethostname()} since {started}\n".encode())
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.fd is not None:
+            # Emptied, not removed: removing it would let a third process lock a
+            # new file while a second still waits on the old one's inode.
+            os.ftruncate(self.fd, 0)
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+            os.close(self.fd)
+            self.fd = None

@@ -568,3 +568,32 @@ def test_a_disparity_file_that_does_not_fit_is_one_line_exit_2(data, tmp_path, c
     assert code == 2 and "--post_process needs a network" in err
     code, err = fails(capsys, *args)
     assert code == 2 and "give --load_weights_folder DIR (or --ext_disp_to_eval FILE)" in err
+
+
+def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(data, tmp_path, capsys):
+    nets = random_networks(3)
+    name, tensor = next(iter(nets.depth.decoder.state_dict().items()))
+    with torch.no_grad():
+        tensor.view(-1)[0] = float("nan")  # a state dict's tensors are the parameters
+    folder = tmp_path / "diverged"
+    save_weights(folder, nets, network_options())  # checksums of the NaN weights: they match
+    args = ("--load_weights_folder", str(folder), "--data_path", str(data))
+    code, err = fails(capsys, *args, "--eval_split", "synthetic")
+    assert code == 1  # as any weights file evaluation cannot use (the broken one above)
+    assert f"{folder / 'depth.pth'}: tensor {name} holds 1 non-finite value" in err
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_a_weights_file_with_flipped_bits_is_refused_by_its_checksum(data, fused, tmp_path, capsys):
+    folder = shutil.copytree(fused[1], tmp_path / "weights")
+    path = folder / "encoder.pth"
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 0x10  # inside a tensor's bytes: torch.load would not notice
+    path.write_bytes(bytes(raw))
+    torch.load(path, weights_only=True)  # it still loads
+    code, err = fails(
+        capsys, "--load_weights_folder", str(folder), "--data_path", str(data),
+        "--eval_split", "synthetic",
+    )  # fmt: skip
+    assert code == 1
+    assert f"{path} does not match its checksum in {folder / 'checksums.sha256'}" in err

@@ -59,7 +59,6 @@ def test_defaults_are_manydepths(data):
         "pytorch_random_seed": None,
         "log_frequency": 250,
         "save_frequency": 1,
-        "models_to_load": ["encoder", "depth", "pose_encoder", "pose"],
         "min_depth": 0.1,
         "max_depth": 100.0,
         "scales": [0, 1, 2, 3],
@@ -112,7 +111,31 @@ def test_split_files_come_from_the_data_before_the_repository(data):
         (["--frame_ids", "-1", "1"], "--frame_ids must include 0"),
         (["--scales", "1", "2"], "--scales must include 0"),
         (["--recipe", "manydepth", "--num_matching_frames", "0"], "needs at least one frame"),
-        (["--max_depth_bin_scale", "0.5"], "--max_depth_bin_scale must be >= 1, got 0.5"),
+        (
+            ["--max_depth_bin_scale", "0.5"],
+            "_scale must be >= 1 and finite, got 0.5",
+        ),
+        (
+            ["--max_depth_bin_scale", "inf"],
+            "_scale must be >= 1 and finite, got inf",
+        ),
+        (["--max_depth", "inf"], "--max_depth must be positive and finite, got inf"),
+        (["--min_depth", "nan"], "--min_depth must be positive and finite, got nan"),
+        (["--min_depth", "0"], "--min_depth must be positive and finite, got 0.0"),
+        (
+            ["--frame_ids", "0"],
+            "--frame_ids 0: --recipe teacher's photometric loss needs",
+        ),
+        (["--recipe", "manydepth", "--frame_ids", "0"], "--recipe manydepth's photometric loss"),
+        (["--resume", "--overwrite"], "--resume continues the run folder's run, --overwrite"),
+        (
+            ["--height", "16000", "--width", "16000"],
+            "--height 16000 --width 16000: the first layer's activations alone need about 197 GB",
+        ),
+        (
+            ["--recipe", "manydepth", "--num_depth_bins", "2000000"],
+            "--num_depth_bins 2000000: the cost volume alone needs about 737 GB",
+        ),
         (["--num_val_images", "-1"], "--num_val_images must be >= 0"),
         (["--sync_bn", "--device", "cpu"], "--sync_bn needs --device cuda"),
         (["--recipe", "inconsistent"], "--mono_weights_folder is required"),
@@ -426,3 +449,24 @@ def test_matching_poses_truth_needs_synthetic_data(capsys, data):
     assert parse(data, "--dataset", "synthetic", "--matching_poses", "truth").matching_poses == (
         "truth"
     )
+
+
+def test_every_float_option_has_bounds_in_the_one_table():
+    floats = {action.dest for action in options.build_parser()._actions if action.type is float}
+    assert floats == set(options.FLOAT_BOUNDS)
+
+
+def test_the_memory_check_refuses_only_what_cannot_fit(data):
+    opt = parse(data, "--recipe", "manydepth")  # B 12, 96 bins at 640 x 192
+    # The cost volume: 12 x 96 x 48 x 160 x 4 bytes = 35.4 MB; activations 94.4 MB.
+    assert options.memory_problems(opt, available=95_000_000) == []
+    assert options.memory_problems(opt, available=90_000_000)[0].startswith(
+        "--height 192 --width 640: the first layer's activations alone need about 0.1 GB"
+    )
+    only_volume = options.memory_problems(
+        parse(data, "--recipe", "manydepth", "--batch_size", "1"), available=2_000_000
+    )
+    assert [line.split(":")[0] for line in only_volume] == [
+        "--height 192 --width 640",
+        "--num_depth_bins 96",
+    ]

@@ -599,3 +599,34 @@ def test_device_is_cuda_when_available(cuda, folders, loaded, motorcycle, monkey
     devices.clear()
     run(motorcycle["target"], folders["project"], tmp_path, "mono", None, None, "--device", "cpu")
     assert devices == ["cpu"]
+
+
+def test_non_finite_weights_are_refused_naming_the_file_and_the_tensor(
+    folders, motorcycle, tmp_path, capsys
+):
+    nets = load_networks(folders["project"])
+    name = "decoder.pose2.bias"
+    with torch.no_grad():
+        nets.pose.state_dict()[name][2] = float("inf")
+    folder = tmp_path / "diverged"
+    save_weights(folder, nets, OPTIONS)
+    with pytest.raises(SystemExit) as stop:
+        run(motorcycle["target"], folder, tmp_path / "out", "mono")
+    assert stop.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{folder / 'pose.pth'}: tensor pose2.bias holds 1 non-finite value" in err
+    assert not list(tmp_path.rglob("*.npy"))  # nothing written
+
+
+def test_a_16_bit_png_is_read_at_its_depth_not_clipped_to_white(loaded, tmp_path):
+    rng = np.random.default_rng(0)
+    grey = rng.integers(0, 256, (64, 96)).astype(np.uint16)
+    Image.fromarray(grey.astype(np.uint8)).convert("RGB").save(tmp_path / "eight.png")
+    Image.fromarray(grey * 257).save(tmp_path / "sixteen.png")  # 0..65535, the same image
+    with Image.open(tmp_path / "sixteen.png") as picture:
+        assert picture.mode.startswith("I")  # PIL opens it as 16-bit
+    sixteen = prediction.image_tensor(tmp_path / "sixteen.png")
+    eight = prediction.image_tensor(tmp_path / "eight.png")
+    assert torch.equal(sixteen, eight)
+    # convert("RGB") would clip every value above 255 of 65535: nearly all white.
+    assert float((sixteen == 1.0).float().mean()) < 0.01

@@ -237,23 +237,27 @@ def test_a_broken_model_is_never_checkpointed_and_the_last_good_one_stays(tmp_pa
 def test_skip_undoes_a_non_finite_update_and_counts_it(tmp_path, data, monkeypatch):
     config = parse_config(args(data, tmp_path, "skip", "--non_finite", "skip", "--max_steps", "2"))
     trainer = Trainer(config)
-    step = trainer.optimizer_step
+    step, compute = trainer.optimizer_step, trainer.compute_loss
     before = {}
 
-    def corrupting_step(out, teacher_trains):
-        if trainer.step == 1:  # the second update (the counter moves after it)
+    def recording_loss(batch):
+        if trainer.step == 1:  # the second step, before its forward pass (BatchNorm statistics)
             before.update({k: v.clone() for k, v in trainer.nets.pose.state_dict().items()})
+        return compute(batch)
+
+    def corrupting_step(out, teacher_trains):
         step(out, teacher_trains)
-        if trainer.step == 1:
+        if trainer.step == 1:  # the second update (the counter moves after it)
             with torch.no_grad():
                 next(trainer.nets.pose.parameters()).view(-1)[0] = float("inf")
 
+    monkeypatch.setattr(trainer, "compute_loss", recording_loss)
     monkeypatch.setattr(trainer, "optimizer_step", corrupting_step)
     last = trainer.train()
     assert trainer.skipped_steps == 1 and last["skipped_steps"] == 1
     assert trainer.first_non_finite() is None
     after = trainer.nets.pose.state_dict()
-    assert all(torch.equal(after[k], v) for k, v in before.items())  # the update undone
+    assert all(torch.equal(after[k], v) for k, v in before.items())  # the whole step undone
     lines = read_metrics(tmp_path / "skip" / "metrics.jsonl")
     assert [line.get("skipped_steps") for line in lines if "loss" in line] == [0, 1]
     assert checkpoint.load_resume(tmp_path / "skip")["skipped_steps"] == 1

@@ -9,7 +9,12 @@ A run folder ``log_dir/model_name/`` holds::
     models/weights_{epoch}/      encoder.pth depth.pth pose_encoder.pth pose.pth
                                  mono_encoder.pth mono_depth.pth opt.json
                                  (adam.pth with --save_optimizer)
+                                 checksums.sha256 (``sha256sum -c`` format)
     resume.pt, resume.prev.pt    everything needed to continue exactly
+    resume.sha256                the SHA-256s of the resume files written last
+
+``torch.load`` does not verify its archives' checksums, so a file with
+flipped bits can load: every file is checked against its SHA-256 first.
 """
 
 from __future__ import annotations
@@ -26,10 +31,13 @@ import torch
 
 from mfdgeo.io import (
     NoSpaceError,
+    file_sha256,
     load_tensors,
     save_atomic,
     temporary_path,
     tensor_bytes,
+    verify_checksums,
+    write_checksums,
     write_text_atomic,
 )
 from mfdgeo.models import load_manydepth, save_manydepth
@@ -45,6 +53,11 @@ FILES = {
 }
 METADATA = ("height", "width", "min_depth_bin", "max_depth_bin")
 RESUME, PREVIOUS_RESUME = "resume.pt", "resume.prev.pt"
+# The digests of the last resume files written (three: a run killed between
+# recording a new file's digest and renaming it still finds both of its files).
+RESUME_CHECKSUMS, KEPT_CHECKSUMS = "resume.sha256", 3
+# What a resume file holds (Trainer.resume_state); one without them is not one.
+RESUME_KEYS = ("models", "optimizer", "scheduler", "epoch", "step", "batch_in_epoch", "rng")
 # A run's weights folders under models/: weights_{epoch} (ManyDepth's), and
 # weights_step_{step} every --checkpoint_steps.
 EPOCH_PREFIX, STEP_PREFIX = "weights_", "weights_step_"
@@ -171,6 +184,26 @@ def _write_weights(folder: Path, nets: Networks, options: dict, optimizer) -> No
         save_atomic(optimizer.state_dict(), folder / "adam.pth")
     record = {**options, "format": "manydepth" if is_manydepth_network(arch) else "mfdgeo", **meta}
     write_text_atomic(folder / "opt.json", json.dumps(record, indent=2, default=str))
+    write_checksums(folder)
+
+
+def require_finite_weights(nets: Networks, folder: Path) -> None:
+    """ValueError naming the file and the tensor of the first NaN or inf in
+    the networks loaded from ``folder``: a damaged or diverged model gives no
+    metrics and no depth maps rather than NaN ones."""
+    for name, net in nets.modules().items():
+        for key, tensor in net.state_dict().items():
+            if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+                body, decoder = FILES[name]
+                in_decoder = key.startswith("decoder.")
+                file = decoder if in_decoder else body
+                inner = key[len("decoder.") :] if in_decoder else key
+                bad = int((~torch.isfinite(tensor)).sum())
+                raise ValueError(
+                    f"{folder / (file + '.pth')}: tensor {inner} holds {bad} non-finite "
+                    f"value{'s' if bad > 1 else ''} (NaN or inf) of {tensor.numel()}; these "
+                    "weights cannot give depth (use an earlier weights folder)"
+                )
 
 
 def _load_pair(net: torch.nn.Module, folder: Path, files: tuple[str, str]) -> dict:
@@ -197,6 +230,13 @@ def load_networks(folder, device="cpu") -> Networks:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"no weights folder {folder}")
+    verify_checksums(folder)
+    nets = _load_folder(folder)
+    require_finite_weights(nets, folder)
+    return nets.eval().to(device)
+
+
+def _load_folder(folder: Path) -> Networks:
     options = {}
     if (folder / "opt.json").is_file():
         try:
@@ -219,7 +259,7 @@ def load_networks(folder, device="cpu") -> Networks:
         else:
             nets.min_depth_bin = float(options.get("min_depth_bin", nets.min_depth_bin))
             nets.max_depth_bin = float(options.get("max_depth_bin", nets.max_depth_bin))
-        return nets.eval().to(device)
+        return nets
     try:
         loaded = load_manydepth(folder, compat=options.get("matching", "manydepth") == "manydepth")
     except (ValueError, FileNotFoundError) as error:
@@ -236,27 +276,65 @@ def load_networks(folder, device="cpu") -> Networks:
         max_depth=options.get("max_depth", 100.0),
         options=options,
     )
-    return nets.eval().to(device)
+    return nets
+
+
+def _resume_digests(run_dir: Path) -> list[str] | None:
+    path = run_dir / RESUME_CHECKSUMS
+    if not path.is_file():
+        return None  # a run from before the checksums
+    return path.read_text().split()
 
 
 def save_resume(run_dir, state: dict) -> None:
     """Writes the resume file; the one before becomes ``resume.prev.pt``, the
-    fallback when the newest cannot be read."""
+    fallback when the newest cannot be read. The new file's SHA-256 is
+    recorded in ``resume.sha256`` before it takes the name."""
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    kept = _resume_digests(run_dir)
+    if kept is None:  # resumed from a run of before the checksums: its file loaded, so keep it
+        kept = [file_sha256(run_dir / RESUME)] if (run_dir / RESUME).is_file() else []
+
+    def record(complete: Path) -> None:
+        digests = [*kept, file_sha256(complete)][-KEPT_CHECKSUMS:]
+        write_text_atomic(run_dir / RESUME_CHECKSUMS, "\n".join(digests) + "\n")
+
     # The new file is complete before the old one moves: a failed write
     # leaves resume.pt and resume.prev.pt as they were.
-    save_atomic(state, run_dir / RESUME, previous=run_dir / PREVIOUS_RESUME)
+    save_atomic(state, run_dir / RESUME, previous=run_dir / PREVIOUS_RESUME, before_rename=record)
+
+
+def read_resume(path) -> dict:
+    """One resume file, checked: its SHA-256 against ``resume.sha256`` (when
+    the run recorded one) and the state it must hold. ValueError naming the
+    file and what is wrong; FileNotFoundError when absent."""
+    path = Path(path)
+    digests = _resume_digests(path.parent) if path.is_file() else None
+    if digests is not None and file_sha256(path) not in digests:
+        raise ValueError(
+            f"{path} does not match the checksums in {path.parent / RESUME_CHECKSUMS}: the file "
+            "is damaged"
+        )
+    state = read_state(path)
+    missing = [key for key in RESUME_KEYS if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise ValueError(
+            f"{path} is a torch file but not a resume file of mfdgeo.train.train: it lacks "
+            f"{', '.join(missing)}"
+        )
+    return state
 
 
 def load_resume(run_dir) -> dict:
     """The newest readable resume file of ``run_dir``; a damaged one is
-    named in a warning and the previous one is used."""
+    named in a warning and the previous one is used. The state's
+    ``"loaded_from"`` is the file's name."""
     run_dir = Path(run_dir)
     problems = []
     for name in (RESUME, PREVIOUS_RESUME):
         try:
-            return read_state(run_dir / name)
+            return {**read_resume(run_dir / name), "loaded_from": name}
         except FileNotFoundError as error:
             problems.append(str(error))
         except ValueError as error:
@@ -265,6 +343,18 @@ def load_resume(run_dir) -> dict:
     raise FileNotFoundError(
         f"--resume: no readable resume file in {run_dir}: " + "; ".join(problems)
     )
+
+
+def set_aside_damaged(run_dir) -> Path | None:
+    """Renames a damaged ``resume.pt`` to ``resume.pt.damaged`` once the
+    previous file has been loaded in its place, so that the next save does not
+    push the good previous file out for it; returns the new name."""
+    run_dir = Path(run_dir)
+    if not (run_dir / RESUME).is_file():
+        return None
+    target = run_dir / (RESUME + ".damaged")
+    os.replace(run_dir / RESUME, target)
+    return target
 
 
 # --- the random state of a run ------------------------------------------------

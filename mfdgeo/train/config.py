@@ -81,7 +81,7 @@ class TrainConfig:
     pytorch_random_seed: int | None
     # Initial weights.
     load_weights_folder: str | None
-    models_to_load: tuple[str, ...]
+    models_to_load: tuple[str, ...] | None  # None: all the folder holds that the recipe trains
     mono_weights_folder: str | None
     # Checkpoints, validation and logs.
     log_dir: str
@@ -94,6 +94,7 @@ class TrainConfig:
     num_val_images: int
     val_steps: int | None
     resume: bool
+    overwrite: bool
     # System and speed.
     num_workers: int
     device: str
@@ -191,7 +192,7 @@ class TrainConfig:
 # through --device.) Paths compare resolved.
 RESUMABLE = frozenset(
     {
-        "resume", "log_dir", "model_name", "num_epochs", "max_steps", "learning_rate",
+        "resume", "overwrite", "log_dir", "model_name", "num_epochs", "max_steps", "learning_rate",
         "scheduler_step_size", "log_frequency", "save_frequency", "checkpoint_steps",
         "keep_step_checkpoints", "save_optimizer", "num_val_images", "val_steps",
         "num_workers", "threads", "precision", "channels_last", "non_finite",

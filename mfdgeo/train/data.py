@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
+from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
 from .datasets.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
@@ -190,6 +190,37 @@ def check_dataset_images(dataset, lines=None, progress: bool = False) -> tuple[i
                 check_velodyne_size(path, size)
             present.add(path)
     return missing, first
+
+
+def check_image_sizes(dataset) -> str | None:
+    """Before training: each drive's first target image against its
+    calibration's image size (KITTIRawDataset.check_image_size): ValueError
+    for another aspect; a note (one for all drives) when images are another
+    size of the same aspect, whose normalised intrinsics are scaled to them."""
+    resized, seen = [], set()
+    if not isinstance(dataset, KITTIRawDataset) or dataset.intrinsics != "calibration":
+        return None
+    for folder, frame, side in dataset.entries:
+        drive = folder.split("/")[0]
+        if (folder, side) in seen:
+            continue
+        seen.add((folder, side))
+        path = dataset.image_path(folder, frame, side)
+        try:
+            with Image.open(path) as image:
+                width, height = image.size
+        except (OSError, UnidentifiedImageError) as error:
+            raise ValueError(f"cannot read image {path}: {error}") from error
+        if not dataset.check_image_size(folder, side, (height, width), path):
+            H, W = dataset._calibration_size[(drive, side)]
+            resized.append(f"{path} is {width} x {height}, calibrated {W} x {H}")
+    if not resized:
+        return None
+    return (
+        f"{len(resized)} of {len(seen)} sequences' images are another size than their "
+        f"calibration's frame, of the same aspect (the first: {resized[0]}): the normalised "
+        "intrinsics are scaled to the images"
+    )
 
 
 def kitti_file(data_path, kind: str, entry) -> str:

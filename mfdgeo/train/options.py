@@ -32,6 +32,15 @@ MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_dept
 
 MANYDEPTH_FREEZE_EPOCH = 15
 SPLIT_FILES = ("train_files.txt", "val_files.txt")
+# Every float option's bounds, (lower bound, whether the bound itself is
+# allowed); each must also be finite. (--min_depth < --max_depth besides.)
+FLOAT_BOUNDS = {
+    "min_depth": (0.0, False),
+    "max_depth": (0.0, False),
+    "max_depth_bin_scale": (1.0, True),
+    "disparity_smoothness": (0.0, True),
+    "learning_rate": (0.0, False),
+}
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -286,9 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
     add(
         "--models_to_load",
         nargs="+",
-        default=["encoder", "depth", "pose_encoder", "pose"],
+        default=None,
         choices=MODELS,
-        help="the networks read from --load_weights_folder",
+        help="the networks read from --load_weights_folder (default: every one the folder holds "
+        "that the recipe trains, the teacher's from --mono_weights_folder when given; "
+        "ManyDepth's: encoder depth pose_encoder pose)",
     )
     add("--mono_weights_folder", default=None, help="a trained single-frame teacher")
     add("--log_dir", default=os.path.join(os.path.expanduser("~"), "tmp"), help="runs go here")
@@ -321,6 +332,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add("--val_steps", type=int, default=None, help="also validate every N steps (learning curves)")
     add("--resume", action="store_true", help="continue the run from its resume file")
+    add(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in a run folder that holds weights or a resume file, removing them "
+        "(without it, or --resume, such a folder is refused)",
+    )
 
     add = system.add_argument
     add(
@@ -418,6 +435,44 @@ def split_folder(opt: argparse.Namespace) -> Path | None:
     return find_split_folder(opt.data_path, opt.split)
 
 
+def _gigabytes(size: int) -> str:
+    return f"{size / 1e9:.1f}" if size < 1e10 else f"{size / 1e9:.0f}"
+
+
+def memory_bytes() -> int:
+    """The machine's physical memory."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def memory_problems(opt: argparse.Namespace, available: int | None = None) -> list[str]:
+    """Sizes whose tensors cannot fit in memory, found before anything is
+    built (an allocator's message mid-start-up names no option). Lower
+    bounds, so a refusal is never wrong: the first convolution's output of
+    one encoder (64 float32 channels at half size: 64 bytes a pixel) and,
+    for a multi-frame recipe, the cost volume (a float32 per bin and cell at
+    a quarter of the size)."""
+    available = memory_bytes() if available is None else available
+    found, batch = [], opt.batch_size
+    activations = batch * 64 * opt.height * opt.width
+    if activations > available:
+        found.append(
+            f"--height {opt.height} --width {opt.width}: the first layer's activations alone "
+            f"need about {_gigabytes(activations)} GB (--batch_size {batch} x 64 channels x "
+            f"{opt.height // 2} x {opt.width // 2} x 4 bytes); this machine has "
+            f"{_gigabytes(available)} GB"
+        )
+    cells = (opt.height // 4) * (opt.width // 4)
+    volume = batch * opt.num_depth_bins * cells * 4
+    if get_recipe(opt.recipe).multi_frame and volume > available:
+        found.append(
+            f"--num_depth_bins {opt.num_depth_bins}: the cost volume alone needs about "
+            f"{_gigabytes(volume)} GB (--batch_size {batch} x {opt.num_depth_bins} bins x "
+            f"{opt.height // 4} x {opt.width // 4} cells x 4 bytes); this machine has "
+            f"{_gigabytes(available)} GB"
+        )
+    return found
+
+
 def problems(opt: argparse.Namespace) -> list[str]:
     """Everything wrong with the options, each a line naming the option or file."""
     found = []
@@ -440,14 +495,17 @@ def problems(opt: argparse.Namespace) -> list[str]:
     for name in ("batch_size", "num_epochs", "num_depth_bins", "save_frequency", "log_frequency"):
         if getattr(opt, name) < 1:
             found.append(f"--{name} must be >= 1, got {getattr(opt, name)}")
+    if not found:
+        found += memory_problems(opt)
     if opt.scheduler_step_size < 1:
         found.append(f"--scheduler_step_size must be >= 1 (epochs), got {opt.scheduler_step_size}")
-    if not 0 < opt.learning_rate < math.inf:
-        found.append(f"--learning_rate must be positive and finite, got {opt.learning_rate}")
-    if not 0 <= opt.disparity_smoothness < math.inf:
-        found.append(
-            f"--disparity_smoothness must be >= 0 and finite, got {opt.disparity_smoothness}"
-        )
+    for name, (low, allowed) in FLOAT_BOUNDS.items():
+        value = getattr(opt, name)
+        if not (low <= value if allowed else low < value) or not math.isfinite(value):
+            bound = "positive" if (low, allowed) == (0.0, False) else f">= {low:g}"
+            found.append(f"--{name} must be {bound} and finite, got {value}")
+    if opt.resume and opt.overwrite:
+        found.append("--resume continues the run folder's run, --overwrite replaces it: not both")
     for name in ("freeze_teacher_epoch", "freeze_teacher_step"):
         if getattr(opt, name) < -1:
             found.append(f"--{name} must be >= 0, or -1 for never, got {getattr(opt, name)}")
@@ -475,8 +533,6 @@ def problems(opt: argparse.Namespace) -> list[str]:
             f"--matching_poses truth needs --dataset synthetic (its drives' poses.txt), got "
             f"--dataset {opt.dataset}"
         )
-    if not opt.max_depth_bin_scale >= 1:
-        found.append(f"--max_depth_bin_scale must be >= 1, got {opt.max_depth_bin_scale}")
     if opt.sync_bn and opt.device != "cuda":
         found.append("--sync_bn needs --device cuda (torch's SyncBatchNorm has no CPU kernel)")
     if opt.dataset == "cityscapes_preprocessed" and (
@@ -497,6 +553,11 @@ def problems(opt: argparse.Namespace) -> list[str]:
         found.append(f"--scales must include 0 and lie in 0..3, got {opt.scales}")
     if 0 not in opt.frame_ids:
         found.append(f"--frame_ids must include 0 (the target frame), got {opt.frame_ids}")
+    elif not [f for f in opt.frame_ids if f != 0]:
+        found.append(
+            f"--frame_ids {' '.join(map(str, opt.frame_ids))}: --recipe {opt.recipe}'s "
+            "photometric loss needs the target 0 and at least one neighbour (ManyDepth's: 0 -1 1)"
+        )
     recipe = get_recipe(opt.recipe)
     if recipe.multi_frame and opt.num_matching_frames < 1:
         found.append(

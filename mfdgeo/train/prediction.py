@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from .datasets.kitti import as_rgb
 from .logging import colorize_depth
 from .networks import Networks, batch_depth
 
@@ -38,12 +39,13 @@ PLACEHOLDER_K = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
 
 
 def open_image(path) -> Image.Image:
-    """An image file as RGB; ValueError saying what is wrong with it."""
+    """An image file as 8-bit RGB (:func:`as_rgb`); ValueError saying what is
+    wrong with it."""
     if not Path(path).is_file():
         raise ValueError(f"no such file '{path}'")
     try:
         with Image.open(path) as picture:
-            return picture.convert("RGB")
+            return as_rgb(picture)
     except OSError as error:  # PIL's UnidentifiedImageError and truncated files
         raise ValueError(f"cannot read the image '{path}': {error}") from error
 
@@ -52,10 +54,9 @@ def image_tensor(image) -> torch.Tensor:
     """An image as float [3, H, W] in [0, 1]: a path or PIL image (converted
     to RGB), a uint8 [H, W, 3] array, or a float [3, H, W] tensor."""
     if isinstance(image, (str, Path)):
-        with Image.open(image) as picture:
-            image = picture.convert("RGB")
+        image = open_image(image)
     if isinstance(image, Image.Image):
-        image = np.asarray(image.convert("RGB"))
+        image = np.asarray(as_rgb(image))
     if isinstance(image, np.ndarray):
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise ValueError(

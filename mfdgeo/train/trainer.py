@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import errno
 import hashlib
 import json
 import math
@@ -32,14 +33,26 @@ import torch
 import torch.distributed as dist
 
 from mfdgeo.geometry import AdaptiveDepthRange
-from mfdgeo.io import remove_stale_temporaries, write_text_atomic
+from mfdgeo.io import (
+    FolderInUseError,
+    FolderLock,
+    file_sha256,
+    remove_stale_temporaries,
+    write_text_atomic,
+)
 from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
 
 from . import checkpoint, hooks
 from .checkpoint import NonFiniteError
 from .config import TrainConfig, describe_changes, resume_changes
-from .data import build_dataset, check_dataset_images, data_motion_masks, find_split_folder
+from .data import (
+    build_dataset,
+    check_dataset_images,
+    check_image_sizes,
+    data_motion_masks,
+    find_split_folder,
+)
 from .datasets import read_split
 from .logging import RunLogger, colorize_depth, colorize_mask, read_metrics
 from .mask_store import open_for_split
@@ -71,7 +84,20 @@ PROGRAM = "python -m mfdgeo.train.train"
 # Exit codes of run_training (argparse's 2 for bad options too; a signal: 128 + its number).
 EXIT_FAILED, EXIT_BAD_INPUT = 1, 2
 # A file or an option that does not fit (exit 2); any other error is a failed run (exit 1).
-BAD_INPUT = (ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+BAD_INPUT = (
+    ValueError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
+    FolderInUseError,
+)  # fmt: skip
+# Paths that cannot be opened as given: a symlink loop, a name too long.
+BAD_PATH_ERRNOS = (errno.ELOOP, errno.ENAMETOOLONG)
+TRAIN_FILES = "train_files.txt"
+# What a run folder's earlier run leaves that a new run would overwrite
+# (--overwrite removes them; without it or --resume the folder is refused).
+FINISHED_WORK = ("models", checkpoint.RESUME, checkpoint.PREVIOUS_RESUME)
+EARLIER_RUN = (
+    *FINISHED_WORK, checkpoint.RESUME_CHECKSUMS, checkpoint.RESUME + ".damaged", "metrics.jsonl",
+    "error.log", "tensorboard",
+)  # fmt: skip
 
 
 class SkippingSampler(torch.utils.data.DistributedSampler):
@@ -106,6 +132,20 @@ def _part_state(net: torch.nn.Module, half: str) -> dict:
     }
 
 
+def _first_pose_frames(part: dict, expected: dict) -> dict:
+    """A pose decoder that predicts more frames than ``expected``'s (ManyDepth's
+    predicts two, 12 channels, and its loss reads the first only), cut to the
+    first ones: a manydepth run folder warm-starts the 6-channel decoder
+    training builds."""
+    part = dict(part)
+    for key in ("decoder.pose2.weight", "decoder.pose2.bias"):
+        if key in part and key in expected:
+            have, want = part[key].shape, expected[key].shape
+            if have[1:] == want[1:] and have[0] > want[0] and have[0] % 6 == 0:
+                part[key] = part[key][: want[0]]
+    return part
+
+
 def copy_parts(source: Networks, target: Networks, models, folder) -> list[str]:
     """Copies the ManyDepth-named parts ``models`` of ``source``'s networks
     into ``target``'s; returns the names copied. A part the folder lacks, or
@@ -119,6 +159,8 @@ def copy_parts(source: Networks, target: Networks, models, folder) -> list[str]:
         if src is None:
             raise ValueError(f"{folder}: has no {name}.pth to load")
         part, expected = _part_state(src, half), _part_state(dst, half)
+        if name == "pose":
+            part = _first_pose_frames(part, expected)
         wrong = sorted(set(part) ^ set(expected)) + [
             k for k in set(part) & set(expected) if part[k].shape != expected[k].shape
         ]
@@ -214,6 +256,7 @@ class Trainer:
         self.pretrained_teacher = False
         self._load_initial_weights()
         self.val_motion_masks = None
+        self._sizes_noted = False
         # load_data=False: networks, optimiser and step only (benchmarks/train_step.py).
         self.train_set, self.val_set, self.sampler = None, None, None
         if load_data:
@@ -223,6 +266,7 @@ class Trainer:
         self.hooks = hooks.default_hooks() if hooks_ is None else hooks_
         self.preview = None
         self._saved_at = None
+        self._saved_file = checkpoint.RESUME  # the resume file of the last good position
         self.last = {}  # the last step's terms
         self.skipped_steps = 0  # --non_finite skip: steps whose update was undone
         self.batches_per_epoch = 0
@@ -254,13 +298,37 @@ class Trainer:
             self.pretrained_teacher = True
         if opt.load_weights_folder:
             loaded = checkpoint.load_networks(opt.load_weights_folder)
-            copied = copy_parts(loaded, self.nets, opt.models_to_load, opt.load_weights_folder)
+            requested = opt.models_to_load or self._parts_held(loaded)
+            copied = copy_parts(loaded, self.nets, requested, opt.load_weights_folder)
+            if self.rank == 0:
+                lacking = [name for name in requested if name not in copied]
+                note = (
+                    f"; not {' '.join(lacking)}: --recipe {opt.recipe} has no such network"
+                    if lacking
+                    else ""
+                )
+                print(
+                    f"--load_weights_folder: loaded {' '.join(copied) or 'nothing'} from "
+                    f"{opt.load_weights_folder}{note}",
+                    file=sys.stderr,
+                )
             if any(PARTS[name][0] == "teacher" for name in copied):
                 self.pretrained_teacher = True
             if loaded.depth is not None and self.nets.depth is not None:
                 self.depth_range.min_depth_bin = loaded.min_depth_bin
                 self.depth_range.max_depth_bin = loaded.max_depth_bin
         self.nets.to(self.device)
+
+    def _parts_held(self, loaded: Networks) -> list[str]:
+        """The default --models_to_load: every part ``loaded`` holds that this
+        recipe trains, less the teacher's when --mono_weights_folder gave it."""
+        return [
+            name
+            for name, (net, _) in PARTS.items()
+            if getattr(loaded, net) is not None
+            and getattr(self.nets, net) is not None
+            and not (net == "teacher" and self.opt.mono_weights_folder)
+        ]
 
     def _dataset(self, lines: str, is_train: bool, load_depth: bool = False):
         opt = self.opt
@@ -285,7 +353,7 @@ class Trainer:
 
     def _datasets(self):
         folder = find_split_folder(self.opt.data_path, self.opt.split)
-        train = self._dataset(folder / "train_files.txt", is_train=True)
+        train = self._dataset(folder / TRAIN_FILES, is_train=True)
         if self.true_matching_poses:
             for drive in sorted({entry[0] for entry in train.entries}):
                 path = Path(self.opt.data_path) / drive / "poses.txt"
@@ -295,14 +363,20 @@ class Trainer:
                         "mfdgeo.train.synthetic writes one per drive)"
                     )
         if not self.opt.no_image_check:
-            self._check_images(train, folder / "train_files.txt")
+            self._check_images(train, folder / TRAIN_FILES)
         if len(train) < self.opt.batch_size * self.world:
             raise ValueError(
-                f"{folder / 'train_files.txt'}: {len(train)} samples, fewer than one batch "
+                f"{folder / TRAIN_FILES}: {len(train)} samples, fewer than one batch "
                 f"(--batch_size {self.opt.batch_size} x {self.world} processes)"
             )
         has_gt = self.opt.dataset != "cityscapes_preprocessed"
         val = self._dataset(folder / "val_files.txt", is_train=False, load_depth=has_gt)
+        if has_gt and not len(val) and self.opt.num_val_images and self.rank == 0:
+            print(
+                f"{PROGRAM}: warning: {folder / 'val_files.txt'} is empty: the run trains without "
+                "validation (no val/ metrics; --num_val_images 0 says so without this warning)",
+                file=sys.stderr,
+            )
         val = val if has_gt and len(val) else None
         if val is not None and not self.opt.no_image_check:
             self._check_images(val, folder / "val_files.txt")
@@ -316,6 +390,10 @@ class Trainer:
         load as zeros as in ManyDepth, are counted and named once."""
         progress = self.rank == 0 and len(dataset) > 5000
         missing, first = check_dataset_images(dataset, lines, progress=progress)
+        note = check_image_sizes(dataset)
+        if note is not None and self.rank == 0 and not self._sizes_noted:
+            print(f"{PROGRAM}: note: {note}", file=sys.stderr)
+            self._sizes_noted = True  # once, for the train and the val split
         if missing and self.rank == 0:
             print(
                 f"{PROGRAM}: warning: {lines}: {missing} neighbour images are missing and load "
@@ -515,6 +593,9 @@ class Trainer:
         run stops (NonFiniteError) before anything is saved, or, with
         --non_finite skip, the step leaves the networks, the optimiser and the
         depth range as they were and is counted in ``skipped_steps``."""
+        # Taken before the forward pass: it changes the BatchNorm layers'
+        # running statistics, which a skipped step must not keep either.
+        snapshot = self._snapshot() if self.opt.non_finite == "skip" else None
         try:
             result = self.compute_loss(batch)
         except ValueError:
@@ -522,12 +603,11 @@ class Trainer:
             bad = self.first_non_finite()
             if bad is None:
                 raise
-            return self._non_finite(f"{bad} is not finite", {"loss": float("nan")})
+            return self._non_finite(f"{bad} is not finite", {"loss": float("nan")}, snapshot)
         loss = float(result.loss.detach())
         terms = {"loss": loss, **{k: float(v) for k, v in result.terms.items()}}
         if not self._all_ranks(math.isfinite(loss)):
-            return self._non_finite(f"the loss is {loss}", terms)
-        snapshot = self._snapshot() if self.opt.non_finite == "skip" else None
+            return self._non_finite(f"the loss is {loss}", terms, snapshot)
         self.backward(result.loss)
         self.optimizer_step(result.outputs, result.teacher_trains)
         # Checked after every update only when it can be undone (0.45 s a step
@@ -535,8 +615,7 @@ class Trainer:
         # --non_finite skip, the next step's loss and inputs and every save catch it.
         if snapshot is not None and not self._all_ranks(self._finite()):
             bad = self.first_non_finite()
-            self._restore(snapshot)
-            return self._non_finite(f"{bad} is not finite after the update", terms)
+            return self._non_finite(f"{bad} is not finite after the update", terms, snapshot)
         self.preview = (result.outputs, result.masks)
         if self.opt.non_finite == "skip":
             terms["skipped_steps"] = self.skipped_steps
@@ -600,9 +679,11 @@ class Trainer:
     def _last_good(self) -> str:
         if self._saved_at is None:
             return "none yet"
-        return f"{self.run_dir / checkpoint.RESUME}, step {self._saved_at[1]}"
+        return f"{self.run_dir / self._saved_file}, step {self._saved_at[1]}"
 
-    def _non_finite(self, what: str, terms: dict) -> dict:
+    def _non_finite(self, what: str, terms: dict, snapshot: dict | None = None) -> dict:
+        if snapshot is not None:
+            self._restore(snapshot)
         if self.opt.non_finite != "skip":
             raise NonFiniteError(
                 f"step {self.step + 1}: {what}; nothing saved, the last good checkpoint "
@@ -660,6 +741,7 @@ class Trainer:
             "skipped_steps": self.skipped_steps,
             "epoch_trained": self.epoch_trained,
             "step_hooks_pending": self.step_hooks_pending,
+            "split_sha256": self.split_digest(),
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
@@ -669,11 +751,22 @@ class Trainer:
         self.require_finite()
         if self.rank == 0 and position != self._saved_at:
             checkpoint.save_resume(self.run_dir, self.resume_state())
+            self._saved_file = checkpoint.RESUME
         self._saved_at = position
 
     def load_resume(self) -> None:
         state = checkpoint.load_resume(self.run_dir)
+        self._compare_split(state.get("split_sha256"))
         self._compare_options(state.get("options", {}))
+        if state["loaded_from"] != checkpoint.RESUME and self.rank == 0:
+            damaged = checkpoint.set_aside_damaged(self.run_dir)
+            note = f"; the damaged file is now {damaged}" if damaged else ""
+            print(
+                f"resume: from {self.run_dir / state['loaded_from']} (step {state['step']}), the "
+                f"previous resume file{note}",
+                file=sys.stderr,
+            )
+        self._saved_file = state["loaded_from"]
         for name, net in self.nets.modules().items():
             net.load_state_dict(state["models"][name])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -693,6 +786,24 @@ class Trainer:
             kept = [line for line in read_metrics(metrics) if self._logged_before(line)]
             write_text_atomic(metrics, "".join(json.dumps(line) + "\n" for line in kept))
         checkpoint.restore_rng(state["rng"], self.generator)
+
+    def split_digest(self) -> str | None:
+        """The SHA-256 of the train split file (None without data: benchmarks)."""
+        if self.train_set is None:
+            return None
+        return file_sha256(find_split_folder(self.opt.data_path, self.opt.split) / TRAIN_FILES)
+
+    def _compare_split(self, saved: str | None) -> None:
+        """A resumed run trains on the split it began with: the order of the
+        samples, and which were trained on, are functions of its lines."""
+        current = self.split_digest()
+        if saved is None or current is None or saved == current:
+            return  # a resume file of before the digest, or no data
+        path = find_split_folder(self.opt.data_path, self.opt.split) / TRAIN_FILES
+        raise ValueError(
+            f"--resume: {path} changed since the run began (SHA-256 {saved[:12]}... then, "
+            f"{current[:12]}... now): restore it, or train on it as a new run (a new --model_name)"
+        )
 
     def _logged_before(self, line: dict) -> bool:
         step = line.get("step", 0)
@@ -884,7 +995,40 @@ class Trainer:
             getattr(hook, event)(self)
 
     def train(self) -> dict:
-        """Runs to --num_epochs (or --max_steps); returns the last log line."""
+        """Runs to --num_epochs (or --max_steps), holding the run folder's lock
+        (rank 0: under torchrun the ranks share one folder); returns the last
+        log line."""
+        lock = FolderLock(self.run_dir, "run folder")
+        with lock if self.rank == 0 else contextlib.nullcontext():
+            self._claim_run_folder()
+            return self._train()
+
+    def _claim_run_folder(self) -> None:
+        """Refuses a folder that holds an earlier run's weights or resume file,
+        unless --resume continues it or --overwrite removes it (said aloud)."""
+        if self.opt.resume or self.rank:
+            return
+        found = [name for name in FINISHED_WORK if (self.run_dir / name).exists()]
+        if not found:
+            return
+        if not self.opt.overwrite:
+            raise ValueError(
+                f"--model_name {self.opt.model_name}: {self.run_dir} already holds a run "
+                f"({', '.join(found)}); --resume continues it, --overwrite replaces it, or give "
+                "another --model_name"
+            )
+        for name in EARLIER_RUN:
+            path = self.run_dir / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            elif path.exists():
+                path.unlink()
+        print(
+            f"overwrite: removed the earlier run's {', '.join(found)} from {self.run_dir}",
+            file=sys.stderr,
+        )
+
+    def _train(self) -> dict:
         opt = self.opt
         if opt.resume:
             self.load_resume()
@@ -998,10 +1142,19 @@ def run_training(config) -> dict:
     except Exception as error:
         if config.debug:
             raise
-        code = EXIT_BAD_INPUT if isinstance(error, BAD_INPUT) else EXIT_FAILED
-        where = _write_traceback(Path(config.log_dir) / config.model_name)
+        code = EXIT_BAD_INPUT if is_bad_input(error) else EXIT_FAILED
+        # Not in a folder another process holds: its error.log is its own.
+        in_use = isinstance(error, FolderInUseError)
+        where = "" if in_use else _write_traceback(Path(config.log_dir) / config.model_name)
         print(f"{PROGRAM}: error: {one_line(error)}{where}", file=sys.stderr)
         raise SystemExit(code) from None
+
+
+def is_bad_input(error: BaseException) -> bool:
+    """A file or an option that does not fit (exit 2), not a failed run."""
+    if isinstance(error, BAD_INPUT):
+        return True
+    return isinstance(error, OSError) and error.errno in BAD_PATH_ERRNOS
 
 
 def _write_traceback(run_dir: Path) -> str:

@@ -25,9 +25,28 @@ def read_split(path) -> list[tuple[str, int, str]]:
     return [(folder, int(frame), side) for folder, frame, side in lines]
 
 
+# The relative difference of aspect (width / height) between an image and its
+# calibration that is taken for a resize of the calibrated frame.
+ASPECT_TOLERANCE = 0.01
+
+
 def velodyne_path(data_path, folder: str, frame: int) -> str:
     """A frame's velodyne scan, ``<folder>/velodyne_points/data/<frame>.bin``."""
     return os.path.join(data_path, folder, "velodyne_points", "data", frame_name(frame, ".bin"))
+
+
+# PIL's modes of one 16-bit channel (a 16-bit grey PNG opens as one of them).
+SIXTEEN_BIT_MODES = ("I;16", "I;16L", "I;16B", "I;16N", "I")
+
+
+def as_rgb(picture: Image.Image) -> Image.Image:
+    """An 8-bit RGB image; 16-bit grey at its depth (0..65535 to 0..255),
+    which ``convert("RGB")`` would clip to white above 255."""
+    if picture.mode in SIXTEEN_BIT_MODES:
+        values = np.asarray(picture, dtype=np.float64)
+        grey = np.clip(np.rint(values / 65535.0 * 255.0), 0, 255).astype(np.uint8)
+        return Image.fromarray(np.repeat(grey[..., None], 3, axis=2), "RGB")
+    return picture.convert("RGB")
 
 
 def load_image(path) -> torch.Tensor:
@@ -36,7 +55,7 @@ def load_image(path) -> torch.Tensor:
         raise FileNotFoundError(f"missing image {path}")
     try:
         with Image.open(path) as image:
-            array = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+            array = np.asarray(as_rgb(image), dtype=np.float32) / 255.0
     except (UnidentifiedImageError, OSError) as error:
         raise ValueError(f"cannot read image {path}: {error}") from error
     return torch.from_numpy(array).permute(2, 0, 1).contiguous()
@@ -121,6 +140,7 @@ class KITTIRawDataset(FrameDataset):
         # Synthetic data: ("true_pose", i) [4, 4] target -> frame i from poses.txt.
         self.load_true_poses = load_true_poses
         self._calibration = {}
+        self._calibration_size = {}  # (drive, side) -> the calibrated image's (H, W)
         self._true_poses = {}
 
     def __len__(self) -> int:
@@ -150,7 +170,29 @@ class KITTIRawDataset(FrameDataset):
             K[0] /= W
             K[1] /= H
             self._calibration[key] = K.astype(np.float32)
+            self._calibration_size[key] = (int(H), int(W))
         return self._calibration[key]
+
+    def check_image_size(self, folder: str, side: str, size: tuple[int, int], path) -> bool:
+        """Whether an image of ``size`` (H, W) is the calibration's size:
+        False for another size of the same aspect (the normalised intrinsics
+        fit it: a resized frame), ValueError naming the file for another
+        aspect, which resizing to --width x --height would stretch against
+        its intrinsics."""
+        if self.intrinsics == "manydepth":
+            return True
+        self.normalized_intrinsics(folder, side)
+        H, W = self._calibration_size[(folder.split("/")[0], side)]
+        if tuple(size) == (H, W):
+            return True
+        if abs(size[1] / size[0] - W / H) > ASPECT_TOLERANCE * W / H:
+            calibration = os.path.join(self.data_path, folder.split("/")[0], "calib_cam_to_cam.txt")
+            raise ValueError(
+                f"{path} is {size[1]} x {size[0]} but its calibration ({calibration}) is for "
+                f"{W} x {H}, another aspect: its intrinsics do not fit the image (crop or "
+                "resize the images to the calibrated frame's aspect)"
+            )
+        return False
 
     def true_poses(self, folder: str, frame: int, flip: bool) -> dict:
         """{("true_pose", i): [4, 4] float32 T target -> frame i} for every
@@ -179,6 +221,8 @@ class KITTIRawDataset(FrameDataset):
             path = self.image_path(folder, frame + i, side)
             # A missing neighbour becomes zeros (ManyDepth); frame 0 must exist.
             frames[i] = None if i != 0 and not os.path.isfile(path) else load_image(path)
+        target = self.image_path(folder, frame, side)
+        self.check_image_size(folder, side, tuple(frames[0].shape[1:]), target)
         inputs = self.assemble(frames, self.normalized_intrinsics(folder, side), flip, params)
         if self.load_depth:
             calib_dir = os.path.join(self.data_path, folder.split("/")[0])
