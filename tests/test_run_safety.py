@@ -160,7 +160,8 @@ def test_a_torch_file_that_is_not_a_resume_file_is_named_with_what_it_lacks(tmp_
     run = tmp_path / "run"
     run.mkdir()
     torch.save({"weights": torch.zeros(3)}, run / "resume.pt")
-    line = fails(capsys, args(data, tmp_path, "run", "--max_steps", "1", "--resume"))
+    with pytest.warns(UserWarning, match="is a torch file but not a resume file"):
+        line = fails(capsys, args(data, tmp_path, "run", "--max_steps", "1", "--resume"))
     assert (
         f"{run / 'resume.pt'} is a torch file but not a resume file of mfdgeo.train.train" in line
     )
