@@ -259,8 +259,13 @@ class Trainer:
         self._sizes_noted = False
         # load_data=False: networks, optimiser and step only (benchmarks/train_step.py).
         self.train_set, self.val_set, self.sampler = None, None, None
+        # The train split the run trains on and its SHA-256, read once (None
+        # without data): the resume file records it, a resumed run compares it.
+        self.split_file, self.split_sha256 = None, None
         if load_data:
             self.train_set, self.val_set = self._datasets()
+            self.split_file = find_split_folder(opt.data_path, opt.split) / TRAIN_FILES
+            self.split_sha256 = file_sha256(self.split_file)
             self.sampler = SkippingSampler(self.train_set, self.world, self.rank, self.seed)
         self.logger = None  # made when training starts, after a resume has trimmed the log
         self.hooks = hooks.default_hooks() if hooks_ is None else hooks_
@@ -741,7 +746,7 @@ class Trainer:
             "skipped_steps": self.skipped_steps,
             "epoch_trained": self.epoch_trained,
             "step_hooks_pending": self.step_hooks_pending,
-            "split_sha256": self.split_digest(),
+            "split_sha256": self.split_sha256,
             "options": {k: v for k, v in self.options.items() if _plain(v)},
         }
 
@@ -787,22 +792,16 @@ class Trainer:
             write_text_atomic(metrics, "".join(json.dumps(line) + "\n" for line in kept))
         checkpoint.restore_rng(state["rng"], self.generator)
 
-    def split_digest(self) -> str | None:
-        """The SHA-256 of the train split file (None without data: benchmarks)."""
-        if self.train_set is None:
-            return None
-        return file_sha256(find_split_folder(self.opt.data_path, self.opt.split) / TRAIN_FILES)
-
     def _compare_split(self, saved: str | None) -> None:
         """A resumed run trains on the split it began with: the order of the
         samples, and which were trained on, are functions of its lines."""
-        current = self.split_digest()
+        current = self.split_sha256
         if saved is None or current is None or saved == current:
             return  # a resume file of before the digest, or no data
-        path = find_split_folder(self.opt.data_path, self.opt.split) / TRAIN_FILES
         raise ValueError(
-            f"--resume: {path} changed since the run began (SHA-256 {saved[:12]}... then, "
-            f"{current[:12]}... now): restore it, or train on it as a new run (a new --model_name)"
+            f"--resume: {self.split_file} changed since the run began (SHA-256 {saved[:12]}... "
+            f"then, {current[:12]}... now): restore it, or train on it as a new run (a new "
+            "--model_name)"
         )
 
     def _logged_before(self, line: dict) -> bool:
