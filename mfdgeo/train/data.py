@@ -201,7 +201,6 @@ def check_image_sizes(dataset) -> str | None:
     if not isinstance(dataset, KITTIRawDataset) or dataset.intrinsics != "calibration":
         return None
     for folder, frame, side in dataset.entries:
-        drive = folder.split("/")[0]
         if (folder, side) in seen:
             continue
         seen.add((folder, side))
@@ -211,9 +210,11 @@ def check_image_sizes(dataset) -> str | None:
                 width, height = image.size
         except (OSError, UnidentifiedImageError) as error:
             raise ValueError(f"cannot read image {path}: {error}") from error
-        if not dataset.check_image_size(folder, side, (height, width), path):
-            H, W = dataset._calibration_size[(drive, side)]
-            resized.append(f"{path} is {width} x {height}, calibrated {W} x {H}")
+        calibrated = dataset.check_image_size(folder, side, (height, width), path)
+        if calibrated is not None:
+            resized.append(
+                f"{path} is {width} x {height}, calibrated {calibrated[1]} x {calibrated[0]}"
+            )
     if not resized:
         return None
     return (

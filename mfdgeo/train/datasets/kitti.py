@@ -173,18 +173,21 @@ class KITTIRawDataset(FrameDataset):
             self._calibration_size[key] = (int(H), int(W))
         return self._calibration[key]
 
-    def check_image_size(self, folder: str, side: str, size: tuple[int, int], path) -> bool:
-        """Whether an image of ``size`` (H, W) is the calibration's size:
-        False for another size of the same aspect (the normalised intrinsics
+    def check_image_size(
+        self, folder: str, side: str, size: tuple[int, int], path
+    ) -> tuple[int, int] | None:
+        """An image of ``size`` (H, W) against its calibration's: None when it
+        is that size (or with ManyDepth's fixed intrinsics), the calibrated
+        (H, W) for another size of the same aspect (the normalised intrinsics
         fit it: a resized frame), ValueError naming the file for another
         aspect, which resizing to --width x --height would stretch against
         its intrinsics."""
         if self.intrinsics == "manydepth":
-            return True
+            return None
         self.normalized_intrinsics(folder, side)
         H, W = self._calibration_size[(folder.split("/")[0], side)]
         if tuple(size) == (H, W):
-            return True
+            return None
         if abs(size[1] / size[0] - W / H) > ASPECT_TOLERANCE * W / H:
             calibration = os.path.join(self.data_path, folder.split("/")[0], "calib_cam_to_cam.txt")
             raise ValueError(
@@ -192,7 +195,7 @@ class KITTIRawDataset(FrameDataset):
                 f"{W} x {H}, another aspect: its intrinsics do not fit the image (crop or "
                 "resize the images to the calibrated frame's aspect)"
             )
-        return False
+        return H, W
 
     def true_poses(self, folder: str, frame: int, flip: bool) -> dict:
         """{("true_pose", i): [4, 4] float32 T target -> frame i} for every
