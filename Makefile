@@ -55,12 +55,12 @@ test-fast: $(BUILD_STAMP)
 # report: a short run, 5 to 9 minutes on 2 cores (measured on one machine,
 # estimated from the step times of a slower one).
 demo: $(BUILD_STAMP)
-	$(PY) -m mfdgeo.train.pipeline --preset demo --data_path data/demo --log_dir runs/demo
+	$(PY) -m mfdgeo.cli.pipeline --preset demo --data_path data/demo --log_dir runs/demo
 
 # The same with longer schedules and the ablation (Table 4), three seeds of
 # every row (measured: 1 h 24 min on 2 cores, docs/results.md).
 reproduce: $(BUILD_STAMP)
-	$(PY) -m mfdgeo.train.pipeline --preset full --data_path data/full --log_dir runs/full
+	$(PY) -m mfdgeo.cli.pipeline --preset full --data_path data/full --log_dir runs/full
 
 bench: $(BUILD_STAMP)
 	$(PY) benchmarks/costvolume.py

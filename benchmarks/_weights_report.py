@@ -7,14 +7,14 @@ from __future__ import annotations
 import argparse
 import json
 
-from mfdgeo.train.checkpoint import load_networks
+from mfdgeo.engine.checkpoint import load_networks
 
 
 def weights_parser(
     prog: str, description: str, weights_help: str, weights_required: bool = True
 ) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
-    p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.train.synthetic)")
+    p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.cli.synthetic)")
     p.add_argument("--load_weights_folder", required=weights_required, help=weights_help)
     p.add_argument(
         "--lines",

@@ -36,8 +36,8 @@ def worker(args) -> dict:
     import torch
     from train_step import one_step
 
-    from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
-    from mfdgeo.train.trainer import Trainer
+    from benchmarks.step_inputs import synthetic_batch, trainer_options
+    from mfdgeo.engine.trainer import Trainer
 
     width, height, batch = (int(x) for x in args.config.split("x"))
     torch.manual_seed(0)

@@ -33,9 +33,10 @@ import torch
 from PIL import Image
 
 from mfdgeo import masks
-from mfdgeo.train.datasets.kitti import KITTIRawDataset, load_dense_depth
-from mfdgeo.train.kitti_format import frame_name
-from mfdgeo.train.scenes import CAMERA_HEIGHT, MAX_DEPTH, generate
+from mfdgeo.data.kitti import KITTIRawDataset, load_dense_depth
+from mfdgeo.data.kitti_format import frame_name
+from mfdgeo.data.scene_writer import generate  # noqa: E402
+from mfdgeo.data.scenes import CAMERA_HEIGHT, MAX_DEPTH
 
 
 def components(mask: torch.Tensor) -> torch.Tensor:

@@ -1,6 +1,6 @@
 """Multi-frame depth of one frame pair (B = 1): frames per second and peak
-memory of ``mfdgeo.train.networks.predict_depth`` (pose net, multi-frame network
-with fusion, 96 bins, the same call as ``mfdgeo.train.predict``), in the
+memory of ``mfdgeo.engine.networks.predict_depth`` (pose net, multi-frame network
+with fusion, 96 bins, the same call as ``mfdgeo.cli.predict``), in the
 configurations of benchmarks/train_step.py, and of the teacher alone:
 
 - ``mfdgeo``: C++ ops; ``--mfdgeo_args`` sets the networks' speed options
@@ -49,8 +49,8 @@ MODES = ("mfdgeo", "manydepth-style", "teacher")
 
 
 def networks(mode: str, width: int, height: int, precision: str):
+    from mfdgeo.engine.networks import build_networks
     from mfdgeo.models import use_bfloat16
-    from mfdgeo.train.networks import build_networks
 
     torch.manual_seed(0)
     opt = {
@@ -73,7 +73,7 @@ def networks(mode: str, width: int, height: int, precision: str):
 
 def worker(args) -> dict:
     import mfdgeo.ops
-    from mfdgeo.train.networks import predict_depth
+    from mfdgeo.engine.networks import predict_depth
 
     torch.set_num_threads(args.threads)
     W, H = args.width, args.height

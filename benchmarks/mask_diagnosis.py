@@ -3,7 +3,7 @@ trained networks, against the data's ground-truth motion masks.
 
 For every ``--every``-th line of the training split, D_c is the teacher's
 depth (stage 1) and D_i the multi-frame network's (stage 2, matching frame
--1), as stage 3 (``mfdgeo.train.inconsistency``) computes them. Reported over all those frames:
+-1), as stage 3 (``mfdgeo.tasks.inconsistency``) computes them. Reported over all those frames:
 the share of moving and of static pixels in M_o (over-estimated), M_u
 (under-estimated), M_g (near the ground) and M_i, and the quantiles of the
 median-aligned ratio D_i* / D_c on moving pixels. M_o needs a ratio above
@@ -28,11 +28,11 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mfdgeo.data.loading import build_dataset, data_motion_masks  # noqa: E402
+from mfdgeo.engine import checkpoint  # noqa: E402
+from mfdgeo.engine.networks import iter_depth  # noqa: E402
 from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
-from mfdgeo.train import checkpoint  # noqa: E402
-from mfdgeo.train.data import build_dataset, data_motion_masks  # noqa: E402
-from mfdgeo.train.inconsistency import mask_inputs  # noqa: E402
-from mfdgeo.train.networks import iter_depth  # noqa: E402
+from mfdgeo.tasks.inconsistency import mask_inputs  # noqa: E402
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)

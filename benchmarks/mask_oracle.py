@@ -15,7 +15,7 @@ alignments of D_i to D_c (``mode``, the project's default, and the paper's
 ``python benchmarks/mask_oracle.py --data_path data/full`` (``--json``: one
 object whose top-level ``precision``, ``recall`` and ``iou`` are those of
 ``--alignment``, with ``by_kind`` beside them and every alignment under
-``alignments``). Needs data from ``mfdgeo.train.synthetic`` (instance masks and
+``alignments``). Needs data from ``mfdgeo.cli.synthetic`` (instance masks and
 objects.json).
 """
 
@@ -28,9 +28,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from mfdgeo.data.kitti import read_split  # noqa: E402
+from mfdgeo.data.motion_truth import MOVING_KINDS, has_instances, oracle_quality  # noqa: E402
 from mfdgeo.masks import ALIGNMENTS  # noqa: E402
-from mfdgeo.train.datasets.kitti import read_split  # noqa: E402
-from mfdgeo.train.motion_truth import MOVING_KINDS, has_instances, oracle_quality  # noqa: E402
 
 
 def run(
@@ -101,7 +101,7 @@ def main(argv=None) -> dict:
         prog="python benchmarks/mask_oracle.py",
         description="M_i of ideal depths: the mask's ceiling",
     )
-    p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.train.synthetic)")
+    p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.cli.synthetic)")
     p.add_argument("--split", default="synthetic")
     p.add_argument(
         "--lines",

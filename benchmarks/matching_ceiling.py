@@ -16,7 +16,7 @@ there, no training can make the multi-frame network better.
 runs/demo/final/models/weights_49`` (``--json``: one object with
 ``features_static_abs_rel``, ``image_static_abs_rel``,
 ``teacher_static_abs_rel`` and the other rows'). Needs synthetic data
-(``mfdgeo.train.synthetic``) and a multi-frame run's weights.
+(``mfdgeo.cli.synthetic``) and a multi-frame run's weights.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _weights_report import report_main, weights_parser  # noqa: E402
 
-from mfdgeo.train.diagnosis import (  # noqa: E402
+from mfdgeo.tasks.diagnosis import (  # noqa: E402
     CEILING_ROWS,
     IMAGE_ROWS,
     image_ceiling,

@@ -13,7 +13,7 @@ every match by pixels.
 ``python benchmarks/pose_accuracy.py --data_path data/demo --load_weights_folder
 runs/demo/inconsistent/models/weights_49`` (``--json``: one object whose
 ``rotation_deg`` and ``translation_direction_deg`` are medians over frame
-pairs). Needs synthetic data (``mfdgeo.train.synthetic``) and any run's
+pairs). Needs synthetic data (``mfdgeo.cli.synthetic``) and any run's
 weights with a pose net.
 """
 
@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from _weights_report import report_main, weights_parser  # noqa: E402
 
-from mfdgeo.train.diagnosis import SNIPPET, pose_accuracy  # noqa: E402
+from mfdgeo.tasks.diagnosis import SNIPPET, pose_accuracy  # noqa: E402
 
 
 def table(report: dict) -> str:

@@ -1,4 +1,4 @@
-"""Frames per second of ``python -m mfdgeo.train.predict --sequence``: the
+"""Frames per second of ``python -m mfdgeo.cli.predict --sequence``: the
 command line itself, the model loaded once, every frame predicted from the
 one before it and its files written (ManyDepth's .npy and .jpeg).
 
@@ -42,8 +42,8 @@ K_NORMALISED = [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
 def write_weights(folder: Path, network: str, width: int, height: int) -> None:
     import torch
 
-    from mfdgeo.train.checkpoint import save_weights
-    from mfdgeo.train.networks import build_networks
+    from mfdgeo.engine.checkpoint import save_weights
+    from mfdgeo.engine.networks import build_networks
 
     torch.manual_seed(0)
     options = {
@@ -79,7 +79,7 @@ def write_frames(folder: Path, count: int) -> None:
 
 
 def run_predict(weights: Path, frames: Path, out: Path, precision: str, threads: int) -> dict:
-    argv = [sys.executable, "-m", "mfdgeo.train.predict", "--sequence", str(frames)]
+    argv = [sys.executable, "-m", "mfdgeo.cli.predict", "--sequence", str(frames)]
     argv += ["--model_path", str(weights), "--intrinsics_json_path", str(frames.parent / "K.json")]
     argv += ["--output_dir", str(out), "--precision", precision, "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": str(threads)}

@@ -56,7 +56,7 @@ from _harness import (  # noqa: E402
 )
 from tqdm import tqdm  # noqa: E402
 
-from mfdgeo.train.step_inputs import synthetic_batch, trainer_options  # noqa: E402
+from benchmarks.step_inputs import synthetic_batch, trainer_options  # noqa: E402
 
 CONFIGS = "640x192x2,192x64x4"  # KITTI's size at B = 2; the demo's size and batch
 BINS = {(640, 192): 96, (192, 64): 32}  # ManyDepth's bins; the demo preset's
@@ -67,7 +67,7 @@ SCOPE = "part: "  # record_function names of the profiled parts
 
 
 def make_trainer(args):
-    from mfdgeo.train.trainer import Trainer
+    from mfdgeo.engine.trainer import Trainer
 
     torch.manual_seed(0)
     if args.worker_mode == "mfdgeo":
@@ -168,8 +168,8 @@ def annotated_parts(trainer):
     """Wraps the step's callees in profiler scopes: each network's forward,
     the ops (looked up on mfdgeo.ops at call time), the objectives' mask
     functions. Undone on exit."""
+    import mfdgeo.engine.objectives as objectives
     import mfdgeo.ops
-    import mfdgeo.train.objectives as objectives
 
     patches = [
         (mfdgeo.ops, "cost_volume", "cost volume"),

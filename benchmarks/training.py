@@ -1,5 +1,5 @@
 """Training throughput of each recipe: samples per second and peak memory of
-``python -m mfdgeo.train.train`` on generated synthetic data, and the cost of a
+``python -m mfdgeo.cli.train`` on generated synthetic data, and the cost of a
 resume (a run of 2N steps against N steps, then --resume for N more).
 
     python benchmarks/training.py [--steps 6] [--threads 2] [--num_workers 1]
@@ -70,7 +70,7 @@ def train_args(
 def child(argv) -> None:
     """Runs the trainer in this process and prints its peak memory."""
     sys.path.insert(0, str(ROOT))
-    from mfdgeo.train.train import main
+    from mfdgeo.cli.train import main
 
     main(argv)
     print(json.dumps({"peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -105,8 +105,8 @@ def main() -> None:
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
     sys.path.insert(0, str(ROOT))
-    from mfdgeo.train.recipes import get_recipe
-    from mfdgeo.train.scenes import generate
+    from mfdgeo.data.scene_writer import generate
+    from mfdgeo.engine.recipes import get_recipe
 
     records = []
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,7 +1,7 @@
 """Masks of the paper (Sec. 3.3.2 and 3.4): the depth inconsistency mask with
 its ground-plane test, the robust distillation mask, ManyDepth's consistency
 mask for comparison, and mask quality (their storage:
-``mfdgeo.train.mask_store``).
+``mfdgeo.data.mask_store``).
 
 Shapes: depth maps [B, 1, H, W], masks bool [B, 1, H, W], intrinsics [B, 3, 3]
 (or [3, 3], or 4 x 4 with the top-left 3 x 3 used). Camera frame: x right,

@@ -133,13 +133,13 @@ def module_tmp(tmp_path_factory, request):
 @pytest.fixture(scope="session")
 def synthetic_data(tmp_path_factory):
     """``synthetic_data(into=None, **kwargs)``: a dataset in the KITTI raw
-    layout that ``mfdgeo.train.scenes.generate(root, **kwargs)`` writes,
+    layout that ``mfdgeo.data.scene_writer.generate(root, **kwargs)`` writes,
     rendered once per session for each distinct set of arguments (defaults
     filled in; ``workers`` does not change the output and is not part of the
     key). Modules that ask for the same arguments share one folder, which
     nobody may write into (checked when the session ends); with ``into``, a
     copy of it in that folder is returned instead, to write into."""
-    from mfdgeo.train.scenes import generate
+    from mfdgeo.data.scene_writer import generate
 
     signature = inspect.signature(generate)
     made = {}

@@ -190,7 +190,7 @@ def assert_backends_agree_in_gradient(loss, inputs, rtol, atol, backends=("cpp",
 
 
 def architecture_options(**changes) -> dict:
-    """The architecture options (mfdgeo.train.networks.ARCHITECTURE) of the
+    """The architecture options (mfdgeo.engine.networks.ARCHITECTURE) of the
     tests' small networks: stage 2 (fusion, HRNet-18 teacher) at 96 x 64 with
     16 bins, ``changes`` applied. A new dict on every call: callers may
     change theirs."""
@@ -252,7 +252,7 @@ TINY_RUN = [
 
 
 def tiny_run(data, log_dir, name, *extra) -> list[str]:
-    """The command line of a tiny run of ``python -m mfdgeo.train.train``."""
+    """The command line of a tiny run of ``python -m mfdgeo.cli.train``."""
     return [
         *TINY_RUN,
         *("--data_path", str(data), "--log_dir", str(log_dir), "--model_name", name),
@@ -262,7 +262,7 @@ def tiny_run(data, log_dir, name, *extra) -> list[str]:
 
 def losses(run) -> list[float]:
     """The logged training losses of a run folder, step by step."""
-    from mfdgeo.train.logging import read_metrics
+    from mfdgeo.engine.run_log import read_metrics
 
     return [line["loss"] for line in read_metrics(Path(run) / "metrics.jsonl") if "loss" in line]
 

@@ -13,13 +13,14 @@ import pytest
 from helpers import SPARSE_DATA, architecture_options, error_lines, tiny_run
 from PIL import Image
 
+from mfdgeo.cli import evaluate as ev
+from mfdgeo.cli.train import main as train_main
+from mfdgeo.data import scene_writer, scenes
+from mfdgeo.data.kitti_format import generate_depth_map, load_velodyne_points
+from mfdgeo.engine.checkpoint import save_weights
+from mfdgeo.engine.networks import build_networks
 from mfdgeo.metrics import evaluate_dataset
-from mfdgeo.train import evaluate as ev
-from mfdgeo.train import evaluation, scenes
-from mfdgeo.train.checkpoint import save_weights
-from mfdgeo.train.kitti_format import generate_depth_map, load_velodyne_points
-from mfdgeo.train.networks import build_networks
-from mfdgeo.train.train import main as train_main
+from mfdgeo.tasks import evaluation
 
 W, H = 128, 64
 CAM, VELO = "calib_cam_to_cam.txt", "calib_velo_to_cam.txt"
@@ -40,7 +41,7 @@ def set_field(path: Path, key: str, value: bytes) -> None:
 def calibrated(tmp_path):
     """A drive's calibration as the synthetic generator writes it (KITTI's
     format), and a velodyne scan of three points in front of the camera."""
-    scenes.write_calibration(str(tmp_path), scenes.intrinsics(W, H), W, H)
+    scene_writer.write_calibration(str(tmp_path), scenes.intrinsics(W, H), W, H)
     points = np.array([[10.0, 0, 0, 0.5], [20.0, 1, 0.5, 0.5], [5.0, -0.5, 0, 0.5]], np.float32)
     points.tofile(tmp_path / "scan.bin")
     return tmp_path
@@ -137,7 +138,7 @@ def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp
     err = error_lines(capsys)
     assert len(err) == 1, err
     assert err[0].startswith(
-        f"python -m mfdgeo.train.train: error: calibration file {calibration}: P_rect_02 "
+        f"python -m mfdgeo.cli.train: error: calibration file {calibration}: P_rect_02 "
         "has focal lengths fx 0,"
     )
     assert not (tmp_path / "logs" / "run" / "metrics.jsonl").exists()  # before the first step
@@ -156,7 +157,7 @@ def test_training_on_a_corrupt_velodyne_file_stops_in_one_line(data_copy, tmp_pa
     err = error_lines(capsys)
     assert len(err) == 1, err
     assert err[0].startswith(
-        f"python -m mfdgeo.train.train: error: velodyne file {scan}: 17 bytes, not a whole"
+        f"python -m mfdgeo.cli.train: error: velodyne file {scan}: 17 bytes, not a whole"
     )
     assert not (tmp_path / "logs" / "run" / "metrics.jsonl").exists()  # before the first step
 
@@ -209,7 +210,7 @@ def test_evaluation_counts_and_names_an_image_without_ground_truth(
     assert exit_info.value.code == 2
     captured = capsys.readouterr()
     assert captured.err == (
-        "python -m mfdgeo.train.evaluate: error: --strict_gt: 1 of 6 test images have no "
+        "python -m mfdgeo.cli.evaluate: error: --strict_gt: 1 of 6 test images have no "
         f"valid ground-truth pixel (the first: index 2, {gt})\n"
     )
     assert "-> Evaluating" not in captured.out  # refused before predicting

@@ -124,9 +124,9 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path, synth
     import numpy as np
     import torch
 
-    from mfdgeo.train.checkpoint import save_weights
-    from mfdgeo.train.data import data_motion_masks
-    from mfdgeo.train.networks import build_networks
+    from mfdgeo.data.loading import data_motion_masks
+    from mfdgeo.engine.checkpoint import save_weights
+    from mfdgeo.engine.networks import build_networks
 
     data = synthetic_data(sequences=2, frames=5, width=96, height=64)
     options = architecture_options(num_depth_bins=8, cost_volume_grad=False)
@@ -195,8 +195,8 @@ def test_train_step_benchmark_reports_both_configurations():
 @pytest.mark.requires_cpp
 def test_train_step_profile_attributes_forward_and_backward_to_each_part():
     import mfdgeo.ops
-    from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
-    from mfdgeo.train.trainer import Trainer
+    from benchmarks.step_inputs import synthetic_batch, trainer_options
+    from mfdgeo.engine.trainer import Trainer
 
     train_step = benchmark_module("train_step")
     opt = trainer_options("final", 64, 64, 1, 8)

@@ -8,13 +8,14 @@ import torch
 from PIL import Image
 
 from mfdgeo import metrics
-from mfdgeo.train.datasets import (
+from mfdgeo.data.cityscapes import (
     CityscapesEvalDataset,
     CityscapesTripletDataset,
     load_cityscapes_gt,
+    load_dynamic_mask,
+    read_city_split,
 )
-from mfdgeo.train.datasets.cityscapes import load_dynamic_mask, read_city_split
-from mfdgeo.train.datasets.transforms import resize
+from mfdgeo.data.transforms import resize
 
 
 def frames(h, w, count, seed=0):

@@ -11,16 +11,12 @@ import torch
 import torch.nn.functional as F
 
 import mfdgeo.ops as ops
-from mfdgeo.train import data, scenes
-from mfdgeo.train.datasets import (
-    CityscapesEvalDataset,
-    CityscapesTripletDataset,
-    KITTIRawDataset,
-    read_split,
-)
-from mfdgeo.train.datasets.kitti import load_dense_depth
-from mfdgeo.train.datasets.transforms import color_jitter, flip_intrinsics
-from mfdgeo.train.kitti_format import generate_depth_map, write_calib_file
+from mfdgeo.data import loading as data
+from mfdgeo.data import scene_writer, scenes
+from mfdgeo.data.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
+from mfdgeo.data.kitti import KITTIRawDataset, load_dense_depth, read_split
+from mfdgeo.data.kitti_format import generate_depth_map, write_calib_file
+from mfdgeo.data.transforms import color_jitter, flip_intrinsics
 
 H, W = 64, 208
 
@@ -39,7 +35,7 @@ def split(root, name="train"):
 def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        scenes.generate(
+        scene_writer.generate(
             str(out), sequences=1, frames=3, width=64, height=32, seed=7, progress=False
         )
     drive = "2011_01_01/2011_01_01_drive_0001_sync"
@@ -55,7 +51,9 @@ def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
         assert (a / rel).is_file(), rel
         assert filecmp.cmp(a / rel, b / rel, shallow=False), rel
     other = tmp_path / "c"
-    scenes.generate(str(other), sequences=1, frames=3, width=64, height=32, seed=8, progress=False)
+    scene_writer.generate(
+        str(other), sequences=1, frames=3, width=64, height=32, seed=8, progress=False
+    )
     assert not filecmp.cmp(
         a / f"{drive}/image_02/data/0000000001.png",
         other / f"{drive}/image_02/data/0000000001.png",
@@ -280,8 +278,10 @@ def test_missing_neighbours_are_zeros_and_flagged(dataset_root):
 
 def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_path):
     one, two = tmp_path / "one", tmp_path / "two"
-    scenes.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
-    scenes.generate(
+    scene_writer.generate(
+        str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False
+    )
+    scene_writer.generate(
         str(two), sequences=2, frames=3, width=64, height=32, seed=5, progress=False, workers=2
     )
     comparison = filecmp.dircmp(one, two)
@@ -300,7 +300,9 @@ def test_generator_output_is_the_same_for_any_number_of_workers_and_resumes(tmp_
         one / "2011_01_01" / "2011_01_01_drive_0001_sync" / "image_02" / "data" / "0000000000.png"
     )
     before = finished.stat().st_mtime_ns
-    scenes.generate(str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False)
+    scene_writer.generate(
+        str(one), sequences=2, frames=3, width=64, height=32, seed=5, progress=False
+    )
     assert finished.stat().st_mtime_ns == before  # finished drives are not redone
     assert filecmp.cmp(
         drive2 / "image_02" / "data" / "0000000002.png",
@@ -337,7 +339,7 @@ def test_no_car_comes_within_the_cameras_corridor(layout):
     assert not scene.clear_of_camera(blocking)
 
 
-# --- mfdgeo.train.data: the one place the tools get their data from ---------------
+# --- mfdgeo.data.loading: the one place the tools get their data from ---------------
 
 
 @pytest.mark.parametrize(

@@ -4,7 +4,8 @@ projection conventions end to end against an independent renderer."""
 
 import torch
 
-from mfdgeo.train import demo, scenes
+from mfdgeo.cli import demo
+from mfdgeo.tasks import ops_demo
 
 
 def test_demo_recovers_rendered_depth():
@@ -20,7 +21,7 @@ def test_demo_recovers_rendered_depth():
 def test_renderer_depth_is_the_ray_parameter():
     # Straight down the optical axis of a camera at z = 0 the wall is 40 m away.
     K = torch.tensor([[50.0, 0, 32], [0, 50, 0], [0, 0, 1]], dtype=torch.float64)
-    _, depth = scenes.render(K, center_z=0.0, H=1, W=65)
+    _, depth = ops_demo.render(K, center_z=0.0, H=1, W=65)
     assert abs(depth[0, 32].item() - 40.0) < 1e-4
-    _, depth = scenes.render(K, center_z=-1.0, H=1, W=65)
+    _, depth = ops_demo.render(K, center_z=-1.0, H=1, W=65)
     assert abs(depth[0, 32].item() - 41.0) < 1e-4

@@ -1,4 +1,4 @@
-"""The diagnosis of the multi-frame network (mfdgeo.train.diagnosis and its two
+"""The diagnosis of the multi-frame network (mfdgeo.tasks.diagnosis and its two
 benchmark scripts) and the synthetic data's true poses that it and
 ``--matching_poses truth`` read."""
 
@@ -10,13 +10,13 @@ import torch
 from helpers import architecture_options, run_benchmark
 
 from mfdgeo import ops
-from mfdgeo.train import diagnosis
-from mfdgeo.train.checkpoint import save_weights
-from mfdgeo.train.data import build_dataset
-from mfdgeo.train.datasets.kitti import load_dense_depth, read_split
-from mfdgeo.train.datasets.true_poses import mirrored_pose, read_poses, relative_pose
-from mfdgeo.train.evaluation import load_test_set
-from mfdgeo.train.networks import Networks, build_networks, truth_in_network_unit
+from mfdgeo.data.kitti import load_dense_depth, read_split
+from mfdgeo.data.loading import build_dataset
+from mfdgeo.data.true_poses import mirrored_pose, read_poses, relative_pose
+from mfdgeo.engine.checkpoint import save_weights
+from mfdgeo.engine.networks import Networks, build_networks, truth_in_network_unit
+from mfdgeo.tasks import diagnosis
+from mfdgeo.tasks.evaluation import load_test_set
 
 H, W = 64, 96
 

@@ -1,4 +1,4 @@
-"""mfdgeo.train.evaluate and its library mfdgeo.train.evaluation: its numbers against an
+"""mfdgeo.cli.evaluate and its library mfdgeo.tasks.evaluation: its numbers against an
 independent path through the data (images, ground truth and masks read here with PIL, depth from
 predict_depth, metrics from mfdgeo.metrics.evaluate_dataset), its flags, the
 Eigen layout and crop, ManyDepth folders, and one-line errors."""
@@ -16,14 +16,15 @@ import torch.nn.functional as F
 from helpers import architecture_options
 from PIL import Image
 
+from mfdgeo.cli import evaluate as ev
+from mfdgeo.data.cityscapes import CityscapesEvalDataset
+from mfdgeo.data.loading import export_ground_truth as export
+from mfdgeo.engine import networks
+from mfdgeo.engine.checkpoint import save_weights
+from mfdgeo.engine.networks import batch_depth, build_networks, iter_depth, predict_depth
 from mfdgeo.metrics import METRIC_NAMES, REGIONS, evaluate_dataset, evaluate_depth
 from mfdgeo.models import save_manydepth
-from mfdgeo.train import evaluate as ev
-from mfdgeo.train import evaluation, networks
-from mfdgeo.train.checkpoint import save_weights
-from mfdgeo.train.data import export_ground_truth as export
-from mfdgeo.train.datasets.cityscapes import CityscapesEvalDataset
-from mfdgeo.train.networks import batch_depth, build_networks, iter_depth, predict_depth
+from mfdgeo.tasks import evaluation
 
 W, H = 128, 64
 DATE = "2011_01_01"
@@ -32,7 +33,7 @@ FRAMES = [1, 2, 3, 4]  # the test lines: frames 0 and 5 lack a neighbour on one 
 BATCH = "4"  # one batch, as the reference: float32 convolutions differ slightly across batch sizes
 CAMERA = torch.tensor(
     [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
-)  # mfdgeo.train.synthetic's K / size
+)  # mfdgeo.cli.synthetic's K / size
 
 
 def network_options(**changes) -> dict:
@@ -397,7 +398,7 @@ def test_bad_input_gives_one_line_naming_the_file(data, fused, tmp_path, capsys)
     assert code == 1 and str(broken / "encoder.pth") in err
 
 
-# --- the one inference path (mfdgeo.train.networks) that evaluation runs on ------------
+# --- the one inference path (mfdgeo.engine.networks) that evaluation runs on ------------
 
 
 def test_iter_depth_yields_each_batch_with_its_predict_depth(data, fused):

@@ -20,14 +20,13 @@ from helpers import SPARSE_DATA, error_lines
 from helpers import tiny_run as args
 
 from mfdgeo import io
-from mfdgeo.train import checkpoint
-from mfdgeo.train.config import parse_config
-from mfdgeo.train.datasets import read_split
-from mfdgeo.train.datasets.kitti import KITTIRawDataset
-from mfdgeo.train.logging import read_metrics
-from mfdgeo.train.networks import build_networks
-from mfdgeo.train.train import main
-from mfdgeo.train.trainer import Trainer
+from mfdgeo.cli.train import main
+from mfdgeo.data.kitti import KITTIRawDataset, read_split
+from mfdgeo.engine import checkpoint
+from mfdgeo.engine.config import parse_config
+from mfdgeo.engine.networks import build_networks
+from mfdgeo.engine.run_log import read_metrics
+from mfdgeo.engine.trainer import Trainer
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +42,7 @@ def fails(capsys, argv, code):
     assert stop.value.code == code
     lines = error_lines(capsys)
     assert len(lines) == 1, lines
-    assert lines[0].startswith("python -m mfdgeo.train.train: error: ")
+    assert lines[0].startswith("python -m mfdgeo.cli.train: error: ")
     return lines[0]
 
 
@@ -93,9 +92,7 @@ def test_a_failing_validation_loses_no_training_and_resumes_at_the_epochs_end(
     main(args(data, tmp_path, "whole", *extra))
     calls = fail_first_validation(monkeypatch, ValueError("missing velodyne points /data/x.bin"))
     line = fails(capsys, args(data, tmp_path, "cut", *extra), 2)
-    assert line.startswith(
-        "python -m mfdgeo.train.train: error: missing velodyne points /data/x.bin"
-    )
+    assert line.startswith("python -m mfdgeo.cli.train: error: missing velodyne points /data/x.bin")
     assert line.endswith(f"(traceback: {tmp_path / 'cut' / 'error.log'})")
     assert "ValueError" in (tmp_path / "cut" / "error.log").read_text()
     state = checkpoint.load_resume(tmp_path / "cut")
@@ -193,7 +190,7 @@ def test_missing_neighbours_load_as_zeros_and_are_counted_once(tmp_path, synthet
     warnings = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
     lines = data / "splits" / "synthetic" / "train_files.txt"
     assert warnings == [
-        f"python -m mfdgeo.train.train: warning: {lines}: 1 neighbour images are missing and "
+        f"python -m mfdgeo.cli.train: warning: {lines}: 1 neighbour images are missing and "
         f"load as zeros, as in ManyDepth; the first: {neighbour}"
     ]
 
@@ -368,7 +365,5 @@ def test_corrupt_weights_are_named_without_torchs_unsafe_advice(tmp_path, conten
     assert "weights_only=False" not in message and "\n" not in message
     resume = tmp_path / "resume.pt"
     resume.write_bytes(b"garbage")
-    with pytest.raises(
-        ValueError, match="it should be a resume file written by mfdgeo.train.train"
-    ):
+    with pytest.raises(ValueError, match="it should be a resume file written by mfdgeo.cli.train"):
         checkpoint.read_state(resume)

@@ -7,12 +7,12 @@ import pytest
 import torch
 from helpers import random_pose
 
-from mfdgeo.train import config as config_module
-from mfdgeo.train.evaluation import describe, disparity_file_tag, matching_frames
-from mfdgeo.train.networks import broken_chains, matching_chain, matching_poses
-from mfdgeo.train.options import matching_offsets
-from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
-from mfdgeo.train.trainer import Trainer
+from benchmarks.step_inputs import synthetic_batch, trainer_options
+from mfdgeo.engine import config as config_module
+from mfdgeo.engine.networks import broken_chains, matching_chain, matching_poses
+from mfdgeo.engine.options import matching_offsets
+from mfdgeo.engine.trainer import Trainer
+from mfdgeo.tasks.evaluation import describe, disparity_file_tag, matching_frames
 
 
 class RecordingPose:
@@ -149,8 +149,8 @@ def test_evaluation_reads_and_names_the_next_frame(future):
 def test_a_run_with_the_flag_trains_records_it_and_evaluates_with_it(synthetic_data, tmp_path):
     from helpers import SPARSE_DATA, tiny_run
 
-    from mfdgeo.train import evaluation
-    from mfdgeo.train.train import main
+    from mfdgeo.cli.train import main
+    from mfdgeo.tasks import evaluation
 
     data = synthetic_data(**SPARSE_DATA)
     main(tiny_run(data, tmp_path, "f", "--recipe", "manydepth", "--use_future_frame",

@@ -25,13 +25,13 @@ def run(*argv) -> tuple[subprocess.CompletedProcess, float]:
 @pytest.mark.parametrize(
     "module",
     [
-        "mfdgeo.train.options",
-        "mfdgeo.train.config",
-        "mfdgeo.train.train",
-        "mfdgeo.train.evaluate",
-        "mfdgeo.train.synthetic",
-        "mfdgeo.train.predict",
-        "mfdgeo.train.console",
+        "mfdgeo.engine.options",
+        "mfdgeo.engine.config",
+        "mfdgeo.cli.train",
+        "mfdgeo.cli.evaluate",
+        "mfdgeo.cli.synthetic",
+        "mfdgeo.cli.predict",
+        "mfdgeo.cli.console",
     ],
 )
 def test_the_parsers_do_not_import_torch(module):
@@ -43,9 +43,9 @@ def test_the_parsers_do_not_import_torch(module):
 @pytest.mark.parametrize("module", ["train", "evaluate", "synthetic", "predict"])
 def test_help_is_quick(module):
     # Well under 1 s on an idle machine (0.2 s measured); 5 s leaves room for a loaded one.
-    done, seconds = run("-m", f"mfdgeo.train.{module}", "--help")
+    done, seconds = run("-m", f"mfdgeo.cli.{module}", "--help")
     assert done.returncode == 0, done.stderr
-    assert f"python -m mfdgeo.train.{module}" in done.stdout
+    assert f"python -m mfdgeo.cli.{module}" in done.stdout
     assert seconds < 5, seconds
 
 
@@ -53,7 +53,7 @@ def test_help_is_quick(module):
 def test_a_bad_option_is_refused_without_torch(module):
     code = (
         "import sys\n"
-        f"from mfdgeo.train import {module} as m\n"
+        f"from mfdgeo.cli import {module} as m\n"
         "try:\n"
         "    m.main(['--no_such_option'])\n"
         "except SystemExit as e:\n"
@@ -65,20 +65,22 @@ def test_a_bad_option_is_refused_without_torch(module):
 
 
 def test_synthetic_layouts_are_the_scenes():
-    from mfdgeo.train import scenes, synthetic
+    from mfdgeo.cli import synthetic
+    from mfdgeo.data import scenes
 
     assert synthetic.LAYOUTS == scenes.LAYOUTS
     assert synthetic.DEFAULT_MOVING == scenes.DEFAULT_MOVING
 
 
 def test_the_eval_splits_are_the_librarys():
-    from mfdgeo.train import evaluation, options
+    from mfdgeo.engine import options
+    from mfdgeo.tasks import evaluation
 
     assert evaluation.SPLITS == options.EVAL_SPLITS
 
 
 def test_predicts_modes_are_the_libraries():
-    from mfdgeo.train import predict
-    from mfdgeo.train.networks import PREDICT_MODES
+    from mfdgeo.cli import predict
+    from mfdgeo.engine.networks import PREDICT_MODES
 
     assert predict.MODES == tuple(PREDICT_MODES)

@@ -95,7 +95,7 @@ def test_source_checkout_without_build_compiles_csrc_just_in_time(tmp_path):
 IMPORTS_ONLY = """
 import os, sys
 import mfdgeo.geometry, mfdgeo.masks, mfdgeo.metrics, mfdgeo.losses
-import mfdgeo.train.datasets, mfdgeo.train.synthetic, mfdgeo.train.kitti_format
+import mfdgeo.data.kitti, mfdgeo.cli.synthetic, mfdgeo.data.kitti_format
 import mfdgeo.ops
 assert "mfdgeo._C" not in sys.modules, "an import loaded the extension"
 assert not os.path.exists(os.environ["TORCH_EXTENSIONS_DIR"]), "an import compiled csrc/"

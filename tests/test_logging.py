@@ -1,4 +1,4 @@
-"""mfdgeo.train.logging: the depth colouring, metrics.jsonl, TensorBoard events,
+"""mfdgeo.engine.run_log: the depth colouring, metrics.jsonl, TensorBoard events,
 previews, the disabled logger of the ranks that do not log, and a run
 without TensorBoard or matplotlib."""
 
@@ -17,9 +17,9 @@ from helpers import tiny_run as args
 from matplotlib import colormaps
 from PIL import Image
 
-from mfdgeo.train import hooks
-from mfdgeo.train.config import parse_config
-from mfdgeo.train.logging import (
+from mfdgeo.engine import hooks
+from mfdgeo.engine.config import parse_config
+from mfdgeo.engine.run_log import (
     RunLogger,
     colorize_depth,
     colorize_mask,
@@ -29,7 +29,7 @@ from mfdgeo.train.logging import (
     read_metrics,
     tensorboard_tag,
 )
-from mfdgeo.train.trainer import Trainer
+from mfdgeo.engine.trainer import Trainer
 
 
 def luminance(rgb: np.ndarray) -> np.ndarray:

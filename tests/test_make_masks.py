@@ -1,4 +1,4 @@
-"""Stage 3, ``python -m mfdgeo.train.make_masks``: the written masks are the
+"""Stage 3, ``python -m mfdgeo.cli.make_masks``: the written masks are the
 library's masks of the networks' depths, a rerun skips finished drives and
 redoes unfinished ones, storage and quality summaries are what the files and
 the ground truth say, and bad inputs end with one line."""
@@ -13,20 +13,22 @@ import torch.nn.functional as F
 from helpers import architecture_options
 from PIL import Image
 
-import mfdgeo.train.make_masks as mm
+import mfdgeo.cli.make_masks as mm
+from mfdgeo.data import mask_store
+from mfdgeo.data.kitti import load_image, read_split
+from mfdgeo.data.mask_store import PackedMasks
+from mfdgeo.data.motion_truth import MOVING_KINDS, STATIC, kind_map
+from mfdgeo.data.scenes import intrinsics
+from mfdgeo.data.transforms import resize
+from mfdgeo.engine import networks
+from mfdgeo.engine.checkpoint import load_networks, save_weights
+from mfdgeo.engine.networks import build_networks, predict_depth
 from mfdgeo.masks import (
     depth_inconsistency_mask,
     manydepth_consistency_mask,
     mask_quality,
 )
-from mfdgeo.train import inconsistency, mask_store, networks
-from mfdgeo.train.checkpoint import load_networks, save_weights
-from mfdgeo.train.datasets.kitti import load_image, read_split
-from mfdgeo.train.datasets.transforms import resize
-from mfdgeo.train.mask_store import PackedMasks
-from mfdgeo.train.motion_truth import MOVING_KINDS, STATIC, kind_map
-from mfdgeo.train.networks import build_networks, predict_depth
-from mfdgeo.train.scenes import intrinsics
+from mfdgeo.tasks import inconsistency
 
 H, W = 64, 96
 RAW_W, RAW_H = 128, 64
@@ -310,7 +312,7 @@ def test_a_training_split_opens_its_store_or_names_the_first_frame_without_a_mas
         mask_store.open_for_split(out, setup["both"])
     assert str(error.value) == (
         f"--inconsistency_masks {out}: no mask for {len(others)} of {len(setup['both'])} "
-        f"training frames, e.g. {first} (run mfdgeo.train.make_masks on this split)"
+        f"training frames, e.g. {first} (run mfdgeo.cli.make_masks on this split)"
     )
     with pytest.raises(FileNotFoundError, match="no mask folder"):
         mask_store.open_for_split(out / "nowhere", setup["train"])

@@ -1,5 +1,5 @@
 """mfdgeo.masks: ground plane, inconsistency mask, robust and ManyDepth masks,
-mask quality; their packed storage (mfdgeo.train.mask_store)."""
+mask quality; their packed storage (mfdgeo.data.mask_store)."""
 
 import math
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mfdgeo import masks
-from mfdgeo.train import mask_store
+from mfdgeo.data import mask_store
 
 H, W = 96, 320
 K = torch.tensor([[0.58 * W, 0, 0.5 * W], [0, 1.92 * H, 0.5 * H], [0, 0, 1]], dtype=torch.float64)

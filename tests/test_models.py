@@ -327,8 +327,8 @@ def test_cost_volume_bins_linear_inverse_and_a_farther_last_bin():
 def test_the_bins_options_reach_the_network_and_its_checkpoint(tmp_path):
     from helpers import architecture_options
 
-    from mfdgeo.train.checkpoint import load_networks, save_weights
-    from mfdgeo.train.networks import build_networks
+    from mfdgeo.engine.checkpoint import load_networks, save_weights
+    from mfdgeo.engine.networks import build_networks
 
     options = architecture_options(
         num_depth_bins=8, depth_binning="inverse", max_depth_bin_scale=4.0

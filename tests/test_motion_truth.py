@@ -1,5 +1,5 @@
 """The synthetic data's motion ground truth and the ideal-matcher ceiling
-of M_i (mfdgeo.train.motion_truth, benchmarks/mask_oracle.py)."""
+of M_i (mfdgeo.data.motion_truth, benchmarks/mask_oracle.py)."""
 
 import json
 
@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from helpers import run_benchmark
 
-from mfdgeo.train import motion_truth, scenes
-from mfdgeo.train.datasets.kitti import read_split
+from mfdgeo.data import motion_truth, scenes
+from mfdgeo.data.kitti import read_split
 
 K = np.array([[100.0, 0.0, 50.0], [0.0, 100.0, 20.0], [0.0, 0.0, 1.0]])
 

@@ -6,8 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mfdgeo.losses import min_reprojection
-from mfdgeo.train.objectives import (
+from mfdgeo.engine.objectives import (
     StepOutputs,
     final_objective,
     identity_errors,
@@ -16,7 +15,8 @@ from mfdgeo.train.objectives import (
     reprojections,
     teacher_objective,
 )
-from mfdgeo.train.trainer import matching_augmentation
+from mfdgeo.engine.trainer import matching_augmentation
+from mfdgeo.losses import min_reprojection
 
 B, H, W = 2, 32, 48
 

@@ -41,11 +41,11 @@ def probe(module: str, **env) -> list[str]:
 @pytest.mark.parametrize(
     "module",
     [
-        "mfdgeo.train.train",
-        "mfdgeo.train.evaluate",
-        "mfdgeo.train.predict",
-        "mfdgeo.train.pipeline",
-        "mfdgeo.train.make_masks",
+        "mfdgeo.cli.train",
+        "mfdgeo.cli.evaluate",
+        "mfdgeo.cli.predict",
+        "mfdgeo.cli.pipeline",
+        "mfdgeo.cli.make_masks",
     ],
 )
 def test_the_command_lines_default_to_passive_waiting(module):
@@ -54,7 +54,7 @@ def test_the_command_lines_default_to_passive_waiting(module):
 
 
 def test_importing_the_library_leaves_the_policy_alone():
-    code = "import os, mfdgeo.train, mfdgeo.ops; print(os.environ.get('OMP_WAIT_POLICY'))"
+    code = "import os, mfdgeo.engine, mfdgeo.ops; print(os.environ.get('OMP_WAIT_POLICY'))"
     environment = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     done = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, env=environment, capture_output=True, text=True
@@ -66,7 +66,7 @@ def test_importing_the_library_leaves_the_policy_alone():
 def test_too_late_once_torch_runs():
     code = (
         "import os, torch\n"
-        "from mfdgeo.train.openmp import passive_waiting_by_default\n"
+        "from mfdgeo.cli.openmp import passive_waiting_by_default\n"
         "print(passive_waiting_by_default(), os.environ.get('OMP_WAIT_POLICY'))"
     )
     environment = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}

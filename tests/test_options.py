@@ -1,4 +1,4 @@
-"""mfdgeo.train.options: ManyDepth's option names and defaults, the recipes, and one
+"""mfdgeo.engine.options: ManyDepth's option names and defaults, the recipes, and one
 clear line with exit code 2 for every bad option, before training starts."""
 
 import subprocess
@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from mfdgeo.train import config as config_module
-from mfdgeo.train import options
+from mfdgeo.engine import config as config_module
+from mfdgeo.engine import options
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -158,7 +158,7 @@ def test_split_files_come_from_the_data_before_the_repository(data):
 )
 def test_bad_options_give_one_line_and_exit_2(capsys, data, argv, names):
     line = error_of(capsys, data, *argv)
-    assert line.startswith("python -m mfdgeo.train.train: error: ")
+    assert line.startswith("python -m mfdgeo.cli.train: error: ")
     assert names in line
 
 
@@ -195,7 +195,7 @@ def test_the_command_line_reports_a_bad_option_in_one_line():
         [
             sys.executable,
             "-c",
-            "from mfdgeo.train import options; options.parse_options()",
+            "from mfdgeo.engine import options; options.parse_options()",
             "--height",
             "100",
         ],
@@ -205,7 +205,7 @@ def test_the_command_line_reports_a_bad_option_in_one_line():
     )
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
-        "python -m mfdgeo.train.train: error: --height must be a positive multiple of 32, got 100"
+        "python -m mfdgeo.cli.train: error: --height must be a positive multiple of 32, got 100"
     ]
 
 
@@ -214,7 +214,7 @@ def test_the_typed_config_has_one_field_per_option(data):
     the parsed values with the recipe applied (lists as tuples)."""
     from dataclasses import fields
 
-    from mfdgeo.train.config import TrainConfig
+    from mfdgeo.engine.config import TrainConfig
 
     dests = {a.dest for a in options.build_parser()._actions if a.dest != "help"}
     assert {f.name for f in fields(TrainConfig)} == dests
@@ -279,7 +279,7 @@ def test_a_config_round_trips_through_its_command_line(data, recipe):
 def test_recipes_are_one_table():
     """Every recipe's behaviour is a field of its row: the options, the
     networks, the checkpoints and the trainer read it."""
-    from mfdgeo.train import recipes
+    from mfdgeo.engine import recipes
 
     table = recipes.RECIPES
     assert sorted(table) == sorted(
@@ -348,7 +348,7 @@ def test_no_cuda_trains_on_the_cpu(data, monkeypatch):
 )
 def test_manydepths_flags_are_refused_in_one_line(capsys, data, argv, line):
     found = error_of(capsys, data, *argv)
-    assert found.startswith("python -m mfdgeo.train.train: error: ")
+    assert found.startswith("python -m mfdgeo.cli.train: error: ")
     assert line in found
 
 
@@ -381,7 +381,7 @@ def test_help_groups_the_options_and_shows_every_default(capsys):
 def tiny_step(no_ssim: bool):
     """A 2 x 3 x 8 x 8 step whose poses are the identity: each source warps
     onto itself, so the photometric error compares the target and the source."""
-    from mfdgeo.train.objectives import StepOutputs
+    from mfdgeo.engine.objectives import StepOutputs
 
     g = torch.Generator().manual_seed(3)
     target = torch.rand(2, 3, 8, 8, generator=g)
@@ -406,8 +406,8 @@ def tiny_step(no_ssim: bool):
 def test_no_ssim_makes_the_photometric_error_the_l1(data):
     """ManyDepth's --no_ssim: reprojection_loss = mean over the channels of
     |target - reconstructed|; the default keeps Monodepth2's 0.85 SSIM + 0.15 L1."""
+    from mfdgeo.engine.objectives import identity_errors, teacher_terms
     from mfdgeo.losses import reprojection_error
-    from mfdgeo.train.objectives import identity_errors, teacher_terms
 
     config = config_module.TrainConfig.from_options(parse(data, "--no_ssim"))
     step = tiny_step(no_ssim=config.loss.no_ssim)

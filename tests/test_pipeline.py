@@ -1,5 +1,5 @@
-"""``python -m mfdgeo.train.pipeline`` end to end at a tiny size: the four stages on
-generated data, report.json equal to ``mfdgeo.train.evaluate`` of the stage folders,
+"""``python -m mfdgeo.cli.pipeline`` end to end at a tiny size: the four stages on
+generated data, report.json equal to ``mfdgeo.cli.evaluate`` of the stage folders,
 a report that embeds its figures (a panel of several test frames, the learning
 curves), the "stage k/N" lines' ETA; a second run skips every stage, a deleted
 marker redoes only its stage, an interrupted stage resumes; the full preset's
@@ -18,14 +18,14 @@ import pytest
 import torch
 from PIL import Image
 
+from mfdgeo.cli import pipeline
+from mfdgeo.data.kitti import read_split
+from mfdgeo.data.motion_truth import oracle_quality
+from mfdgeo.engine.checkpoint import load_networks
+from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
-from mfdgeo.train import pipeline
-from mfdgeo.train import stages as pipeline_stages
-from mfdgeo.train.checkpoint import load_networks
-from mfdgeo.train.datasets.kitti import read_split
-from mfdgeo.train.evaluation import evaluate, load_test_set
-from mfdgeo.train.logging import read_metrics
-from mfdgeo.train.motion_truth import oracle_quality
+from mfdgeo.tasks import stages as pipeline_stages
+from mfdgeo.tasks.evaluation import evaluate, load_test_set
 
 # 3 drives of 6 frames: 4 train, 4 val and 4 test lines; 2 steps an epoch.
 TINY = {

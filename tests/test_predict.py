@@ -1,4 +1,4 @@
-"""mfdgeo.train.predict (ManyDepth's test_simple): real photographs (the Middlebury
+"""mfdgeo.cli.predict (ManyDepth's test_simple): real photographs (the Middlebury
 motorcycle pair that scikit-image ships) and synthetic frames, through
 random-weight networks saved as this project's checkpoints and as a ManyDepth
 folder; the files written, the inputs the networks get, and bad input."""
@@ -15,11 +15,13 @@ import torch
 from helpers import architecture_options
 from PIL import Image
 
+from mfdgeo.cli import predict
+from mfdgeo.data.scene_writer import generate
+from mfdgeo.engine import checkpoint, networks
+from mfdgeo.engine.checkpoint import load_networks, save_weights
+from mfdgeo.engine.networks import build_networks
 from mfdgeo.models import save_manydepth
-from mfdgeo.train import checkpoint, networks, predict, prediction
-from mfdgeo.train.checkpoint import load_networks, save_weights
-from mfdgeo.train.networks import build_networks
-from mfdgeo.train.scenes import generate
+from mfdgeo.tasks import prediction
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 OPTIONS = architecture_options(
@@ -379,14 +381,14 @@ def test_bad_input_is_one_line_and_exit_code_2(case, bad_inputs, capsys):
     lines = capsys.readouterr().err.splitlines(keepends=True)
     assert all(line.startswith("predict: ") for line in lines[:-1])
     err = lines[-1]
-    assert err.count("\n") == 1 and err.startswith("python -m mfdgeo.train.predict: error: ")
+    assert err.count("\n") == 1 and err.startswith("python -m mfdgeo.cli.predict: error: ")
     for name in names:
         assert name.format(**bad_inputs) in err
 
 
 def test_command_line(folders, motorcycle, tmp_path):
-    """``python -m mfdgeo.train.predict`` as a user runs it."""
-    command = [sys.executable, "-m", "mfdgeo.train.predict", "--mode", "mono", "--output_dir"]
+    """``python -m mfdgeo.cli.predict`` as a user runs it."""
+    command = [sys.executable, "-m", "mfdgeo.cli.predict", "--mode", "mono", "--output_dir"]
     command += [str(tmp_path), TARGET, str(motorcycle["target"]), MODEL, str(folders["manydepth"])]
     done = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

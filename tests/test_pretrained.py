@@ -9,6 +9,7 @@ import urllib.error
 import pytest
 import torch
 
+from mfdgeo.engine.networks import Networks, initialise_encoders
 from mfdgeo.models import HRNet18Encoder, MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
 from mfdgeo.models.pretrained import (
     HRNET18_URL,
@@ -17,7 +18,6 @@ from mfdgeo.models.pretrained import (
     imagenet_state,
     init_from_imagenet,
 )
-from mfdgeo.train.networks import Networks, initialise_encoders
 
 WIDTHS = (18, 36, 72, 144)
 
@@ -311,8 +311,8 @@ def test_the_trainer_starts_from_the_file_with_weights_init_pretrained(
 ):
     from helpers import SPARSE_DATA, tiny_run
 
-    from mfdgeo.train.config import parse_config
-    from mfdgeo.train.trainer import Trainer
+    from mfdgeo.engine.config import parse_config
+    from mfdgeo.engine.trainer import Trainer
 
     data = synthetic_data(**SPARSE_DATA)
     path, state = resnet_file

@@ -59,7 +59,7 @@ def test_the_first_screen_says_what_it_shows():
     assert "![" in screen and "docs/demo.png" in screen
     for command in ("mfdgeo-train", "mfdgeo-evaluate", "mfdgeo-predict", "mfdgeo-pipeline"):
         assert f"`{command}`" in screen
-    assert "mfdgeo.train.predict --target_image_path" in screen  # a depth map of one's photo
+    assert "mfdgeo.cli.predict --target_image_path" in screen  # a depth map of one's photo
     assert "GPU" in screen
     for doc in ("training", "results", "performance", "deviations", "design"):
         assert f"(docs/{doc}.md)" in screen

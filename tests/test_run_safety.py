@@ -25,14 +25,14 @@ from helpers import tiny_run as args
 from PIL import Image
 
 from mfdgeo import io
-from mfdgeo.train import checkpoint
-from mfdgeo.train.config import parse_config
-from mfdgeo.train.logging import read_metrics
-from mfdgeo.train.train import main
-from mfdgeo.train.trainer import Trainer
+from mfdgeo.cli.train import main
+from mfdgeo.engine import checkpoint
+from mfdgeo.engine.config import parse_config
+from mfdgeo.engine.run_log import read_metrics
+from mfdgeo.engine.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
-PREFIX = "python -m mfdgeo.train.train: error: "
+PREFIX = "python -m mfdgeo.cli.train: error: "
 
 
 @pytest.fixture(scope="module")
@@ -162,9 +162,7 @@ def test_a_torch_file_that_is_not_a_resume_file_is_named_with_what_it_lacks(tmp_
     torch.save({"weights": torch.zeros(3)}, run / "resume.pt")
     with pytest.warns(UserWarning, match="is a torch file but not a resume file"):
         line = fails(capsys, args(data, tmp_path, "run", "--max_steps", "1", "--resume"))
-    assert (
-        f"{run / 'resume.pt'} is a torch file but not a resume file of mfdgeo.train.train" in line
-    )
+    assert f"{run / 'resume.pt'} is a torch file but not a resume file of mfdgeo.cli.train" in line
     assert "it lacks models, optimizer, scheduler, epoch, step, batch_in_epoch, rng" in line
 
 

@@ -1,14 +1,14 @@
 """The trainer's speed options change nothing beyond float noise, except
 bfloat16, which stays within its documented precision: one step of the
 final recipe with each option against the plain float32 step, on the same
-weights and the same synthetic batch (mfdgeo.train.step_inputs, which
+weights and the same synthetic batch (benchmarks.step_inputs, which
 benchmarks/train_step.py times)."""
 
 import pytest
 import torch
 
-from mfdgeo.train.step_inputs import synthetic_batch, trainer_options
-from mfdgeo.train.trainer import Trainer
+from benchmarks.step_inputs import synthetic_batch, trainer_options
+from mfdgeo.engine.trainer import Trainer
 
 pytestmark = pytest.mark.requires_cpp
 

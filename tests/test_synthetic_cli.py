@@ -1,4 +1,4 @@
-"""python -m mfdgeo.train.synthetic's checks: a bad number is one line naming
+"""python -m mfdgeo.cli.synthetic's checks: a bad number is one line naming
 the flag, exit code 2, and nothing written; generate raises the same check's
 ValueError when called directly; the least values still make a dataset."""
 
@@ -8,10 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from mfdgeo.train import scenes, synthetic
+from mfdgeo.cli import synthetic
+from mfdgeo.data import scene_writer, scenes
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-ERROR = "python -m mfdgeo.train.synthetic: error: "
+ERROR = "python -m mfdgeo.cli.synthetic: error: "
 # The least value of every number: a bad value given after them replaces
 # one, and a check that lets it through renders one small drive, not the defaults.
 LEAST = ["--sequences", "1", "--frames", "3", "--width", "1", "--height", "1"]
@@ -104,16 +105,16 @@ def test_generate_raises_naming_the_argument_before_writing(case, tmp_path):
     arguments = {"sequences": 1, "frames": 3, "width": 1, "height": 1, "progress": False}
     out = tmp_path / "data"
     with pytest.raises(ValueError) as error:
-        scenes.generate(str(out), **{**arguments, **changes})
+        scene_writer.generate(str(out), **{**arguments, **changes})
     assert str(error.value).startswith(message) and "\n" not in str(error.value)
     assert not out.exists()
 
 
 def test_command_line_width_0(tmp_path):
-    """``python -m mfdgeo.train.synthetic --width 0`` as a user runs it (it
+    """``python -m mfdgeo.cli.synthetic --width 0`` as a user runs it (it
     was a traceback from inverting a singular K, after the calibration was written)."""
     out = tmp_path / "data"
-    command = [sys.executable, "-m", "mfdgeo.train.synthetic", "--out", str(out), "--width", "0"]
+    command = [sys.executable, "-m", "mfdgeo.cli.synthetic", "--out", str(out), "--width", "0"]
     done = subprocess.run(command, cwd=REPOSITORY, capture_output=True, text=True, timeout=120)
     assert (done.returncode, done.stdout) == (2, "")
     assert done.stderr == f"{ERROR}--width must be >= 1, got 0\n"

@@ -13,16 +13,16 @@ import torch
 from helpers import SPARSE_DATA, TINY_RUN, losses, mean
 from helpers import tiny_run as args
 
+from mfdgeo.cli.evaluate import main as evaluate_main
+from mfdgeo.cli.make_masks import main as make_masks_main
+from mfdgeo.cli.train import main
+from mfdgeo.data.loading import data_motion_masks
+from mfdgeo.engine import checkpoint
+from mfdgeo.engine.networks import build_networks, disparity_to_depth
+from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import load_manydepth
-from mfdgeo.train import checkpoint
-from mfdgeo.train.data import data_motion_masks
-from mfdgeo.train.evaluate import main as evaluate_main
-from mfdgeo.train.evaluation import evaluate, load_test_set
-from mfdgeo.train.logging import read_metrics
-from mfdgeo.train.make_masks import main as make_masks_main
-from mfdgeo.train.networks import build_networks, disparity_to_depth
-from mfdgeo.train.train import main
+from mfdgeo.tasks.evaluation import evaluate, load_test_set
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -170,7 +170,7 @@ def test_each_recipe_trains_and_checkpoints(tmp_path, data, teacher_run, stage_3
     validation = [line for line in read_metrics(run / "metrics.jsonl") if "val/abs_rel" in line]
     assert len(validation) == 4 and all(0 < line["val/abs_rel"] < 10 for line in validation)
     assert (run / "resume.pt").is_file() and (run / "opt.json").is_file()
-    # mfdgeo.train.evaluate of the saved folder gives the numbers of the trained networks
+    # mfdgeo.cli.evaluate of the saved folder gives the numbers of the trained networks
     # themselves (the resume file's states, the tracker's bins), evaluated in memory.
     report = tmp_path / "eval.json"
     mode = ["--eval_teacher"] if recipe == "teacher" else []
@@ -228,7 +228,7 @@ def test_inconsistent_recipe_starts_the_bins_from_the_teachers_depth(tmp_path, d
         )
     )
     teacher = checkpoint.load_networks(teacher_run).teacher
-    from mfdgeo.train.datasets import KITTIRawDataset
+    from mfdgeo.data.kitti import KITTIRawDataset
 
     lines = data / "splits" / "synthetic" / "train_files.txt"
     dataset = KITTIRawDataset(data, lines, 64, 96, frame_idxs=(0,))
@@ -264,7 +264,7 @@ def test_val_steps_validate_static_and_dynamic_regions_during_an_epoch(tmp_path,
     lines = [line for line in read_metrics(tmp_path / "v") if "val/abs_rel" in line]
     assert [line["step"] for line in lines] == [2, 3]  # every 2 steps, and at the last one
     # The last one is the saved teacher on the first 2 val lines, with the data's motion masks.
-    from mfdgeo.train.datasets import KITTIRawDataset
+    from mfdgeo.data.kitti import KITTIRawDataset
 
     teacher = checkpoint.load_networks(tmp_path / "v" / "models" / "weights_0").teacher
     val = KITTIRawDataset(
@@ -354,8 +354,8 @@ def test_matching_poses_truth_feeds_the_true_poses_to_the_cost_volume(tmp_path, 
     evaluation matches with them too."""
     import numpy as np
 
-    from mfdgeo.train import networks, trainer
-    from mfdgeo.train.networks import batch_depth
+    from mfdgeo.engine import networks, trainer
+    from mfdgeo.engine.networks import batch_depth
 
     seen = []
 

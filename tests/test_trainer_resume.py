@@ -19,11 +19,11 @@ import torch
 from helpers import SPARSE_DATA, losses, mean
 from helpers import tiny_run as args
 
-from mfdgeo.train import checkpoint, hooks
-from mfdgeo.train.config import parse_config
-from mfdgeo.train.logging import read_metrics
-from mfdgeo.train.train import main
-from mfdgeo.train.trainer import Trainer
+from mfdgeo.cli.train import main
+from mfdgeo.engine import checkpoint, hooks
+from mfdgeo.engine.config import parse_config
+from mfdgeo.engine.run_log import read_metrics
+from mfdgeo.engine.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,7 +35,7 @@ def data(synthetic_data):
 
 def run_in_subprocess(argv):
     return subprocess.Popen(
-        [sys.executable, "-m", "mfdgeo.train.train", *argv],
+        [sys.executable, "-m", "mfdgeo.cli.train", *argv],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -149,7 +149,7 @@ def torchrun(data, log_dir, name, port, *extra):
         "--master_port",
         str(port),
         "-m",
-        "mfdgeo.train.train",
+        "mfdgeo.cli.train",
         *args(
             data,
             log_dir,
@@ -208,7 +208,7 @@ def test_an_overflowing_update_stops_in_one_line_and_saves_nothing(tmp_path, dat
     err = [line for line in err if not line.startswith("epoch ")]  # the progress bar's
     assert len(err) == 1, err
     # Step 1's update breaks the networks; step 2 finds it before its own update.
-    assert err[0].startswith("python -m mfdgeo.train.train: error: step 2: parameter ")
+    assert err[0].startswith("python -m mfdgeo.cli.train: error: step 2: parameter ")
     assert "is not finite; nothing saved" in err[0]
     assert "the last good checkpoint stays (none yet)" in err[0]
     run = tmp_path / "inf"

@@ -1,0 +1,68 @@
+"""A training step's inputs without a dataset: the trainer's options for a
+recipe at a size, and a batch with the loader's keys on random tensors.
+For a ``Trainer(opt, load_data=False)``: benchmarks/train_step.py and the
+tests of the step."""
+
+from __future__ import annotations
+
+import argparse
+
+import torch
+import torch.nn.functional as F
+
+from mfdgeo.engine.config import TrainConfig
+
+
+def trainer_options(
+    recipe: str, width: int, height: int, batch: int, bins: int, extra=()
+) -> argparse.Namespace:
+    """The trainer's options of ``recipe`` at ``width`` x ``height``, batch
+    ``batch`` and ``bins`` depth bins on the CPU, as the command line parses
+    them (``extra``: more arguments). ``final`` runs without its M_i loader
+    (``--no_inconsistency_mask``): :func:`synthetic_batch` brings M_i."""
+    from mfdgeo.engine.options import apply_recipe, build_parser
+    from mfdgeo.engine.recipes import get_recipe
+
+    argv = [
+        "--recipe",
+        recipe,
+        "--width",
+        str(width),
+        "--height",
+        str(height),
+        "--batch_size",
+        str(batch),
+        "--num_depth_bins",
+        str(bins),
+        "--device",
+        "cpu",
+        "--data_path",
+        ".",
+        *extra,
+    ]
+    if get_recipe(recipe).reads_masks:  # random M_i in the batch instead of stage 3's
+        argv.append("--no_inconsistency_mask")
+    return apply_recipe(build_parser().parse_args(argv))
+
+
+def synthetic_batch(opt, seed: int = 0) -> dict:
+    """The loader's keys with random images, KITTI-like intrinsics, no
+    missing neighbour and an M_i covering about a tenth of the pixels."""
+    g = torch.Generator().manual_seed(seed)
+    B, H, W = opt.batch_size, opt.height, opt.width
+    # The frames the trainer's loader reads (Trainer._dataset).
+    frames = sorted(set(opt.frame_ids) | set(TrainConfig.from_options(opt).matching_ids))
+    K = torch.eye(4).repeat(B, 1, 1)
+    K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = 0.58 * W, 1.92 * H, 0.5 * W, 0.5 * H
+    batch = {("K", 0): K}
+    for f in frames:
+        image = torch.rand(B, 3, H, W, generator=g)
+        batch[("color_aug", f, 0)] = image
+        for s in opt.scales:
+            batch[("color", f, s)] = (
+                F.interpolate(image, scale_factor=0.5**s, mode="area") if s else image
+            )
+        if f != 0:
+            batch[("missing", f)] = torch.zeros(B, dtype=torch.bool)
+    batch["inconsistency_mask"] = torch.rand(B, 1, H, W, generator=g) < 0.1
+    return batch

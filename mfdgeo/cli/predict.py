@@ -1,0 +1,311 @@
+"""Depth of your own frames with trained weights: a drop-in for ManyDepth's
+``test_simple.py`` with this project's networks.
+
+    python -m mfdgeo.cli.predict --target_image_path frame_t.png \\
+        --source_image_path frame_t-1.png --intrinsics_json_path K.json \\
+        --model_path log/model/models/weights_19 [--mode multi|mono|teacher] \\
+        [--device cpu|cuda] [--output_dir DIR] [--keep_aspect] [--save_depth]
+    python -m mfdgeo.cli.predict --sequence 'frames/*.png' \\
+        --intrinsics_json_path K.json --model_path ... [options as above]
+
+``--model_path`` is a weights folder of this project (``mfdgeo.engine.checkpoint``)
+or of ManyDepth. As in ManyDepth, both frames are resized to the resolution
+the network was trained at (``encoder.pth``'s ``height`` and ``width``),
+here bilinearly with antialiasing, and the intrinsics JSON holds ManyDepth's
+*normalised* 3 x 3 matrix (``[[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]``,
+as its ``assets/test_sequence_intrinsics.json``), scaled to the network's
+resolution. The source is the frame before the target. The device is cuda
+when torch sees one, else cpu (``--device`` chooses).
+
+Modes: ``multi`` matches the target against the source in the cost volume;
+``mono`` is ManyDepth's ``--mode mono``: the same multi-frame network with
+an empty cost volume (zero poses), so the source image is not needed (nor
+are the intrinsics); ``teacher`` (this project's addition) is the
+single-frame teacher network of the folder.
+
+Written to ``--output_dir`` (default: the target image's folder), named as
+ManyDepth names them after the target image ``<stem>``, one path a line on
+stdout:
+
+    <stem>_disp_<mode>.npy          float32 [1, 1, h, w]: the network's sigmoid
+                                    disparity at its resolution h x w, as ManyDepth
+    <stem>_disp_<mode>.jpeg         that disparity at the image's size, magma,
+                                    normalised from its minimum to its 95th percentile
+    <stem>_costvol_min_<mode>.jpeg  the cost volume's lowest-cost depth at h/4 x w/4,
+                                    normalised the same way (not in mode teacher)
+
+and with ``--save_depth`` (what this program wrote before, by itself):
+
+    <stem>_depth_<mode>.npy   float32 [H, W] depth at the image's own size
+    <stem>_depth_<mode>.png   that depth coloured as Monodepth2 shows it (magma)
+
+The depth is upsampled as ManyDepth upsamples its disparity (bilinearly, in
+inverse depth). Its unit is the one the network learnt: self-supervised
+training from video fixes depth only up to an unknown scale, so the values
+are metres only up to that factor (KITTI evaluations median-scale each
+prediction to the ground truth).
+
+An image whose aspect ratio is not the network's is stretched to fit, as
+ManyDepth does, with a warning on stderr; ``--keep_aspect`` instead scales it
+by one factor to fit inside the network's frame, centred, and pads the rest
+by repeating the edge pixels (padding, not cropping, so that every pixel gets
+a depth); the outputs are cropped back to the image and resized to its size
+(the ``.npy`` too: [1, 1, H, W], and the cost volume's image, nearest).
+
+``--sequence`` (a folder or a glob, quoted) predicts every frame of it in
+sorted order with the model loaded once, each frame with the one before it
+as its source; the first frame, which has none, gets a black source, as
+ManyDepth's datasets fill a missing neighbour with zeros. Files that this
+program writes (``*_disp_*``, ``*_costvol_min_*``, ``*_depth_*``) are not
+taken as frames.
+
+The start-up (imports and loading the model) is reported on stderr in one
+line. A bad argument or file ends the program with one line naming it and
+exit code 2. The library behind it: :mod:`mfdgeo.tasks.prediction`.
+"""
+
+from __future__ import annotations
+
+import time
+
+_STARTED = time.perf_counter()  # before the imports: the start-up line counts them
+
+import glob  # noqa: E402
+import re  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from mfdgeo.engine.options import OneLineParser  # noqa: E402
+
+# --mode: ManyDepth's names (and the teacher), networks.PREDICT_MODES' keys
+# (a test checks): torch and the networks are imported after the arguments
+# are parsed, so that --help and a bad flag answer at once.
+MODES = ("multi", "mono", "teacher")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+# What this program writes: not frames of a --sequence.
+SOURCE_AND_K = ("source_image_path", "intrinsics_json_path")
+OUTPUT_STEM = re.compile(r"_(disp|costvol_min|depth)_(" + "|".join(MODES) + r")$")
+
+
+def build_parser() -> OneLineParser:
+    parser = OneLineParser(
+        prog="python -m mfdgeo.cli.predict",
+        description="Depth of your own frames with trained weights (ManyDepth's test_simple).",
+    )
+    add = parser.add_argument
+    frames = parser.add_mutually_exclusive_group(required=True)
+    frames.add_argument("--target_image_path", help="the frame to predict depth for")
+    frames.add_argument(
+        "--sequence",
+        help="a folder or a (quoted) glob of frames, predicted in sorted order, each with "
+        "the one before it as its source",
+    )
+    add("--source_image_path", help="the frame before it (mode multi)")
+    add(
+        "--intrinsics_json_path",
+        help="normalised 3x3 intrinsics as JSON: [[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]",
+    )
+    add("--model_path", required=True, help="a weights folder (this project's or ManyDepth's)")
+    add(
+        "--mode",
+        choices=MODES,
+        default="multi",
+        help="multi: match the source frame; mono: ManyDepth's, an empty cost volume; "
+        "teacher: the single-frame teacher",
+    )
+    add("--device", choices=("cpu", "cuda"), default=None, help="default: cuda when available")
+    add(
+        "--precision",
+        choices=("float32", "bfloat16"),
+        default="float32",
+        help="bfloat16: the convolutions under bfloat16 autocast, the heads and the cost "
+        "volume in float32 (as the trainer's --precision; faster only on CPUs with bfloat16 "
+        "instructions)",
+    )
+    add("--output_dir", help="where to write (default: the target image's folder)")
+    add(
+        "--keep_aspect",
+        action="store_true",
+        help="pad the image to the network's aspect ratio instead of stretching it",
+    )
+    add(
+        "--save_depth",
+        action="store_true",
+        help="also write <name>_depth_<mode>.npy / .png (depth at the image's size)",
+    )
+    return parser
+
+
+def joined_lines(error: Exception) -> str:
+    """An error's message on one line: torch's load_state_dict report, for
+    one, puts each mismatch on a line of its own."""
+    return " ".join(line.strip() for line in str(error).splitlines() if line.strip())
+
+
+def sequence_frames(pattern: str) -> list[Path]:
+    """The frames of ``--sequence``: a folder's images or a glob's matches,
+    sorted, without this program's outputs."""
+    folder = Path(pattern)
+    if folder.is_dir():
+        paths = [path for path in folder.iterdir() if path.suffix.lower() in IMAGE_SUFFIXES]
+    else:
+        paths = [Path(path) for path in glob.glob(pattern)]
+    return sorted(path for path in paths if path.is_file() and not OUTPUT_STEM.search(path.stem))
+
+
+def problems(args) -> list[str]:
+    """What is wrong with the flags before any file is read, each a line
+    naming the flag or file."""
+    found = []
+    if args.mode == "multi":
+        needed = ("intrinsics_json_path",) if args.sequence else SOURCE_AND_K
+        for option in needed:
+            if getattr(args, option) is None:
+                found.append(f"--{option} is required with --mode multi")
+    if args.sequence is not None:
+        if args.source_image_path is not None:
+            found.append(
+                "--source_image_path: not with --sequence "
+                "(each frame's source is the one before it)"
+            )
+        elif not sequence_frames(args.sequence):
+            found.append(f"--sequence: no frames (.png, .jpg, .jpeg) in '{args.sequence}'")
+    from mfdgeo.engine.networks import resolve_device
+
+    try:
+        resolve_device(args.device)
+    except ValueError as error:
+        found.append(str(error))
+    if not Path(args.model_path).is_dir():
+        found.append(f"--model_path: no such weights folder '{args.model_path}'")
+    return found
+
+
+def main(argv=None):
+    """Runs the command line; returns {kind: path} of what it wrote
+    (:func:`mfdgeo.tasks.prediction.write_outputs`), with ``--sequence`` a
+    list of them, one per frame."""
+    from mfdgeo.cli.openmp import passive_waiting_by_default
+
+    passive_waiting_by_default()  # before torch starts its OpenMP runtime
+    parser = build_parser()
+    args = parser.parse_checked(argv, problems)
+    from mfdgeo.engine.checkpoint import load_networks
+    from mfdgeo.engine.networks import PREDICT_MODES, resolve_device
+    from mfdgeo.tasks.prediction import (
+        aspect_mismatch,
+        open_image,
+        predict_outputs,
+        read_intrinsics,
+        write_outputs,
+    )
+
+    imported = time.perf_counter()
+
+    def read(option: str, reader, path):
+        try:
+            return reader(path)
+        except ValueError as error:
+            parser.error(f"--{option}: {joined_lines(error)}")
+
+    if args.sequence is not None:
+        frames = sequence_frames(args.sequence)
+        images = [read("sequence", open_image, frame) for frame in frames]
+    else:
+        frames = [Path(args.target_image_path)]
+        images = [read("target_image_path", open_image, args.target_image_path)]
+    sources = [None] * len(images)
+    if args.mode == "multi":
+        if args.sequence is None:
+            sources = [read("source_image_path", open_image, args.source_image_path)]
+            names = [args.source_image_path]
+        else:  # the first frame has no source: black, as ManyDepth's missing neighbours
+            from PIL import Image
+
+            sources = [Image.new("RGB", images[0].size)] + images[:-1]
+            names = [frames[0]] + frames[:-1]
+        for frame, image, source, name in zip(frames, images, sources, names, strict=True):
+            if source.size != image.size:
+                which = "--source_image_path" if args.sequence is None else "--sequence"
+                parser.error(
+                    f"{which}: '{name}' is {source.size[0]}x{source.size[1]}, "
+                    f"'{frame}' {image.size[0]}x{image.size[1]}: give frames of one camera"
+                )
+    K = None
+    if args.intrinsics_json_path is not None:
+        K = read("intrinsics_json_path", read_intrinsics, args.intrinsics_json_path)
+    # Beside each frame, as ManyDepth, unless --output_dir says where.
+    output_dirs = [Path(args.output_dir) if args.output_dir else frame.parent for frame in frames]
+    for output_dir in sorted(set(output_dirs)):
+        try:
+            output_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            parser.error(f"--output_dir: cannot create '{output_dir}': {error}")
+    device = resolve_device(args.device)
+    loading = time.perf_counter()
+    try:
+        nets = load_networks(args.model_path, device)
+    except (FileNotFoundError, ValueError) as error:
+        parser.error(f"--model_path: {joined_lines(error)}")
+    except (AttributeError, KeyError, TypeError) as error:  # an opt.json another program wrote
+        parser.error(
+            f"--model_path: cannot build the networks that '{args.model_path}' describes "
+            f"(is its opt.json this project's?): {type(error).__name__}: {joined_lines(error)}"
+        )
+    if args.mode in ("multi", "mono") and (nets.depth is None or nets.pose is None):
+        parser.error(
+            f"--model_path: '{args.model_path}' has no multi-frame network for --mode "
+            f"{args.mode}; try --mode teacher"
+        )
+    if args.mode == "teacher" and nets.teacher is None:
+        parser.error(f"--model_path: '{args.model_path}' has no teacher for --mode teacher")
+    if args.precision == "bfloat16":
+        from mfdgeo.models import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
+
+        if device == "cpu" and not cpu_has_bfloat16():
+            print(f"predict: warning: --precision bfloat16: {BFLOAT16_WARNING}", file=sys.stderr)
+
+        for net in nets.modules().values():
+            use_bfloat16(net)
+    done = time.perf_counter()
+    imports = imported - _STARTED  # this module's and the library's, torch's among them
+    print(
+        f"predict: start-up {imports + done - loading:.1f} s (imports {imports:.1f} s, "
+        f"the model on {device} {done - loading:.1f} s)",
+        file=sys.stderr,
+    )
+    if args.mode == "multi" and nets.options.get("use_future_frame"):
+        print(
+            "predict: note: the model was trained with --use_future_frame; predict matches "
+            "the previous frame only, as ManyDepth's test_simple",
+            file=sys.stderr,
+        )
+    for width, height in sorted({image.size for image in images}):
+        mismatch = aspect_mismatch(height, width, nets)
+        if mismatch is not None:
+            fit = "padded to fit (--keep_aspect)" if args.keep_aspect else "stretched to fit"
+            advice = "" if args.keep_aspect else "; --keep_aspect pads it instead"
+            print(f"predict: warning: {mismatch}: {fit}{advice}", file=sys.stderr)
+
+    written = []
+    steps = list(zip(frames, images, sources, output_dirs, strict=True))
+    if args.sequence is not None:
+        from tqdm import tqdm
+
+        steps = tqdm(steps, desc="predict", unit="frame")
+    for frame, image, source, output_dir in steps:
+        outputs = predict_outputs(
+            nets, image, source, K, PREDICT_MODES[args.mode], keep_aspect=args.keep_aspect
+        )
+        try:
+            paths = write_outputs(outputs, output_dir, frame.stem, args.mode, args.save_depth)
+        except OSError as error:
+            parser.error(f"--output_dir: cannot write into '{output_dir}': {joined_lines(error)}")
+        for path in paths.values():
+            print(path)
+        written.append(paths)
+    return written if args.sequence is not None else written[0]
+
+
+if __name__ == "__main__":
+    main()
