@@ -47,7 +47,7 @@ PYTEST := OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfil
 test: $(BUILD_STAMP)
 	$(PYTEST) tests
 
-# The suite without the tests marked slow (tests/conftest.py's SLOW list).
+# The suite without the tests marked slow (@pytest.mark.slow in the test files).
 test-fast: $(BUILD_STAMP)
 	$(PYTEST) -m "not slow" tests
 
@@ -63,16 +63,16 @@ reproduce: $(BUILD_STAMP)
 	$(PY) -m mfdgeo.cli.pipeline --preset full --data_path data/full --log_dir runs/full
 
 bench: $(BUILD_STAMP)
-	$(PY) benchmarks/costvolume.py
-	$(PY) benchmarks/backproject_warp.py
-	$(PY) benchmarks/ssim.py
-	$(PY) benchmarks/photometric_error.py
+	$(PY) -m benchmarks.costvolume
+	$(PY) -m benchmarks.backproject_warp
+	$(PY) -m benchmarks.ssim
+	$(PY) -m benchmarks.photometric_error
 
 # A training step of each recipe and B = 1 inference against ManyDepth's
 # formulation, with the profile: about 12 minutes on 2 cores.
 bench-train: $(BUILD_STAMP)
-	$(PY) benchmarks/train_step.py --profile
-	$(PY) benchmarks/inference.py
+	$(PY) -m benchmarks.train_step --profile
+	$(PY) -m benchmarks.inference
 
 lint: $(DEPS_STAMP)
 	$(PY) -m ruff check .

@@ -185,7 +185,9 @@ def _worker(case: Case, args, threads: list[int]) -> None:
 
 
 def _run_worker(backend: str, argv: list[str]) -> list[dict]:
-    cmd = [sys.executable, sys.argv[0], *argv, "--worker", backend]
+    # The script itself (python -m benchmarks.<name>) in a fresh process.
+    cmd = [sys.executable, "-m", sys.modules["__main__"].__spec__.name, *argv]
+    cmd += ["--worker", backend]
     result = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"benchmark worker for backend {backend!r} failed:\n{result.stderr}")

@@ -8,9 +8,9 @@ into source, depth and T. `--json` for machines.
 from __future__ import annotations
 
 import torch
-from _harness import Case, add_shape_arguments, base_parser, main
 
 import mfdgeo.ops as ops
+from benchmarks._harness import Case, add_shape_arguments, base_parser, main
 
 
 def make_inputs(args) -> dict:

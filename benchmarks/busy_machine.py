@@ -2,7 +2,7 @@
 ``mfdgeo`` configuration, float32) with and without one competing CPU-bound
 process, for each thread count and OpenMP wait policy.
 
-    python benchmarks/busy_machine.py [--recipe manydepth] [--config 192x64x4]
+    python -m benchmarks.busy_machine [--recipe manydepth] [--config 192x64x4]
                                       [--threads 1,2] [--policies default,PASSIVE]
                                       [--repeats 3] [--json]
 
@@ -26,17 +26,15 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
 
 HOG = "while True: pass"
 
 
 def worker(args) -> dict:
     import torch
-    from train_step import one_step
 
     from benchmarks.step_inputs import synthetic_batch, trainer_options
+    from benchmarks.train_step import one_step
     from mfdgeo.engine.trainer import Trainer
 
     width, height, batch = (int(x) for x in args.config.split("x"))
@@ -75,7 +73,14 @@ def run_worker(args, threads: int, policy: str) -> dict:
     env.pop("OMP_NUM_THREADS", None)
     if policy != "default":
         env["OMP_WAIT_POLICY"] = policy
-    argv = [sys.executable, __file__, "--worker", "--worker_threads", str(threads)]
+    argv = [
+        sys.executable,
+        "-m",
+        "benchmarks.busy_machine",
+        "--worker",
+        "--worker_threads",
+        str(threads),
+    ]
     argv += ["--recipe", args.recipe, "--config", args.config, "--bins", str(args.bins)]
     argv += ["--repeats", str(args.repeats), "--warmup", str(args.warmup)]
     done = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=ROOT)
@@ -104,8 +109,9 @@ def main(argv=None) -> list[dict]:
     if args.worker:
         print(json.dumps(worker(args)))
         return []
-    from _harness import machine_description
     from tqdm import tqdm
+
+    from benchmarks._harness import machine_description
 
     runs = [(int(t), p) for t in args.threads.split(",") for p in args.policies.split(",")]
     load_before = os.getloadavg()

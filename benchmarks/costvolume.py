@@ -2,7 +2,7 @@
 
 Default: ManyDepth's KITTI setting (B = 6, C = 64, 48 x 160, i.e. 1/4 of
 640 x 192, D = 96, S = 1, float32, gradients into target and sources).
-`python benchmarks/costvolume.py --help` lists the flags; `--json` for machines.
+`python -m benchmarks.costvolume --help` lists the flags; `--json` for machines.
 """
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ from __future__ import annotations
 import math
 
 import torch
-from _harness import Case, add_shape_arguments, base_parser, main
+
+from benchmarks._harness import Case, add_shape_arguments, base_parser, main
 
 
 def make_inputs(args) -> dict:

@@ -16,7 +16,7 @@ whose plane is within 5 cm of the true height (plane_ok). Also how often
 the plane fit fell back (each frame's fallback is the previous frame's
 plane, as a caller would pass it).
 
-`python benchmarks/ground_band.py` (6 drives of 20 frames at 416 x 128,
+`python -m benchmarks.ground_band` (6 drives of 20 frames at 416 x 128,
 under a minute); `--data DIR` keeps the generated drives for a re-run (the
 generator skips finished drives); `--json`.
 """
@@ -35,7 +35,7 @@ from PIL import Image
 from mfdgeo import masks
 from mfdgeo.data.kitti import KITTIRawDataset, load_dense_depth
 from mfdgeo.data.kitti_format import frame_name
-from mfdgeo.data.scene_writer import generate  # noqa: E402
+from mfdgeo.data.scene_writer import generate
 from mfdgeo.data.scenes import CAMERA_HEIGHT, MAX_DEPTH
 
 

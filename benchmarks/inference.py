@@ -10,7 +10,7 @@ configurations of benchmarks/train_step.py, and of the teacher alone:
   NCHW;
 - ``teacher``: the HRNet-18 teacher alone (mono mode), with mfdgeo's options.
 
-    python benchmarks/inference.py [--sizes 640x192,1024x320] [--repeats 10] [--threads 2]
+    python -m benchmarks.inference [--sizes 640x192,1024x320] [--repeats 10] [--threads 2]
                                    [--precision auto|float32|bfloat16] [--json]
 
 Each (size, configuration) runs in its own process; peak memory is the peak
@@ -30,19 +30,18 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+import torch
+from tqdm import tqdm
 
-import torch  # noqa: E402
-from _harness import (  # noqa: E402
+from benchmarks._harness import (
     PROMPT_FREE_ENV,
     compare,
     cpu_has_bfloat16,
     machine_description,
     peak_growth_mb,
 )
-from tqdm import tqdm  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
 
 SIZES = "640x192,1024x320"
 MODES = ("mfdgeo", "manydepth-style", "teacher")
@@ -107,7 +106,8 @@ def worker(args) -> dict:
 def run_worker(mode: str, size, args, memory: bool) -> dict:
     argv = [
         sys.executable,
-        __file__,
+        "-m",
+        "benchmarks.inference",
         "--worker_mode",
         mode,
         "--width",

@@ -10,7 +10,7 @@ median-aligned ratio D_i* / D_c on moving pixels. M_o needs a ratio above
 alpha = 2 and M_u one below beta = 0.85: a stage-2 network that agrees with
 its teacher on the moving cars leaves M_i empty, whatever the ground mask.
 
-``python benchmarks/mask_diagnosis.py --teacher_folder runs/full/teacher/models/weights_4
+``python -m benchmarks.mask_diagnosis --teacher_folder runs/full/teacher/models/weights_4
 --inconsistent_folder runs/full/inconsistent/models/weights_2 --data_path data/full``
 (``--json`` for a JSON object).
 """
@@ -19,20 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from mfdgeo.data.loading import build_dataset, data_motion_masks  # noqa: E402
-from mfdgeo.engine import checkpoint  # noqa: E402
-from mfdgeo.engine.networks import iter_depth  # noqa: E402
-from mfdgeo.masks import depth_inconsistency_mask  # noqa: E402
-from mfdgeo.tasks.inconsistency import mask_inputs  # noqa: E402
+from mfdgeo.data.loading import build_dataset, data_motion_masks
+from mfdgeo.engine import checkpoint
+from mfdgeo.engine.networks import iter_depth
+from mfdgeo.masks import depth_inconsistency_mask
+from mfdgeo.tasks.inconsistency import mask_inputs
 
 PARTS = ("over", "under", "ground", "inconsistent")
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)

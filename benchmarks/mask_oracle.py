@@ -12,7 +12,7 @@ crossing), without M_g (what the ground band costs in recall), and for both
 alignments of D_i to D_c (``mode``, the project's default, and the paper's
 ``median``).
 
-``python benchmarks/mask_oracle.py --data_path data/full`` (``--json``: one
+``python -m benchmarks.mask_oracle --data_path data/full`` (``--json``: one
 object whose top-level ``precision``, ``recall`` and ``iou`` are those of
 ``--alignment``, with ``by_kind`` beside them and every alignment under
 ``alignments``). Needs data from ``mfdgeo.cli.synthetic`` (instance masks and
@@ -23,14 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from mfdgeo.data.kitti import read_split  # noqa: E402
-from mfdgeo.data.motion_truth import MOVING_KINDS, has_instances, oracle_quality  # noqa: E402
-from mfdgeo.masks import ALIGNMENTS  # noqa: E402
+from mfdgeo.data.kitti import read_split
+from mfdgeo.data.motion_truth import MOVING_KINDS, has_instances, oracle_quality
+from mfdgeo.masks import ALIGNMENTS
 
 
 def run(
@@ -98,7 +95,7 @@ def table(report: dict) -> str:
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(
-        prog="python benchmarks/mask_oracle.py",
+        prog="python -m benchmarks.mask_oracle",
         description="M_i of ideal depths: the mask's ceiling",
     )
     p.add_argument("--data_path", required=True, help="synthetic data (mfdgeo.cli.synthetic)")

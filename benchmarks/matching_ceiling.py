@@ -12,7 +12,7 @@ against the dense ground truth; the static-region AbsRel is where matching
 can help. If matching with the true poses is not better than the teacher
 there, no training can make the multi-frame network better.
 
-``python benchmarks/matching_ceiling.py --data_path data/demo --load_weights_folder
+``python -m benchmarks.matching_ceiling --data_path data/demo --load_weights_folder
 runs/demo/final/models/weights_49`` (``--json``: one object with
 ``features_static_abs_rel``, ``image_static_abs_rel``,
 ``teacher_static_abs_rel`` and the other rows'). Needs synthetic data
@@ -21,14 +21,8 @@ runs/demo/final/models/weights_49`` (``--json``: one object with
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _weights_report import report_main, weights_parser  # noqa: E402
-
-from mfdgeo.tasks.diagnosis import (  # noqa: E402
+from benchmarks._weights_report import report_main, weights_parser
+from mfdgeo.tasks.diagnosis import (
     CEILING_ROWS,
     IMAGE_ROWS,
     image_ceiling,
@@ -80,7 +74,7 @@ def table(report: dict) -> str:
 
 def main(argv=None) -> dict:
     p = weights_parser(
-        "python benchmarks/matching_ceiling.py",
+        "python -m benchmarks.matching_ceiling",
         "the plane sweep's lowest-cost depth with the true poses",
         "a multi-frame run's weights folder; without it, the image alone at --height x "
         "--width over --depth_range",

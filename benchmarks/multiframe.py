@@ -9,8 +9,8 @@ timed backward is that of the mean finest disparity. `--json` for machines.
 from __future__ import annotations
 
 import torch
-from _harness import Case, add_shape_arguments, base_parser, main
 
+from benchmarks._harness import Case, add_shape_arguments, base_parser, main
 from mfdgeo.models import MultiFrameDepthNet
 
 CONFIGS = {

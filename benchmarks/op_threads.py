@@ -1,7 +1,7 @@
 """1 thread against 2 for the C++ ops at growing sizes: where a second thread
 starts to pay, which sets the kernels' grain (csrc/parallel_grain.h).
 
-    python benchmarks/op_threads.py [--ops warp,photometric_error,cost_volume] [--json]
+    python -m benchmarks.op_threads [--ops warp,photometric_error,cost_volume] [--json]
 
 Forward + backward of one call (B = 1; the warp and the photometric error on
 3-channel images, gradients into every input that takes one; the cost
@@ -16,17 +16,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
+import torch
 
-import torch  # noqa: E402
-
-import mfdgeo.ops as ops  # noqa: E402
+import mfdgeo.ops as ops
 
 SIZES = ((6, 20), (12, 40), (24, 80), (48, 160), (96, 320), (192, 640))
 

@@ -10,7 +10,7 @@ pose evaluation (metres). The cost volume matches with these poses: a
 rotation error of a fraction of the camera's field of view per pixel moves
 every match by pixels.
 
-``python benchmarks/pose_accuracy.py --data_path data/demo --load_weights_folder
+``python -m benchmarks.pose_accuracy --data_path data/demo --load_weights_folder
 runs/demo/inconsistent/models/weights_49`` (``--json``: one object whose
 ``rotation_deg`` and ``translation_direction_deg`` are medians over frame
 pairs). Needs synthetic data (``mfdgeo.cli.synthetic``) and any run's
@@ -19,14 +19,8 @@ weights with a pose net.
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from _weights_report import report_main, weights_parser  # noqa: E402
-
-from mfdgeo.tasks.diagnosis import SNIPPET, pose_accuracy  # noqa: E402
+from benchmarks._weights_report import report_main, weights_parser
+from mfdgeo.tasks.diagnosis import SNIPPET, pose_accuracy
 
 
 def table(report: dict) -> str:
@@ -56,7 +50,7 @@ def table(report: dict) -> str:
 
 def main(argv=None) -> dict:
     p = weights_parser(
-        "python benchmarks/pose_accuracy.py",
+        "python -m benchmarks.pose_accuracy",
         "the pose net against the synthetic data's true poses",
         "a run's weights folder (with a pose net)",
     )

@@ -2,7 +2,7 @@
 command line itself, the model loaded once, every frame predicted from the
 one before it and its files written (ManyDepth's .npy and .jpeg).
 
-    python benchmarks/predict_sequence.py [--frames 30] [--size 640x192]
+    python -m benchmarks.predict_sequence [--frames 30] [--size 640x192]
                                           [--networks manydepth,final]
                                           [--precisions float32,bfloat16] [--json]
 
@@ -29,7 +29,6 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 NETWORKS = {
     "manydepth": {"recipe": "manydepth", "teacher": "resnet18", "no_fusion": True},
@@ -130,8 +129,7 @@ def main(argv=None) -> list[dict]:
     if args.json:
         print(json.dumps({"load_average": load, "records": records}, indent=2))
         return records
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    from _harness import cpu_has_bfloat16, machine_description
+    from benchmarks._harness import cpu_has_bfloat16, machine_description
 
     print(
         f"{machine_description()} (bfloat16 instructions: {cpu_has_bfloat16()}); "

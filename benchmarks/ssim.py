@@ -5,9 +5,8 @@ Default: 640 x 192, B = 6, 3 channels, float32, gradients into both images.
 `--json` for machines.
 """
 
-from _harness import run_image_pair_benchmark
-
 import mfdgeo.ops as ops
+from benchmarks._harness import run_image_pair_benchmark
 
 if __name__ == "__main__":
     run_image_pair_benchmark("ssim", ops.ssim, __doc__.splitlines()[0])

@@ -18,31 +18,37 @@ def trainer_options(
 ) -> argparse.Namespace:
     """The trainer's options of ``recipe`` at ``width`` x ``height``, batch
     ``batch`` and ``bins`` depth bins on the CPU, as the command line parses
-    them (``extra``: more arguments). ``final`` runs without its M_i loader
-    (``--no_inconsistency_mask``): :func:`synthetic_batch` brings M_i."""
-    from mfdgeo.engine.options import apply_recipe, build_parser
+    them (``extra``: more arguments, a command line's, which win).
+    ``final`` runs without its M_i loader (``--no_inconsistency_mask``):
+    :func:`synthetic_batch` brings M_i. Unchecked
+    (:meth:`TrainConfig.for_recipe` with ``check=False``): there is no data."""
     from mfdgeo.engine.recipes import get_recipe
 
-    argv = [
-        "--recipe",
-        recipe,
-        "--width",
-        str(width),
-        "--height",
-        str(height),
-        "--batch_size",
-        str(batch),
-        "--num_depth_bins",
-        str(bins),
-        "--device",
-        "cpu",
-        "--data_path",
-        ".",
-        *extra,
-    ]
+    options = {
+        "width": width,
+        "height": height,
+        "batch_size": batch,
+        "num_depth_bins": bins,
+        "device": "cpu",
+        "data_path": ".",
+        **given_options(extra),
+    }
+    recipe_name = options.pop("recipe", recipe)
     if get_recipe(recipe).reads_masks:  # random M_i in the batch instead of stage 3's
-        argv.append("--no_inconsistency_mask")
-    return apply_recipe(build_parser().parse_args(argv))
+        options["no_inconsistency_mask"] = True
+    config = TrainConfig.for_recipe(recipe_name, check=False, **options)
+    return config.as_namespace()
+
+
+def given_options(argv) -> dict:
+    """{option: value} of the options the command line ``argv`` names
+    (those it leaves out are absent, not at their defaults)."""
+    from mfdgeo.engine.options import build_parser
+
+    parser = build_parser()
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    return vars(parser.parse_args(list(argv)))
 
 
 def synthetic_batch(opt, seed: int = 0) -> dict:

@@ -11,7 +11,7 @@ measured in the same run:
   tensors, float32, torch's per-tensor Adam, the pose net run a second time
   for the cost volume: what a user copying ManyDepth runs today.
 
-    python benchmarks/train_step.py [--configs 640x192x2,192x64x4] [--recipes final,...]
+    python -m benchmarks.train_step [--configs 640x192x2,192x64x4] [--recipes final,...]
                                     [--repeats 5] [--threads 2] [--profile] [--json]
                                     [--mfdgeo_args="--precision float32"]
                                     [--manydepth_args="..."]
@@ -42,21 +42,19 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
+import torch
+from tqdm import tqdm
 
-import torch  # noqa: E402
-from _harness import (  # noqa: E402
+from benchmarks._harness import (
     PROMPT_FREE_ENV,
     compare,
     cpu_has_bfloat16,
     machine_description,
     peak_growth_mb,
 )
-from tqdm import tqdm  # noqa: E402
+from benchmarks.step_inputs import synthetic_batch, trainer_options
 
-from benchmarks.step_inputs import synthetic_batch, trainer_options  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 CONFIGS = "640x192x2,192x64x4"  # KITTI's size at B = 2; the demo's size and batch
 BINS = {(640, 192): 96, (192, 64): 32}  # ManyDepth's bins; the demo preset's
@@ -78,7 +76,7 @@ def make_trainer(args):
     opt.threads = args.threads
     trainer = Trainer(opt, load_data=False)
     # ManyDepth runs the pose net a second time for the cost volume's poses.
-    trainer.reuse_loss_poses = args.worker_mode == "mfdgeo"
+    trainer.training_step.reuse_loss_poses = args.worker_mode == "mfdgeo"
     return trainer
 
 
@@ -247,7 +245,8 @@ def worker_argv(kind: str, mode: str, recipe: str, size, args) -> list[str]:
     width, height, batch = size
     argv = [
         sys.executable,
-        __file__,
+        "-m",
+        "benchmarks.train_step",
         "--worker",
         kind,
         "--worker_mode",

@@ -2,7 +2,7 @@
 ``python -m mfdgeo.cli.train`` on generated synthetic data, and the cost of a
 resume (a run of 2N steps against N steps, then --resume for N more).
 
-    python benchmarks/training.py [--steps 6] [--threads 2] [--num_workers 1]
+    python -m benchmarks.training [--steps 6] [--threads 2] [--num_workers 1]
                                   [--configs 640x192x2,416x128x4] [--recipes teacher,...]
                                   [--extra="--precision bfloat16"] [--no_resume] [--json]
 
@@ -69,7 +69,6 @@ def train_args(
 
 def child(argv) -> None:
     """Runs the trainer in this process and prints its peak memory."""
-    sys.path.insert(0, str(ROOT))
     from mfdgeo.cli.train import main
 
     main(argv)
@@ -79,7 +78,10 @@ def child(argv) -> None:
 def run(argv) -> tuple[float, dict]:
     start = time.perf_counter()
     done = subprocess.run(
-        [sys.executable, __file__, "--child", *argv], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-m", "benchmarks.training", "--child", *argv],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
     )
     if done.returncode:
         raise RuntimeError(done.stderr[-3000:])
@@ -104,7 +106,6 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split("x")) for c in args.configs.split(",")]
-    sys.path.insert(0, str(ROOT))
     from mfdgeo.data.scene_writer import generate
     from mfdgeo.engine.recipes import get_recipe
 

@@ -1,9 +1,8 @@
 """Test helpers shared by the test modules (imported as ``helpers``; pytest
 advises against importing conftest): geometry builders, the ``requires_cpp``
 marker and the backend parameter list, the small networks' architecture
-options, and the benchmark scripts run or imported from the tests."""
+options, and the benchmark scripts run from the tests."""
 
-import importlib.util
 import math
 import subprocess
 import sys
@@ -210,32 +209,13 @@ def architecture_options(**changes) -> dict:
     }
 
 
-def run_benchmark(script, *args):
-    """Runs benchmarks/<script> with `args`; returns its standard output."""
-    cmd = [sys.executable, str(ROOT / "benchmarks" / script), *args]
+def run_benchmark(name, *args):
+    """Runs ``python -m benchmarks.<name>`` with `args` from the repository
+    root; returns its standard output."""
+    cmd = [sys.executable, "-m", f"benchmarks.{name}", *args]
     result = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     assert result.returncode == 0, result.stderr
     return result.stdout
-
-
-def benchmark_module(name: str):
-    """benchmarks/<name>.py imported as a module, for a test of its
-    functions; the scripts put benchmarks/ on sys.path to find their
-    harness, which is undone here so that no test imports from it by accident."""
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    saved = list(sys.path)
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[name]
-        raise
-    finally:
-        sys.path[:] = saved
-    return module
 
 
 # --- tiny training runs ---------------------------------------------------------------

@@ -129,6 +129,7 @@ def data_copy(synthetic_data, tmp_path):
     return synthetic_data(into=tmp_path / "data", **SPARSE_DATA)
 
 
+@pytest.mark.slow
 def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp_path, capsys):
     calibration = data_copy / DATE / CAM
     set_field(calibration, "P_rect_02", p_rect(fx=0))
@@ -144,6 +145,7 @@ def test_training_on_a_corrupt_calibration_file_stops_in_one_line(data_copy, tmp
     assert not (tmp_path / "logs" / "run" / "metrics.jsonl").exists()  # before the first step
 
 
+@pytest.mark.slow
 def test_training_on_a_corrupt_velodyne_file_stops_in_one_line(data_copy, tmp_path, capsys):
     # Validation's ground truth comes from the velodyne points; the check before
     # the first step finds the damaged scan.

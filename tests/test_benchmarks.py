@@ -4,14 +4,16 @@ is asserted: speed is measured in benchmarks/, never in unit tests)."""
 import json
 
 import pytest
-from helpers import architecture_options, benchmark_module, run_benchmark
+from helpers import architecture_options, run_benchmark
+
+pytestmark = pytest.mark.slow  # 11 benchmark scripts in subprocesses: 310 s
 
 
 @pytest.mark.requires_cpp
 def test_costvolume_benchmark_reports_every_backend_and_thread_count():
     report = json.loads(
         run_benchmark(
-            "costvolume.py",
+            "costvolume",
             "-B",
             "1",
             "-C",
@@ -46,7 +48,7 @@ def test_costvolume_benchmark_reports_every_backend_and_thread_count():
 
 def test_costvolume_benchmark_prints_a_table():
     lines = run_benchmark(
-        "costvolume.py",
+        "costvolume",
         "-B",
         "1",
         "-C",
@@ -73,7 +75,7 @@ def test_costvolume_benchmark_prints_a_table():
 @pytest.mark.requires_cpp
 def test_warp_benchmark_compares_with_monodepth2():
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
-    report = json.loads(run_benchmark("backproject_warp.py", *tiny))
+    report = json.loads(run_benchmark("backproject_warp", *tiny))
     assert report["op"] == "backproject_warp"
     assert {row["backend"] for row in report["rows"]} == {"reference", "cpp", "monodepth2"}
     assert "speedup_total_1t" in report["ratios"]
@@ -83,7 +85,7 @@ def test_warp_benchmark_compares_with_monodepth2():
 @pytest.mark.parametrize("op", ["ssim", "photometric_error"])
 def test_image_pair_benchmarks_are_named_after_their_op(op):
     tiny = ("-B", "1", "-H", "8", "-W", "12", "--threads", "1", "--repeats", "1", "--json")
-    report = json.loads(run_benchmark(f"{op}.py", *tiny))
+    report = json.loads(run_benchmark(op, *tiny))
     assert report["op"] == op and "B=1 C=3 H=8 W=12" in report["setting"]
     assert {row["backend"] for row in report["rows"]} == {"reference", "cpp"}
     assert all(row["peak_mb"] is None or row["peak_mb"] >= 0 for row in report["rows"])
@@ -92,7 +94,7 @@ def test_image_pair_benchmarks_are_named_after_their_op(op):
 @pytest.mark.requires_cpp
 def test_multiframe_benchmark_times_each_configuration():
     tiny = ("-B", "1", "-H", "64", "-W", "96", "--repeats", "1", "--no-memory", "--json")
-    report = json.loads(run_benchmark("multiframe.py", "--backends", "grad_on,grad_off", *tiny))
+    report = json.loads(run_benchmark("multiframe", "--backends", "grad_on,grad_off", *tiny))
     assert report["op"] == "multiframe_training_step"
     assert [row["backend"] for row in report["rows"]] == ["grad_on", "grad_off"]
     assert all(row["backward_ms"] > 0 for row in report["rows"])
@@ -101,7 +103,7 @@ def test_multiframe_benchmark_times_each_configuration():
 def test_training_benchmark_reports_every_recipe():
     report = json.loads(
         run_benchmark(
-            "training.py",
+            "training",
             "--steps",
             "3",
             "--threads",
@@ -137,7 +139,7 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path, synth
     w = str(tmp_path / "w")
     report = json.loads(
         run_benchmark(
-            "mask_diagnosis.py",
+            "mask_diagnosis",
             "--teacher_folder",
             w,
             "--inconsistent_folder",
@@ -169,7 +171,7 @@ def test_mask_diagnosis_counts_the_parts_of_m_i_on_moving_pixels(tmp_path, synth
 def test_train_step_benchmark_reports_both_configurations():
     records = json.loads(
         run_benchmark(
-            "train_step.py",
+            "train_step",
             "--configs",
             "64x64x1",
             "--recipes",
@@ -195,10 +197,10 @@ def test_train_step_benchmark_reports_both_configurations():
 @pytest.mark.requires_cpp
 def test_train_step_profile_attributes_forward_and_backward_to_each_part():
     import mfdgeo.ops
+    from benchmarks import train_step
     from benchmarks.step_inputs import synthetic_batch, trainer_options
     from mfdgeo.engine.trainer import Trainer
 
-    train_step = benchmark_module("train_step")
     opt = trainer_options("final", 64, 64, 1, 8)
     opt.threads = None
     trainer = Trainer(opt, load_data=False)
@@ -220,7 +222,7 @@ def test_train_step_profile_attributes_forward_and_backward_to_each_part():
 def test_inference_benchmark_reports_frames_per_second():
     records = json.loads(
         run_benchmark(
-            "inference.py",
+            "inference",
             "--sizes",
             "64x64",
             "--repeats",

@@ -32,6 +32,7 @@ def split(root, name="train"):
     return os.path.join(root, "splits", "synthetic", f"{name}_files.txt")
 
 
+@pytest.mark.slow
 def test_generator_writes_kitti_raw_and_is_deterministic(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
@@ -403,6 +404,36 @@ def test_the_dataset_factory_builds_cityscapes_and_refuses_unknown_kinds(tmp_pat
         data.build_dataset(
             "cityscapes_preprocessed", tmp_path, lines, 192, 512, inconsistency_masks={}
         )
+
+
+def test_the_kinds_of_data_are_one_table(tmp_path):
+    """Each kind's row says what it has (the trainer and the options ask it,
+    not the name); the loaders' tuples and the train command line's choices
+    come from it, with the kind given as a DatasetKind member or its value."""
+    from mfdgeo.data.kinds import KIND_TABLE, TRAIN_KINDS, DatasetKind, kind_of
+
+    assert data.KINDS == ("kitti", "synthetic", "cityscapes_preprocessed", "cityscapes")
+    assert data.KITTI_KINDS == ("kitti", "synthetic")
+    assert TRAIN_KINDS == ("kitti", "cityscapes_preprocessed", "synthetic")
+    assert set(KIND_TABLE) == set(DatasetKind)
+    has = {
+        kind.value: (kind.has_ground_truth, kind.crop, kind.has_motion_masks)
+        for kind in DatasetKind
+    }
+    assert has == {
+        "kitti": (True, "eigen", True),
+        "cityscapes_preprocessed": (False, None, False),
+        "synthetic": (True, None, True),
+        "cityscapes": (True, "cityscapes", False),
+    }
+    assert kind_of("synthetic").has_true_poses and kind_of(DatasetKind.KITTI).kitti_layout
+    assert kind_of("cityscapes_preprocessed").triplets
+    assert data.image_format(DatasetKind.KITTI, True) == (".png", "manydepth")
+    with pytest.raises(ValueError, match="'kind' must be one of"):
+        kind_of("nuscenes")
+    lines = [("berlin", "berlin_000123_000019")]
+    with pytest.raises(ValueError, match="kind 'cityscapes' has no true poses"):
+        data.build_dataset(DatasetKind.CITYSCAPES, tmp_path, lines, 192, 512, load_true_poses=True)
 
 
 def test_split_folders_are_found_under_the_data_before_the_repository(tmp_path, monkeypatch):

@@ -195,37 +195,40 @@ def weights(tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_pose_accuracy_benchmark_reports_medians_and_the_ate(data, weights):
     args = ("--data_path", str(data), "--load_weights_folder", str(weights))
-    report = json.loads(run_benchmark("pose_accuracy.py", *args, "--json"))
+    report = json.loads(run_benchmark("pose_accuracy", *args, "--json"))
     assert report["lines"] == "val" and report["pairs"] == 6 and report["snippets"] == 2
     assert 0 <= report["rotation_deg"] <= 180 and 0 <= report["translation_direction_deg"] <= 180
     assert report["ate_mean_m"] >= 0
-    assert "| rotation error |" in run_benchmark("pose_accuracy.py", *args)
+    assert "| rotation error |" in run_benchmark("pose_accuracy", *args)
 
 
+@pytest.mark.slow
 def test_matching_ceiling_benchmark_reports_every_row(data, weights):
     args = ("--data_path", str(data), "--load_weights_folder", str(weights))
-    report = json.loads(run_benchmark("matching_ceiling.py", *args, "--json"))
+    report = json.loads(run_benchmark("matching_ceiling", *args, "--json"))
     assert report["images"] == 6 and report["settings"]["num_depth_bins"] == 8
     assert report["settings"]["max_depth_bin"] == pytest.approx(60.0)
     for row in diagnosis.CEILING_ROWS:
         assert report[f"{row}_static_abs_rel"] > 0, row
     assert report["cost_volume_use"]["static_median"] >= 0
-    text = run_benchmark("matching_ceiling.py", *args)
+    text = run_benchmark("matching_ceiling", *args)
     assert "| the single-frame teacher |" in text and "Zeroing the cost volume" in text
 
 
+@pytest.mark.slow
 def test_the_diagnosis_scripts_fail_in_one_line(data, weights, tmp_path):
     import subprocess
     import sys
 
     from helpers import ROOT
 
-    for script in ("pose_accuracy.py", "matching_ceiling.py"):
-        cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--data_path", str(tmp_path)]
+    for name in ("pose_accuracy", "matching_ceiling"):
+        cmd = [sys.executable, "-m", f"benchmarks.{name}", "--data_path", str(tmp_path)]
         result = subprocess.run(
-            [*cmd, "--load_weights_folder", str(weights)], capture_output=True, text=True
+            [*cmd, "--load_weights_folder", str(weights)], capture_output=True, text=True, cwd=ROOT
         )
         assert result.returncode == 2
         assert result.stderr.strip().endswith("val_files.txt"), result.stderr
@@ -240,6 +243,7 @@ def test_load_test_set_reads_the_val_lines_with_their_true_poses(data):
         load_test_set(data, "eigen", H, W, lines="val")
 
 
+@pytest.mark.slow
 def test_matching_ceiling_with_a_truthful_pose_net(data):
     """A pose net that returns the true poses (metres): the true poses in its
     unit are its own, so the network's rows agree, and the ceiling's own cost
@@ -267,11 +271,10 @@ def test_matching_ceiling_with_a_truthful_pose_net(data):
     )
 
 
+@pytest.mark.slow
 def test_matching_ceiling_without_weights_sweeps_the_image_at_any_size(data, tmp_path):
     args = ("--data_path", str(data), "--height", "64", "--width", "96")
-    report = json.loads(
-        run_benchmark("matching_ceiling.py", *args, "--depth_range", "1,60", "--json")
-    )
+    report = json.loads(run_benchmark("matching_ceiling", *args, "--depth_range", "1,60", "--json"))
     assert report["weights"] is None and report["settings"]["max_depth_bin"] == 60.0
     assert set(report["by_depth"]) == set(diagnosis.IMAGE_ROWS)
     for parts in report["by_depth"].values():
@@ -286,8 +289,10 @@ def test_matching_ceiling_without_weights_sweeps_the_image_at_any_size(data, tmp
 
     from helpers import ROOT
 
-    script = [sys.executable, str(ROOT / "benchmarks" / "matching_ceiling.py")]
-    result = subprocess.run([*script, "--data_path", str(data)], capture_output=True, text=True)
+    script = [sys.executable, "-m", "benchmarks.matching_ceiling"]
+    result = subprocess.run(
+        [*script, "--data_path", str(data)], capture_output=True, text=True, cwd=ROOT
+    )
     assert result.returncode == 2 and "--height and --width" in result.stderr
 
 

@@ -26,6 +26,8 @@ from mfdgeo.metrics import METRIC_NAMES, REGIONS, evaluate_dataset, evaluate_dep
 from mfdgeo.models import save_manydepth
 from mfdgeo.tasks import evaluation
 
+pytestmark = pytest.mark.slow  # module fixtures that train: 45 s
+
 W, H = 128, 64
 DATE = "2011_01_01"
 DRIVE = f"{DATE}/{DATE}_drive_0001_sync"

@@ -23,10 +23,13 @@ from mfdgeo import io
 from mfdgeo.cli.train import main
 from mfdgeo.data.kitti import KITTIRawDataset, read_split
 from mfdgeo.engine import checkpoint
+from mfdgeo.engine.checkpointer import set_learning_rate
 from mfdgeo.engine.config import parse_config
 from mfdgeo.engine.networks import build_networks
 from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.engine.trainer import Trainer
+
+pytestmark = pytest.mark.slow  # fault injection into tiny runs: 100 s
 
 
 @pytest.fixture(scope="module")
@@ -143,8 +146,9 @@ def test_a_resumed_learning_rate_is_the_schedules_to_the_last_bit(data, tmp_path
         resumed = trainer("--learning_rate", given)
         resumed.optimizer.load_state_dict(run.optimizer.state_dict())
         resumed.scheduler.load_state_dict(run.scheduler.state_dict())
-        resumed._apply_learning_rate()
+        set_learning_rate(resumed.scheduler, float(given), 1)
         assert resumed.optimizer.param_groups[0]["lr"] == expected
+        assert resumed.scheduler.get_last_lr() == [expected]
         resumed.scheduler.step()
         assert resumed.optimizer.param_groups[0]["lr"] == expected * 0.1
 

@@ -10,7 +10,7 @@ from helpers import random_pose
 from benchmarks.step_inputs import synthetic_batch, trainer_options
 from mfdgeo.engine import config as config_module
 from mfdgeo.engine.networks import broken_chains, matching_chain, matching_poses
-from mfdgeo.engine.options import matching_offsets
+from mfdgeo.engine.recipes import matching_offsets
 from mfdgeo.engine.trainer import Trainer
 from mfdgeo.tasks.evaluation import describe, disparity_file_tag, matching_frames
 
@@ -92,7 +92,7 @@ def depth_net_inputs(trainer, batch):
     handle = trainer.nets.depth.register_forward_pre_hook(hook)
     try:
         with torch.no_grad():
-            trainer.forward(trainer._to_device(batch), False, False)
+            trainer.training_step.forward(batch, False, False)
     finally:
         handle.remove()
     return seen
@@ -100,7 +100,7 @@ def depth_net_inputs(trainer, batch):
 
 def test_the_trainer_matches_the_next_frame_with_its_own_pose():
     run = trainer("--use_future_frame")
-    assert run.matching_ids == [1, -1] and run.val_offsets == [1, -1]
+    assert run.config.matching_ids == [1, -1] and run.val_offsets == [1, -1]
     batch = synthetic_batch(run.opt)
     batch[("missing", 1)] = torch.tensor([True, False])  # sample 0 lacks its next frame
     seen = depth_net_inputs(run, batch)
@@ -117,7 +117,7 @@ def test_the_trainer_matches_the_next_frame_with_its_own_pose():
     assert (nxt[1] - previous[1]).abs().max() > 1e-4
 
     plain = trainer()
-    assert plain.matching_ids == [-1] and plain.val_offsets == [-1]
+    assert plain.config.matching_ids == [-1] and plain.val_offsets == [-1]
     assert depth_net_inputs(plain, synthetic_batch(plain.opt))["lookups"].shape[1] == 1
 
 

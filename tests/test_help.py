@@ -73,10 +73,14 @@ def test_synthetic_layouts_are_the_scenes():
 
 
 def test_the_eval_splits_are_the_librarys():
-    from mfdgeo.engine import options
+    from mfdgeo.cli import evaluate
+    from mfdgeo.data import kinds
     from mfdgeo.tasks import evaluation
 
-    assert evaluation.SPLITS == options.EVAL_SPLITS
+    assert evaluation.SPLITS == kinds.EVAL_SPLITS
+    assert evaluate.build_parser()._option_string_actions["--eval_split"].choices == (
+        kinds.EVAL_SPLITS
+    )
 
 
 def test_predicts_modes_are_the_libraries():

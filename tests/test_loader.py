@@ -82,6 +82,7 @@ def test_without_a_compiler_falls_back_to_the_reference(tmp_path):
     assert out["count"] > 0
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (ROOT / "csrc").is_dir(), reason="needs a source checkout")
 def test_source_checkout_without_build_compiles_csrc_just_in_time(tmp_path):
     out = probe(tmp_path, MFDGEO_IGNORE_BUILT="1")
@@ -103,6 +104,7 @@ print("ok")
 """
 
 
+@pytest.mark.slow
 def test_importing_data_geometry_and_ops_loads_no_extension(tmp_path):
     env = {**os.environ, "TORCH_EXTENSIONS_DIR": str(tmp_path / "ext"), "MFDGEO_IGNORE_BUILT": "1"}
     result = subprocess.run(
@@ -126,6 +128,7 @@ print(ops.backend_info().backend, bool(x.grad.abs().sum() > 0))
 """
 
 
+@pytest.mark.slow
 @pytest.mark.requires_cpp
 def test_first_call_inside_torch_compile_loads_the_kernels(tmp_path):
     """The kernels are loaded while torch.compile traces the first call."""

@@ -357,10 +357,11 @@ def teacher_run(synthetic_data, tmp_path_factory):
 def test_preview_is_the_same_val_frame_every_epoch(teacher_run):
     trainer, previews, _ = teacher_run
     assert [epoch for epoch, _ in previews] == [0, 1]
-    val_image = trainer.val_set[0][("color", 0, 0)]
+    val_image = trainer.data.val[0][("color", 0, 0)]
     for _, image in previews:
         assert torch.equal(image, val_image)
-    train_images = [trainer.train_set[i][("color", 0, 0)] for i in range(len(trainer.train_set))]
+    train = trainer.data.train
+    train_images = [train[i][("color", 0, 0)] for i in range(len(train))]
     assert not any(torch.equal(previews[0][1], image) for image in train_images)
     for epoch in (0, 1):
         assert (trainer.run_dir / "previews" / f"epoch_{epoch:03d}.png").is_file()

@@ -30,6 +30,8 @@ from mfdgeo.masks import (
 )
 from mfdgeo.tasks import inconsistency
 
+pytestmark = pytest.mark.slow  # module fixtures that train: 52 s
+
 H, W = 64, 96
 RAW_W, RAW_H = 128, 64
 OPTIONS = architecture_options(recipe="teacher")

@@ -177,6 +177,7 @@ def folder(tmp_path):
     return tmp_path / "weights_19"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_depth_matches_manydepth(folder, backend):
     nets = load_manydepth(folder)
@@ -199,6 +200,7 @@ def test_depth_matches_manydepth(folder, backend):
         assert (ours[("disp", s)] - theirs[s]).abs().max() <= 1e-4, s
 
 
+@pytest.mark.slow
 def test_pose_and_teacher_match_manydepth(folder):
     nets = load_manydepth(folder)
     states = {
@@ -287,6 +289,7 @@ def test_files_load_weights_only(folder):
         load_manydepth(folder)
 
 
+@pytest.mark.slow
 def test_save_writes_manydepth_names_and_round_trips(folder, tmp_path):
     nets = load_manydepth(folder)
     out = tmp_path / "saved"

@@ -87,6 +87,7 @@ def test_encoder_normalises_its_input():
     torch.testing.assert_close(encoder(x)[0], manual)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("H,W", [(192, 640), (128, 416)])
 def test_output_shapes(H, W):
     B = 1
@@ -142,6 +143,7 @@ def test_every_parameter_gets_a_gradient_from_the_finest_disparity():
         assert param.grad is not None and param.grad.abs().sum() > 0, name
 
 
+@pytest.mark.slow
 def test_fusion_learns_through_the_depth_path_without_cost_volume_gradients():
     """F_ms feeds the reduce convolution, so the fusion block learns even when
     the cost volume is built without gradients (ManyDepth's choice); only then

@@ -48,6 +48,7 @@ def traffic(synthetic_data):
     return synthetic_data(sequences=3, frames=5, width=96, height=32, seed=2)
 
 
+@pytest.mark.slow
 def test_instance_masks_and_objects_agree_with_the_motion_mask(traffic):
     for folder, frame, side in read_split(traffic / "splits/synthetic/train_files.txt"):
         kinds = motion_truth.kind_map(traffic, folder, side, frame)
@@ -61,6 +62,7 @@ def test_instance_masks_and_objects_agree_with_the_motion_mask(traffic):
     assert any(o["kind"] == "same_direction" for o in objects)
 
 
+@pytest.mark.slow
 def test_motion_statistics_are_written_and_add_up(traffic):
     stats = json.loads((traffic / "motion.json").read_text())
     assert stats["layout"] == "traffic" and stats["frames"] == 15
@@ -93,8 +95,9 @@ def test_each_layout_keeps_its_cars_and_kinds(layout):
         scenes.Scene(rng, 4, 0, 0, 1, "grid")
 
 
+@pytest.mark.slow
 def test_mask_oracle_benchmark_reports_the_ceiling_by_kind(traffic):
-    report = json.loads(run_benchmark("mask_oracle.py", "--data_path", str(traffic), "--json"))
+    report = json.loads(run_benchmark("mask_oracle", "--data_path", str(traffic), "--json"))
     assert report["frames"] == 3 and report["alignment"] == "mode"
     # Ideal depths leave static pixels consistent: the mode alignment finds the
     # true scale and nearly every moving pixel is flagged.
@@ -105,4 +108,4 @@ def test_mask_oracle_benchmark_reports_the_ceiling_by_kind(traffic):
     assert report["without_ground"]["recall"] >= report["recall"]
     # The paper's median alignment follows the many moving pixels.
     assert report["alignments"]["median"]["iou"] < report["iou"]
-    assert "| mode | all moving |" in run_benchmark("mask_oracle.py", "--data_path", str(traffic))
+    assert "| mode | all moving |" in run_benchmark("mask_oracle", "--data_path", str(traffic))

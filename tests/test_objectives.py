@@ -15,7 +15,7 @@ from mfdgeo.engine.objectives import (
     reprojections,
     teacher_objective,
 )
-from mfdgeo.engine.trainer import matching_augmentation
+from mfdgeo.engine.step import matching_augmentation
 from mfdgeo.losses import min_reprojection
 
 B, H, W = 2, 32, 48

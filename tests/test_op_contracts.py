@@ -721,6 +721,7 @@ COMPILE_GRID = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("op,variant,backend,compiler", COMPILE_GRID)
 def test_torch_compile_fullgraph(op, variant, backend, compiler):
     spec, case = build(op, "compile", variant)
@@ -746,6 +747,7 @@ def test_torch_compile_fullgraph(op, variant, backend, compiler):
 # --- gradients ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("op,variant,backend", grid("gradcheck"))
 def test_gradcheck(op, variant, backend, threads):
     # One thread: on a shared machine each multi-threaded call of this size

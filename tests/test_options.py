@@ -470,3 +470,129 @@ def test_the_memory_check_refuses_only_what_cannot_fit(data):
         "--height 192 --width 640",
         "--num_depth_bins 96",
     ]
+
+
+# --- typed options (issue 30) ----------------------------------------------------
+
+
+def test_enumerated_options_are_str_enums_that_travel_as_their_values(data):
+    """The config holds each enumerated option's member; the parser's choices
+    are its values in the same order; as_dict (opt.json, the resume file)
+    holds plain str values that torch.load(weights_only=True) reads back; a
+    member compares, hashes, formats and serialises as its value."""
+    import io
+    import json
+    from dataclasses import fields
+
+    from mfdgeo.data.kinds import TRAIN_KINDS
+    from mfdgeo.engine.choices import Choice, Precision
+
+    config = config_module.parse_config(
+        ["--data_path", str(data / "data"), "--split", "synthetic", "--device", "cpu"]
+    )
+    actions = options.build_parser()._option_string_actions
+    typed = {f.name: getattr(config, f.name) for f in fields(config)}
+    typed = {name: value for name, value in typed.items() if isinstance(value, Choice)}
+    assert sorted(typed) == sorted(
+        "dataset teacher matching depth_binning matching_poses weights_init stage2_augmented "
+        "precision adam non_finite".split()
+    )
+    for name, value in typed.items():
+        expected = TRAIN_KINDS if name == "dataset" else type(value).choices()
+        assert actions[f"--{name}"].choices == expected, name
+        assert type(config.as_dict()[name]) is str and config.as_dict()[name] == value
+    buffer = io.BytesIO()
+    torch.save({"options": config.as_dict()}, buffer)
+    buffer.seek(0)
+    assert torch.load(buffer, weights_only=True)["options"] == config.as_dict()
+    member = Precision.BFLOAT16
+    assert member == "bfloat16" and {"bfloat16": 1}[member] == 1 and member in {"bfloat16"}
+    help_text = "%(default)s" % {"default": member}  # noqa: UP031 (argparse's --help)
+    assert (str(member), f"{member}", f"{member:>9}", help_text) == (
+        "bfloat16",
+        "bfloat16",
+        " bfloat16",
+        "bfloat16",
+    )
+    assert json.dumps({"precision": member}) == '{"precision": "bfloat16"}'
+    assert config_module.TrainConfig.from_options(config.as_dict()) == config
+    with pytest.raises(ValueError, match="--precision must be one of float32, bfloat16"):
+        config_module.TrainConfig.from_options({**config.as_dict(), "precision": "float16"})
+
+
+def test_the_namespace_and_the_recipes_defaults_stay_plain(data):
+    from mfdgeo.engine import recipes
+    from mfdgeo.engine.choices import TrainingPolicy
+
+    opt = parse(data, "--recipe", "manydepth")
+    assert type(opt.teacher) is str and type(opt.matching) is str
+    assert (opt.teacher, opt.matching) == ("resnet18", "manydepth")
+    assert recipes.TRAINING_POLICIES == ("always", "schedule", "frozen")
+    assert all(isinstance(r.teacher, TrainingPolicy) for r in recipes.RECIPES.values())
+    with pytest.raises(ValueError, match="unknown training policy 'sometimes'"):
+        recipes.Recipe("x", "", multi_frame=False, objective="o", pose="sometimes")
+
+
+def test_depth_modes_parse_every_spelling():
+    from mfdgeo.engine.choices import DepthMode, Mode
+    from mfdgeo.engine.networks import MODES, VARIANTS, mode_flags
+
+    assert MODES == DepthMode.choices() and VARIANTS == (
+        "zero_cost_volume",
+        "static_camera",
+        "lowest_cost",
+    )
+    assert Mode.parse("teacher").teacher and Mode.parse("teacher").flags == {"teacher"}
+    assert Mode.parse("multi_frame") == Mode() and mode_flags("multi_frame") == frozenset()
+    both = Mode.parse("static_camera+zero_cost_volume")
+    assert both == Mode.parse("zero_cost_volume+static_camera")
+    assert str(both) == "static_camera+zero_cost_volume" and "static_camera" in both
+    assert str(Mode(variants={"lowest_cost", "zero_cost_volume"})) == (
+        "zero_cost_volume+lowest_cost"
+    )
+    assert mode_flags(both) == {"zero_cost_volume", "static_camera"}
+    for bad in ("teacher+static_camera", "multi_frame+lowest_cost", "mono", "", None):
+        with pytest.raises(ValueError, match="iter_depth: argument 'mode' must be one of"):
+            Mode.parse(bad, "iter_depth")
+
+
+def test_the_architecture_is_one_typed_value(data):
+    from helpers import architecture_options
+
+    from mfdgeo.engine.choices import DepthBinning, Teacher
+    from mfdgeo.engine.networks import ARCHITECTURE, Architecture, architecture
+
+    config = config_module.parse_config(
+        [
+            *("--data_path", str(data / "data"), "--split", "synthetic", "--device", "cpu"),
+            *("--recipe", "manydepth"),
+        ]
+    )
+    arch = Architecture.from_options(config)
+    assert arch == Architecture.from_options(config.as_dict()) == Architecture.from_config(config)
+    assert arch.teacher is Teacher.RESNET18 and arch.teacher_scales == (0, 1, 2, 3)
+    assert tuple(arch.as_dict()) == ARCHITECTURE and arch.as_dict() == architecture(
+        config.as_dict()
+    )
+    # An opt.json of before --depth_binning, --max_depth_bin_scale and --matching.
+    old = {k: v for k, v in architecture_options().items() if k != "matching"}
+    arch = Architecture.from_options(old)
+    assert (arch.depth_binning, arch.max_depth_bin_scale, arch.matching) == (
+        DepthBinning.LINEAR,
+        1.0,
+        "mfdgeo",
+    )
+    with pytest.raises(KeyError, match="num_depth_bins"):
+        Architecture.from_options({k: v for k, v in old.items() if k != "num_depth_bins"})
+    teacher = {k: v for k, v in old.items() if k not in ("num_depth_bins", "no_fusion")}
+    assert not Architecture.from_options({**teacher, "recipe": "teacher"}).multi_frame
+
+
+def test_no_function_of_the_options_is_over_120_lines():
+    import ast
+
+    tree = ast.parse((ROOT / "mfdgeo" / "engine" / "options.py").read_text())
+    functions = [n for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
+    assert {
+        n.name: n.end_lineno - n.lineno + 1 for n in functions if n.end_lineno - n.lineno >= 120
+    } == {}

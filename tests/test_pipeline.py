@@ -24,6 +24,8 @@ from mfdgeo.data.motion_truth import oracle_quality
 from mfdgeo.engine.checkpoint import load_networks
 from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.metrics import METRIC_NAMES, evaluate_dataset
+from mfdgeo.tasks import report as pipeline_report
+from mfdgeo.tasks import report_figures, stage_table
 from mfdgeo.tasks import stages as pipeline_stages
 from mfdgeo.tasks.evaluation import evaluate, load_test_set
 
@@ -67,6 +69,7 @@ def run(module_tmp):
     return data, log_dir, report
 
 
+@pytest.mark.slow
 def test_report_holds_every_stage_and_table(run):
     data, log_dir, report = run
     saved = json.loads((log_dir / "report.json").read_text())
@@ -137,6 +140,7 @@ def test_report_holds_every_stage_and_table(run):
     assert line.split("|")[6].strip() == f"{ratio:.3f}"
 
 
+@pytest.mark.slow
 def test_report_numbers_are_those_of_evaluate(run):
     data, log_dir, report = run
     test_set = load_test_set(data, "synthetic", 64, 96, frames=(0, -1))
@@ -156,19 +160,19 @@ def test_report_numbers_are_those_of_evaluate(run):
     assert report["teacher"]["abs_rel"] != report["final"]["abs_rel"]
 
 
-# (The name is the older test's, kept for conftest.SLOW: the report now has one panel
-# of several test frames.)
+# (The name is the older test's: the report now has one panel of several test frames.)
+@pytest.mark.slow
 def test_one_figure_per_test_sequence(run):
     data, log_dir, report = run
     figures = sorted((log_dir / "figures").glob("*.png"))
-    assert [f.name for f in figures] == ["learning_curves.png", pipeline_stages.PANEL_FILE]
+    assert [f.name for f in figures] == ["learning_curves.png", report_figures.PANEL_FILE]
     assert sorted(report["figures"]) == [str(f) for f in figures]
     assert all(f.stat().st_size < 300_000 for f in figures)
     lines = (data / "splits" / "synthetic" / "test_files.txt").read_text().split("\n")
     entries = [line.split() for line in lines if line.strip()]
-    frames = pipeline_stages.panel_frames(log_dir, data, torch.device("cpu"), TINY["masks"])
+    frames = report_figures.panel_frames(log_dir, data, torch.device("cpu"), TINY["masks"])
     # 4 test lines: each its own row, in order
-    assert [f["index"] for f in frames] == [0, 1, 2, 3] == pipeline_stages.panel_indices(4)
+    assert [f["index"] for f in frames] == [0, 1, 2, 3] == report_figures.panel_indices(4)
     assert [f["name"] for f in frames] == [f"{Path(e[0]).name} {int(e[1])}" for e in entries]
     for frame in frames:
         assert list(frame["depths"]) == [
@@ -189,16 +193,16 @@ def test_one_figure_per_test_sequence(run):
 
 
 def test_panel_indices_spread_over_the_split():
-    assert pipeline_stages.panel_indices(28) == [0, 9, 18, 27]
-    assert pipeline_stages.panel_indices(3) == [0, 1, 2]
-    assert pipeline_stages.panel_indices(0) == []
+    assert report_figures.panel_indices(28) == [0, 9, 18, 27]
+    assert report_figures.panel_indices(3) == [0, 1, 2]
+    assert report_figures.panel_indices(0) == []
 
 
 def test_report_embeds_its_figures_with_links_to_existing_files(run):
     data, log_dir, report = run
     text = (log_dir / "report.md").read_text()
     links = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text)
-    assert sorted(links) == ["figures/learning_curves.png", f"figures/{pipeline_stages.PANEL_FILE}"]
+    assert sorted(links) == ["figures/learning_curves.png", f"figures/{report_figures.PANEL_FILE}"]
     for link in links:
         assert not Path(link).is_absolute() and (log_dir / link).is_file()
         assert f"File: `{log_dir / link}`" in text  # where the file is
@@ -206,12 +210,12 @@ def test_report_embeds_its_figures_with_links_to_existing_files(run):
 
 def test_figure_lines_link_each_figure_relative_to_the_report(tmp_path):
     report = {"figures": [str(tmp_path / "figures" / "test_frames.png"), "/x/figures/other.png"]}
-    text = "\n".join(pipeline_stages.figure_lines(report))
+    text = "\n".join(pipeline_report.figure_lines(report))
     assert re.findall(r"!\[[^\]]*\]\(([^)]+)\)", text) == [
         "figures/test_frames.png",
         "figures/other.png",
     ]
-    assert pipeline_stages.figure_lines({"figures": []}) == []
+    assert pipeline_report.figure_lines({"figures": []}) == []
 
 
 def test_stage_lines_count_the_stages_and_estimate_from_the_steps_timed():
@@ -234,6 +238,7 @@ def test_stage_lines_count_the_stages_and_estimate_from_the_steps_timed():
     assert progress.line(4, "final").startswith("== stage 4/4: final (50 steps); ETA 100 s")
 
 
+@pytest.mark.slow
 def test_reruns_skip_redo_and_resume(run, monkeypatch):
     data, log_dir, report = run
     before = markers(log_dir)
@@ -260,10 +265,8 @@ def test_reruns_skip_redo_and_resume(run, monkeypatch):
     (log_dir / "final" / pipeline_stages.MARKER).unlink()
     real_train = pipeline_stages.train_main
 
-    def interrupted(argv):
-        argv = list(argv)
-        argv[argv.index("--max_steps") + 1] = "1"
-        real_train(argv)
+    def interrupted(config):
+        real_train(config.replace(max_steps=1))
         raise SystemExit(130)
 
     monkeypatch.setattr(pipeline_stages, "train_main", interrupted)
@@ -314,8 +317,8 @@ def test_full_preset_ablation_runs(tmp_path):
     assert masks not in argv["manydepth"]
     assert "--freeze_teacher_step 75" in argv["manydepth"]  # 3/4 of its 100 steps
     full = pipeline_stages.PRESETS["full"]
-    assert {full["steps"][k] for k in pipeline_stages.TABLE4_STAGES} == {200}  # equal steps
-    for row in pipeline_stages.TABLE4_STAGES:  # three seeds of every row
+    assert {full["steps"][k] for k in stage_table.TABLE4_STAGES} == {200}  # equal steps
+    for row in stage_table.TABLE4_STAGES:  # three seeds of every row
         assert {row, f"{row}_seed1", f"{row}_seed2"} <= set(full["stages"]), row
     # 580 lines / batch 4 = 145 steps an epoch: 30 steps are one epoch.
     assert "--num_epochs 1 " in argv["final"] and "--max_steps 30 " in argv["final"]
@@ -353,7 +356,7 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
         "manydepth_seed1",
         "manydepth_seed2",
     ]
-    report = {key: dict(metrics) for key in pipeline_stages.evaluated_networks(stages)}
+    report = {key: dict(metrics) for key in stage_table.evaluated_networks(stages)}
     assert "final_teacher_seed1" in report and "mi_seed1" not in report
     report["baseline"]["dynamic_abs_rel"] = 0.5
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
@@ -366,7 +369,7 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
         preset="full",
         preset_definition=pipeline_stages.PRESETS["full"],
         constant_depth=metrics,
-        initialisation=pipeline_stages.INITIALISATION,
+        initialisation=pipeline_report.INITIALISATION,
         resumed=["mi"],
         report_seconds=3.0,
         mask_quality={
@@ -376,7 +379,7 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
         stage_seconds={"data": 1.0, "teacher": 2.0, "mi": 4.0},
         schedule={stage: {} for stage in stages},
     )
-    pipeline_stages.add_ablation(report)
+    pipeline_report.add_ablation(report)
     assert report["ablation"]["baseline"]["seeds"] == ["baseline", "baseline_seed1"]
     assert report["ablation"]["mi"]["standard_error"]["abs_rel"] is None  # one seed
     # Standard errors: std (n - 1) / sqrt(n): 0.02 / sqrt(3), 0.1414 / sqrt(2), 0.0707 / sqrt(2).
@@ -400,28 +403,28 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
     ]
     assert not report["paper_order_real"]
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.45  # baseline 0.475 +- 0.025: closer
-    pipeline_stages.add_ablation(report)
+    pipeline_report.add_ablation(report)
     assert report["ablation_effects"][0]["real"]  # 0.145 > 2 x 0.0276
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.5
     report["baseline"]["dynamic_abs_rel"] = 0.7  # worse than ManyDepth: a real loss
-    pipeline_stages.add_ablation(report)
+    pipeline_report.add_ablation(report)
     first = report["ablation_effects"][0]
     assert first["improvement"] == pytest.approx(0.02) and not first["real"]  # 0.02 < 2 x 0.1
     report["baseline"]["dynamic_abs_rel"] = 0.5
     report["baseline_seed1"]["dynamic_abs_rel"] = 0.3
-    pipeline_stages.add_ablation(report)
+    pipeline_report.add_ablation(report)
     # Each multi-frame run beside its own teacher (the same seed's), with its cost volume's use.
     report["baseline_seed1"]["static_abs_rel"] = 0.12
     report["baseline_teacher_seed1"]["static_abs_rel"] = 0.15
     use = {"static_median": 0.02, "static_mean": 0.03, "dynamic_median": 0.04, "dynamic_mean": 0.05}
     report["cost_volume_use"] = {"baseline_seed1": use}
-    report["against_teacher"] = pipeline_stages.against_teacher(report)
+    report["against_teacher"] = pipeline_report.against_teacher(report)
     assert set(report["against_teacher"]) == set(stages[3:])
     row = report["against_teacher"]["baseline_seed1"]
     assert row["static_ratio"] == pytest.approx(0.8) and row["cost_volume_static_median"] == 0.02
     assert report["against_teacher"]["baseline"]["static_ratio"] == pytest.approx(1.0)
     assert report["against_teacher"]["mi"]["cost_volume_static_median"] is None
-    text = pipeline_stages.report_markdown(report)
+    text = pipeline_report.report_markdown(report)
     assert (
         "| baseline (no M_i, no M_r), seed 1 | 0.000 | 0.000 | 0.120 | 0.150 | 0.800 | 2.0 % |"
         in text.split("against its own teacher")[1]
@@ -447,9 +450,9 @@ def test_table_4_analogue_lists_the_ablation_with_standard_errors():
     assert "| mi (resumed) | 4 |" in text and "| total | 7 |" in text
     assert "short run" not in text  # the demo's note
     report["mi"]["dynamic_abs_rel"] = 0.45  # now above the baseline's mean
-    pipeline_stages.add_ablation(report)
+    pipeline_report.add_ablation(report)
     assert not report["paper_order_holds"]
-    assert "does not hold" in pipeline_stages.report_markdown(report)
+    assert "does not hold" in pipeline_report.report_markdown(report)
 
 
 def test_command_line_errors(tmp_path, capsys):
@@ -474,20 +477,20 @@ def test_learning_curves_are_the_runs_validation_lines(tmp_path):
         text = "".join(json.dumps(line) + "\n" for line in lines)
         (tmp_path / stage / "metrics.jsonl").write_text(text)
     markers_ = {"teacher": {}, "masks": {}, "final": {}, "final_seed1": {}}  # teacher: no log
-    curves = pipeline_stages.learning_curves(tmp_path, markers_)
+    curves = report_figures.learning_curves(tmp_path, markers_)
     assert list(curves) == ["final", "final_seed1"]
     assert curves["final_seed1"] == [
         {"step": 50, "val/abs_rel": 0.6, "val/dynamic_abs_rel": 0.3},
         {"step": 100, "val/abs_rel": 0.3, "val/dynamic_abs_rel": 0.15},
     ]
-    training = pipeline_stages.training_curves(tmp_path, markers_)
+    training = report_figures.training_curves(tmp_path, markers_)
     # The training lines' loss; a term that is 0 on every line is left out.
     assert training["final"] == [{"step": 1, "loss": 0.2}]
-    path = pipeline_stages.plot_learning_curves(curves, tmp_path, training=training)
+    path = report_figures.plot_learning_curves(curves, tmp_path, training=training)
     # one training panel (final, its seed dashed in it) beside the two val panels
     with Image.open(path) as image:
         assert image.size == (1080, 340)
-    path = pipeline_stages.plot_learning_curves(curves, tmp_path)
+    path = report_figures.plot_learning_curves(curves, tmp_path)
     with Image.open(path) as image:
         assert image.size == (720, 340)
 
@@ -501,7 +504,7 @@ def test_training_curves_keep_the_loss_terms_and_leave_out_the_rest(tmp_path):
     ] + [{"step": 2, "epoch": 0, "val/abs_rel": 0.3}]  # fmt: skip
     text = "".join(json.dumps(line) + "\n" for line in lines)
     (tmp_path / "teacher" / "metrics.jsonl").write_text(text)
-    curves = pipeline_stages.training_curves(tmp_path, {"teacher": {}})
+    curves = report_figures.training_curves(tmp_path, {"teacher": {}})
     assert curves == {
         "teacher": [
             {"step": 1, "loss": 1.0, "teacher_photometric": 0.5},

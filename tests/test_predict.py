@@ -91,6 +91,7 @@ def run(target, model, out, mode="multi", source=None, K=None, *extra):
     return predict.main(argv + list(extra))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["project", "manydepth"])
 def test_motorcycle_depth_files(kind, folders, loaded, motorcycle, tmp_path, capsys):
     """ManyDepth's test_simple files: the sigmoid disparity at the network's
@@ -386,6 +387,7 @@ def test_bad_input_is_one_line_and_exit_code_2(case, bad_inputs, capsys):
         assert name.format(**bad_inputs) in err
 
 
+@pytest.mark.slow
 def test_command_line(folders, motorcycle, tmp_path):
     """``python -m mfdgeo.cli.predict`` as a user runs it."""
     command = [sys.executable, "-m", "mfdgeo.cli.predict", "--mode", "mono", "--output_dir"]

@@ -241,14 +241,14 @@ def test_skip_survives_a_nan_loss_and_undoes_its_batchnorm_statistics(tmp_path, 
         return result
 
     monkeypatch.setattr(trainer, "compute_loss", nan_images_at_step_2)
-    non_finite = trainer._non_finite
+    non_finite = trainer.guard.non_finite
 
     def recorded(*arguments):
         out = non_finite(*arguments)
         states["after"] = {k: v.clone() for k, v in trainer.nets.teacher.state_dict().items()}
         return out
 
-    monkeypatch.setattr(trainer, "_non_finite", recorded)
+    monkeypatch.setattr(trainer.guard, "non_finite", recorded)
     last = trainer.train()  # every later save is allowed: nothing non-finite stays
     assert last["skipped_steps"] == 1
     assert all(torch.equal(states["after"][k], v) for k, v in states["before"].items())

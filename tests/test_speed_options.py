@@ -37,6 +37,7 @@ def plain():
     return trainer, batch, loss.detach(), out, flat_grads(trainer)
 
 
+@pytest.mark.slow
 def test_channels_last_is_float_noise(plain):
     _, batch, loss, out, grads = plain
     trainer = make("--channels_last")
@@ -75,6 +76,7 @@ def perturbed(batch, relative: float, seed: int = 5) -> dict:
     }
 
 
+@pytest.mark.slow
 def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
     """bfloat16 keeps 8 bits of mantissa (0.4 % per rounding). Its step must
     stay as close to the float32 step as the float32 step is to itself on
@@ -120,6 +122,7 @@ def test_bfloat16_is_within_the_noise_of_one_bfloat16_rounding_of_the_inputs():
     assert cos(other_grads["depth"], grads["depth"], dim=0) > 0.99
 
 
+@pytest.mark.slow
 def test_fused_and_foreach_adam_are_the_loop_up_to_rounding(plain):
     """Two of Adam's updates with the step's gradients (the same ones each
     time, so that the networks' amplification of rounding does not enter)."""
@@ -164,7 +167,7 @@ def test_reusing_the_loss_poses_is_the_second_pose_pass(extra):
     runs = {}
     for reuse in (False, True):
         trainer = make(*extra, recipe="manydepth")
-        trainer.reuse_loss_poses = reuse
+        trainer.training_step.reuse_loss_poses = reuse
         assert trainer.nets.pose.training
         passes = []
         trainer.nets.pose.register_forward_hook(lambda *args, seen=passes: seen.append(1))
@@ -173,13 +176,15 @@ def test_reusing_the_loss_poses_is_the_second_pose_pass(extra):
         trainer.backward(loss)
         runs[reuse] = trainer, loss.detach(), flat_grads(trainer), len(passes)
     (plain, plain_loss, plain_grads, plain_passes), (fast, loss, grads, passes) = runs.values()
-    assert plain_passes == passes + len(fast.matching_ids) == 2 + len(fast.matching_ids)
+    assert (
+        plain_passes == passes + len(fast.config.matching_ids) == 2 + len(fast.config.matching_ids)
+    )
     assert torch.equal(loss, plain_loss) and torch.equal(grads, plain_grads)
     buffers = dict(plain.nets.pose.named_buffers())
     moved = 0
     for name, value in fast.nets.pose.named_buffers():
         if name.endswith("num_batches_tracked"):
-            assert value == buffers[name] == 3 + len(fast.matching_ids) - 1
+            assert value == buffers[name] == 3 + len(fast.config.matching_ids) - 1
         else:
             torch.testing.assert_close(value, buffers[name], rtol=1e-6, atol=1e-7)
             moved += int(not torch.equal(value, torch.zeros_like(value)))

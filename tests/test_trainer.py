@@ -24,6 +24,8 @@ from mfdgeo.metrics import evaluate_dataset
 from mfdgeo.models import load_manydepth
 from mfdgeo.tasks.evaluation import evaluate, load_test_set
 
+pytestmark = pytest.mark.slow  # tiny training runs: 200 s
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -354,7 +356,7 @@ def test_matching_poses_truth_feeds_the_true_poses_to_the_cost_volume(tmp_path, 
     evaluation matches with them too."""
     import numpy as np
 
-    from mfdgeo.engine import networks, trainer
+    from mfdgeo.engine import networks, step
     from mfdgeo.engine.networks import batch_depth
 
     seen = []
@@ -364,7 +366,7 @@ def test_matching_poses_truth_feeds_the_true_poses_to_the_cost_volume(tmp_path, 
         seen.append((true_T.clone(), out.clone()))
         return out
 
-    monkeypatch.setattr(trainer, "truth_in_network_unit", recording)
+    monkeypatch.setattr(step, "truth_in_network_unit", recording)
     main(args(data, tmp_path, "o", "--recipe", "manydepth", "--max_steps", "2",
               "--matching_poses", "truth"))  # fmt: skip
     assert len(seen) == 2  # once a step

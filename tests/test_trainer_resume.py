@@ -25,6 +25,8 @@ from mfdgeo.engine.config import parse_config
 from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.engine.trainer import Trainer
 
+pytestmark = pytest.mark.slow  # SIGKILL, torchrun: 180 s
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

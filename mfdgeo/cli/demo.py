@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 
+from mfdgeo.cli.runner import run_command
 from mfdgeo.tasks.ops_demo import ops_demo
 
 
@@ -24,7 +25,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--bins", type=int, default=96)
     args = parser.parse_args(argv)
-    return ops_demo(args.height, args.width, args.bins)
+    return run_command(parser.prog, lambda: ops_demo(args.height, args.width, args.bins))
 
 
 if __name__ == "__main__":

@@ -38,7 +38,7 @@ evaluation with code 1.
 predicted twice, as it is and seen by a mirrored camera (the image flipped
 left-right, and for the multi-frame network the frames it matches against
 flipped with it, cx mirrored), and the two disparities are blended
-(:func:`mfdgeo.tasks.evaluation.batch_post_process_disparity`). ManyDepth
+(:func:`mfdgeo.engine.inference.batch_post_process_disparity`). ManyDepth
 accepts the flag but raises NotImplementedError for its multi-frame network
 and ignores it for the teacher. ``--ext_disp_to_eval FILE`` scores the
 disparities [N, H, W] of a .npy file (one per test line, 1 / depth, as
@@ -53,13 +53,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mfdgeo.engine.options import (
-    DEFAULT_DATA_PATH,
-    EVAL_SPLITS,
-    HelpFormatter,
-    OneLineParser,
-    one_line,
-)
+from mfdgeo.cli.runner import run_command
+from mfdgeo.data.kinds import EVAL_SPLITS
+from mfdgeo.engine.options import DEFAULT_DATA_PATH, HelpFormatter, OneLineParser
 
 PROG = "python -m mfdgeo.cli.evaluate"
 
@@ -267,12 +263,8 @@ def main(argv=None) -> dict:
     args = parser.parse_checked(argv, problems)
     from mfdgeo.tasks import evaluation
 
-    try:
-        return run(args)
-    except evaluation.BadInputError as error:
-        parser.exit(2, f"{PROG}: error: {one_line(error)}\n")
-    except (FileNotFoundError, ValueError, OSError) as error:
-        parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
+    # An input found unusable before predicting: exit 2; any error after: 1.
+    return run_command(PROG, lambda: run(args), bad_input=(evaluation.BadInputError,))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 
+from mfdgeo.cli.runner import run_command
 from mfdgeo.data.loading import export_ground_truth
 
 
@@ -22,7 +23,11 @@ def main(argv=None) -> None:
     parser.add_argument("--split_dir", default=None)
     parser.add_argument("--dense", action="store_true")
     args = parser.parse_args(argv)
-    print(f"wrote {export_ground_truth(args.data_path, args.split, args.split_dir, args.dense)}")
+    path = run_command(
+        parser.prog,
+        lambda: export_ground_truth(args.data_path, args.split, args.split_dir, args.dense),
+    )
+    print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -24,14 +24,16 @@ from __future__ import annotations
 from pathlib import Path
 
 from mfdgeo.cli.openmp import passive_waiting_by_default
+from mfdgeo.cli.runner import run_command
 
 if __name__ == "__main__":  # before the imports below bring torch, which starts OpenMP
     passive_waiting_by_default()
 
+from mfdgeo.data import mask_store
 from mfdgeo.data.loading import find_split_folder, split_candidates
 from mfdgeo.data.mask_store import SUMMARY
 from mfdgeo.engine.networks import resolve_device
-from mfdgeo.engine.options import DEFAULT_DATA_PATH, OneLineParser, one_line
+from mfdgeo.engine.options import DEFAULT_DATA_PATH, OneLineParser
 from mfdgeo.masks import ALIGNMENTS  # noqa: E402
 from mfdgeo.tasks import inconsistency
 
@@ -119,8 +121,11 @@ def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
     lines = find_split_folder(args.data_path, args.split) / "train_files.txt"
-    try:  # everything checkable before predicting: exit 2
-        job = inconsistency.prepare(
+    # Everything checkable before predicting: exit 2 (any file that cannot be
+    # read among it); any error while the masks are made: exit 1.
+    job = run_command(
+        PROG,
+        lambda: inconsistency.prepare(
             args.teacher_folder,
             args.inconsistent_folder,
             args.data_path,
@@ -135,24 +140,25 @@ def main(argv=None) -> dict:
             alignment=args.alignment,
             inconsistent_depth=args.inconsistent_depth,
             device=resolve_device(args.device),
-        )
-    except (FileNotFoundError, ValueError, OSError) as error:
-        parser.error(one_line(error))
+        ),
+        bad_input=(OSError, ValueError),
+    )
     print(
         f"-> {len(job.entries)} frames of {lines} at {job.height} x {job.width}: D_c from "
         f"{args.teacher_folder}, D_i from {args.inconsistent_folder}"
     )
-    try:
-        summary = job.run(
+    summary = run_command(
+        PROG,
+        lambda: job.run(
             batch_size=args.batch_size, num_workers=args.num_workers, progress=not args.no_progress
-        )
-    except (FileNotFoundError, ValueError, OSError) as error:
-        parser.exit(1, f"{PROG}: error: {one_line(error)}\n")
+        ),
+        bad_input=(),
+    )
     print(
         f"-> {summary['computed']} drives made, {summary['skipped']} already done; "
         f"planes: {summary['planes']}; frame -1 missing: {summary['previous_missing']}"
     )
-    print(inconsistency.storage_report(summary))
+    print(mask_store.storage_report(summary))
     if "quality" in summary:
         for name, label in (("mi", "M_i"), ("manydepth", "ManyDepth")):
             q = summary["quality"][name]

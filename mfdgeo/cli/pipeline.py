@@ -1,7 +1,8 @@
 """``python -m mfdgeo.cli.pipeline --data_path D --log_dir L --preset {demo,full}``
 (``mfdgeo-pipeline``; ``make demo``, ``make reproduce``): the paper's four
 stages in order, then the report. What each stage does, when a stage is
-skipped or resumed, and what the report holds: :mod:`mfdgeo.tasks.stages`.
+skipped or resumed: :mod:`mfdgeo.tasks.stages`; the stages' table:
+:mod:`mfdgeo.tasks.stage_table`; what the report holds: :mod:`mfdgeo.tasks.report`.
 """
 
 from __future__ import annotations
@@ -12,11 +13,13 @@ import time
 from pathlib import Path
 
 from mfdgeo.cli.openmp import passive_waiting_by_default
+from mfdgeo.cli.runner import is_bad_input, run_command
 
 if __name__ == "__main__":  # before stages imports torch, which starts OpenMP
     passive_waiting_by_default()
 
-from mfdgeo.tasks.stages import DEMO_NOTE, PRESETS, default_threads, run_pipeline  # noqa: E402
+from mfdgeo.tasks.report import DEMO_NOTE  # noqa: E402
+from mfdgeo.tasks.stages import PRESETS, default_threads, run_pipeline  # noqa: E402
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def stage_bad_input(error: BaseException) -> bool:
+    """Exit 2 for a file or an option of a training stage that does not fit,
+    as that stage's own command line exits; any other error of a stage is a
+    failed run (exit 1)."""
+    return hasattr(error, "traceback_file") and is_bad_input(error)
+
+
 def main(argv=None) -> dict:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -56,8 +66,9 @@ def main(argv=None) -> dict:
     ):
         parser.error("--steps_scale must be > 0 and --max_steps_per_stage >= 1")
     start = time.perf_counter()
-    try:
-        report = run_pipeline(
+    report = run_command(
+        parser.prog,
+        lambda: run_pipeline(
             args.data_path,
             args.log_dir,
             args.preset,
@@ -67,9 +78,11 @@ def main(argv=None) -> dict:
             num_workers=args.num_workers,
             device=args.device,
             precision=args.precision,
-        )
-    except (RuntimeError, FileNotFoundError, ValueError) as error:
-        parser.exit(1, f"{parser.prog}: error: {error}\n")
+        ),
+        bad_input=stage_bad_input,
+        # A training stage's error names its traceback (the stage's error.log).
+        traceback_to=lambda error: getattr(error, "traceback_file", None),
+    )
     log_dir = Path(args.log_dir)
     print()
     print((log_dir / "report.md").read_text())

@@ -75,6 +75,7 @@ import re  # noqa: E402
 import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from mfdgeo.cli.runner import joined_lines, run_command  # noqa: E402
 from mfdgeo.engine.options import OneLineParser  # noqa: E402
 
 # --mode: ManyDepth's names (and the teacher), networks.PREDICT_MODES' keys
@@ -136,12 +137,6 @@ def build_parser() -> OneLineParser:
     return parser
 
 
-def joined_lines(error: Exception) -> str:
-    """An error's message on one line: torch's load_state_dict report, for
-    one, puts each mismatch on a line of its own."""
-    return " ".join(line.strip() for line in str(error).splitlines() if line.strip())
-
-
 def sequence_frames(pattern: str) -> list[Path]:
     """The frames of ``--sequence``: a folder's images or a glob's matches,
     sorted, without this program's outputs."""
@@ -190,59 +185,96 @@ def main(argv=None):
     passive_waiting_by_default()  # before torch starts its OpenMP runtime
     parser = build_parser()
     args = parser.parse_checked(argv, problems)
-    from mfdgeo.engine.checkpoint import load_networks
-    from mfdgeo.engine.networks import PREDICT_MODES, resolve_device
-    from mfdgeo.tasks.prediction import (
-        aspect_mismatch,
-        open_image,
-        predict_outputs,
-        read_intrinsics,
-        write_outputs,
-    )
+    return run_command(parser.prog, lambda: run(parser, args))
+
+
+def run(parser, args):
+    """:func:`main` once the flags are checked: a file that does not fit
+    ends the program with ``parser.error`` naming it."""
+    import mfdgeo.engine.checkpoint  # noqa: F401  (imported here: the start-up line times it)
+    from mfdgeo.engine.networks import resolve_device
+    from mfdgeo.tasks.prediction import read_intrinsics
 
     imported = time.perf_counter()
+    frames, images, sources = read_frames(parser, args)
+    K = None
+    if args.intrinsics_json_path is not None:
+        K = _read(parser, "intrinsics_json_path", read_intrinsics, args.intrinsics_json_path)
+    output_dirs = output_folders(parser, args, frames)
+    device = resolve_device(args.device)
+    loading = time.perf_counter()
+    nets = load_model(parser, args, device)
+    done = time.perf_counter()
+    imports = imported - _STARTED  # this module's and the library's, torch's among them
+    print(
+        f"predict: start-up {imports + done - loading:.1f} s (imports {imports:.1f} s, "
+        f"the model on {device} {done - loading:.1f} s)",
+        file=sys.stderr,
+    )
+    warn_about_inputs(args, nets, images)
+    steps = list(zip(frames, images, sources, output_dirs, strict=True))
+    written = predict_frames(parser, args, nets, steps, K)
+    return written if args.sequence is not None else written[0]
 
-    def read(option: str, reader, path):
-        try:
-            return reader(path)
-        except ValueError as error:
-            parser.error(f"--{option}: {joined_lines(error)}")
+
+def _read(parser, option: str, reader, path):
+    """``reader(path)``; its ValueError ends the program naming ``--option``."""
+    try:
+        return reader(path)
+    except ValueError as error:
+        parser.error(f"--{option}: {joined_lines(error)}")
+
+
+def read_frames(parser, args) -> tuple[list, list, list]:
+    """(frames, their images, each one's source image or None): the target
+    and its source, or the frames of ``--sequence`` and, with ``--mode multi``,
+    each one's previous frame (black before the first)."""
+    from mfdgeo.tasks.prediction import open_image
 
     if args.sequence is not None:
         frames = sequence_frames(args.sequence)
-        images = [read("sequence", open_image, frame) for frame in frames]
+        images = [_read(parser, "sequence", open_image, frame) for frame in frames]
     else:
         frames = [Path(args.target_image_path)]
-        images = [read("target_image_path", open_image, args.target_image_path)]
+        images = [_read(parser, "target_image_path", open_image, args.target_image_path)]
     sources = [None] * len(images)
-    if args.mode == "multi":
-        if args.sequence is None:
-            sources = [read("source_image_path", open_image, args.source_image_path)]
-            names = [args.source_image_path]
-        else:  # the first frame has no source: black, as ManyDepth's missing neighbours
-            from PIL import Image
+    if args.mode != "multi":
+        return frames, images, sources
+    if args.sequence is None:
+        sources = [_read(parser, "source_image_path", open_image, args.source_image_path)]
+        names = [args.source_image_path]
+    else:  # the first frame has no source: black, as ManyDepth's missing neighbours
+        from PIL import Image
 
-            sources = [Image.new("RGB", images[0].size)] + images[:-1]
-            names = [frames[0]] + frames[:-1]
-        for frame, image, source, name in zip(frames, images, sources, names, strict=True):
-            if source.size != image.size:
-                which = "--source_image_path" if args.sequence is None else "--sequence"
-                parser.error(
-                    f"{which}: '{name}' is {source.size[0]}x{source.size[1]}, "
-                    f"'{frame}' {image.size[0]}x{image.size[1]}: give frames of one camera"
-                )
-    K = None
-    if args.intrinsics_json_path is not None:
-        K = read("intrinsics_json_path", read_intrinsics, args.intrinsics_json_path)
-    # Beside each frame, as ManyDepth, unless --output_dir says where.
+        sources = [Image.new("RGB", images[0].size)] + images[:-1]
+        names = [frames[0]] + frames[:-1]
+    for frame, image, source, name in zip(frames, images, sources, names, strict=True):
+        if source.size != image.size:
+            which = "--source_image_path" if args.sequence is None else "--sequence"
+            parser.error(
+                f"{which}: '{name}' is {source.size[0]}x{source.size[1]}, "
+                f"'{frame}' {image.size[0]}x{image.size[1]}: give frames of one camera"
+            )
+    return frames, images, sources
+
+
+def output_folders(parser, args, frames) -> list[Path]:
+    """Each frame's output folder, created: beside the frame, as ManyDepth,
+    unless ``--output_dir`` says where."""
     output_dirs = [Path(args.output_dir) if args.output_dir else frame.parent for frame in frames]
     for output_dir in sorted(set(output_dirs)):
         try:
             output_dir.mkdir(parents=True, exist_ok=True)
         except OSError as error:
             parser.error(f"--output_dir: cannot create '{output_dir}': {error}")
-    device = resolve_device(args.device)
-    loading = time.perf_counter()
+    return output_dirs
+
+
+def load_model(parser, args, device):
+    """The networks of ``--model_path`` on ``device``, checked for
+    ``--mode``, under bfloat16 autocast with ``--precision bfloat16``."""
+    from mfdgeo.engine.checkpoint import load_networks
+
     try:
         nets = load_networks(args.model_path, device)
     except (FileNotFoundError, ValueError) as error:
@@ -267,13 +299,14 @@ def main(argv=None):
 
         for net in nets.modules().values():
             use_bfloat16(net)
-    done = time.perf_counter()
-    imports = imported - _STARTED  # this module's and the library's, torch's among them
-    print(
-        f"predict: start-up {imports + done - loading:.1f} s (imports {imports:.1f} s, "
-        f"the model on {device} {done - loading:.1f} s)",
-        file=sys.stderr,
-    )
+    return nets
+
+
+def warn_about_inputs(args, nets, images) -> None:
+    """On stderr: a model trained with the next frame too, and each image
+    size whose aspect ratio is not the network's."""
+    from mfdgeo.tasks.prediction import aspect_mismatch
+
     if args.mode == "multi" and nets.options.get("use_future_frame"):
         print(
             "predict: note: the model was trained with --use_future_frame; predict matches "
@@ -287,12 +320,18 @@ def main(argv=None):
             advice = "" if args.keep_aspect else "; --keep_aspect pads it instead"
             print(f"predict: warning: {mismatch}: {fit}{advice}", file=sys.stderr)
 
-    written = []
-    steps = list(zip(frames, images, sources, output_dirs, strict=True))
+
+def predict_frames(parser, args, nets, steps: list, K) -> list[dict]:
+    """Predicts and writes each (frame, image, source, output folder) of
+    ``steps``, printing the paths; returns each frame's {kind: path}."""
+    from mfdgeo.engine.networks import PREDICT_MODES
+    from mfdgeo.tasks.prediction import predict_outputs, write_outputs
+
     if args.sequence is not None:
         from tqdm import tqdm
 
         steps = tqdm(steps, desc="predict", unit="frame")
+    written = []
     for frame, image, source, output_dir in steps:
         outputs = predict_outputs(
             nets, image, source, K, PREDICT_MODES[args.mode], keep_aspect=args.keep_aspect
@@ -304,7 +343,7 @@ def main(argv=None):
         for path in paths.values():
             print(path)
         written.append(paths)
-    return written if args.sequence is not None else written[0]
+    return written
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 
+from mfdgeo.cli.runner import run_command
 from mfdgeo.engine.options import HelpFormatter, OneLineParser
 
 PROG = "python -m mfdgeo.cli.synthetic"
@@ -64,17 +65,20 @@ def main(argv=None) -> None:
     args = parser.parse_checked(argv, problems)
     from mfdgeo.data.scene_writer import generate
 
-    result = generate(
-        args.out,
-        args.sequences,
-        args.frames,
-        args.width,
-        args.height,
-        args.static,
-        args.moving,
-        args.seed,
-        workers=args.workers,
-        layout=args.layout,
+    result = run_command(
+        PROG,
+        lambda: generate(
+            args.out,
+            args.sequences,
+            args.frames,
+            args.width,
+            args.height,
+            args.static,
+            args.moving,
+            args.seed,
+            workers=args.workers,
+            layout=args.layout,
+        ),
     )
     rate = result["frames"] / result["seconds"]
     print(f"wrote {result['frames']} frames in {result['seconds']:.1f} s ({rate:.1f} frames/s)")

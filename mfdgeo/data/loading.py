@@ -15,7 +15,9 @@ import torch.nn.functional as F
 from PIL import Image, UnidentifiedImageError
 from tqdm import tqdm
 
+from mfdgeo.data.choices import plain
 from mfdgeo.data.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
+from mfdgeo.data.kinds import KIND_TABLE, KINDS, KITTI_KINDS
 from mfdgeo.data.kitti import (
     SIDE_TO_CAMERA,
     KITTIRawDataset,
@@ -33,10 +35,9 @@ from mfdgeo.data.kitti_format import (
 
 # Relative to the working directory, as ManyDepth runs from its clone.
 SPLITS_ROOT = Path("splits")
-# KITTI-layout kinds (KITTI raw and the synthetic data), ManyDepth's preprocessed
+# KINDS and KITTI_KINDS (mfdgeo.data.kinds' table, imported above): the KITTI-
+# layout kinds (KITTI raw and the synthetic data), ManyDepth's preprocessed
 # Cityscapes training triplets, and the Cityscapes test set.
-KITTI_KINDS = ("kitti", "synthetic")
-KINDS = (*KITTI_KINDS, "cityscapes_preprocessed", "cityscapes")
 
 
 def image_format(kind: str, png: bool = False) -> tuple[str, str]:
@@ -44,11 +45,10 @@ def image_format(kind: str, png: bool = False) -> tuple[str, str]:
     data: ".png" when ``png`` or synthetic, else KITTI's ".jpg"; ManyDepth's
     fixed intrinsics for KITTI (parity with its numbers), the calibration
     files for the synthetic data."""
+    kind = plain(kind)  # a DatasetKind member: its value
     if kind not in KITTI_KINDS:
         raise ValueError(f"image_format: 'kind' must be one of {KITTI_KINDS}, got {kind!r}")
-    return (".png" if png or kind == "synthetic" else ".jpg"), (
-        "manydepth" if kind == "kitti" else "calibration"
-    )
+    return KIND_TABLE[kind].image_format(png)
 
 
 def build_dataset(
@@ -77,10 +77,11 @@ def build_dataset(
     each drive's poses.txt, :mod:`mfdgeo.data.true_poses`);
     Cityscapes' triplets hold frames -1, 0, 1 and its test set 0 and -1.
     ``num_scales`` defaults to the dataset class's own (4, the test set's 1)."""
+    kind = plain(kind)  # a DatasetKind member: its value
     if kind not in KINDS:
         raise ValueError(f"build_dataset: 'kind' must be one of {KINDS}, got {kind!r}")
     scales = {} if num_scales is None else {"num_scales": num_scales}
-    if kind in KITTI_KINDS:
+    if KIND_TABLE[kind].kitti_layout:
         img_ext, intrinsics = image_format(kind, png)
         return KITTIRawDataset(
             data_path,
@@ -101,7 +102,7 @@ def build_dataset(
         raise ValueError(f"build_dataset: kind {kind!r} has no inconsistency-mask loader")
     if load_true_poses:
         raise ValueError(f"build_dataset: kind {kind!r} has no true poses (poses.txt)")
-    if kind == "cityscapes_preprocessed":
+    if KIND_TABLE[kind].triplets:
         return CityscapesTripletDataset(
             data_path, lines, height, width, is_train=is_train, seed=seed, **scales
         )

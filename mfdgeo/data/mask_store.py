@@ -5,11 +5,13 @@ both cameras of a drive in one ``.npz``), the layout of a mask folder
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 
 from mfdgeo.io import write_atomic
 
@@ -214,3 +216,40 @@ def open_for_split(out_dir, entries, flag: str = "--inconsistency_masks") -> Mas
             f"e.g. {missing[0]} (run mfdgeo.cli.make_masks on this split)"
         )
     return store
+
+
+# --- storage, compared ------------------------------------------------------
+
+
+def png_bytes(mask: np.ndarray, mode: str = "L") -> int:
+    """Size of a bool [H, W] mask as a PNG written by PIL (default settings):
+    ``"L"`` 8-bit grayscale 0 / 255, ``"1"`` 1-bit. Encoded in memory; the
+    bytes are those a file would hold."""
+    image = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
+    if mode == "1":
+        image = image.convert("1")
+    buffer = io.BytesIO()
+    image.save(buffer, format="PNG")
+    return buffer.tell()
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB"):
+        if n < 1024 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GB"
+
+
+def storage_report(summary: dict) -> str:
+    n, b = max(summary["frames"], 1), summary["bytes"]
+    ratio = summary["png_bytes"] / b if b else float("nan")
+    return (
+        f"-> {summary['frames']} masks of {summary['height']} x {summary['width']} in "
+        f"{summary['sequences']} drives:\n"
+        f"   1-bit packed .npz (this folder)  {_human(b):>10}  ({_human(b / n)} a frame)\n"
+        f"   8-bit PNG, measured              {_human(summary['png_bytes']):>10}  "
+        f"({ratio:.1f}x the .npz)\n"
+        f"   1-bit PNG, measured              {_human(summary['png_1bit_bytes']):>10}\n"
+        f"   uncompressed bool (1 byte/pixel) {_human(summary['raw_bytes']):>10}"
+    )

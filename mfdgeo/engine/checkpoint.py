@@ -31,6 +31,7 @@ import torch
 
 from mfdgeo.engine.networks import Networks, architecture, build_networks
 from mfdgeo.engine.recipes import is_multi_frame
+from mfdgeo.geometry import AdaptiveDepthRange
 from mfdgeo.io import (
     NoSpaceError,
     file_sha256,
@@ -267,8 +268,7 @@ def _load_folder(folder: Path) -> Networks:
         depth=loaded["depth"],
         pose=loaded["pose"],
         teacher=loaded["teacher"],
-        min_depth_bin=loaded["min_depth_bin"],
-        max_depth_bin=loaded["max_depth_bin"],
+        bins=AdaptiveDepthRange(loaded["min_depth_bin"], loaded["max_depth_bin"]),
         height=loaded["height"],
         width=loaded["width"],
         min_depth=options.get("min_depth", 0.1),

@@ -2,22 +2,41 @@
 
 :class:`TrainConfig` has one field per option of ``python -m
 mfdgeo.cli.train`` (ManyDepth's names), with the recipe's defaults applied
-(:func:`mfdgeo.engine.options.parse_options`). The trainer reads it instead
-of an argparse Namespace, the pipeline builds it instead of an argv list,
-and :meth:`TrainConfig.to_argv` turns it back into the command line that
-parses to the same value (checked for every field by the tests).
+(:func:`mfdgeo.engine.options.parse_options` from a command line,
+:meth:`TrainConfig.for_recipe` from keyword options, with the same defaults
+and checks). The trainer reads it instead of an argparse Namespace, the
+pipeline builds it with ``for_recipe`` instead of an argv list, and
+:meth:`TrainConfig.to_argv` turns it back into the command line that parses
+to the same value (checked for every field by the tests), which the pipeline
+records.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
+import typing
 from dataclasses import dataclass
 from functools import cached_property
 
-from mfdgeo.engine.options import matching_offsets, parse_options, to_argv
-from mfdgeo.engine.recipes import Recipe, get_recipe
+from mfdgeo.engine.choices import (
+    Adam,
+    Choice,
+    DatasetKind,
+    DepthBinning,
+    Matching,
+    MatchingPoses,
+    NonFinite,
+    Precision,
+    Stage2Augmented,
+    Teacher,
+    WeightsInit,
+    plain,
+)
+from mfdgeo.engine.options import parse_options, to_argv
+from mfdgeo.engine.recipes import Recipe, get_recipe, matching_offsets
 
 
 @dataclass(frozen=True)
@@ -27,36 +46,40 @@ class LossConfig:
     smoothness_weight: float  # --disparity_smoothness
     robust_mask: bool  # the final recipe's M_r (False: --no_robust_mask)
     multi_frame_automask: bool
-    stage2_augmented: str  # "photometric" or "distill"
+    stage2_augmented: Stage2Augmented
     no_ssim: bool = False  # --no_ssim: the photometric error is the L1 alone (ManyDepth's)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
+    """One field per option; an option that takes one of a few names holds
+    its enumeration's member (a ``str``: it compares, hashes and formats as
+    its value), which :meth:`as_dict` writes as the plain value."""
+
     # Data.
     data_path: str
     split: str
-    dataset: str
+    dataset: DatasetKind
     png: bool
     height: int
     width: int
     frame_ids: tuple[int, ...]
     # Networks and the cost volume.
     recipe: str
-    teacher: str
+    teacher: Teacher
     no_fusion: bool
     cost_volume_grad: bool
-    matching: str
+    matching: Matching
     min_depth: float  # the depth range of the networks' sigmoid disparity
     max_depth: float
     num_depth_bins: int
-    depth_binning: str
+    depth_binning: DepthBinning
     max_depth_bin_scale: float
     num_matching_frames: int
     use_future_frame: bool  # ManyDepth's: the cost volume matches frame +1 too
-    matching_poses: str  # "pose_net" or "truth" (synthetic data's poses.txt: an oracle)
+    matching_poses: MatchingPoses  # truth: the synthetic data's poses.txt (an oracle)
     num_layers: int  # the encoders' ResNet depth (18)
-    weights_init: str  # "pretrained" or "scratch"
+    weights_init: WeightsInit
     encoder_weights: tuple[str, ...] | None  # ImageNet files for --weights_init pretrained
     # The loss.
     scales: tuple[int, ...]
@@ -66,7 +89,7 @@ class TrainConfig:
     no_inconsistency_mask: bool
     no_robust_mask: bool
     multi_frame_automask: bool
-    stage2_augmented: str
+    stage2_augmented: Stage2Augmented
     inconsistency_masks: str | None
     no_ssim: bool
     # Schedule.
@@ -101,17 +124,18 @@ class TrainConfig:
     no_cuda: bool  # ManyDepth's: --device cpu
     threads: int | None
     sync_bn: bool
-    precision: str
+    precision: Precision
     channels_last: bool
-    adam: str
-    non_finite: str  # "stop" or "skip"
+    adam: Adam
+    non_finite: NonFinite
     no_image_check: bool
     debug: bool
 
     @classmethod
     def from_options(cls, opt) -> TrainConfig:
         """From parsed options (a Namespace, a dict or a TrainConfig) with
-        the recipe applied; lists become tuples."""
+        the recipe applied; lists become tuples, the values of an enumerated
+        option its member (ValueError naming the option and its values)."""
         if isinstance(opt, TrainConfig):
             return opt
         values = dict(opt if isinstance(opt, dict) else vars(opt))
@@ -120,18 +144,47 @@ class TrainConfig:
         missing = sorted(names - set(values))
         if unknown or missing:
             raise ValueError(f"TrainConfig: unknown options {unknown}, missing options {missing}")
+        choices = _choice_fields()
         for name, value in values.items():
             if isinstance(value, list):
                 values[name] = tuple(value)
+            if name in choices:
+                values[name] = choices[name].parse(value, f"TrainConfig: --{name}")
         return cls(**values)
+
+    @classmethod
+    def for_recipe(cls, recipe: str, *, check: bool = True, **overrides) -> TrainConfig:
+        """The config that ``parse_config(["--recipe", recipe,
+        *to_argv(overrides)])`` gives, without a command line: the parser's
+        defaults, then ``overrides`` (option names; None leaves an option at
+        its default, as :func:`mfdgeo.engine.options.to_argv` does), then the
+        recipe's defaults (:func:`mfdgeo.engine.options.apply_recipe`) and the
+        same checks (:func:`mfdgeo.engine.options.problems`). A value the
+        parser would refuse or the first problem raises ValueError naming the
+        option, instead of ending the program. ``check=False`` skips those
+        checks (not the parser's): a config without data or run folders, for
+        a Trainer that loads no data (benchmarks.step_inputs)."""
+        from mfdgeo.engine.options import apply_recipe, build_parser, problems
+
+        parser = build_parser()
+        opt = parser.parse_args([])  # every option's default, as argparse sets it
+        for name, value in _parsed_values(parser, {"recipe": recipe, **overrides}).items():
+            setattr(opt, name, value)
+        opt = apply_recipe(opt)
+        found = problems(opt) if check else []
+        if found:
+            raise ValueError(found[0])
+        return cls.from_options(opt)
 
     def replace(self, **changes) -> TrainConfig:
         return dataclasses.replace(self, **changes)
 
     def as_dict(self) -> dict:
-        """Plain values (tuples as lists), as opt.json keeps them."""
+        """Plain values (tuples as lists, enumerations' members as their
+        ``str`` values), as opt.json and the resume file keep them
+        (``torch.load(weights_only=True)`` reads no enum)."""
         return {
-            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            f.name: list(v) if isinstance(v := plain(getattr(self, f.name)), tuple) else v
             for f in dataclasses.fields(self)
         }
 
@@ -232,6 +285,17 @@ def resume_changes(saved: dict, config: TrainConfig) -> tuple[dict, dict]:
     return fixed, applied
 
 
+@functools.cache
+def _choice_fields() -> dict[str, type[Choice]]:
+    """{field: its enumeration} of the TrainConfig fields typed with one."""
+    hints = typing.get_type_hints(TrainConfig)
+    return {
+        name: hint
+        for name, hint in hints.items()
+        if isinstance(hint, type) and issubclass(hint, Choice)
+    }
+
+
 def describe_changes(changes: dict) -> str:
     """``--batch_size 4 -> 2, --recipe teacher -> final``."""
     return ", ".join(f"--{name} {before} -> {now}" for name, (before, now) in changes.items())
@@ -241,3 +305,62 @@ def parse_config(argv=None) -> TrainConfig:
     """:func:`mfdgeo.engine.options.parse_options` as a TrainConfig: a bad
     option ends the program with one line and exit code 2."""
     return TrainConfig.from_options(parse_options(argv))
+
+
+def _parsed_values(parser: argparse.ArgumentParser, values: dict) -> dict:
+    """{option: value} as ``parser`` stores the command line that
+    :func:`mfdgeo.engine.options.to_argv` writes for ``values``: None and a
+    switch's False that no flag sets are left out (the default stays), a
+    value goes through the option's type as its text would (4 -> 4.0 for a
+    float), an option of several values becomes a list. ValueError naming
+    the option for what the parser would refuse."""
+    actions = {}
+    for action in parser._actions:
+        if action.dest != "help":
+            actions.setdefault(action.dest, []).append(action)
+    parsed = {}
+    for name, value in values.items():
+        if name not in actions:
+            raise ValueError(f"unknown option {name!r}")
+        if value is None:
+            continue
+        switches = [a for a in actions[name] if a.nargs == 0]  # store_true / store_false
+        if switches:
+            flag = next((a for a in switches if a.const == bool(value)), None)
+            if flag is not None:
+                parsed[name] = flag.const
+            elif value:
+                raise ValueError(f"option {name!r} cannot be switched on")
+            continue
+        action = actions[name][0]
+        if action.nargs is None:
+            if isinstance(value, (list, tuple)):
+                raise ValueError(f"argument {action.option_strings[0]}: expected one argument")
+            parsed[name] = _parsed_value(action, value)
+        else:
+            items = list(value) if isinstance(value, (list, tuple)) else [value]
+            if not items:
+                flag = action.option_strings[0]
+                raise ValueError(f"argument {flag}: expected at least one argument")
+            parsed[name] = [_parsed_value(action, item) for item in items]
+    return parsed
+
+
+def _parsed_value(action: argparse.Action, value):
+    """One value of an option as the parser stores its text (a value already
+    of the option's type, other than a bool, is kept)."""
+    flag, kind = action.option_strings[0], action.type
+    if kind is None:
+        result = str(value)
+    elif isinstance(kind, type) and isinstance(value, kind) and not isinstance(value, bool):
+        result = value
+    else:
+        try:
+            result = kind(str(value))
+        except (TypeError, ValueError):
+            name = getattr(kind, "__name__", repr(kind))
+            raise ValueError(f"argument {flag}: invalid {name} value: {str(value)!r}") from None
+    if action.choices is not None and result not in action.choices:
+        choices = ", ".join(map(repr, action.choices))
+        raise ValueError(f"argument {flag}: invalid choice: {result!r} (choose from {choices})")
+    return result

@@ -19,11 +19,17 @@ every --save_frequency epochs) lives in its hook.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import signal
 import sys
 
+import numpy as np
+import torch
+
 from mfdgeo.engine import checkpoint
+from mfdgeo.engine.networks import Networks, batch_depth
+from mfdgeo.engine.run_log import colorize_depth, colorize_mask
 
 
 class Hook:
@@ -88,7 +94,7 @@ class ValidationHook(Hook):
             # first); a resumed run validates and checkpoints this step again.
             trainer.step_hooks_pending = not trainer.epoch_trained
             try:
-                trainer.save_resume()
+                trainer.checkpointer.save_resume()
             except checkpoint.NonFiniteError as broken:  # a broken model, not bad data
                 raise broken from error
             raise
@@ -117,11 +123,65 @@ class ValidationHook(Hook):
 
 
 class PreviewHook(Hook):
-    """The epoch's panel of a fixed, un-augmented val frame
-    (:meth:`Trainer.write_preview <mfdgeo.engine.trainer.Trainer.write_preview>`)."""
+    """The epoch's panel: a fixed, un-augmented val frame (val frame
+    :data:`PREVIEW_INDEX`, the same every epoch, read without any random
+    draw, so the data order and every generator stay as they were: bitwise
+    resume), or the last training sample for a run without a val split."""
+
+    PREVIEW_INDEX = 0
 
     def end_epoch(self, trainer) -> None:
-        trainer.write_preview()
+        if trainer.rank:
+            return
+        val = trainer.data.val if trainer.data else None
+        if val is not None and len(val):
+            batch = torch.utils.data.default_collate([val[self.PREVIEW_INDEX]])
+            image = batch[("color", 0, 0)][0]
+            depths, shown = self._val_frame(trainer, batch)
+        elif trainer.preview is not None:
+            image, depths, shown = self._last_sample(*trainer.preview)
+        else:
+            return
+        trainer.logger.write_preview(trainer.epoch, image, depths, shown)
+        images = {"preview/input": image}
+        images.update({f"preview/depth/{k}": colorize_depth(v.cpu()) for k, v in depths.items()})
+        images.update({f"preview/mask/{k}": colorize_mask(v.cpu()) for k, v in shown.items()})
+        trainer.logger.log_images(trainer.step, images)
+
+    @torch.no_grad()
+    def _val_frame(self, trainer, batch: dict) -> tuple[dict, dict]:
+        """(depths, masks) of the preview's val frame, the networks in eval
+        mode as in validation (their modes are restored)."""
+        nets, device = trainer.nets, trainer.device
+        with evaluating(nets):
+            teacher = batch_depth(nets, batch, "teacher", device=device)
+            depths = {"teacher": teacher["depth"][0, 0].cpu()}
+            masks = {}
+            if trainer.multi_frame:
+                offsets = trainer.val_offsets
+                multi = batch_depth(nets, batch, "multi_frame", device=device, offsets=offsets)
+                depths = {
+                    "depth": multi["depth"][0, 0].cpu(),
+                    **depths,
+                    "lowest cost": multi["lowest_cost"][0, 0].cpu(),
+                }
+                masks["confident"] = multi["confidence"][0, 0].cpu().float() > 0.5
+        motion = trainer.data.val_motion_masks
+        if motion is not None:
+            masks["motion (truth)"] = torch.as_tensor(np.asarray(motion[self.PREVIEW_INDEX]))
+        return depths, masks
+
+    @staticmethod
+    def _last_sample(out, masks: dict) -> tuple:
+        image = out.target[0].cpu()
+        depths = {"teacher": out.teacher_depths[0][0, 0].detach()}
+        if out.depths:
+            depths = {
+                "depth": out.depths[0][0, 0].detach(),
+                **depths,
+                "lowest cost": out.lowest_cost[0, 0],
+            }
+        return image, depths, {name: m[0, 0] for name, m in masks.items()}
 
 
 class CheckpointHook(Hook):
@@ -134,10 +194,10 @@ class CheckpointHook(Hook):
     def after_step(self, trainer) -> None:
         every = trainer.config.checkpoint_steps
         if every and trainer.step % every == 0:
-            trainer.save_weights(checkpoint.step_weights_name(trainer.step))
+            trainer.checkpointer.save_weights(checkpoint.step_weights_name(trainer.step))
             # An epoch's last batch: the trainer's own resume file follows.
             if trainer.batch_in_epoch < trainer.batches_per_epoch or trainer.reached_max_steps():
-                trainer.save_resume()
+                trainer.checkpointer.save_resume()
 
     def resume_step(self, trainer) -> None:
         self.after_step(trainer)
@@ -145,17 +205,27 @@ class CheckpointHook(Hook):
     def end_epoch(self, trainer) -> None:
         config, done = trainer.config, trainer.epoch + 1
         if done % config.save_frequency == 0 or done == config.num_epochs:
-            trainer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
+            trainer.checkpointer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
 
     def end_train(self, trainer) -> None:
         if trainer.reached_max_steps():
-            trainer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
-            trainer.save_resume()
+            trainer.checkpointer.save_weights(checkpoint.epoch_weights_name(trainer.epoch))
+            trainer.checkpointer.save_resume()
+
+
+class Interrupted(Exception):
+    """A run stopped by a signal after saving its resume file; a command line
+    exits with 128 + ``signal_number``."""
+
+    def __init__(self, signal_number: int):
+        super().__init__(f"{signal.Signals(signal_number).name}: interrupted")
+        self.signal_number = signal_number
 
 
 class SignalHook(Hook):
     """SIGINT / SIGTERM: the step in progress finishes, the resume file is
-    written, and the run exits with 128 + the signal's number."""
+    written, and the run stops with :class:`Interrupted` (a command line
+    exits with 128 + the signal's number)."""
 
     def __init__(self):
         self.received = None
@@ -178,14 +248,27 @@ class SignalHook(Hook):
         if self.received is None:
             return
         trainer.close_progress()
-        trainer.save_resume()
+        trainer.checkpointer.save_resume()
         name = signal.Signals(self.received).name
         print(
             f"{name}: saved {trainer.run_dir / checkpoint.RESUME} at step {trainer.step}; "
             "continue with --resume",
             file=sys.stderr,
         )
-        raise SystemExit(128 + self.received)
+        raise Interrupted(self.received)
+
+
+@contextlib.contextmanager
+def evaluating(nets: Networks):
+    """``nets`` in eval mode, as in validation and the previews; their modes
+    restored afterwards."""
+    modes = {name: net.training for name, net in nets.modules().items()}
+    nets.eval()
+    try:
+        yield
+    finally:
+        for name, net in nets.modules().items():
+            net.train(modes[name])
 
 
 def default_hooks() -> list[Hook]:

@@ -5,23 +5,109 @@ that all of them compute depth the same way."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from mfdgeo.engine.choices import VARIANTS as _VARIANTS
+from mfdgeo.engine.choices import (
+    DepthBinning,
+    DepthMode,
+    Matching,
+    MatchingPoses,
+    Mode,
+    Teacher,
+    WeightsInit,
+    plain,
+)
 from mfdgeo.engine.recipes import is_multi_frame
-from mfdgeo.geometry import disp_to_depth
+from mfdgeo.geometry import AdaptiveDepthRange, disp_to_depth
 from mfdgeo.models import MultiFrameDepthNet, PoseNet, SingleFrameDepthNet
 
+
+@dataclass(frozen=True, kw_only=True)
+class Architecture:
+    """The options that fix a run's networks (:data:`ARCHITECTURE`, which
+    opt.json keeps and loading rebuilds from), typed. A default is what an
+    opt.json of an earlier version, written before the option, meant; the
+    multi-frame network's ``no_fusion`` and ``num_depth_bins`` have none
+    (None for a recipe without one)."""
+
+    recipe: str
+    teacher: Teacher
+    no_fusion: bool | None = None
+    num_depth_bins: int | None = None
+    matching: Matching = Matching.MFDGEO
+    height: int
+    width: int
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    scales: tuple[int, ...] = (0, 1, 2, 3)
+    cost_volume_grad: bool = True
+    depth_binning: DepthBinning = DepthBinning.LINEAR
+    max_depth_bin_scale: float = 1.0
+
+    def __post_init__(self):
+        for name, kind in (
+            ("teacher", Teacher),
+            ("matching", Matching),
+            ("depth_binning", DepthBinning),
+        ):
+            object.__setattr__(self, name, kind.parse(getattr(self, name), f"--{name}"))
+        object.__setattr__(self, "scales", tuple(self.scales))
+
+    @classmethod
+    def from_options(cls, opt) -> Architecture:
+        """The architecture of a run's options: a TrainConfig, a Namespace or
+        a dict (opt.json's); an Architecture is returned as it is. KeyError
+        naming an option that has no default and is missing (the recipe, the
+        teacher, the size; the multi-frame network's fusion and bins)."""
+        if isinstance(opt, Architecture):
+            return opt
+        values = _option_values(opt)
+        given = {name: values[name] for name in ARCHITECTURE if name in values}
+        required = ["recipe"]
+        if is_multi_frame(given.get("recipe")):
+            required += ["num_depth_bins", "no_fusion"]
+        for name in (*required, "teacher", "height", "width"):
+            if name not in given:
+                raise KeyError(name)
+        return cls(**given)
+
+    from_config = from_options
+
+    @property
+    def multi_frame(self) -> bool:
+        """The run has the multi-frame network (its recipe's)."""
+        return is_multi_frame(self.recipe)
+
+    @property
+    def teacher_scales(self) -> tuple[int, ...]:
+        """The teacher's decoder scales: a ResNet-18 teacher's are the
+        loss's (ManyDepth's), an HRNet-18 teacher has the full size only."""
+        return self.scales if self.teacher == Teacher.RESNET18 else (0,)
+
+    def as_dict(self) -> dict:
+        """Plain values (scales as a list), as opt.json keeps them."""
+        values = plain({name: getattr(self, name) for name in ARCHITECTURE})
+        return {**values, "scales": list(self.scales)}
+
+
 # Options that fix the architecture: opt.json keeps them, loading rebuilds from them.
-ARCHITECTURE = (
-    "recipe", "teacher", "no_fusion", "num_depth_bins", "matching", "height", "width",
-    "min_depth", "max_depth", "scales", "cost_volume_grad", "depth_binning",
-    "max_depth_bin_scale",
-)  # fmt: skip
+ARCHITECTURE = tuple(f.name for f in fields(Architecture))
+
+
+def _option_values(opt) -> dict:
+    """A run's options (a TrainConfig, a Namespace or a dict) as a dict of
+    plain values."""
+    if isinstance(opt, dict):
+        return dict(opt)
+    if hasattr(opt, "as_dict"):  # a TrainConfig or an Architecture
+        return opt.as_dict()
+    return dict(vars(opt))
 
 
 @dataclass
@@ -32,13 +118,30 @@ class Networks:
     depth: MultiFrameDepthNet | None
     pose: PoseNet | None
     teacher: SingleFrameDepthNet | None
-    min_depth_bin: float = 0.1
-    max_depth_bin: float = 10.0
+    # The cost volume's bins: the one home of their range (a trainer's
+    # adaptive range is this object; loading and saving read it).
+    bins: AdaptiveDepthRange = field(default_factory=AdaptiveDepthRange)
     height: int = 192
     width: int = 640
     min_depth: float = 0.1
     max_depth: float = 100.0
     options: dict = field(default_factory=dict)
+
+    @property
+    def min_depth_bin(self) -> float:
+        return self.bins.min_depth_bin
+
+    @min_depth_bin.setter
+    def min_depth_bin(self, value: float) -> None:
+        self.bins.min_depth_bin = float(value)
+
+    @property
+    def max_depth_bin(self) -> float:
+        return self.bins.max_depth_bin
+
+    @max_depth_bin.setter
+    def max_depth_bin(self, value: float) -> None:
+        self.bins.max_depth_bin = float(value)
 
     def modules(self) -> dict:
         return {
@@ -59,36 +162,38 @@ class Networks:
 
 
 def architecture(opt) -> dict:
-    """The architecture options of ``opt`` (a Namespace or a dict)."""
+    """The architecture options of ``opt`` (a Namespace or a dict) that it
+    holds, as it holds them."""
     values = opt if isinstance(opt, dict) else vars(opt)
     return {name: values[name] for name in ARCHITECTURE if name in values}
 
 
-def build_networks(opt) -> Networks:
-    """Fresh networks for the options (Namespace or dict) of a run."""
-    arch = architecture(opt)
-    scales = tuple(arch.get("scales", (0, 1, 2, 3)))
+def build_networks(config, options: dict | None = None) -> Networks:
+    """Fresh networks of ``config``: an :class:`Architecture`, or a run's
+    options (a TrainConfig, a Namespace or a dict, as opt.json holds them),
+    read by :meth:`Architecture.from_options`. ``options`` become the
+    networks' ``options`` (default: those of ``config``, plain values)."""
+    arch = Architecture.from_options(config)
     depth = None
-    if is_multi_frame(arch["recipe"]):
+    if arch.multi_frame:
         depth = MultiFrameDepthNet(
-            num_depth_bins=arch["num_depth_bins"],
-            fusion=not arch["no_fusion"],
-            cost_volume_grad=arch.get("cost_volume_grad", True),
-            matching=arch.get("matching", "mfdgeo"),
-            scales=scales,
-            binning=arch.get("depth_binning", "linear"),
-            max_bin_scale=arch.get("max_depth_bin_scale", 1.0),
+            num_depth_bins=arch.num_depth_bins,
+            fusion=not arch.no_fusion,
+            cost_volume_grad=arch.cost_volume_grad,
+            matching=arch.matching.value,
+            scales=arch.scales,
+            binning=arch.depth_binning.value,
+            max_bin_scale=arch.max_depth_bin_scale,
         )
-    teacher_scales = scales if arch["teacher"] == "resnet18" else (0,)
     return Networks(
         depth=depth,
         pose=PoseNet(),
-        teacher=SingleFrameDepthNet(arch["teacher"], scales=teacher_scales),
-        height=arch["height"],
-        width=arch["width"],
-        min_depth=arch.get("min_depth", 0.1),
-        max_depth=arch.get("max_depth", 100.0),
-        options=dict(opt if isinstance(opt, dict) else vars(opt)),
+        teacher=SingleFrameDepthNet(arch.teacher.value, scales=arch.teacher_scales),
+        height=arch.height,
+        width=arch.width,
+        min_depth=arch.min_depth,
+        max_depth=arch.max_depth,
+        options=_option_values(config) if options is None else dict(options),
     )
 
 
@@ -138,7 +243,7 @@ def broken_chains(missing: dict, offsets) -> torch.Tensor:
 
 # Where the cost volume's poses come from (--matching_poses): the pose net, as
 # in ManyDepth, or the synthetic data's truth (an oracle, for diagnosis).
-MATCHING_POSES = ("pose_net", "truth")
+MATCHING_POSES = MatchingPoses.choices()
 
 
 def truth_in_network_unit(true_T: torch.Tensor, net_T: torch.Tensor) -> torch.Tensor:
@@ -163,10 +268,11 @@ def truth_in_network_unit(true_T: torch.Tensor, net_T: torch.Tensor) -> torch.Te
 # ManyDepth's flags say "mono" for three different things (the teacher, an
 # empty cost volume in test_simple's --mode mono, the median-scaling protocol
 # of evaluate_depth's --eval_mono); the library has one name for each.
-MODES = ("teacher", "multi_frame", "zero_cost_volume", "static_camera", "lowest_cost")
+# The names a mode is made of (DepthMode's values; a parsed mode: Mode).
+MODES = DepthMode.choices()
 # The multi-frame variants, which combine: "zero_cost_volume+static_camera" is
 # ManyDepth's evaluation with both of its flags.
-VARIANTS = ("zero_cost_volume", "static_camera", "lowest_cost")
+VARIANTS = plain(_VARIANTS)
 
 # ManyDepth's command-line names -> the library's modes: the one place they meet.
 # predict --mode (ManyDepth's test_simple): its "mono" is the empty cost volume.
@@ -186,19 +292,12 @@ def evaluation_mode(
     return "+".join(name for name, on in flags.items() if on) or "multi_frame"
 
 
-def mode_flags(mode: str, caller: str = "predict_depth") -> frozenset[str]:
+def mode_flags(mode, caller: str = "predict_depth") -> frozenset[DepthMode]:
     """What ``mode`` asks for: {"teacher"}, the empty set (the multi-frame
-    network as it is) or its variants of VARIANTS. ``mode`` is a name of MODES
-    or variants joined by "+" (in any order). ValueError naming ``caller``."""
-    names = mode.split("+") if isinstance(mode, str) else []
-    valid = names == ["teacher"] or names == ["multi_frame"]
-    valid = valid or (bool(names) and len(set(names)) == len(names) and set(names) <= set(VARIANTS))
-    if not valid:
-        raise ValueError(
-            f"{caller}: argument 'mode' must be one of {MODES} or variants of "
-            f"{VARIANTS} joined by '+', got {mode!r}"
-        )
-    return frozenset(names) - {"multi_frame"}
+    network as it is) or its variants of VARIANTS (:attr:`Mode.flags`, str
+    members). ``mode`` is a :class:`Mode`, a name of MODES or variants joined
+    by "+" (in any order). ValueError naming ``caller``."""
+    return Mode.parse(mode, caller).flags
 
 
 def resolve_device(name: str | None) -> str:
@@ -259,7 +358,9 @@ def predict_depth(
         depth = disparity_to_depth(disp, size, nets.min_depth, nets.max_depth)
         return {"depth": depth, "disp": disp}
     if nets.depth is None or nets.pose is None:
-        raise ValueError(f"predict_depth: mode {mode!r} needs a multi-frame network and a pose net")
+        raise ValueError(
+            f"predict_depth: mode {str(mode)!r} needs a multi-frame network and a pose net"
+        )
     offsets = list(offsets or [-1])
     chain = matching_chain(offsets)
     if "static_camera" in flags:  # the poses too are predicted between copies of the target
@@ -307,7 +408,10 @@ def batch_depth(nets: Networks, batch: dict, mode: str = "multi_frame", *, devic
         previous = {f: batch[("color", f, 0)].to(device) for f in matching_chain(offsets)}
     K = batch[("K", 0)].to(device)
     true_poses = None
-    if nets.options.get("matching_poses") == "truth" and ("true_pose", offsets[0]) in batch:
+    if (
+        nets.options.get("matching_poses") == MatchingPoses.TRUTH
+        and ("true_pose", offsets[0]) in batch
+    ):
         true_poses = {f: batch[("true_pose", f)].to(device) for f in offsets}
     return predict_depth(
         nets, target, K, previous, mode=mode, offsets=list(offsets), true_poses=true_poses
@@ -339,7 +443,7 @@ def iter_depth(
 
 # --- ImageNet initialisation (--weights_init pretrained) ---------------------
 
-WEIGHTS_INIT = ("pretrained", "scratch")
+WEIGHTS_INIT = WeightsInit.choices()
 
 
 def initialise_encoders(nets: Networks, weights_init: str, encoder_weights=None) -> dict:

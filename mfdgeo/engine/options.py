@@ -14,20 +14,30 @@ import math
 import os
 from pathlib import Path
 
-# Light on purpose: only the standard library and the recipes' table at module
-# level, so that --help and a bad option never import torch (the data and the
-# networks are imported inside the functions that need them).
+# Light on purpose: only the standard library, the kinds of data, the options'
+# enumerations and the recipes' table at module level, so that --help and a bad
+# option never import torch (the data and the networks are imported inside the
+# functions that need them).
+from mfdgeo.data.kinds import KIND_TABLE, KITTI_KINDS, TRAIN_KINDS
+from mfdgeo.engine.choices import (
+    Adam,
+    DepthBinning,
+    Matching,
+    MatchingPoses,
+    NonFinite,
+    Precision,
+    Stage2Augmented,
+    Teacher,
+    WeightsInit,
+    plain,
+)
 from mfdgeo.engine.recipes import RECIPES, get_recipe
 
 # Relative to the working directory, as ManyDepth runs from its clone (its
 # `kitti_data/`; SPLITS_ROOT is its `splits/`). Never the installed package's folder.
 DEFAULT_DATA_PATH = "kitti_data"
-# The test splits of mfdgeo.cli.evaluate (mfdgeo.tasks.evaluation.SPLITS).
-EVAL_SPLITS = ("eigen", "eigen_benchmark", "cityscapes", "synthetic")
 # The encoders' ResNet depths built here (ManyDepth's --num_layers also takes 50).
 NUM_LAYERS = (18,)
-DATASETS = ("kitti", "cityscapes_preprocessed", "synthetic")
-TEACHERS = ("hrnet18", "resnet18")
 MODELS = ("encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth")
 
 MANYDEPTH_FREEZE_EPOCH = 15
@@ -60,20 +70,6 @@ class OneLineParser(argparse.ArgumentParser):
         return args
 
 
-def matching_offsets(earlier, use_future_frame: bool) -> list[int]:
-    """The frames a cost volume matches, in ManyDepth's order: with
-    --use_future_frame the next frame (+1) first, then ``earlier``
-    (-1, -2, ...)."""
-    return ([1] if use_future_frame else []) + list(earlier)
-
-
-def one_line(error: Exception) -> str:
-    """An error's message as one line: its first, or, for an error raised in a
-    DataLoader worker (which carries the worker's traceback), its last."""
-    lines = [line for line in str(error).splitlines() if line.strip()] or [repr(error)]
-    return lines[-1 if "Original Traceback" in str(error) else 0]
-
-
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every option's default in its help, ``(default: ...)``, except where
     the help already says it and for switches (off unless given)."""
@@ -92,20 +88,8 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return (text + " " if text else "") + "(default: %(default)s)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = OneLineParser(
-        prog="python -m mfdgeo.cli.train",
-        description="Train a stage of the paper's method (or ManyDepth's recipe). ManyDepth's "
-        "option names and defaults where ManyDepth has the option.",
-        formatter_class=HelpFormatter,
-    )
-    data = p.add_argument_group("data")
-    networks = p.add_argument_group("networks and the cost volume")
-    method = p.add_argument_group("method (the recipe and the loss)")
-    schedule = p.add_argument_group("schedule")
-    checkpoints = p.add_argument_group("initial weights, checkpoints, validation and logs")
-    system = p.add_argument_group("system and speed")
-
+def _data_options(data) -> None:
+    """Adds the data's options to the group ``data``."""
     add = data.add_argument
     add("--data_path", default=DEFAULT_DATA_PATH, help="the training data")
     add(
@@ -113,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         default="eigen_zhou",
         help="split files: <data_path>/splits/<split>/ or the repository's splits/<split>/",
     )
-    add("--dataset", default="kitti", choices=DATASETS, help="the data's layout")
+    add("--dataset", default="kitti", choices=TRAIN_KINDS, help="the data's layout")
     add("--png", action="store_true", help="the images are .png (else .jpg)")
     add("--height", type=int, default=192, help="input image height (a multiple of 32)")
     add("--width", type=int, default=640, help="input image width (a multiple of 32)")
@@ -126,6 +110,9 @@ def build_parser() -> argparse.ArgumentParser:
         "frames -1 .. -num_matching_frames are loaded besides)",
     )
 
+
+def _network_options(networks) -> None:
+    """Adds the networks' and the cost volume's options to the group ``networks``."""
     add = networks.add_argument
     add(
         "--num_layers",
@@ -135,8 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--weights_init",
-        choices=["pretrained", "scratch"],
-        default="scratch",
+        choices=WeightsInit.choices(),
+        default=WeightsInit.SCRATCH.value,
         help="the encoders from ImageNet weights or from scratch (default: scratch; "
         "ManyDepth's default is pretrained, which downloads the weights: nothing can be "
         "downloaded on this project's machines, so pretrained reads --encoder_weights or "
@@ -150,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         "torchvision (resnet18) and timm (hrnet_w18, the HRNet-18 teacher) download them, at "
         "most one of each (default: none: torch's hub cache)",
     )
-    add("--teacher", choices=TEACHERS, help="teacher backbone (default: the recipe's)")
+    add("--teacher", choices=Teacher.choices(), help="teacher backbone (default: the recipe's)")
     fusion = networks.add_mutually_exclusive_group()
     fusion.add_argument(
         "--no_fusion",
@@ -181,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--matching",
-        choices=["mfdgeo", "manydepth"],
+        choices=Matching.choices(),
         default=None,
         help="cost-volume rules (default: the recipe's)",
     )
@@ -190,8 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--num_depth_bins", type=int, default=96, help="the cost volume's depth bins")
     add(
         "--depth_binning",
-        default="linear",
-        choices=["linear", "inverse"],
+        default=DepthBinning.LINEAR.value,
+        choices=DepthBinning.choices(),
         help="cost-volume bins uniform in depth (the paper's Eq. 6) or in inverse depth",
     )
     add(
@@ -204,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
     add("--num_matching_frames", type=int, default=1, help="earlier frames in the volume")
     add(
         "--matching_poses",
-        default="pose_net",
-        choices=["pose_net", "truth"],
+        default=MatchingPoses.POSE_NET.value,
+        choices=MatchingPoses.choices(),
         help="the cost volume's poses: the pose net's (ManyDepth) or, on synthetic data only, "
         "the true ones from each drive's poses.txt in the pose net's unit (an oracle; "
         "validation matches with them too)",
@@ -217,6 +204,9 @@ def build_parser() -> argparse.ArgumentParser:
         "same way (ManyDepth's flag)",
     )
 
+
+def _method_options(method) -> None:
+    """Adds the recipe's and the loss's options to the group ``method``."""
     add = method.add_argument
     add(
         "--recipe",
@@ -261,13 +251,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--stage2_augmented",
-        choices=["photometric", "distill"],
-        default="photometric",
+        choices=Stage2Augmented.choices(),
+        default=Stage2Augmented.PHOTOMETRIC.value,
         help="--recipe inconsistent: augmented samples get the plain photometric loss (the "
         "paper's stage 2, no regularisation; the default) or are distilled from the teacher on "
         "every pixel (ManyDepth's choice)",
     )
 
+
+def _schedule_options(schedule) -> None:
+    """Adds the schedule's options to the group ``schedule``."""
     add = schedule.add_argument
     add("--batch_size", type=int, default=12, help="samples per step")
     add("--learning_rate", type=float, default=1e-4, help="Adam's learning rate")
@@ -290,6 +283,10 @@ def build_parser() -> argparse.ArgumentParser:
     add("--max_steps", type=int, default=None, help="stop after this many steps")
     add("--pytorch_random_seed", type=int, default=None, help="the run's seed")
 
+
+def _checkpoint_options(checkpoints) -> None:
+    """Adds the options of the initial weights, the checkpoints, validation and
+    the logs to the group ``checkpoints``."""
     add = checkpoints.add_argument
     add("--load_weights_folder", default=None, help="start from these weights")
     add(
@@ -339,6 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
         "(without it, or --resume, such a folder is refused)",
     )
 
+
+def _system_options(system) -> None:
+    """Adds the system's and the speed's options to the group ``system``."""
     add = system.add_argument
     add(
         "--num_workers",
@@ -354,8 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     # Speed (benchmarks/train_step.py measured each; docs/performance.md).
     add(
         "--precision",
-        choices=["float32", "bfloat16"],
-        default="float32",
+        choices=Precision.choices(),
+        default=Precision.FLOAT32.value,
         help="bfloat16: the networks' convolutions under autocast (heads, poses, cost volume "
         "and losses stay float32); fast on CPUs with AMX / AVX-512 BF16 and on GPUs",
     )
@@ -366,15 +366,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add(
         "--adam",
-        choices=["fused", "foreach", "loop"],
-        default="fused",
+        choices=Adam.choices(),
+        default=Adam.FUSED.value,
         help="Adam's implementation: one fused kernel (default), foreach, or torch's per-tensor "
         "loop (ManyDepth's); the same update up to float rounding",
     )
     add(
         "--non_finite",
-        choices=["stop", "skip"],
-        default="stop",
+        choices=NonFinite.choices(),
+        default=NonFinite.STOP.value,
         help="a non-finite loss or update: stop with one line naming the step and the first "
         "non-finite tensor, the last good checkpoint kept (default), or skip the step (its "
         "update undone) and go on, the skips counted in the log",
@@ -391,6 +391,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="an error ends the run with its traceback instead of one line (the traceback "
         "is always written to <log_dir>/<model_name>/error.log)",
     )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog="python -m mfdgeo.cli.train",
+        description="Train a stage of the paper's method (or ManyDepth's recipe). ManyDepth's "
+        "option names and defaults where ManyDepth has the option.",
+        formatter_class=HelpFormatter,
+    )
+    data = p.add_argument_group("data")
+    networks = p.add_argument_group("networks and the cost volume")
+    method = p.add_argument_group("method (the recipe and the loss)")
+    schedule = p.add_argument_group("schedule")
+    checkpoints = p.add_argument_group("initial weights, checkpoints, validation and logs")
+    system = p.add_argument_group("system and speed")
+    _data_options(data)
+    _network_options(networks)
+    _method_options(method)
+    _schedule_options(schedule)
+    _checkpoint_options(checkpoints)
+    _system_options(system)
     return p
 
 
@@ -410,12 +431,12 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     preset = get_recipe(opt.recipe).defaults
     for name in ("teacher", "no_fusion", "cost_volume_grad", "matching", "freeze_teacher_epoch"):
         if getattr(opt, name) is None:
-            setattr(opt, name, preset.get(name))
-    opt.teacher = opt.teacher or "hrnet18"
+            setattr(opt, name, plain(preset.get(name)))
+    opt.teacher = opt.teacher or Teacher.HRNET18.value
     if opt.num_workers is None:
         opt.num_workers = default_num_workers()
     opt.no_fusion = bool(opt.no_fusion)
-    opt.matching = opt.matching or "mfdgeo"
+    opt.matching = opt.matching or Matching.MFDGEO.value
     if opt.freeze_teacher_epoch is None:
         opt.freeze_teacher_epoch = MANYDEPTH_FREEZE_EPOCH
     opt.cost_volume_grad = True if opt.cost_volume_grad is None else opt.cost_volume_grad
@@ -473,8 +494,13 @@ def memory_problems(opt: argparse.Namespace, available: int | None = None) -> li
     return found
 
 
-def problems(opt: argparse.Namespace) -> list[str]:
-    """Everything wrong with the options, each a line naming the option or file."""
+def _kind(opt: argparse.Namespace):
+    """The row of ``--dataset`` in the kinds' table (None for an unknown kind)."""
+    return KIND_TABLE.get(opt.dataset)
+
+
+def _network_problems(opt: argparse.Namespace) -> list[str]:
+    """The encoders, their initial weights and the device flags."""
     found = []
     if opt.num_layers not in NUM_LAYERS:
         found.append(
@@ -487,16 +513,27 @@ def problems(opt: argparse.Namespace) -> list[str]:
     missing = [path for path in opt.encoder_weights or () if not Path(path).is_file()]
     if missing:
         found.append(f"--encoder_weights: no such file {missing[0]}")
-    if opt.encoder_weights is not None and opt.weights_init != "pretrained":
+    if opt.encoder_weights is not None and opt.weights_init != WeightsInit.PRETRAINED:
         found.append("--encoder_weights is read only with --weights_init pretrained")
+    return found
+
+
+def _size_problems(opt: argparse.Namespace) -> list[str]:
+    """The image size and the counts that must be at least one."""
+    found = []
     for name in ("height", "width"):
         if getattr(opt, name) <= 0 or getattr(opt, name) % 32:
             found.append(f"--{name} must be a positive multiple of 32, got {getattr(opt, name)}")
     for name in ("batch_size", "num_epochs", "num_depth_bins", "save_frequency", "log_frequency"):
         if getattr(opt, name) < 1:
             found.append(f"--{name} must be >= 1, got {getattr(opt, name)}")
-    if not found:
-        found += memory_problems(opt)
+    return found
+
+
+def _schedule_problems(opt: argparse.Namespace) -> list[str]:
+    """The schedule's and the float options' bounds, and how the run starts
+    (--resume or --overwrite)."""
+    found = []
     if opt.scheduler_step_size < 1:
         found.append(f"--scheduler_step_size must be >= 1 (epochs), got {opt.scheduler_step_size}")
     for name, (low, allowed) in FLOAT_BOUNDS.items():
@@ -509,41 +546,61 @@ def problems(opt: argparse.Namespace) -> list[str]:
     for name in ("freeze_teacher_epoch", "freeze_teacher_step"):
         if getattr(opt, name) < -1:
             found.append(f"--{name} must be >= 0, or -1 for never, got {getattr(opt, name)}")
+    return found
+
+
+def _run_folder_problems(opt: argparse.Namespace) -> list[str]:
+    """--log_dir and the run folder under it: folders, not files."""
     run_dir = Path(opt.log_dir) / opt.model_name
     for path, name in ((Path(opt.log_dir), "--log_dir"), (run_dir, "--model_name")):
         blocking = next((p for p in (path, *path.parents) if p.exists()), None)
         if blocking is not None and not blocking.is_dir():
-            found.append(f"{name}: {blocking} is a file, not a folder")
-            break
+            return [f"{name}: {blocking} is a file, not a folder"]
+    return []
+
+
+def _count_problems(opt: argparse.Namespace) -> list[str]:
+    """The counts of workers, frames, steps, checkpoints and images."""
+    found = []
     for name in ("num_workers", "num_matching_frames"):
         if getattr(opt, name) < 0:
             found.append(f"--{name} must be >= 0, got {getattr(opt, name)}")
-    if opt.max_steps is not None and opt.max_steps < 1:
-        found.append(f"--max_steps must be >= 1, got {opt.max_steps}")
-    if opt.checkpoint_steps is not None and opt.checkpoint_steps < 1:
-        found.append(f"--checkpoint_steps must be >= 1, got {opt.checkpoint_steps}")
-    if opt.val_steps is not None and opt.val_steps < 1:
-        found.append(f"--val_steps must be >= 1, got {opt.val_steps}")
-    if opt.keep_step_checkpoints is not None and opt.keep_step_checkpoints < 1:
-        found.append(f"--keep_step_checkpoints must be >= 1, got {opt.keep_step_checkpoints}")
+    for name in ("max_steps", "checkpoint_steps", "val_steps", "keep_step_checkpoints"):
+        if getattr(opt, name) is not None and getattr(opt, name) < 1:
+            found.append(f"--{name} must be >= 1, got {getattr(opt, name)}")
     if opt.num_val_images < 0:
         found.append(f"--num_val_images must be >= 0, got {opt.num_val_images}")
-    if opt.matching_poses == "truth" and opt.dataset != "synthetic":
+    return found
+
+
+def _data_problems(opt: argparse.Namespace) -> list[str]:
+    """What the data's kind has (true poses, triplets) and the system's
+    options (--sync_bn's device, --threads)."""
+    found, kind = [], _kind(opt)
+    if opt.matching_poses == MatchingPoses.TRUTH and not (kind and kind.has_true_poses):
         found.append(
             f"--matching_poses truth needs --dataset synthetic (its drives' poses.txt), got "
             f"--dataset {opt.dataset}"
         )
     if opt.sync_bn and opt.device != "cuda":
         found.append("--sync_bn needs --device cuda (torch's SyncBatchNorm has no CPU kernel)")
-    if opt.dataset == "cityscapes_preprocessed" and (
-        opt.num_matching_frames > 1 or sorted(opt.frame_ids) != [-1, 0, 1]
+    if (
+        kind
+        and kind.triplets
+        and (opt.num_matching_frames > 1 or sorted(opt.frame_ids) != [-1, 0, 1])
     ):
         found.append(
-            "--dataset cityscapes_preprocessed holds triplets: --frame_ids must be 0 -1 1 and "
+            f"--dataset {opt.dataset} holds triplets: --frame_ids must be 0 -1 1 and "
             f"--num_matching_frames 1, got {opt.frame_ids} and {opt.num_matching_frames}"
         )
     if opt.threads is not None and opt.threads < 1:
         found.append(f"--threads must be >= 1, got {opt.threads}")
+    return found
+
+
+def _loss_problems(opt: argparse.Namespace) -> list[str]:
+    """The depth range, the loss's scales and its frames."""
+    found = []
     if not 0 < opt.min_depth < opt.max_depth:
         found.append(
             f"--min_depth and --max_depth must satisfy 0 < min < max, got {opt.min_depth} "
@@ -558,17 +615,22 @@ def problems(opt: argparse.Namespace) -> list[str]:
             f"--frame_ids {' '.join(map(str, opt.frame_ids))}: --recipe {opt.recipe}'s "
             "photometric loss needs the target 0 and at least one neighbour (ManyDepth's: 0 -1 1)"
         )
-    recipe = get_recipe(opt.recipe)
+    return found
+
+
+def _recipe_problems(opt: argparse.Namespace) -> list[str]:
+    """What the recipe needs: a cost volume's frames, stage 3's masks, a
+    teacher's weights, and a schedule that unfreezes after it freezes."""
+    found, recipe, kind = [], get_recipe(opt.recipe), _kind(opt)
     if recipe.multi_frame and opt.num_matching_frames < 1:
         found.append(
             f"--recipe {opt.recipe} needs at least one frame in its cost volume: "
             f"--num_matching_frames must be >= 1, got {opt.num_matching_frames}"
         )
-    if recipe.reads_masks and opt.dataset == "cityscapes_preprocessed":
+    if recipe.reads_masks and kind and not kind.kitti_layout:
         found.append(
-            f"--recipe {opt.recipe} reads stage 3's masks for KITTI-layout data (kitti, "
-            "synthetic); "
-            "--dataset cityscapes_preprocessed has no mask loader yet"
+            f"--recipe {opt.recipe} reads stage 3's masks for KITTI-layout data "
+            f"({', '.join(KITTI_KINDS)}); --dataset {opt.dataset} has no mask loader yet"
         )
     if recipe.reads_masks and not opt.no_inconsistency_mask:
         if opt.inconsistency_masks is None:
@@ -590,12 +652,23 @@ def problems(opt: argparse.Namespace) -> list[str]:
             f"--unfreeze_teacher_epoch ({opt.unfreeze_teacher_epoch}) must come after "
             f"--freeze_teacher_epoch ({opt.freeze_teacher_epoch})"
         )
+    return found
+
+
+def _device_problems(opt: argparse.Namespace) -> list[str]:
+    """--device: CUDA only where torch sees a device."""
     from mfdgeo.engine.networks import resolve_device
 
     try:
         resolve_device(opt.device)
     except ValueError as error:
-        found.append(str(error))
+        return [str(error)]
+    return []
+
+
+def _path_problems(opt: argparse.Namespace) -> list[str]:
+    """The data, the weights folders and the split's files exist."""
+    found = []
     for name in ("data_path",):
         if not Path(getattr(opt, name)).is_dir():
             found.append(f"--{name}: no such folder {getattr(opt, name)}")
@@ -619,6 +692,31 @@ def problems(opt: argparse.Namespace) -> list[str]:
                 for name in SPLIT_FILES[1:]
                 if not (folder / name).is_file()
             ]
+    return found
+
+
+# The checks after the memory's, in the order of their lines.
+CHECKS = (
+    _schedule_problems,
+    _run_folder_problems,
+    _count_problems,
+    _data_problems,
+    _loss_problems,
+    _recipe_problems,
+    _device_problems,
+    _path_problems,
+)
+
+
+def problems(opt: argparse.Namespace) -> list[str]:
+    """Everything wrong with the options, each a line naming the option or
+    file, in a fixed order (the first is the one reported). The memory's
+    check runs only when the networks' and the sizes' checks found nothing."""
+    found = _network_problems(opt) + _size_problems(opt)
+    if not found:
+        found += memory_problems(opt)
+    for check in CHECKS:
+        found += check(opt)
     return found
 
 

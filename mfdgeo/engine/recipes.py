@@ -11,11 +11,13 @@ from __future__ import annotations
 import importlib
 from dataclasses import dataclass, field
 
-# How a network trains over a run.
-ALWAYS = "always"  # every step, whatever the freeze options say
-SCHEDULE = "schedule"  # until --freeze_teacher_epoch / _step, again from --unfreeze_teacher_epoch
-FROZEN = "frozen"  # never: a pre-trained network that only gives targets
-TRAINING_POLICIES = (ALWAYS, SCHEDULE, FROZEN)
+from mfdgeo.engine.choices import Matching, Teacher, TrainingPolicy
+
+# How a network trains over a run (TrainingPolicy's members, by their old names).
+ALWAYS = TrainingPolicy.ALWAYS  # every step, whatever the freeze options say
+SCHEDULE = TrainingPolicy.SCHEDULE  # until the freeze options, again from the unfreeze one
+FROZEN = TrainingPolicy.FROZEN  # never: a pre-trained network that only gives targets
+TRAINING_POLICIES = TrainingPolicy.choices()
 
 
 @dataclass(frozen=True)
@@ -35,16 +37,18 @@ class Recipe:
     help: str
     multi_frame: bool
     objective: str
-    teacher: str = SCHEDULE
-    pose: str = SCHEDULE
+    teacher: TrainingPolicy = SCHEDULE
+    pose: TrainingPolicy = SCHEDULE
     needs_teacher_weights: bool = False
     reads_masks: bool = False
     defaults: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        for policy in (self.teacher, self.pose):
+        for name in ("teacher", "pose"):
+            policy = getattr(self, name)
             if policy not in TRAINING_POLICIES:
                 raise ValueError(f"recipe {self.name}: unknown training policy {policy!r}")
+            object.__setattr__(self, name, TrainingPolicy(policy))
 
     def objective_fn(self):
         """The loss function: StepOutputs -> (loss, terms, masks)."""
@@ -61,7 +65,7 @@ RECIPES = {
             objective="teacher_objective",
             teacher=ALWAYS,
             pose=ALWAYS,
-            defaults={"teacher": "hrnet18"},
+            defaults={"teacher": Teacher.HRNET18},
         ),
         Recipe(
             "manydepth",
@@ -70,10 +74,10 @@ RECIPES = {
             multi_frame=True,
             objective="manydepth_objective",
             defaults={
-                "teacher": "resnet18",
+                "teacher": Teacher.RESNET18,
                 "no_fusion": True,
                 "cost_volume_grad": False,
-                "matching": "manydepth",
+                "matching": Matching.MANYDEPTH,
             },
         ),
         Recipe(
@@ -86,7 +90,7 @@ RECIPES = {
             objective="inconsistent_objective",
             teacher=FROZEN,
             needs_teacher_weights=True,
-            defaults={"teacher": "hrnet18"},
+            defaults={"teacher": Teacher.HRNET18},
         ),
         Recipe(
             # As on KITTI in the paper, the teacher trains jointly and is never frozen.
@@ -95,7 +99,7 @@ RECIPES = {
             multi_frame=True,
             objective="final_objective",
             reads_masks=True,
-            defaults={"teacher": "hrnet18", "freeze_teacher_epoch": -1},
+            defaults={"teacher": Teacher.HRNET18, "freeze_teacher_epoch": -1},
         ),
     )
 }
@@ -114,3 +118,10 @@ def get_recipe(name: str) -> Recipe:
 def is_multi_frame(name: str | None) -> bool:
     """Whether the recipe ``name`` (None: an unknown run) has a multi-frame network."""
     return name in RECIPES and RECIPES[name].multi_frame
+
+
+def matching_offsets(earlier, use_future_frame: bool) -> list[int]:
+    """The frames a cost volume matches, in ManyDepth's order: with
+    --use_future_frame the next frame (+1) first, then ``earlier``
+    (-1, -2, ...)."""
+    return ([1] if use_future_frame else []) + list(earlier)

@@ -39,7 +39,6 @@ made with other settings (size, alpha, beta, networks) is refused.
 
 from __future__ import annotations
 
-import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -48,7 +47,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 from tqdm import tqdm
 
 from mfdgeo.data.kitti import read_split
@@ -68,6 +66,7 @@ from mfdgeo.data.mask_store import (
     check_file_stems,
     manydepth_mask_path,
     mask_path,
+    png_bytes,
     save_packed_masks,
     sequence_record_path,
 )
@@ -118,21 +117,6 @@ def check_entries(data_path, entries, img_ext: str) -> None:
     check_file_stems(e[0] for e in entries)
 
 
-# --- storage -----------------------------------------------------------------
-
-
-def png_bytes(mask: np.ndarray, mode: str = "L") -> int:
-    """Size of a bool [H, W] mask as a PNG written by PIL (default settings):
-    ``"L"`` 8-bit grayscale 0 / 255, ``"1"`` 1-bit. Encoded in memory; the
-    bytes are those a file would hold."""
-    image = Image.fromarray(mask.astype(np.uint8) * 255, mode="L")
-    if mode == "1":
-        image = image.convert("1")
-    buffer = io.BytesIO()
-    image.save(buffer, format="PNG")
-    return buffer.tell()
-
-
 def _finished(out_dir, folder: str, keys, height: int, width: int) -> bool:
     """The drive's three files exist and its M_i file holds ``keys`` at this size."""
     paths = (
@@ -147,28 +131,6 @@ def _finished(out_dir, folder: str, keys, height: int, width: int) -> bool:
     except (OSError, ValueError, KeyError):
         return False  # unreadable: made again
     return (packed.height, packed.width) == (height, width) and all(k in packed for k in keys)
-
-
-def _human(n: float) -> str:
-    for unit in ("B", "KB", "MB", "GB"):
-        if n < 1024 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} GB"
-
-
-def storage_report(summary: dict) -> str:
-    n, b = max(summary["frames"], 1), summary["bytes"]
-    ratio = summary["png_bytes"] / b if b else float("nan")
-    return (
-        f"-> {summary['frames']} masks of {summary['height']} x {summary['width']} in "
-        f"{summary['sequences']} drives:\n"
-        f"   1-bit packed .npz (this folder)  {_human(b):>10}  ({_human(b / n)} a frame)\n"
-        f"   8-bit PNG, measured              {_human(summary['png_bytes']):>10}  "
-        f"({ratio:.1f}x the .npz)\n"
-        f"   1-bit PNG, measured              {_human(summary['png_1bit_bytes']):>10}\n"
-        f"   uncompressed bool (1 byte/pixel) {_human(summary['raw_bytes']):>10}"
-    )
 
 
 # --- quality -----------------------------------------------------------------
@@ -400,11 +362,7 @@ def make_masks(
     check_networks(teacher_nets, inconsistent_nets)
     height = int(height or inconsistent_nets.height)
     width = int(width or inconsistent_nets.width)
-    entries = [(str(f), int(k), str(s)) for f, k, s in entries]
-    if len(set(entries)) != len(entries):
-        raise ValueError("make_masks: 'entries' holds repeated lines")
-    img_ext, intrinsics = image_format(kind, png)
-    check_entries(data_path, entries, img_ext)
+    entries, intrinsics = _checked_entries(data_path, entries, kind, png)
     truth_paths = motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
     settings = mask_settings(
@@ -418,40 +376,94 @@ def make_masks(
         alignment,
         inconsistent_depth,
     )
-    check_out_dir(out_dir, settings)
-    for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
-        (out_dir / sub).mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_dir / SUMMARY, json.dumps({**settings, "complete": False}, indent=2))
-
-    entries = sorted(entries, key=lambda e: (e[0], e[2], e[1]))  # drive, camera, frame
-    by_folder: dict[str, list] = {}
-    for folder, frame, side in entries:
-        by_folder.setdefault(folder, []).append((folder, side, frame))
-    done = {f for f, keys in by_folder.items() if _finished(out_dir, f, keys, height, width)}
-    pending = [e for e in entries if e[0] not in done]
-
+    _start_folder(out_dir, settings)
+    entries, by_folder, done, pending = _by_drive(out_dir, entries, height, width)
     for nets in (teacher_nets, inconsistent_nets):
         nets.eval().to(device)
     dataset = build_dataset(
         kind, data_path, pending, height, width, frames=(0, -1), num_scales=1, png=png
     )
-    loader = torch.utils.data.DataLoader(
+    loader = _loader(dataset, batch_size, num_workers, device)
+    batches = iter_depth(inconsistent_nets, loader, "multi_frame", device=device)
+    options = {"device": device, "inconsistent_depth": inconsistent_depth, "progress": progress}
+    options.update(alpha=alpha, beta=beta, alignment=alignment)
+    _write_drives(teacher_nets, batches, pending, out_dir, len(entries), options)
+
+    summary = _summary(out_dir, entries, list(by_folder), settings)
+    write_text_atomic(out_dir / SUMMARY, json.dumps(summary, indent=2) + "\n")
+    result = {**summary, "computed": len(by_folder) - len(done), "skipped": len(done)}
+    if truth_paths is not None:
+        result["quality"] = _write_quality(out_dir, data_path, entries, truth_paths, height, width)
+    result["seconds"] = time.perf_counter() - start
+    return result
+
+
+def _checked_entries(data_path, entries, kind: str, png: bool) -> tuple[list, str]:
+    """(``entries`` as (folder, frame, side) of str, int, str; the data's
+    intrinsics' name), each line's images checked; ValueError for a
+    repeated line."""
+    entries = [(str(f), int(k), str(s)) for f, k, s in entries]
+    if len(set(entries)) != len(entries):
+        raise ValueError("make_masks: 'entries' holds repeated lines")
+    img_ext, intrinsics = image_format(kind, png)
+    check_entries(data_path, entries, img_ext)
+    return entries, intrinsics
+
+
+def _loader(dataset, batch_size: int, num_workers: int, device):
+    """The dataset's batches in order (pinned memory for a CUDA device)."""
+    return torch.utils.data.DataLoader(
         dataset,
         batch_size=batch_size,
         shuffle=False,
         num_workers=num_workers,
         pin_memory=str(device).startswith("cuda"),
     )
+
+
+def _by_drive(out_dir: Path, entries: list, height: int, width: int) -> tuple:
+    """(the lines sorted by drive, camera and frame; {drive: its mask keys};
+    the drives already finished in ``out_dir``; the lines still to do)."""
+    entries = sorted(entries, key=lambda e: (e[0], e[2], e[1]))
+    by_folder: dict[str, list] = {}
+    for folder, frame, side in entries:
+        by_folder.setdefault(folder, []).append((folder, side, frame))
+    done = {f for f, keys in by_folder.items() if _finished(out_dir, f, keys, height, width)}
+    return entries, by_folder, done, [e for e in entries if e[0] not in done]
+
+
+def _write_quality(out_dir: Path, data_path, entries, truth_paths, height: int, width: int):
+    """Writes mask_quality.json; returns its overall scores of M_i and ManyDepth's mask."""
+    quality = measure_quality(out_dir, data_path, entries, truth_paths, height, width)
+    write_text_atomic(out_dir / QUALITY, json.dumps(quality, indent=1) + "\n")
+    return {k: quality[k] for k in ("mi", "manydepth")}
+
+
+def _start_folder(out_dir: Path, settings: dict) -> None:
+    """Checks ``out_dir``'s earlier settings, makes its folders and marks
+    its masks.json unfinished."""
+    check_out_dir(out_dir, settings)
+    for sub in (MANYDEPTH_DIR, SEQUENCES_DIR):
+        (out_dir / sub).mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out_dir / SUMMARY, json.dumps({**settings, "complete": False}, indent=2))
+
+
+def _write_drives(
+    teacher_nets: Networks, batches, pending: list, out_dir: Path, total: int, options: dict
+) -> None:
+    """The masks of the ``pending`` lines (sorted by drive) from ``batches``,
+    the inconsistent network's (batch, multi-frame depth) of them in order;
+    each drive is written once its last frame is done. The progress bar
+    counts the ``total`` lines, the finished drives' done already.
+    ``options``: device, inconsistent_depth (of :func:`mask_inputs`),
+    progress (the bar), alpha, beta and alignment (of :meth:`_Drive.add`)."""
+    device, inconsistent_depth = options["device"], options["inconsistent_depth"]
+    alpha, beta, alignment = options["alpha"], options["beta"], options["alignment"]
     lines = iter(pending)
     drive = None
-    with tqdm(
-        total=len(entries),
-        initial=len(entries) - len(pending),
-        unit="frame",
-        desc="masks",
-        disable=not progress,
-    ) as bar:
-        for batch, multi in iter_depth(inconsistent_nets, loader, "multi_frame", device=device):
+    initial, disable = total - len(pending), not options["progress"]
+    with tqdm(total=total, initial=initial, unit="frame", desc="masks", disable=disable) as bar:
+        for batch, multi in batches:
             d_c, d_i, manydepth, K = mask_inputs(
                 teacher_nets, batch, multi, device=device, inconsistent_depth=inconsistent_depth
             )
@@ -478,16 +490,6 @@ def make_masks(
                 bar.update(1)
         if drive is not None:
             drive.write(out_dir)
-
-    summary = _summary(out_dir, entries, list(by_folder), settings)
-    write_text_atomic(out_dir / SUMMARY, json.dumps(summary, indent=2) + "\n")
-    result = {**summary, "computed": len(by_folder) - len(done), "skipped": len(done)}
-    if truth_paths is not None:
-        quality = measure_quality(out_dir, data_path, entries, truth_paths, height, width)
-        write_text_atomic(out_dir / QUALITY, json.dumps(quality, indent=1) + "\n")
-        result["quality"] = {k: quality[k] for k in ("mi", "manydepth")}
-    result["seconds"] = time.perf_counter() - start
-    return result
 
 
 # --- a run from weights folders ----------------------------------------------------
