@@ -19,16 +19,14 @@ from PIL import Image
 
 from mfdgeo.engine import hooks
 from mfdgeo.engine.config import parse_config
-from mfdgeo.engine.run_log import (
-    RunLogger,
+from mfdgeo.engine.drawing import (
     colorize_depth,
     colorize_mask,
     mask_stats,
     plot_frames,
     preview_panel,
-    read_metrics,
-    tensorboard_tag,
 )
+from mfdgeo.engine.run_log import RunLogger, read_metrics, tensorboard_tag
 from mfdgeo.engine.trainer import Trainer
 
 

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from mfdgeo.engine import config as config_module
-from mfdgeo.engine import options
+from mfdgeo.engine import option_checks, options
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -97,7 +97,7 @@ def test_recipes_are_presets_and_the_command_line_wins(data):
 
 
 def test_split_files_come_from_the_data_before_the_repository(data):
-    assert options.split_folder(parse(data)) == data / "data" / "splits" / "synthetic"
+    assert option_checks.split_folder(parse(data)) == data / "data" / "splits" / "synthetic"
 
 
 @pytest.mark.parametrize(
@@ -453,17 +453,17 @@ def test_matching_poses_truth_needs_synthetic_data(capsys, data):
 
 def test_every_float_option_has_bounds_in_the_one_table():
     floats = {action.dest for action in options.build_parser()._actions if action.type is float}
-    assert floats == set(options.FLOAT_BOUNDS)
+    assert floats == set(option_checks.FLOAT_BOUNDS)
 
 
 def test_the_memory_check_refuses_only_what_cannot_fit(data):
     opt = parse(data, "--recipe", "manydepth")  # B 12, 96 bins at 640 x 192
     # The cost volume: 12 x 96 x 48 x 160 x 4 bytes = 35.4 MB; activations 94.4 MB.
-    assert options.memory_problems(opt, available=95_000_000) == []
-    assert options.memory_problems(opt, available=90_000_000)[0].startswith(
+    assert option_checks.memory_problems(opt, available=95_000_000) == []
+    assert option_checks.memory_problems(opt, available=90_000_000)[0].startswith(
         "--height 192 --width 640: the first layer's activations alone need about 0.1 GB"
     )
-    only_volume = options.memory_problems(
+    only_volume = option_checks.memory_problems(
         parse(data, "--recipe", "manydepth", "--batch_size", "1"), available=2_000_000
     )
     assert [line.split(":")[0] for line in only_volume] == [

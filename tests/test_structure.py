@@ -115,6 +115,19 @@ def test_every_command_line_runs_as_a_module():
         assert guards and "main()" in ast.unparse(guards[-1]), name
 
 
+def test_the_library_never_exits():
+    """Only a command line turns an error into an exit code: nothing below
+    mfdgeo.cli raises SystemExit or calls sys.exit / exit."""
+    for name, path in MODULES.items():
+        if name.startswith("mfdgeo.cli"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Name) and node.id == "SystemExit":
+                raise AssertionError(f"{name}: SystemExit, line {node.lineno}")
+            if isinstance(node, ast.Call) and ast.unparse(node.func) in ("sys.exit", "exit"):
+                raise AssertionError(f"{name}: {ast.unparse(node.func)}, line {node.lineno}")
+
+
 def test_a_projects_own_models_and_train_folders_do_not_shadow_ours(tmp_path):
     """The networks and the training wing are mfdgeo.models and mfdgeo.engine (...):
     a user's project with its own top-level models/ and train/ packages (which
@@ -139,3 +152,31 @@ def test_a_projects_own_models_and_train_folders_do_not_shadow_ours(tmp_path):
     )
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip().startswith(str(ROOT / "mfdgeo" / "engine")), done.stdout
+
+
+def _lines(path: Path) -> int:
+    return len(path.read_text().splitlines())
+
+
+def test_the_code_stays_in_readable_pieces():
+    """No module over 600 lines, no function over 120, a Trainer under 400
+    and no package folder with over 40 % of the package's lines (issue 30)."""
+    sizes = {name: _lines(path) for name, path in MODULES.items()}
+    assert max(sizes.values()) <= 600, max(sizes.items(), key=lambda item: item[1])
+    long = {}
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text())):
+            length = getattr(node, "end_lineno", 0) - getattr(node, "lineno", 0) + 1
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and length > 120:
+                long[f"{name}.{node.name}"] = length
+            if isinstance(node, ast.ClassDef) and node.name == "Trainer":
+                assert length <= 400, f"{name}.Trainer: {length} lines"
+    assert not long, long
+    total = sum(sizes.values())
+    folders = {}
+    for name, size in sizes.items():
+        parts = name.split(".")
+        if len(parts) > 2 and (ROOT / "mfdgeo" / parts[1]).is_dir():
+            folders[parts[1]] = folders.get(parts[1], 0) + size
+    assert len(folders) >= 6  # ops, models and the four packages of the training wing
+    assert max(folders.values()) <= 0.4 * total, folders

@@ -9,33 +9,17 @@ from __future__ import annotations
 import importlib
 
 
-def _run(module: str) -> None:
-    importlib.import_module(f"mfdgeo.cli.{module}").main()
+def _entry(module: str):
+    """The console script of ``mfdgeo.cli.<module>``."""
+
+    def run() -> None:
+        importlib.import_module(f"mfdgeo.cli.{module}").main()
+
+    run.__name__ = module
+    run.__doc__ = f"``mfdgeo-{module.replace('_', '-')}``: ``python -m mfdgeo.cli.{module}``."
+    return run
 
 
-def train() -> None:
-    _run("train")
-
-
-def evaluate() -> None:
-    _run("evaluate")
-
-
-def predict() -> None:
-    _run("predict")
-
-
-def make_masks() -> None:
-    _run("make_masks")
-
-
-def pipeline() -> None:
-    _run("pipeline")
-
-
-def synthetic() -> None:
-    _run("synthetic")
-
-
-def export_gt() -> None:
-    _run("export_gt")
+train, evaluate, predict = _entry("train"), _entry("evaluate"), _entry("predict")
+make_masks, pipeline = _entry("make_masks"), _entry("pipeline")
+synthetic, export_gt = _entry("synthetic"), _entry("export_gt")

@@ -4,17 +4,9 @@
 Reads this project's weights folders and ManyDepth's own, predicts depth for
 every line of ``splits/<eval_split>/test_files.txt`` (under ``--data_path``
 first, else the repository's, ManyDepth's place) at the checkpoint's
-resolution, and prints ManyDepth's table. Ground truth and protocol per split:
-
-- eigen: ``gt_depths.npz`` beside the split file (``mfdgeo.cli.export_gt``), the
-  Garg / Eigen crop, depths in (1e-3, 80), ManyDepth's fixed intrinsics.
-- eigen_benchmark: the same with the improved (dense) ground truth and no
-  crop, as ManyDepth (which keeps ground truth beyond 80 m; here it is left
-  out, as on every split).
-- cityscapes: ``gt_depths/<index:03d>_depth.npy`` beside the split file (or
-  in ``--data_path``), bottom quarter removed, ManyDepth's crop.
-- synthetic: the dense ground truth of ``mfdgeo.cli.synthetic`` per line, its
-  calibration, no crop.
+resolution, and prints ManyDepth's table. The ground truth and the protocol
+of each split (eigen, eigen_benchmark, cityscapes, synthetic):
+:mod:`mfdgeo.tasks.evaluation`'s docstring.
 
 The library behind it is :mod:`mfdgeo.tasks.evaluation`; this module parses
 and checks the flags and maps ManyDepth's flag names to the library's modes

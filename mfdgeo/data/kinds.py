@@ -88,59 +88,16 @@ class KindSpec:
         return (".png" if png else self.image_ext), self.intrinsics
 
 
-KIND_TABLE = {
-    spec.kind: spec
-    for spec in (
-        KindSpec(
-            DatasetKind.KITTI,
-            kitti_layout=True,
-            trains=True,
-            has_ground_truth=True,
-            crop="eigen",
-            has_motion_masks=True,
-            has_true_poses=False,
-            triplets=False,
-            image_ext=".jpg",
-            intrinsics="manydepth",
-        ),
-        KindSpec(
-            DatasetKind.CITYSCAPES_PREPROCESSED,
-            kitti_layout=False,
-            trains=True,
-            has_ground_truth=False,
-            crop=None,
-            has_motion_masks=False,
-            has_true_poses=False,
-            triplets=True,
-            image_ext=".jpg",
-            intrinsics=None,
-        ),
-        KindSpec(
-            DatasetKind.SYNTHETIC,
-            kitti_layout=True,
-            trains=True,
-            has_ground_truth=True,
-            crop=None,
-            has_motion_masks=True,
-            has_true_poses=True,
-            triplets=False,
-            image_ext=".png",
-            intrinsics="calibration",
-        ),
-        KindSpec(
-            DatasetKind.CITYSCAPES,
-            kitti_layout=False,
-            trains=False,
-            has_ground_truth=True,
-            crop="cityscapes",
-            has_motion_masks=False,
-            has_true_poses=False,
-            triplets=False,
-            image_ext=".png",
-            intrinsics=None,
-        ),
-    )
-}
+# One row per kind, KindSpec's columns in order: kind, KITTI layout, trains,
+# ground truth, crop, motion masks, true poses, triplets, image extension, intrinsics.
+_ROWS = (
+    (DatasetKind.KITTI, True, True, True, "eigen", True, False, False, ".jpg", "manydepth"),
+    (DatasetKind.CITYSCAPES_PREPROCESSED,
+        False, True, False, None, False, False, True, ".jpg", None),
+    (DatasetKind.SYNTHETIC, True, True, True, None, True, True, False, ".png", "calibration"),
+    (DatasetKind.CITYSCAPES, False, False, True, "cityscapes", False, False, False, ".png", None),
+)  # fmt: skip
+KIND_TABLE = {row[0]: KindSpec(*row) for row in _ROWS}
 
 # The KITTI-layout kinds (KITTI raw and the synthetic data), then ManyDepth's
 # preprocessed Cityscapes training triplets and the Cityscapes test set.

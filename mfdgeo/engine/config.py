@@ -159,12 +159,13 @@ class TrainConfig:
         defaults, then ``overrides`` (option names; None leaves an option at
         its default, as :func:`mfdgeo.engine.options.to_argv` does), then the
         recipe's defaults (:func:`mfdgeo.engine.options.apply_recipe`) and the
-        same checks (:func:`mfdgeo.engine.options.problems`). A value the
+        same checks (:func:`mfdgeo.engine.option_checks.problems`). A value the
         parser would refuse or the first problem raises ValueError naming the
         option, instead of ending the program. ``check=False`` skips those
         checks (not the parser's): a config without data or run folders, for
         a Trainer that loads no data (benchmarks.step_inputs)."""
-        from mfdgeo.engine.options import apply_recipe, build_parser, problems
+        from mfdgeo.engine.option_checks import problems
+        from mfdgeo.engine.options import apply_recipe, build_parser
 
         parser = build_parser()
         opt = parser.parse_args([])  # every option's default, as argparse sets it

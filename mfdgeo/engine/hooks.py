@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from mfdgeo.engine import checkpoint
+from mfdgeo.engine.drawing import colorize_depth, colorize_mask
 from mfdgeo.engine.networks import Networks, batch_depth
-from mfdgeo.engine.run_log import colorize_depth, colorize_mask
 
 
 class Hook:

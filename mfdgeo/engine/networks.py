@@ -110,6 +110,19 @@ def _option_values(opt) -> dict:
     return dict(vars(opt))
 
 
+class BinBound:
+    """A bound of :attr:`Networks.bins` as an attribute of the networks."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __get__(self, nets, owner=None):
+        return self if nets is None else getattr(nets.bins, self.name)
+
+    def __set__(self, nets, value: float) -> None:
+        setattr(nets.bins, self.name, float(value))
+
+
 @dataclass
 class Networks:
     """A run's networks (None where the run has none: a teacher run has no
@@ -127,21 +140,9 @@ class Networks:
     max_depth: float = 100.0
     options: dict = field(default_factory=dict)
 
-    @property
-    def min_depth_bin(self) -> float:
-        return self.bins.min_depth_bin
-
-    @min_depth_bin.setter
-    def min_depth_bin(self, value: float) -> None:
-        self.bins.min_depth_bin = float(value)
-
-    @property
-    def max_depth_bin(self) -> float:
-        return self.bins.max_depth_bin
-
-    @max_depth_bin.setter
-    def max_depth_bin(self, value: float) -> None:
-        self.bins.max_depth_bin = float(value)
+    # The bounds of the bins, read and written through ``bins``.
+    min_depth_bin = BinBound("min_depth_bin")
+    max_depth_bin = BinBound("max_depth_bin")
 
     def modules(self) -> dict:
         return {

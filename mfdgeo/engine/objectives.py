@@ -158,6 +158,24 @@ def _with_teacher(out: StepOutputs, entries: list, monodepth2: bool) -> list:
     return entries
 
 
+def _student_entry(out: StepOutputs, scale: int, photometric, valid, distilled) -> dict:
+    """The multi-frame network's terms at ``scale``: its photometric error
+    where ``valid``, distilled from the teacher where ``distilled``."""
+    target = _teacher_target(out, scale)
+    return {
+        "photometric": photometric,
+        "valid": valid,
+        "distillation": distillation_loss(out.depths[scale], target, distilled),
+        "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
+    }
+
+
+def _student_total(out: StepOutputs, entries: list):
+    """(total, terms) of the multi-frame network's entries, with the teacher's."""
+    entries = _with_teacher(out, entries, monodepth2=False)
+    return multi_scale_total(entries, smoothness_weight=out.smoothness_weight)
+
+
 def teacher_objective(out: StepOutputs):
     """Stage 1: the single-frame network and the pose net, Monodepth2's recipe."""
     entries = [{} for _ in range(max(out.teacher_depths) + 1)]
@@ -179,18 +197,8 @@ def manydepth_objective(out: StepOutputs):
         photometric, automask = _student_errors(out, scale)
         valid = consistent & normal
         valid = valid if automask is None else valid & automask
-        distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), ~valid)
-        entries.append(
-            {
-                "photometric": photometric,
-                "valid": valid,
-                "distillation": distillation,
-                "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
-            }
-        )
-    total, terms = multi_scale_total(
-        _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
-    )
+        entries.append(_student_entry(out, scale, photometric, valid, ~valid))
+    total, terms = _student_total(out, entries)
     return total, terms, {"consistency": consistent}
 
 
@@ -208,19 +216,8 @@ def inconsistent_objective(out: StepOutputs):
         photometric, automask = _student_errors(out, scale)
         valid = ~augmented.expand_as(photometric)
         valid = valid if automask is None else valid & automask
-        distillation = distillation_loss(out.depths[scale], _teacher_target(out, scale), augmented)
-        entries.append(
-            {
-                "photometric": photometric,
-                "valid": valid,
-                "distillation": distillation,
-                "smoothness": smoothness_loss(out.disps[scale], out.colors[scale]),
-            }
-        )
-    total, terms = multi_scale_total(
-        _with_teacher(out, entries, monodepth2=False), smoothness_weight=out.smoothness_weight
-    )
-    return total, terms, {}
+        entries.append(_student_entry(out, scale, photometric, valid, augmented))
+    return (*_student_total(out, entries), {})
 
 
 def final_objective(out: StepOutputs):

@@ -205,33 +205,25 @@ def evaluate(
     nets: Networks,
     test_set: EvalSet,
     *,
-    mode: str = "multi_frame",
-    source_offset: int = -1,
     median_scaling: bool = True,
     scale_factor: float = 1.0,
-    batch_size: int = 4,
-    num_workers: int = 0,
-    device="cpu",
-    progress: bool = False,
-    post_process: bool = False,
-    use_future_frame: bool = False,
+    on_predicted=None,
+    **prediction,
 ) -> dict:
     """:func:`predict` then :func:`mfdgeo.metrics.evaluate_dataset` with the
-    split's protocol: its flat dict plus ``mode`` and ``missing_source_frames``. The
-    test set's frames must include :func:`matching_frames` of the mode."""
-    depths, incomplete = predict(
-        nets,
-        test_set.dataset,
-        mode=mode,
-        source_offset=source_offset,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=device,
-        progress=progress,
-        post_process=post_process,
-        use_future_frame=use_future_frame,
-    )
+    split's protocol: its flat dict plus ``mode`` and ``missing_source_frames``.
+    ``prediction``: :func:`predict`'s keyword options (``mode``, default
+    multi_frame, ``source_offset``, ``batch_size``, ``num_workers``,
+    ``device``, ``progress``, off here, ``post_process``,
+    ``use_future_frame``); the test set's frames must include
+    :func:`matching_frames` of the mode. ``on_predicted(depths, incomplete)``
+    sees the depths before they are scored."""
+    prediction = {"progress": False, **prediction}
+    depths, incomplete = predict(nets, test_set.dataset, **prediction)
+    if on_predicted is not None:
+        on_predicted(depths, incomplete)
     results = score(test_set, depths, median_scaling, scale_factor)
+    mode = prediction.get("mode", "multi_frame")
     return {**results, "mode": mode, "missing_source_frames": incomplete}
 
 
@@ -360,9 +352,26 @@ def evaluate_folder(
     log_scaling(median_scaling, scale_factor, log)
     if post_process:
         log("   Post-processing: each prediction blended with its mirror image's")
-    depths, incomplete = predict(
+
+    def predicted(depths, incomplete) -> None:
+        if incomplete:
+            later = " or the next frame" if use_future_frame else ""
+            log(
+                f"   {incomplete} test images lack an earlier frame down to {source_offset}"
+                f"{later}: matched against black frames, as ManyDepth does"
+            )
+        if save_pred_disps:
+            tag = disparity_file_tag(mode, source_offset, use_future_frame)
+            path = folder / f"{tag}_{split}_split.npy"
+            log(f"-> Saving predicted disparities to {path}")
+            np.save(path, 1.0 / depths)
+
+    results = evaluate(
         nets,
-        test_set.dataset,
+        test_set,
+        median_scaling=median_scaling,
+        scale_factor=scale_factor,
+        on_predicted=predicted,
         mode=mode,
         source_offset=source_offset,
         batch_size=batch_size,
@@ -372,24 +381,12 @@ def evaluate_folder(
         post_process=post_process,
         use_future_frame=use_future_frame,
     )
-    if incomplete:
-        later = " or the next frame" if use_future_frame else ""
-        log(
-            f"   {incomplete} test images lack an earlier frame down to {source_offset}{later}: "
-            "matched against black frames, as ManyDepth does"
-        )
-    if save_pred_disps:
-        tag = disparity_file_tag(mode, source_offset, use_future_frame)
-        path = folder / f"{tag}_{split}_split.npy"
-        log(f"-> Saving predicted disparities to {path}")
-        np.save(path, 1.0 / depths)
-    results = score(test_set, depths, median_scaling, scale_factor)
     if results["skipped"]:
         log(
             f"   {describe_skipped(test_set, results['skipped_indices'])}: left out, the "
             f"metrics are over {results['images']} images"
         )
-    return {**results, "mode": mode, "missing_source_frames": incomplete}
+    return results
 
 
 def log_scaling(median_scaling: bool, scale_factor: float, log=print) -> None:

@@ -25,8 +25,8 @@ import torch.nn.functional as F
 from PIL import Image
 
 from mfdgeo.data.kitti import as_rgb
+from mfdgeo.engine.drawing import colorize_depth
 from mfdgeo.engine.networks import Networks, batch_depth
-from mfdgeo.engine.run_log import colorize_depth
 
 ASPECT_TOLERANCE = 0.01  # relative difference of width / height that goes unremarked
 

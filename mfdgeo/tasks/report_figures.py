@@ -14,8 +14,9 @@ import torch
 import torch.nn.functional as F
 
 from mfdgeo.engine import checkpoint
+from mfdgeo.engine.drawing import mask_stats, plot_frames
 from mfdgeo.engine.networks import batch_depth, iter_depth
-from mfdgeo.engine.run_log import mask_stats, plot_frames, read_metrics
+from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.io import write_atomic
 from mfdgeo.masks import depth_inconsistency_mask, scale_align
 from mfdgeo.tasks import inconsistency
@@ -43,7 +44,7 @@ def _to_size(x, size, dtype=torch.float64):
 def panel_frames(
     log_dir, data_path, device, masks_settings: dict | None = None, frames: int = PANEL_FRAMES
 ) -> list[dict]:
-    """The data of the report's per-frame panel (:func:`mfdgeo.engine.run_log.plot_frames`)
+    """The data of the report's per-frame panel (:func:`mfdgeo.engine.drawing.plot_frames`)
     for ``frames`` test frames (:func:`panel_indices`): the image; the ground
     truth, the teacher's depth D_c (stage 1), D_i* of stage 2 and the final
     network's depth (stage 4), each scaled onto D_c; the final depth's AbsRel
@@ -114,7 +115,7 @@ def panel_frames(
 
 def write_figures(log_dir, data_path, device, masks_settings: dict | None = None) -> list[str]:
     """``figures/test_frames.png``: :func:`panel_frames` drawn by
-    :func:`mfdgeo.engine.run_log.plot_frames`."""
+    :func:`mfdgeo.engine.drawing.plot_frames`."""
     frames = panel_frames(log_dir, data_path, device, masks_settings)
     path = plot_frames(frames, Path(log_dir) / "figures" / PANEL_FILE)
     return [str(path)]
