@@ -19,7 +19,7 @@ from PIL import Image
 from mfdgeo.cli import evaluate as ev
 from mfdgeo.data.cityscapes import CityscapesEvalDataset
 from mfdgeo.data.loading import export_ground_truth as export
-from mfdgeo.engine import networks
+from mfdgeo.engine import device, networks
 from mfdgeo.engine.checkpoint import save_weights
 from mfdgeo.engine.networks import batch_depth, build_networks, iter_depth, predict_depth
 from mfdgeo.metrics import METRIC_NAMES, REGIONS, evaluate_dataset, evaluate_depth
@@ -473,11 +473,11 @@ def test_manydepths_flag_names_map_to_the_library_modes_in_one_place():
         "teacher": "teacher",
     }
     assert set(networks.MODES) == {"teacher", "multi_frame", *networks.VARIANTS}
-    assert networks.resolve_device("cpu") == "cpu"
-    assert networks.resolve_device(None) == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert device.resolve_device("cpu") == "cpu"
+    assert device.resolve_device(None) == ("cuda" if torch.cuda.is_available() else "cpu")
     if not torch.cuda.is_available():
         with pytest.raises(ValueError, match="--device cuda was requested"):
-            networks.resolve_device("cuda")
+            device.resolve_device("cuda")
 
 
 # --- --post_process and --ext_disp_to_eval (Monodepth2's flags) --------------------

@@ -133,7 +133,7 @@ def build_parser() -> OneLineParser:
 
 def problems(args) -> list[str]:
     """What is wrong with the flags, each a line naming the flag or file."""
-    from mfdgeo.engine.networks import resolve_device
+    from mfdgeo.engine.device import resolve_device
     from mfdgeo.tasks import evaluation
 
     found = []
@@ -198,7 +198,8 @@ def run(args) -> dict:
     returns the flat dict of :func:`mfdgeo.tasks.evaluation.evaluate`, its
     ``mode`` in ManyDepth's words ("mono" for the teacher, "external" for
     --ext_disp_to_eval, else "multi")."""
-    from mfdgeo.engine.networks import evaluation_mode, resolve_device
+    from mfdgeo.engine.device import resolve_device
+    from mfdgeo.engine.networks import evaluation_mode
     from mfdgeo.tasks import evaluation
 
     median_scaling = not args.disable_median_scaling

@@ -32,7 +32,7 @@ if __name__ == "__main__":  # before the imports below bring torch, which starts
 from mfdgeo.data import mask_store
 from mfdgeo.data.loading import find_split_folder, split_candidates
 from mfdgeo.data.mask_store import SUMMARY
-from mfdgeo.engine.networks import resolve_device
+from mfdgeo.engine.device import resolve_device
 from mfdgeo.engine.options import DEFAULT_DATA_PATH, OneLineParser
 from mfdgeo.masks import ALIGNMENTS  # noqa: E402
 from mfdgeo.tasks import inconsistency

@@ -165,7 +165,7 @@ def problems(args) -> list[str]:
             )
         elif not sequence_frames(args.sequence):
             found.append(f"--sequence: no frames (.png, .jpg, .jpeg) in '{args.sequence}'")
-    from mfdgeo.engine.networks import resolve_device
+    from mfdgeo.engine.device import resolve_device
 
     try:
         resolve_device(args.device)
@@ -192,7 +192,7 @@ def run(parser, args):
     """:func:`main` once the flags are checked: a file that does not fit
     ends the program with ``parser.error`` naming it."""
     import mfdgeo.engine.checkpoint  # noqa: F401  (imported here: the start-up line times it)
-    from mfdgeo.engine.networks import resolve_device
+    from mfdgeo.engine.device import resolve_device
     from mfdgeo.tasks.prediction import read_intrinsics
 
     imported = time.perf_counter()

@@ -301,16 +301,6 @@ def mode_flags(mode, caller: str = "predict_depth") -> frozenset[DepthMode]:
     return Mode.parse(mode, caller).flags
 
 
-def resolve_device(name: str | None) -> str:
-    """The device of a ``--device`` value: None -> "cuda" when torch sees a
-    CUDA device, else "cpu"; ValueError for "cuda" without one."""
-    if name is None:
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda was requested but torch sees no CUDA device")
-    return name
-
-
 @torch.no_grad()
 def predict_depth(
     nets: Networks,

@@ -242,7 +242,7 @@ def _recipe_problems(opt: argparse.Namespace) -> list[str]:
 
 def _device_problems(opt: argparse.Namespace) -> list[str]:
     """--device: CUDA only where torch sees a device."""
-    from mfdgeo.engine.networks import resolve_device
+    from mfdgeo.engine.device import resolve_device
 
     try:
         resolve_device(opt.device)

@@ -424,7 +424,7 @@ def apply_recipe(opt: argparse.Namespace) -> argparse.Namespace:
     if opt.no_cuda and opt.device is None:
         opt.device = "cpu"  # ManyDepth's --no_cuda
     if opt.device is None:
-        from mfdgeo.engine.networks import resolve_device
+        from mfdgeo.engine.device import resolve_device
 
         opt.device = resolve_device(None)
     return opt

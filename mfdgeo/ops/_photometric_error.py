@@ -37,15 +37,8 @@ def _backward_fake(grad_error, target, reconstructed, alpha):
     return tuple(torch.empty_like(target, memory_format=torch.contiguous_format) for _ in range(2))
 
 
-_registration.declare(
-    _registration.KernelOp(
-        OP,
-        tensor_inputs=2,
-        grad_inputs=(0, 1),
-        forward_fake=_forward_fake,
-        backward_fake=_backward_fake,
-    )
-)
+# Two tensor inputs, both with gradients (KernelOp's fields in order).
+_registration.declare(_registration.KernelOp(OP, 2, (0, 1), _forward_fake, _backward_fake))
 
 
 def photometric_error(target, reconstructed, alpha=0.85, *, backend="auto"):

@@ -173,37 +173,34 @@ TABLE4_STAGES = tuple(stage.name for stage in STAGES if stage.table4)
 # stage 3's D_i were chosen".
 STAGE2 = {"max_depth_bin_scale": 4}
 MASKS = {"alignment": "mode", "inconsistent_depth": "lowest_cost"}
-PRESETS = {
-    "demo": {
-        "name": "demo",
-        "data": {"sequences": 6, "frames": 30, "width": 192, "height": 64,
-                 "static": 6, "moving": 8, "seed": 0, "layout": "traffic"},
-        "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
-        "learning_rate": 1e-4, "num_val_images": 8, "log_frequency": 10, "seed": 0,
-        "stages": ["teacher", "inconsistent", "masks", "final"],
-        "steps": {"teacher": 75, "inconsistent": 50, "final": 50},
-        "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
-        "stage2": STAGE2, "masks": MASKS,
-    },
-    "full": {
-        "name": "full",
-        "data": {"sequences": 12, "frames": 60, "width": 192, "height": 64,
-                 "static": 6, "moving": 8, "seed": 0, "layout": "traffic"},
-        "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
-        "learning_rate": 1e-4, "num_val_images": 28, "log_frequency": 25, "seed": 0,
-        "val_steps": 50,
-        # Seed 0 of every row first, then seeds 1 and 2 of each Table-4 row
-        # (three seeds: a standard error for every row).
-        "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
-                   "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1",
-                   "final_seed2", "baseline_seed2", "mi_seed2", "manydepth_seed2"],
-        # Every Table-4 row: the same steps from the same stage-1 and stage-2 networks.
-        "steps": {"teacher": 400, "inconsistent": 260, "final": 200, "baseline": 200,
-                  "mi": 200, "manydepth": 200},
-        "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
-        "stage2": STAGE2, "masks": MASKS,
-    },
+DEMO = {
+    "name": "demo",
+    "data": {"sequences": 6, "frames": 30, "width": 192, "height": 64,
+             "static": 6, "moving": 8, "seed": 0, "layout": "traffic"},
+    "height": 64, "width": 192, "batch_size": 4, "num_depth_bins": 32,
+    "learning_rate": 1e-4, "num_val_images": 8, "log_frequency": 10, "seed": 0,
+    "stages": ["teacher", "inconsistent", "masks", "final"],
+    "steps": {"teacher": 75, "inconsistent": 50, "final": 50},
+    "lr_drop_fraction": 0.75, "freeze_fraction": 0.75,
+    "stage2": STAGE2, "masks": MASKS,
 }  # fmt: skip
+# The demo's settings but for these: twice the drives of twice the frames,
+# longer schedules, validation every 50 steps and the ablation.
+FULL = {
+    **DEMO,
+    "name": "full",
+    "data": {**DEMO["data"], "sequences": 12, "frames": 60},
+    "num_val_images": 28, "log_frequency": 25, "val_steps": 50,
+    # Seed 0 of every row first, then seeds 1 and 2 of each Table-4 row
+    # (three seeds: a standard error for every row).
+    "stages": ["teacher", "inconsistent", "masks", "final", "baseline", "mi", "manydepth",
+               "final_seed1", "baseline_seed1", "mi_seed1", "manydepth_seed1",
+               "final_seed2", "baseline_seed2", "mi_seed2", "manydepth_seed2"],
+    # Every Table-4 row: the same steps from the same stage-1 and stage-2 networks.
+    "steps": {"teacher": 400, "inconsistent": 260, "final": 200, "baseline": 200,
+              "mi": 200, "manydepth": 200},
+}  # fmt: skip
+PRESETS = {"demo": DEMO, "full": FULL}
 
 
 def base_stage(stage: str) -> str:

@@ -58,7 +58,7 @@ from mfdgeo.data import mask_store, scene_writer
 from mfdgeo.data.mask_store import SUMMARY as MASKS_SUMMARY
 from mfdgeo.engine import checkpoint
 from mfdgeo.engine.config import TrainConfig
-from mfdgeo.engine.networks import resolve_device
+from mfdgeo.engine.device import resolve_device
 from mfdgeo.engine.options import to_argv
 from mfdgeo.engine.recipes import SCHEDULE, Recipe, get_recipe
 from mfdgeo.engine.trainer import run_training
