@@ -173,11 +173,12 @@ def measure_quality(out_dir, data_path, entries, truth_paths, height: int, width
 def mask_settings(
     height,
     width,
-    alpha,
-    beta,
     intrinsics,
     teacher_folder,
     inconsistent_folder,
+    *,
+    alpha,
+    beta,
     alignment="mode",
     inconsistent_depth="network",
 ) -> dict:
@@ -365,16 +366,11 @@ def make_masks(
     entries, intrinsics = _checked_entries(data_path, entries, kind, png)
     truth_paths = motion_mask_paths(data_path, entries)
     out_dir = Path(out_dir)
+    chosen = dict(
+        alpha=alpha, beta=beta, alignment=alignment, inconsistent_depth=inconsistent_depth
+    )
     settings = mask_settings(
-        height,
-        width,
-        alpha,
-        beta,
-        intrinsics,
-        teacher_folder,
-        inconsistent_folder,
-        alignment,
-        inconsistent_depth,
+        height, width, intrinsics, teacher_folder, inconsistent_folder, **chosen
     )
     _start_folder(out_dir, settings)
     entries, by_folder, done, pending = _by_drive(out_dir, entries, height, width)
@@ -385,8 +381,7 @@ def make_masks(
     )
     loader = _loader(dataset, batch_size, num_workers, device)
     batches = iter_depth(inconsistent_nets, loader, "multi_frame", device=device)
-    options = {"device": device, "inconsistent_depth": inconsistent_depth, "progress": progress}
-    options.update(alpha=alpha, beta=beta, alignment=alignment)
+    options = {"device": device, "progress": progress, **chosen}
     _write_drives(teacher_nets, batches, pending, out_dir, len(entries), options)
 
     summary = _summary(out_dir, entries, list(by_folder), settings)
@@ -554,27 +549,13 @@ def prepare(
     check_entries(data_path, entries, img_ext)
     height = height or inconsistent.height
     width = width or inconsistent.width
-    settings = mask_settings(
-        height,
-        width,
-        alpha,
-        beta,
-        intrinsics,
-        teacher_folder,
-        inconsistent_folder,
-        alignment,
-        inconsistent_depth,
+    chosen = dict(
+        alpha=alpha, beta=beta, alignment=alignment, inconsistent_depth=inconsistent_depth
     )
-    check_out_dir(out_dir, settings)
-    options = {
-        "alpha": alpha,
-        "beta": beta,
-        "kind": kind,
-        "png": png,
-        "device": device,
-        "teacher_folder": teacher_folder,
-        "inconsistent_folder": inconsistent_folder,
-        "alignment": alignment,
-        "inconsistent_depth": inconsistent_depth,
-    }
+    check_out_dir(
+        out_dir,
+        mask_settings(height, width, intrinsics, teacher_folder, inconsistent_folder, **chosen),
+    )
+    folders = {"teacher_folder": teacher_folder, "inconsistent_folder": inconsistent_folder}
+    options = {**chosen, "kind": kind, "png": png, "device": device, **folders}
     return MaskJob(teacher, inconsistent, data_path, entries, out_dir, height, width, options)
