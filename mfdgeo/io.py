@@ -17,6 +17,7 @@ import re
 import shutil
 import socket
 import time
+import traceback
 from pathlib import Path
 
 import torch
@@ -183,6 +184,22 @@ def verify_checksums(folder, names=None) -> bool:
 def write_text_atomic(path, text: str) -> None:
     data = text.encode()
     write_atomic(path, lambda handle: handle.write(data), size_hint=len(data))
+
+
+def write_traceback(path, error: BaseException) -> Path | None:
+    """Writes ``error``'s traceback to ``path`` when its folder exists; returns
+    ``path``, or None when nothing was written (no folder, a full disk): a
+    traceback never hides the error it describes."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return None
+    try:
+        path.write_text(
+            "".join(traceback.format_exception(type(error), error, error.__traceback__))
+        )
+    except OSError:
+        return None
+    return path
 
 
 def remove_stale_temporaries(folder, depth: int = 3) -> list[Path]:

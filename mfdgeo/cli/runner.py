@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import errno
 import sys
-import traceback
 from collections.abc import Callable
 from os import PathLike
 from pathlib import Path
@@ -130,12 +129,10 @@ def traceback_file(path, unless: tuple[type[BaseException], ...] = ()) -> Traceb
     path = Path(path)
 
     def write(error: BaseException) -> Path | None:
-        if isinstance(error, unless) or not path.parent.is_dir():
+        if isinstance(error, unless):
             return None
-        try:
-            path.write_text("".join(traceback.format_exception(error)))
-        except OSError:
-            return None
-        return path
+        from mfdgeo.io import write_traceback  # torch only once there is an error
+
+        return write_traceback(path, error)
 
     return write

@@ -142,10 +142,8 @@ class Checkpointer:
         t.optimizer.load_state_dict(state["optimizer"])
         t.scheduler.load_state_dict(state["scheduler"])
         set_learning_rate(t.scheduler, t.config.learning_rate, t.config.scheduler_step_size)
-        t.epoch, t.step = state["epoch"], state["step"]
-        t.batch_in_epoch = state["batch_in_epoch"]
-        t.epoch_trained = state.get("epoch_trained", False)
-        t.step_hooks_pending = state.get("step_hooks_pending", False)
+        for name in POSITION:  # the flags are False in files of before them
+            setattr(t, name, state.get(name, False))
         self.saved_at = self._position()
         t.guard.skipped_steps = state.get("skipped_steps", 0)
         t.nets.bins.load_state_dict(state["depth_range"])

@@ -25,7 +25,6 @@ import os
 import random
 import sys
 import time
-import traceback
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +44,13 @@ from mfdgeo.engine.run_log import RunLogger
 from mfdgeo.engine.step import StepResult, TrainingStep, average_across_ranks
 from mfdgeo.engine.train_data import TrainData
 from mfdgeo.geometry import AdaptiveDepthRange
-from mfdgeo.io import FolderInUseError, FolderLock, remove_stale_temporaries, write_text_atomic
+from mfdgeo.io import (
+    FolderInUseError,
+    FolderLock,
+    remove_stale_temporaries,
+    write_text_atomic,
+    write_traceback,
+)
 from mfdgeo.models import BFLOAT16_WARNING, cpu_has_bfloat16, use_bfloat16
 
 RANGE_INIT_BATCHES = 4  # batches of a pre-trained teacher's depth that start the depth range
@@ -78,7 +83,7 @@ class Trainer:
         # one with --use_future_frame, as ManyDepth's evaluate_depth.
         self.val_offsets = matching_offsets([-1], opt.use_future_frame)
         # The bins' range: the networks' own, adapted to the teacher's depth.
-        self.depth_range = self.nets.bins = AdaptiveDepthRange(floor=opt.min_depth)
+        self.nets.bins = AdaptiveDepthRange(floor=opt.min_depth)
         # The matching augmentation's draws and the automask's noise.
         self.generator = torch.Generator(self.device).manual_seed(self.seed)
         self.params = [p for net in self.nets.modules().values() for p in net.parameters()]
@@ -178,9 +183,9 @@ class Trainer:
             self.nets.depth.train()
         # The bins follow the teacher: fixed while it is frozen.
         if teacher_trains:
-            self.depth_range.unfreeze()
+            self.nets.bins.unfreeze()
         else:
-            self.depth_range.freeze()
+            self.nets.bins.freeze()
         return teacher_trains, pose_trains
 
     # --- one step -------------------------------------------------------------
@@ -199,7 +204,7 @@ class Trainer:
     def optimizer_step(self, out, teacher_trains: bool) -> None:
         self.optimizer.step()
         if teacher_trains:  # after the step, as ManyDepth: this step used the old range
-            self.depth_range.update(out.teacher_depths[0])
+            self.nets.bins.update(out.teacher_depths[0])
 
     def train_step(self, batch: dict) -> dict:
         """One update, unless the loss or the update is not finite: then the
@@ -261,8 +266,8 @@ class Trainer:
         ]
         start = AdaptiveDepthRange(floor=self.opt.min_depth, momentum=0.0)
         start.update(torch.cat(depths) if depths else torch.empty(0, 1))
-        self.depth_range.min_depth_bin = start.min_depth_bin
-        self.depth_range.max_depth_bin = start.max_depth_bin
+        self.nets.bins.min_depth_bin = start.min_depth_bin
+        self.nets.bins.max_depth_bin = start.max_depth_bin
         self.nets.teacher.train(was_training)
 
     # --- validation -------------------------------------------------------------
@@ -379,8 +384,8 @@ class Trainer:
             self.last = {
                 **terms,
                 "lr": self.optimizer.param_groups[0]["lr"],
-                "min_depth_bin": self.depth_range.min_depth_bin,
-                "max_depth_bin": self.depth_range.max_depth_bin,
+                "min_depth_bin": self.nets.bins.min_depth_bin,
+                "max_depth_bin": self.nets.bins.max_depth_bin,
                 "samples_per_s": rate,
             }
             self._call("after_step")
@@ -403,19 +408,12 @@ def run_training(config) -> dict:
         return Trainer(config).train()
     except Exception as error:
         if not config.debug and not isinstance(error, (FolderInUseError, hooks.Interrupted)):
-            error.traceback_file = write_traceback(Path(config.log_dir) / config.model_name)
+            error.traceback_file = write_traceback(error_log(config), error)
         raise
 
 
-def write_traceback(run_dir: Path) -> Path | None:
-    """Writes the error being handled to ``run_dir/error.log``; returns its path
-    (None when it cannot be written: no folder, a full disk)."""
-    rank = os.environ.get("RANK", "0")  # under torchrun, each rank its own
-    path = run_dir / ("error.log" if rank == "0" else f"error.rank{rank}.log")
-    try:
-        if run_dir.is_dir():
-            path.write_text(traceback.format_exc())
-            return path
-    except OSError:
-        pass
-    return None
+def error_log(config: TrainConfig) -> Path:
+    """The run's ``error.log`` (under torchrun, each rank its own)."""
+    rank = os.environ.get("RANK", "0")
+    name = "error.log" if rank == "0" else f"error.rank{rank}.log"
+    return Path(config.log_dir) / config.model_name / name
