@@ -155,10 +155,10 @@ class TrainConfig:
     @classmethod
     def for_recipe(cls, recipe: str, *, check: bool = True, **overrides) -> TrainConfig:
         """The config that ``parse_config(["--recipe", recipe,
-        *to_argv(overrides)])`` gives, without a command line: the parser's
-        defaults, then ``overrides`` (option names; None leaves an option at
-        its default, as :func:`mfdgeo.engine.options.to_argv` does), then the
-        recipe's defaults (:func:`mfdgeo.engine.options.apply_recipe`) and the
+        *to_argv(overrides)])`` gives, parsed from that command line: the
+        parser's defaults, then ``overrides`` (option names; None leaves an
+        option at its default, as :func:`mfdgeo.engine.options.to_argv` does),
+        then the recipe's defaults (:func:`mfdgeo.engine.options.apply_recipe`) and the
         same checks (:func:`mfdgeo.engine.option_checks.problems`). A value the
         parser would refuse or the first problem raises ValueError naming the
         option, instead of ending the program. ``check=False`` skips those
@@ -168,10 +168,8 @@ class TrainConfig:
         from mfdgeo.engine.options import apply_recipe, build_parser
 
         parser = build_parser()
-        opt = parser.parse_args([])  # every option's default, as argparse sets it
-        for name, value in _parsed_values(parser, {"recipe": recipe, **overrides}).items():
-            setattr(opt, name, value)
-        opt = apply_recipe(opt)
+        parser.error = _refuse  # what the parser refuses raises instead of ending the program
+        opt = apply_recipe(parser.parse_args(["--recipe", recipe, *to_argv(overrides)]))
         found = problems(opt) if check else []
         if found:
             raise ValueError(found[0])
@@ -308,60 +306,6 @@ def parse_config(argv=None) -> TrainConfig:
     return TrainConfig.from_options(parse_options(argv))
 
 
-def _parsed_values(parser: argparse.ArgumentParser, values: dict) -> dict:
-    """{option: value} as ``parser`` stores the command line that
-    :func:`mfdgeo.engine.options.to_argv` writes for ``values``: None and a
-    switch's False that no flag sets are left out (the default stays), a
-    value goes through the option's type as its text would (4 -> 4.0 for a
-    float), an option of several values becomes a list. ValueError naming
-    the option for what the parser would refuse."""
-    actions = {}
-    for action in parser._actions:
-        if action.dest != "help":
-            actions.setdefault(action.dest, []).append(action)
-    parsed = {}
-    for name, value in values.items():
-        if name not in actions:
-            raise ValueError(f"unknown option {name!r}")
-        if value is None:
-            continue
-        switches = [a for a in actions[name] if a.nargs == 0]  # store_true / store_false
-        if switches:
-            flag = next((a for a in switches if a.const == bool(value)), None)
-            if flag is not None:
-                parsed[name] = flag.const
-            elif value:
-                raise ValueError(f"option {name!r} cannot be switched on")
-            continue
-        action = actions[name][0]
-        if action.nargs is None:
-            if isinstance(value, (list, tuple)):
-                raise ValueError(f"argument {action.option_strings[0]}: expected one argument")
-            parsed[name] = _parsed_value(action, value)
-        else:
-            items = list(value) if isinstance(value, (list, tuple)) else [value]
-            if not items:
-                flag = action.option_strings[0]
-                raise ValueError(f"argument {flag}: expected at least one argument")
-            parsed[name] = [_parsed_value(action, item) for item in items]
-    return parsed
-
-
-def _parsed_value(action: argparse.Action, value):
-    """One value of an option as the parser stores its text (a value already
-    of the option's type, other than a bool, is kept)."""
-    flag, kind = action.option_strings[0], action.type
-    if kind is None:
-        result = str(value)
-    elif isinstance(kind, type) and isinstance(value, kind) and not isinstance(value, bool):
-        result = value
-    else:
-        try:
-            result = kind(str(value))
-        except (TypeError, ValueError):
-            name = getattr(kind, "__name__", repr(kind))
-            raise ValueError(f"argument {flag}: invalid {name} value: {str(value)!r}") from None
-    if action.choices is not None and result not in action.choices:
-        choices = ", ".join(map(repr, action.choices))
-        raise ValueError(f"argument {flag}: invalid choice: {result!r} (choose from {choices})")
-    return result
+def _refuse(message: str):
+    """A parser's error as a ValueError (its message names the option)."""
+    raise ValueError(message)
