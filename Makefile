@@ -8,9 +8,10 @@ DEPS_STAMP := $(VENV)/.deps-installed
 BUILD_STAMP := $(VENV)/.mfdgeo-built
 REQUIREMENTS := $(VENV)/requirements.txt
 CSRC := $(wildcard csrc/*.cpp csrc/*.h)
-# The dependencies and the build, test and dev extras, read from pyproject.toml.
+# The dependencies and the build, test, dev, video and export extras, read
+# from pyproject.toml (the suite tests the video and ONNX paths too).
 READ_REQUIREMENTS := import tomllib; p = tomllib.load(open("pyproject.toml", "rb"))["project"]; \
-	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev") \
+	print("\n".join(p["dependencies"] + [r for k in ("build", "test", "dev", "video", "export") \
 	for r in p["optional-dependencies"][k]]))
 
 .PHONY: all setup build test test-fast demo reproduce bench bench-train lint format clean

@@ -412,9 +412,9 @@ def test_the_kinds_of_data_are_one_table(tmp_path):
     come from it, with the kind given as a DatasetKind member or its value."""
     from mfdgeo.data.kinds import KIND_TABLE, TRAIN_KINDS, DatasetKind, kind_of
 
-    assert data.KINDS == ("kitti", "synthetic", "cityscapes_preprocessed", "cityscapes")
-    assert data.KITTI_KINDS == ("kitti", "synthetic")
-    assert TRAIN_KINDS == ("kitti", "cityscapes_preprocessed", "synthetic")
+    assert data.KINDS == ("kitti", "synthetic", "folder", "cityscapes_preprocessed", "cityscapes")
+    assert data.KITTI_KINDS == ("kitti", "synthetic", "folder")
+    assert TRAIN_KINDS == ("kitti", "cityscapes_preprocessed", "synthetic", "folder")
     assert set(KIND_TABLE) == set(DatasetKind)
     has = {
         kind.value: (kind.has_ground_truth, kind.crop, kind.has_motion_masks)
@@ -425,6 +425,7 @@ def test_the_kinds_of_data_are_one_table(tmp_path):
         "cityscapes_preprocessed": (False, None, False),
         "synthetic": (True, None, True),
         "cityscapes": (True, "cityscapes", False),
+        "folder": (False, None, False),
     }
     assert kind_of("synthetic").has_true_poses and kind_of(DatasetKind.KITTI).kitti_layout
     assert kind_of("cityscapes_preprocessed").triplets

@@ -7,6 +7,8 @@
         [--device cpu|cuda] [--output_dir DIR] [--keep_aspect] [--save_depth]
     python -m mfdgeo.cli.predict --sequence 'frames/*.png' \\
         --intrinsics_json_path K.json --model_path ... [options as above]
+    python -m mfdgeo.cli.predict --video clip.mp4 --out depth.mp4 \\
+        --intrinsics_json_path K.json --model_path ... [--save_npy]
 
 ``--model_path`` is a weights folder of this project (``mfdgeo.engine.checkpoint``)
 or of ManyDepth. As in ManyDepth, both frames are resized to the resolution
@@ -59,6 +61,15 @@ ManyDepth's datasets fill a missing neighbour with zeros. Files that this
 program writes (``*_disp_*``, ``*_costvol_min_*``, ``*_depth_*``) are not
 taken as frames.
 
+``--video`` (a .mp4, .mov, .avi or .mkv file; the extra ``mfdgeo[video]``,
+PyAV) predicts every frame with the model loaded once, decoding one frame
+at a time, each frame matched against the one before it (the first against
+a black frame), and writes the colourised depth beside (below, for wide
+frames) each frame into the mp4 ``--out`` at the video's frame rate; with
+``--save_npy`` each frame's sigmoid disparity, as ``<stem>_disp_<mode>.npy``
+above, into ``<out stem>_disp/<frame:06d>.npy``. A progress bar, then the
+frames per second and where the time went (:mod:`mfdgeo.tasks.video_prediction`).
+
 The start-up (imports and loading the model) is reported on stderr in one
 line. A bad argument or file ends the program with one line naming it and
 exit code 2. The library behind it: :mod:`mfdgeo.tasks.prediction`.
@@ -101,6 +112,11 @@ def build_parser() -> OneLineParser:
         help="a folder or a (quoted) glob of frames, predicted in sorted order, each with "
         "the one before it as its source",
     )
+    frames.add_argument(
+        "--video",
+        help="a video file (.mp4, .mov, .avi, .mkv; the video extra): every frame, each with "
+        "the one before it as its source, into one depth video (--out)",
+    )
     add("--source_image_path", help="the frame before it (mode multi)")
     add(
         "--intrinsics_json_path",
@@ -130,6 +146,16 @@ def build_parser() -> OneLineParser:
         help="pad the image to the network's aspect ratio instead of stretching it",
     )
     add(
+        "--out",
+        help="--video: the depth video to write, an .mp4 (default: <video stem>_depth_<mode>.mp4 "
+        "in --output_dir, else beside the video)",
+    )
+    add(
+        "--save_npy",
+        action="store_true",
+        help="--video: also each frame's disparity as <out stem>_disp/<frame:06d>.npy",
+    )
+    add(
         "--save_depth",
         action="store_true",
         help="also write <name>_depth_<mode>.npy / .png (depth at the image's size)",
@@ -153,10 +179,12 @@ def problems(args) -> list[str]:
     naming the flag or file."""
     found = []
     if args.mode == "multi":
-        needed = ("intrinsics_json_path",) if args.sequence else SOURCE_AND_K
+        one_input = args.sequence is not None or args.video is not None
+        needed = ("intrinsics_json_path",) if one_input else SOURCE_AND_K
         for option in needed:
             if getattr(args, option) is None:
                 found.append(f"--{option} is required with --mode multi")
+    found += _video_problems(args)
     if args.sequence is not None:
         if args.source_image_path is not None:
             found.append(
@@ -176,6 +204,32 @@ def problems(args) -> list[str]:
     return found
 
 
+def _video_problems(args) -> list[str]:
+    """--video's flags, and the extra it needs (looked up, not imported)."""
+    import importlib.util
+
+    from mfdgeo.data.video import INSTALL_HINT, VIDEO_SUFFIXES
+
+    if args.video is None:
+        return [f"--{flag}: only with --video" for flag in ("out", "save_npy")
+                if getattr(args, flag) not in (None, False)]  # fmt: skip
+    found = []
+    if importlib.util.find_spec("av") is None:
+        found.append(f"--video needs PyAV: {INSTALL_HINT}")
+    if Path(args.video).suffix.lower() not in VIDEO_SUFFIXES:
+        found.append(f"--video: '{args.video}' is not one of {', '.join(VIDEO_SUFFIXES)}")
+    elif not Path(args.video).is_file():
+        found.append(f"--video: no such file '{args.video}'")
+    if args.source_image_path is not None:
+        found.append("--source_image_path: not with --video (each frame's source is the one "
+                     "before it)")  # fmt: skip
+    if args.save_depth:
+        found.append("--save_depth: not with --video (--save_npy writes each frame's disparity)")
+    if args.out is not None and Path(args.out).suffix.lower() != ".mp4":
+        found.append(f"--out must name an .mp4 file, got '{args.out}'")
+    return found
+
+
 def main(argv=None):
     """Runs the command line; returns {kind: path} of what it wrote
     (:func:`mfdgeo.tasks.prediction.write_outputs`), with ``--sequence`` a
@@ -192,15 +246,15 @@ def run(parser, args):
     """:func:`main` once the flags are checked: a file that does not fit
     ends the program with ``parser.error`` naming it."""
     import mfdgeo.engine.checkpoint  # noqa: F401  (imported here: the start-up line times it)
+    from mfdgeo.data.intrinsics_json import read_intrinsics
     from mfdgeo.engine.device import resolve_device
-    from mfdgeo.tasks.prediction import read_intrinsics
 
     imported = time.perf_counter()
-    frames, images, sources = read_frames(parser, args)
+    frames, images, sources = ([], [], []) if args.video else read_frames(parser, args)
     K = None
     if args.intrinsics_json_path is not None:
         K = _read(parser, "intrinsics_json_path", read_intrinsics, args.intrinsics_json_path)
-    output_dirs = output_folders(parser, args, frames)
+    output_dirs = output_folders(parser, args, frames or [Path(args.video)])
     device = resolve_device(args.device)
     loading = time.perf_counter()
     nets = load_model(parser, args, device)
@@ -211,10 +265,48 @@ def run(parser, args):
         f"the model on {device} {done - loading:.1f} s)",
         file=sys.stderr,
     )
+    if args.video is not None:
+        return predict_video_file(parser, args, nets, K, output_dirs[0])
     warn_about_inputs(args, nets, images)
     steps = list(zip(frames, images, sources, output_dirs, strict=True))
     written = predict_frames(parser, args, nets, steps, K)
     return written if args.sequence is not None else written[0]
+
+
+def predict_video_file(parser, args, nets, K, output_dir: Path) -> dict:
+    """--video: the depth video (and with --save_npy the disparities),
+    the frames per second at the end; returns {"video": path, "npy_dir":
+    folder or None, "frames": n, "fps": frames per second}."""
+    from mfdgeo.engine.networks import PREDICT_MODES
+    from mfdgeo.tasks.video_prediction import predict_video
+
+    out = (
+        Path(args.out)
+        if args.out
+        else output_dir / f"{Path(args.video).stem}_depth_{args.mode}.mp4"
+    )
+    if args.out:
+        _make_folder(parser, "out", out.parent)
+    npy_dir = out.parent / f"{out.stem}_disp" if args.save_npy else None
+    try:
+        result = predict_video(nets, args.video, out, K, PREDICT_MODES[args.mode],
+                               keep_aspect=args.keep_aspect, npy_dir=npy_dir)  # fmt: skip
+    except ValueError as error:
+        parser.error(f"--video: {joined_lines(error)}")
+    print(out)
+    if npy_dir is not None:
+        print(npy_dir)
+    parts = ", ".join(f"{k} {v:.1f} s" for k, v in result["seconds_by_part"].items())
+    print(f"predict: {result['frames']} frames in {result['seconds']:.1f} s, "
+          f"{result['fps']:.1f} frames/s ({parts})", file=sys.stderr)  # fmt: skip
+    return {"video": out, "npy_dir": npy_dir, "frames": result["frames"], "fps": result["fps"]}
+
+
+def _make_folder(parser, option: str, folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        parser.error(f"--{option}: cannot create '{folder}': {error}")
 
 
 def _read(parser, option: str, reader, path):
@@ -263,10 +355,7 @@ def output_folders(parser, args, frames) -> list[Path]:
     unless ``--output_dir`` says where."""
     output_dirs = [Path(args.output_dir) if args.output_dir else frame.parent for frame in frames]
     for output_dir in sorted(set(output_dirs)):
-        try:
-            output_dir.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            parser.error(f"--output_dir: cannot create '{output_dir}': {error}")
+        _make_folder(parser, "output_dir", output_dir)
     return output_dirs
 
 

@@ -23,6 +23,7 @@ class DatasetKind(Choice):
     CITYSCAPES_PREPROCESSED = "cityscapes_preprocessed"
     SYNTHETIC = "synthetic"
     CITYSCAPES = "cityscapes"
+    FOLDER = "folder"
 
     @property
     def spec(self) -> KindSpec:
@@ -66,7 +67,9 @@ class KindSpec:
     ``image_ext``: its images' extension (KITTI's ``--png`` makes it .png).
     ``intrinsics``: ``KITTIRawDataset``'s ``intrinsics`` (ManyDepth's fixed
     ones for KITTI, parity with its numbers; the calibration files of the
-    synthetic data); None for the Cityscapes layouts, which read their own."""
+    synthetic data, "json" for a folder of your own sequences,
+    :mod:`mfdgeo.data.folder`); None for the Cityscapes layouts, which read
+    their own."""
 
     kind: DatasetKind
     kitti_layout: bool
@@ -96,11 +99,13 @@ _ROWS = (
         False, True, False, None, False, False, True, ".jpg", None),
     (DatasetKind.SYNTHETIC, True, True, True, None, True, True, False, ".png", "calibration"),
     (DatasetKind.CITYSCAPES, False, False, True, "cityscapes", False, False, False, ".png", None),
+    (DatasetKind.FOLDER, True, True, False, None, False, False, False, "", "json"),
 )  # fmt: skip
 KIND_TABLE = {row[0]: KindSpec(*row) for row in _ROWS}
 
-# The KITTI-layout kinds (KITTI raw and the synthetic data), then ManyDepth's
-# preprocessed Cityscapes training triplets and the Cityscapes test set.
+# The KITTI-layout kinds (KITTI raw, the synthetic data, a folder of your own
+# sequences: ManyDepth's split lines), then ManyDepth's preprocessed Cityscapes
+# training triplets and the Cityscapes test set.
 KITTI_KINDS = tuple(kind.value for kind in DatasetKind if kind.kitti_layout)
 KINDS = (*KITTI_KINDS, *(kind.value for kind in DatasetKind if not kind.kitti_layout))
 # python -m mfdgeo.cli.train --dataset.

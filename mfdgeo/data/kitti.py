@@ -105,6 +105,8 @@ class KITTIRawDataset(FrameDataset):
     ManyDepth's fixed normalised K, for parity with its numbers.
     """
 
+    INTRINSICS_SOURCES = ("calibration", "manydepth")  # a subclass reads its own
+
     def __init__(
         self,
         data_path,
@@ -122,9 +124,9 @@ class KITTIRawDataset(FrameDataset):
         inconsistency_masks=None,
         load_true_poses: bool = False,
     ):
-        if intrinsics not in ("calibration", "manydepth"):
+        if intrinsics not in self.INTRINSICS_SOURCES:
             raise ValueError(
-                "KITTIRawDataset: 'intrinsics' must be 'calibration' or 'manydepth', "
+                f"{type(self).__name__}: 'intrinsics' must be one of {self.INTRINSICS_SOURCES}, "
                 f"got {intrinsics!r}"
             )
         super().__init__(height, width, num_scales, is_train, seed)

@@ -17,7 +17,8 @@ from tqdm import tqdm
 
 from mfdgeo.data.choices import plain
 from mfdgeo.data.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
-from mfdgeo.data.kinds import KIND_TABLE, KINDS, KITTI_KINDS
+from mfdgeo.data.folder import FolderDataset
+from mfdgeo.data.kinds import KIND_TABLE, KINDS, KITTI_KINDS, DatasetKind
 from mfdgeo.data.kitti import (
     SIDE_TO_CAMERA,
     KITTIRawDataset,
@@ -66,6 +67,8 @@ def build_dataset(
     inconsistency_masks=None,
     num_scales: int | None = None,
     load_true_poses: bool = False,
+    frame_stride: int = 1,
+    intrinsics_json=None,
 ):
     """The dataset of ``kind`` (one of KINDS) for split ``lines`` (a split
     file or its parsed lines) at ``height`` x ``width``.
@@ -74,13 +77,31 @@ def build_dataset(
     and intrinsics, ``load_depth`` (the velodyne ground truth) and stage 3's
     ``inconsistency_masks`` (a :class:`mfdgeo.data.mask_store.MaskStore`)
     and, for the synthetic kind, ``load_true_poses`` (("true_pose", i) from
-    each drive's poses.txt, :mod:`mfdgeo.data.true_poses`);
+    each drive's poses.txt, :mod:`mfdgeo.data.true_poses`); the folder kind
+    (:class:`mfdgeo.data.folder.FolderDataset`) takes every
+    ``frame_stride``-th frame and ``intrinsics_json`` for every sequence;
     Cityscapes' triplets hold frames -1, 0, 1 and its test set 0 and -1.
     ``num_scales`` defaults to the dataset class's own (4, the test set's 1)."""
     kind = plain(kind)  # a DatasetKind member: its value
     if kind not in KINDS:
         raise ValueError(f"build_dataset: 'kind' must be one of {KINDS}, got {kind!r}")
     scales = {} if num_scales is None else {"num_scales": num_scales}
+    if kind == DatasetKind.FOLDER:
+        if load_depth or load_true_poses:
+            raise ValueError("build_dataset: a folder of sequences has no depth nor poses")
+        return FolderDataset(
+            data_path,
+            lines,
+            height,
+            width,
+            frames,
+            frame_stride=frame_stride,
+            intrinsics_json=intrinsics_json,
+            is_train=is_train,
+            seed=seed,
+            inconsistency_masks=inconsistency_masks,
+            **scales,
+        )
     if KIND_TABLE[kind].kitti_layout:
         img_ext, intrinsics = image_format(kind, png)
         return KITTIRawDataset(
@@ -199,6 +220,9 @@ def check_image_sizes(dataset) -> str | None:
     for another aspect; a note (one for all drives) when images are another
     size of the same aspect, whose normalised intrinsics are scaled to them."""
     resized, seen = [], set()
+    if isinstance(dataset, FolderDataset):  # one size a sequence, any size
+        dataset.check_frame_sizes()
+        return None
     if not isinstance(dataset, KITTIRawDataset) or dataset.intrinsics != "calibration":
         return None
     for folder, frame, side in dataset.entries:

@@ -61,6 +61,8 @@ class TrainConfig:
     split: str
     dataset: DatasetKind
     png: bool
+    intrinsics_json_path: str | None  # --dataset folder
+    frame_stride: int
     height: int
     width: int
     frame_ids: tuple[int, ...]

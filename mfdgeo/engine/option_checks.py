@@ -261,7 +261,18 @@ def _path_problems(opt: argparse.Namespace) -> list[str]:
         folder = getattr(opt, name)
         if folder is not None and not Path(folder).is_dir():
             found.append(f"--{name}: no such folder {folder}")
-    if Path(opt.data_path).is_dir():
+    if opt.dataset != "folder" and opt.intrinsics_json_path is not None:
+        found.append(f"--intrinsics_json_path is for --dataset folder, got --dataset {opt.dataset}")
+    if opt.frame_stride < 1 or (opt.dataset != "folder" and opt.frame_stride != 1):
+        found.append(
+            f"--frame_stride must be >= 1, and is for --dataset folder, got {opt.frame_stride} "
+            f"with --dataset {opt.dataset}"
+        )
+    if opt.dataset == "folder" and opt.intrinsics_json_path is not None:
+        if not Path(opt.intrinsics_json_path).is_file():
+            found.append(f"--intrinsics_json_path: no such file {opt.intrinsics_json_path}")
+    # A folder's missing split files are written when the run starts (mfdgeo.data.folder).
+    if Path(opt.data_path).is_dir() and opt.dataset != "folder":
         from mfdgeo.data.loading import SPLITS_ROOT
 
         folder = split_folder(opt)

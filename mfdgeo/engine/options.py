@@ -76,6 +76,18 @@ def _data_options(data) -> None:
     )
     add("--dataset", default="kitti", choices=TRAIN_KINDS, help="the data's layout")
     add("--png", action="store_true", help="the images are .png (else .jpg)")
+    add(
+        "--intrinsics_json_path",
+        default=None,
+        help="--dataset folder: normalised 3x3 intrinsics (JSON) for every sequence "
+        "(default: each sequence's intrinsics.json, else <data_path>/intrinsics.json)",
+    )
+    add(
+        "--frame_stride",
+        type=int,
+        default=1,
+        help="--dataset folder: every n-th frame of each sequence (for high frame rates)",
+    )
     add("--height", type=int, default=192, help="input image height (a multiple of 32)")
     add("--width", type=int, default=640, help="input image width (a multiple of 32)")
     add(

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mfdgeo.data.kinds import kind_of
+from mfdgeo.data.folder import write_folder_split
+from mfdgeo.data.kinds import DatasetKind, kind_of
 from mfdgeo.data.kitti import read_split
 from mfdgeo.data.loading import (
     build_dataset,
@@ -25,6 +26,11 @@ from mfdgeo.io import file_sha256
 
 TRAIN_FILES, VAL_FILES = "train_files.txt", "val_files.txt"
 PROGRAM = "python -m mfdgeo.cli.train"
+
+
+def frame_offsets(config) -> list[int]:
+    """The frames a sample loads: the loss's and the cost volume's, latest first."""
+    return sorted(set(config.frame_ids) | set(config.matching_ids), reverse=True)
 
 
 class SkippingSampler(torch.utils.data.DistributedSampler):
@@ -65,6 +71,15 @@ class TrainData:
         self.val_motion_masks = None
         self._sizes_noted = False
         folder = find_split_folder(config.data_path, config.split)
+        if folder is None and config.dataset == DatasetKind.FOLDER:
+            folder = write_folder_split(
+                config.data_path,
+                config.split,
+                frame_offsets(config),
+                config.frame_stride,
+                config.intrinsics_json_path,
+                progress=rank == 0,
+            )
         self.split_file = folder / TRAIN_FILES
         self.train = self._train(folder)
         self.val = self._val(folder)
@@ -76,20 +91,21 @@ class TrainData:
         masks = None
         if is_train and opt.uses_masks:
             masks = open_for_split(opt.inconsistency_masks, read_split(lines))
-        frames = sorted(set(opt.frame_ids) | set(opt.matching_ids), reverse=True)
         return build_dataset(
             opt.dataset,
             opt.data_path,
             lines,
             opt.height,
             opt.width,
-            frames=frames,
+            frames=frame_offsets(opt),
             is_train=is_train,
             load_depth=load_depth,
             png=opt.png,
             seed=self.seed,
             inconsistency_masks=masks,
             load_true_poses=self.true_matching_poses,
+            frame_stride=opt.frame_stride,
+            intrinsics_json=opt.intrinsics_json_path,
         )
 
     def _train(self, folder: Path):
