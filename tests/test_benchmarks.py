@@ -238,3 +238,26 @@ def test_inference_benchmark_reports_frames_per_second():
         assert r["batch"] == 1 and r["fps"] == pytest.approx(1000.0 / r["ms"])
         assert r["ms"] >= r["min_ms"] > 0
     assert records[0]["fps_ratio"] == pytest.approx(records[0]["fps"] / records[1]["fps"])
+
+
+def test_predict_video_benchmark_splits_the_time_into_its_parts():
+    report = json.loads(
+        run_benchmark(
+            "predict_video",
+            "--frames",
+            "3",
+            "--size",
+            "96x64",
+            "--networks",
+            "manydepth",
+            "--threads",
+            "1",
+            "--json",
+        )  # fmt: skip
+    )
+    (record,) = report["records"]
+    assert record["frames"] == 3 and record["network"] == "manydepth"
+    parts = record["seconds_by_part"]
+    assert set(parts) == {"decode", "predict", "draw", "encode"} and parts["predict"] > 0
+    assert sum(parts.values()) <= record["seconds"] + 0.02  # printed to 0.01 s
+    assert record["frames_per_s"] == pytest.approx(3 / record["seconds"], rel=0.05)

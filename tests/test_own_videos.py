@@ -4,7 +4,11 @@ a short video encoded from the synthetic generator's frames and a folder of
 the same (decoded) frames; each bad input's one line."""
 
 import json
+import os
+import re
+import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +24,7 @@ from mfdgeo.data.loading import build_dataset, check_image_sizes
 from mfdgeo.engine.checkpoint import load_networks
 from mfdgeo.tasks.prediction import predict_outputs
 
+REPOSITORY = Path(__file__).resolve().parents[1]
 K_NORMALISED = [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]
 FRAMES = 8  # SPARSE_DATA's frames per drive
 
@@ -127,38 +132,55 @@ def test_split_lines_have_every_neighbour(clips, tmp_path):
         FolderDataset(root, strided / "train_files.txt", 64, 96, frame_stride=1)
 
 
+# What the README's commands get besides their own flags: a tiny, fast run.
+TINY_TRAINING = ["--height", "64", "--width", "96", "--batch_size", "2", "--num_workers", "0",
+                 "--num_depth_bins", "16", "--threads", "1", "--max_steps", "4"]  # fmt: skip
+
+
+def readme_commands() -> list[str]:
+    """The commands of the README's "Your own videos" block, one a line."""
+    text = (REPOSITORY / "README.md").read_text()
+    section = text[text.index("## Your own videos") :]
+    block = re.search(r"```sh\n(.*?)```", section, flags=re.S).group(1)
+    return [line for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+
+
 @pytest.mark.slow
-def test_train_on_a_video_then_predict_it(clips, module_tmp, capsys):
-    """Four steps on the video (split files written on the fly), then the
-    depth video of it: one panel a frame, the disparity of frame k the
-    network's with frame k - 1 as its source (a black one for the first)."""
-    root = module_tmp("video_run")
-    (root / "data").mkdir()
-    (root / "data" / "clip.mp4").write_bytes((clips / "clip.mp4").read_bytes())
-    (root / "data" / "intrinsics.json").write_text(json.dumps(K_NORMALISED))
-    argv = tiny_run(root / "data", root / "runs", "mine", "--recipe", "manydepth")
-    train.main([*argv, "--dataset", "folder", "--split", "mine", "--max_steps", "4"])
-    weights = sorted((root / "runs" / "mine" / "models").glob("weights_*"))[-1]
-    assert (root / "data" / "splits" / "mine" / "train_files.txt").read_text().count("\n") == 6
-    out = root / "depth.mp4"
-    result = predict.main(["--video", str(root / "data" / "clip.mp4"), "--out", str(out),
-                           "--model_path", str(weights), "--intrinsics_json_path",
-                           str(root / "data" / "intrinsics.json"), "--save_npy"])  # fmt: skip
-    assert result["frames"] == FRAMES and out.is_file()
-    assert "frames/s" in capsys.readouterr().err
-    panels = list(video.iter_frames(out))
+def test_the_readmes_three_commands_train_on_a_video_and_predict_it(clips, tmp_path):
+    """The README's commands as written (a tiny run's sizes added), on a
+    video: the split is written on the fly, four steps train, and the depth
+    video has one panel a frame, the disparity of frame k the network's with
+    frame k - 1 as its source (a black one for the first)."""
+    commands = readme_commands()
+    assert [c.split()[0] for c in commands] == ["echo", "mfdgeo-train", "mfdgeo-predict"]
+    (tmp_path / "clips").mkdir()
+    (tmp_path / "clips" / "drive.mp4").write_bytes((clips / "clip.mp4").read_bytes())
+    scripts = Path(sys.executable).parent  # the console scripts of this environment
+    env = {**os.environ, "PATH": f"{scripts}{os.pathsep}{os.environ['PATH']}",
+           "OMP_NUM_THREADS": "1"}  # fmt: skip
+    extra = {"mfdgeo-train": TINY_TRAINING, "mfdgeo-predict": ["--save_npy"]}
+    for command in commands:
+        argv = " ".join([command, *extra.get(command.split()[0], [])])
+        done = subprocess.run(["bash", "-c", argv], cwd=tmp_path, env=env, capture_output=True,
+                              text=True)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+    assert (tmp_path / "clips" / "splits" / "clips" / "train_files.txt").read_text().count(
+        "\n"
+    ) == 6
+    assert "frames/s" in done.stderr
+    panels = list(video.iter_frames(tmp_path / "drive_depth.mp4"))
     assert len(panels) == FRAMES and panels[0].shape == (128, 128, 3)  # wide: depth below
-    nets = load_networks(weights)
-    decoded = list(video.iter_frames(root / "data" / "clip.mp4"))
+    nets = load_networks(sorted((tmp_path / "runs" / "clips" / "models").glob("weights_*"))[-1])
+    decoded = list(video.iter_frames(tmp_path / "clips" / "drive.mp4"))
+    saved = [np.load(tmp_path / "drive_depth_disp" / f"{k:06d}.npy") for k in range(FRAMES)]
     for k in (0, 5):
         source = np.zeros_like(decoded[0]) if k == 0 else decoded[k - 1]
         expected = predict_outputs(nets, decoded[k], source, np.array(K_NORMALISED))["disp"]
-        saved = np.load(root / "depth_disp" / f"{k:06d}.npy")
-        np.testing.assert_allclose(saved, expected, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(saved[k], expected, rtol=0, atol=1e-6)
     # Another source gives another disparity, by far more than the tolerance
     # above (after 4 steps the cost volume moves it by about 5e-5).
     other = predict_outputs(nets, decoded[5], decoded[5], np.array(K_NORMALISED))["disp"]
-    assert np.abs(other - np.load(root / "depth_disp" / "000005.npy")).max() > 1e-5
+    assert np.abs(other - saved[5]).max() > 1e-5
 
 
 # --- bad input -----------------------------------------------------------------------

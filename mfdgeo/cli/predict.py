@@ -11,7 +11,8 @@
         --intrinsics_json_path K.json --model_path ... [--save_npy]
 
 ``--model_path`` is a weights folder of this project (``mfdgeo.engine.checkpoint``)
-or of ManyDepth. As in ManyDepth, both frames are resized to the resolution
+or of ManyDepth, or a run folder (``<log_dir>/<model_name>``: its last
+``models/weights_<epoch>``). As in ManyDepth, both frames are resized to the resolution
 the network was trained at (``encoder.pth``'s ``height`` and ``width``),
 here bilinearly with antialiasing, and the intrinsics JSON holds ManyDepth's
 *normalised* 3 x 3 matrix (``[[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]``,
@@ -122,7 +123,12 @@ def build_parser() -> OneLineParser:
         "--intrinsics_json_path",
         help="normalised 3x3 intrinsics as JSON: [[fx/W, 0, cx/W], [0, fy/H, cy/H], [0, 0, 1]]",
     )
-    add("--model_path", required=True, help="a weights folder (this project's or ManyDepth's)")
+    add(
+        "--model_path",
+        required=True,
+        help="a weights folder (this project's or ManyDepth's), or a run folder: its last "
+        "models/weights_N",
+    )
     add(
         "--mode",
         choices=MODES,
@@ -296,9 +302,9 @@ def predict_video_file(parser, args, nets, K, output_dir: Path) -> dict:
     print(out)
     if npy_dir is not None:
         print(npy_dir)
-    parts = ", ".join(f"{k} {v:.1f} s" for k, v in result["seconds_by_part"].items())
-    print(f"predict: {result['frames']} frames in {result['seconds']:.1f} s, "
-          f"{result['fps']:.1f} frames/s ({parts})", file=sys.stderr)  # fmt: skip
+    parts = ", ".join(f"{k} {v:.2f} s" for k, v in result["seconds_by_part"].items())
+    print(f"predict: {result['frames']} frames in {result['seconds']:.2f} s, "
+          f"{result['fps']:.2f} frames/s ({parts})", file=sys.stderr)  # fmt: skip
     return {"video": out, "npy_dir": npy_dir, "frames": result["frames"], "fps": result["fps"]}
 
 
@@ -362,8 +368,11 @@ def output_folders(parser, args, frames) -> list[Path]:
 def load_model(parser, args, device):
     """The networks of ``--model_path`` on ``device``, checked for
     ``--mode``, under bfloat16 autocast with ``--precision bfloat16``."""
-    from mfdgeo.engine.checkpoint import load_networks
+    from mfdgeo.engine.checkpoint import last_weights_folder, load_networks
 
+    if (Path(args.model_path) / "models").is_dir():  # a run folder: its last weights
+        args.model_path = str(last_weights_folder(args.model_path))
+        print(f"predict: the run's last weights, {args.model_path}", file=sys.stderr)
     try:
         nets = load_networks(args.model_path, device)
     except (FileNotFoundError, ValueError) as error:
