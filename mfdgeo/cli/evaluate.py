@@ -36,6 +36,15 @@ and ignores it for the teacher. ``--ext_disp_to_eval FILE`` scores the
 disparities [N, H, W] of a .npy file (one per test line, 1 / depth, as
 ``--save_pred_disps`` writes them) instead of a network's, as Monodepth2 does.
 
+``--camera_height METRES`` replaces median scaling by metric scaling from the
+camera's height above the road (:mod:`mfdgeo.tasks.metric_scale`): each
+prediction is scaled so that the road plane fitted to it lies that far below
+the camera. An image without a road plane takes the median of the other
+images' scales and is counted; the scale error |s / s_gt - 1| against the
+ground truth's median ratio is printed (median, 90th percentile) and written
+per image to the JSON. It does not combine with ``--disable_median_scaling``,
+``--pred_depth_scale_factor`` or ``--eval_mono``.
+
 Only the standard library is imported before the flags are checked: ``--help``
 and a bad flag never import torch.
 """
@@ -43,6 +52,7 @@ and a bad flag never import torch.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 from mfdgeo.cli.runner import run_command
@@ -108,6 +118,16 @@ def build_parser() -> OneLineParser:
         help="scale of the predictions when median scaling is disabled",
     )
     add(
+        "--camera_height",
+        type=float,
+        default=None,
+        metavar="METRES",
+        help="metric depth from the camera's height above the road: each prediction scaled so "
+        "that the road plane fitted to it lies this far below the camera, instead of median "
+        "scaling; prints the scale error |s / s_gt - 1| against the ground truth's median "
+        "ratio s_gt (default: median scaling)",
+    )
+    add(
         "--dynamic_masks",
         default=None,
         help="folder of <index:03d>_mask.png / .npy for dynamic / static metrics",
@@ -169,6 +189,7 @@ def problems(args) -> list[str]:
         used = [flag for flag, on in multi_only.items() if on]
         if used:
             found.append(f"{used[0]} applies to the multi-frame network, not to --eval_teacher")
+    found += camera_height_problems(args)
     if args.eval_split == "cityscapes" and args.source_offset != -1:
         found.append("--source_offset: the Cityscapes test set holds only the previous frame")
     if args.eval_split == "cityscapes" and args.use_future_frame:
@@ -193,6 +214,27 @@ def problems(args) -> list[str]:
     return found
 
 
+def camera_height_problems(args) -> list[str]:
+    """--camera_height: a positive length, and the one scaling asked for."""
+    if args.camera_height is None:
+        return []
+    height = args.camera_height
+    if not (math.isfinite(height) and height > 0):
+        return [f"--camera_height must be a positive number of metres, got {height}"]
+    conflicting = {
+        "--disable_median_scaling": args.disable_median_scaling,
+        "--pred_depth_scale_factor": args.pred_depth_scale_factor != 1.0,
+        "--eval_mono": args.eval_mono,
+    }
+    used = [flag for flag, on in conflicting.items() if on]
+    if used:
+        return [
+            f"--camera_height sets each image's scale itself: drop {' and '.join(used)} "
+            "(median scaling and the fixed scale are the other scalings)"
+        ]
+    return []
+
+
 def run(args) -> dict:
     """Evaluates as the parsed flags say, prints ManyDepth's report and
     returns the flat dict of :func:`mfdgeo.tasks.evaluation.evaluate`, its
@@ -210,6 +252,7 @@ def run(args) -> dict:
             args.eval_split,
             median_scaling=median_scaling,
             scale_factor=args.pred_depth_scale_factor,
+            camera_height=args.camera_height,
             dynamic_masks=args.dynamic_masks,
             png=args.png,
             strict_gt=args.strict_gt,
@@ -224,6 +267,7 @@ def run(args) -> dict:
         use_future_frame=args.use_future_frame,
         median_scaling=median_scaling,
         scale_factor=args.pred_depth_scale_factor,
+        camera_height=args.camera_height,
         dynamic_masks=args.dynamic_masks,
         png=args.png,
         batch_size=args.batch_size,

@@ -2,7 +2,9 @@
 ``python -m mfdgeo.cli.evaluate``: the test splits with their ground truth
 and protocol (:func:`load_test_set`), prediction over a test set
 (:func:`predict`), the metrics with dynamic and static regions
-(:func:`mfdgeo.metrics.evaluate_dataset`), and ManyDepth's printout (:func:`report`).
+(:func:`mfdgeo.metrics.evaluate_dataset`), with median scaling, a fixed scale
+or the camera's height (:mod:`mfdgeo.tasks.metric_scale`), and ManyDepth's
+printout (:func:`report`).
 
 Ground truth and protocol per split:
 
@@ -50,6 +52,7 @@ from mfdgeo.engine.inference import (
 )
 from mfdgeo.engine.networks import Networks, mode_flags
 from mfdgeo.metrics import METRIC_NAMES, evaluated_pixels
+from mfdgeo.tasks.metric_scale import score_camera_height
 
 SPLITS = EVAL_SPLITS
 CROPS = {"eigen": "eigen", "eigen_benchmark": None, "cityscapes": "cityscapes", "synthetic": None}
@@ -207,6 +210,7 @@ def evaluate(
     *,
     median_scaling: bool = True,
     scale_factor: float = 1.0,
+    camera_height: float | None = None,
     on_predicted=None,
     **prediction,
 ) -> dict:
@@ -217,14 +221,23 @@ def evaluate(
     ``device``, ``progress``, off here, ``post_process``,
     ``use_future_frame``); the test set's frames must include
     :func:`matching_frames` of the mode. ``on_predicted(depths, incomplete)``
-    sees the depths before they are scored."""
+    sees the depths before they are scored. ``camera_height`` (metres):
+    each image scaled by its camera-height scale instead
+    (:func:`mfdgeo.tasks.metric_scale.score_camera_height`; ``median_scaling``
+    and ``scale_factor`` are then unused)."""
     prediction = {"progress": False, **prediction}
     depths, incomplete = predict(nets, test_set.dataset, **prediction)
     if on_predicted is not None:
         on_predicted(depths, incomplete)
-    results = score(test_set, depths, median_scaling, scale_factor)
+    results = _score(test_set, depths, median_scaling, scale_factor, camera_height)
     mode = prediction.get("mode", "multi_frame")
     return {**results, "mode": mode, "missing_source_frames": incomplete}
+
+
+def _score(test_set, depths, median_scaling, scale_factor, camera_height) -> dict:
+    if camera_height is None:
+        return score(test_set, depths, median_scaling, scale_factor)
+    return score_camera_height(test_set, depths, camera_height)
 
 
 def depth_change(test_set, depth: np.ndarray, changed: np.ndarray) -> dict:
@@ -298,6 +311,7 @@ def evaluate_folder(
     source_offset: int = -1,
     median_scaling: bool = True,
     scale_factor: float = 1.0,
+    camera_height: float | None = None,
     dynamic_masks=None,
     png: bool = False,
     batch_size: int = 4,
@@ -314,7 +328,8 @@ def evaluate_folder(
     written through ``log``: loads the weights folder (this project's or
     ManyDepth's) at its resolution, predicts the test split in ``mode``,
     saves the disparities (1 / depth, [N, h, w]) in the folder when
-    ``save_pred_disps``, and returns :func:`evaluate`'s flat dict. Test
+    ``save_pred_disps``, and returns :func:`evaluate`'s flat dict (with
+    ``camera_height``, metres: camera-height scaling, see :func:`evaluate`). Test
     images without a ground-truth pixel are left out and said so, or with
     ``strict_gt`` raise :class:`MissingGroundTruthError` before predicting."""
     folder = Path(folder)
@@ -349,7 +364,7 @@ def evaluate_folder(
         f"-> Evaluating {what} on {split} ({len(test_set.dataset)} images) at "
         f"{nets.height}x{nets.width}"
     )
-    log_scaling(median_scaling, scale_factor, log)
+    log_scaling(median_scaling, scale_factor, log, camera_height)
     if post_process:
         log("   Post-processing: each prediction blended with its mirror image's")
 
@@ -371,6 +386,7 @@ def evaluate_folder(
         test_set,
         median_scaling=median_scaling,
         scale_factor=scale_factor,
+        camera_height=camera_height,
         on_predicted=predicted,
         mode=mode,
         source_offset=source_offset,
@@ -381,16 +397,34 @@ def evaluate_folder(
         post_process=post_process,
         use_future_frame=use_future_frame,
     )
+    log_left_out(test_set, results, log)
+    return results
+
+
+def log_left_out(test_set: EvalSet, results: dict, log=print) -> None:
+    """The lines on the test images left out (no ground truth) and, with
+    camera-height scaling, on those without a road plane."""
     if results["skipped"]:
         log(
             f"   {describe_skipped(test_set, results['skipped_indices'])}: left out, the "
             f"metrics are over {results['images']} images"
         )
-    return results
+    if results.get("no_ground"):
+        indices = results["no_ground_indices"]
+        log(
+            f"   {len(indices)} of {len(test_set.gt_depths)} test images show no road plane "
+            f"(the first: index {indices[0]}): scaled by the median of the others' "
+            f"camera-height scales, {results['no_ground_scale']:.4g}"
+        )
 
 
-def log_scaling(median_scaling: bool, scale_factor: float, log=print) -> None:
-    if median_scaling:
+def log_scaling(median_scaling: bool, scale_factor: float, log=print, camera_height=None) -> None:
+    if camera_height is not None:
+        log(
+            f"   Camera-height scaling: each image scaled so that the camera stands "
+            f"{camera_height:g} m above the road plane fitted to its depth"
+        )
+    elif median_scaling:
         log("   Mono evaluation - using median scaling")
     else:
         log(f"   Median scaling disabled - scaling by {scale_factor}")
@@ -430,6 +464,7 @@ def evaluate_disparities(
     *,
     median_scaling: bool = True,
     scale_factor: float = 1.0,
+    camera_height: float | None = None,
     dynamic_masks=None,
     png: bool = False,
     strict_gt: bool = False,
@@ -438,7 +473,9 @@ def evaluate_disparities(
     """``--ext_disp_to_eval``: the metrics of the disparities in a .npy file
     (:func:`read_disparities`, one per test line, at any resolution) by the
     split's protocol, instead of a network's: :func:`score` of 1 / disparity,
-    with ``mode`` "external". BadInputError when the file does not fit the split."""
+    with ``mode`` "external" (``camera_height``: camera-height scaling, as
+    :func:`evaluate`, with the test set's intrinsics at the file's resolution).
+    BadInputError when the file does not fit the split."""
     log(f"-> Loading predictions from {path}")
     disps = read_disparities(path)
     _, height, width = disps.shape
@@ -453,14 +490,24 @@ def evaluate_disparities(
         if skipped:
             raise MissingGroundTruthError(f"--strict_gt: {describe_skipped(test_set, skipped)}")
     log(f"-> Evaluating {len(disps)} external disparities on {split} at {height}x{width}")
-    log_scaling(median_scaling, scale_factor, log)
-    results = score(test_set, 1.0 / disps, median_scaling, scale_factor)
-    if results["skipped"]:
-        log(
-            f"   {describe_skipped(test_set, results['skipped_indices'])}: left out, the "
-            f"metrics are over {results['images']} images"
-        )
+    log_scaling(median_scaling, scale_factor, log, camera_height)
+    results = _score(test_set, 1.0 / disps, median_scaling, scale_factor, camera_height)
+    log_left_out(test_set, results, log)
     return {**results, "mode": "external", "missing_source_frames": 0}
+
+
+def camera_height_line(results: dict) -> str:
+    """The camera-height scales and their errors |s / s_gt - 1| in one line."""
+    line = (
+        f" Camera height {results['camera_height']:g} m | scale med: {results['ratio_median']:0.3f}"
+        f" | std: {results['ratio_std']:0.3f} | no road: {results['no_ground']} images"
+    )
+    if results["scale_error_median"] is None:
+        return line + " | scale error: no image to measure it"
+    return line + (
+        f" | scale error |s / s_gt - 1| med: {100 * results['scale_error_median']:.2f} %, "
+        f"p90: {100 * results['scale_error_p90']:.2f} % ({results['scale_error_images']} images)"
+    )
 
 
 def metrics_row(results: dict, prefix: str = "") -> str:
@@ -469,10 +516,13 @@ def metrics_row(results: dict, prefix: str = "") -> str:
 
 
 def report(results: dict, median_scaling: bool = True) -> str:
-    """ManyDepth's printout: scaling ratios, header, the row; then the
-    dynamic and static rows when they exist."""
+    """ManyDepth's printout: scaling ratios (with camera-height scaling: the
+    scales and their errors against the ground truth's median ratios), header,
+    the row; then the dynamic and static rows when they exist."""
     lines = []
-    if median_scaling:
+    if "camera_height" in results:
+        lines.append(camera_height_line(results))
+    elif median_scaling:
         lines.append(
             f" Scaling ratios | med: {results['ratio_median']:0.3f} | "
             f"std: {results['ratio_std']:0.3f}"
