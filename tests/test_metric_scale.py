@@ -273,3 +273,28 @@ def test_conflicting_or_bad_flags_are_one_line_exit_2(drive, tmp_path, capsys, f
                  "--eval_split", "synthetic", *flags])  # fmt: skip
     err = capsys.readouterr().err.strip().splitlines()
     assert code.value.code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_predicts_scaler_makes_each_frame_metric_and_carries_the_last_road():
+    """mfdgeo-predict's --camera_height: a rendered road in an unknown unit
+    (x 0.2) at 160 x 96, fitted at the network's 80 x 48, comes back in
+    metres; a frame with a wall in front takes the previous road's scale;
+    before any road the depth stays as it is."""
+    from mfdgeo.tasks.prediction import CameraHeightScaler
+
+    K_normalized = (K / torch.tensor([[W], [H], [1.0]])).numpy()
+    scaler = CameraHeightScaler(1.65, K_normalized, height=48, width=80)
+    wall = {"depth": (render(wall=2.0) * 0.2)[0, 0].float().numpy()}
+    assert scaler(wall) is None and np.array_equal(wall["depth"], (render(wall=2.0) * 0.2)[0, 0])
+    truth = render()[0, 0].float().numpy()
+    road = {"depth": truth * np.float32(0.2)}
+    scale = scaler(road)
+    assert scale == pytest.approx(5.0, rel=2e-3)
+    valid = truth > 0
+    assert np.allclose(road["depth"][valid], truth[valid], rtol=3e-3)
+    wall = {"depth": (render(wall=2.0) * 0.2)[0, 0].float().numpy()}
+    assert scaler(wall) == scale
+    summary = scaler.summary()
+    assert f"scale x{scale:.4g} (median of 2 frames)" in summary
+    assert "1 frames without a road took the previous frame's plane" in summary
+    assert "1 frames before the first road left unscaled" in summary

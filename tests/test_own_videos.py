@@ -295,3 +295,55 @@ def test_predict_video_bad_input(clips, tmp_path, capsys, monkeypatch):
         importlib.util, "find_spec", lambda name, *a: None if name == "av" else real(name, *a)
     )
     assert "pip install 'mfdgeo[video]'" in predict_error(base, capsys)
+
+
+@pytest.fixture(scope="module")
+def random_weights(module_tmp):
+    from helpers import architecture_options
+
+    from mfdgeo.engine.checkpoint import save_weights
+    from mfdgeo.engine.networks import build_networks
+
+    torch.manual_seed(0)
+    folder = module_tmp("weights") / "w"
+    options = architecture_options(height=64, width=128)
+    save_weights(folder, build_networks(options), options)
+    return folder
+
+
+def level_road(height: int, width: int, camera_height: float) -> np.ndarray:
+    """The depth of a flat road ``camera_height`` below a level camera with
+    K_NORMALISED at height x width (0 above the horizon: no depth)."""
+    fy, cy = K_NORMALISED[1][1] * height, K_NORMALISED[1][2] * height
+    rows = np.arange(height, dtype=np.float64)[:, None]  # pixel centres at integer rows
+    depth = np.where(rows > cy + 1, camera_height * fy / np.maximum(rows - cy, 1e-9), 0.0)
+    return np.broadcast_to(depth, (height, width)).astype(np.float32).copy()
+
+
+def test_predict_video_with_the_camera_height_writes_metric_depth(
+    clips, random_weights, tmp_path, monkeypatch, capsys
+):
+    """--camera_height with --save_npy: each frame's depth in metres, from a
+    network whose depth is the road 1.65 m below in another unit (x 0.3)."""
+    from mfdgeo.tasks import video_prediction
+
+    truth = level_road(64, 128, 1.65)
+
+    def road_outputs(nets, frame, source, K, mode, keep_aspect):
+        return {"depth": truth * np.float32(0.3), "disp": np.zeros((1, 1, 64, 128), np.float32)}
+
+    monkeypatch.setattr(video_prediction, "predict_outputs", road_outputs)
+    out = tmp_path / "metric.mp4"
+    predict.main(["--video", str(clips / "clip.mp4"), "--out", str(out), "--model_path",
+                  str(random_weights), "--intrinsics_json_path", str(clips / "intrinsics.json"),
+                  "--camera_height", "1.65", "--save_npy"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert f"--camera_height 1.65 m: scale x{1 / 0.3:.4g} (median of {FRAMES} frames)" in err
+    for k in (0, FRAMES - 1):
+        depth = np.load(tmp_path / "metric_depth" / f"{k:06d}.npy")
+        valid = truth > 0
+        np.testing.assert_allclose(depth[valid], truth[valid], rtol=5e-3)
+    assert len(list((tmp_path / "metric_disp").iterdir())) == FRAMES
+    line = predict_error(["--video", str(clips / "clip.mp4"), "--model_path", str(random_weights),
+                          "--mode", "mono", "--camera_height", "1.65"], capsys)  # fmt: skip
+    assert "--camera_height needs --intrinsics_json_path" in line

@@ -145,6 +145,13 @@ def build_parser() -> OneLineParser:
         "volume in float32 (as the trainer's --precision; faster only on CPUs with bfloat16 "
         "instructions)",
     )
+    add(
+        "--camera_height",
+        type=float,
+        default=None,
+        help="metres from the camera to the road: the depth files (--save_depth; with --video, "
+        "--save_npy's depth) become metric, scaled by the road plane fitted to the prediction",
+    )
     add("--output_dir", help="where to write (default: the target image's folder)")
     add(
         "--keep_aspect",
@@ -159,7 +166,8 @@ def build_parser() -> OneLineParser:
     add(
         "--save_npy",
         action="store_true",
-        help="--video: also each frame's disparity as <out stem>_disp/<frame:06d>.npy",
+        help="--video: also each frame's disparity as <out stem>_disp/<frame:06d>.npy (and with "
+        "--camera_height its metric depth at the frame's size in <out stem>_depth/)",
     )
     add(
         "--save_depth",
@@ -191,6 +199,16 @@ def problems(args) -> list[str]:
             if getattr(args, option) is None:
                 found.append(f"--{option} is required with --mode multi")
     found += _video_problems(args)
+    if args.camera_height is not None:
+        import math
+
+        if not (math.isfinite(args.camera_height) and args.camera_height > 0):
+            found.append(f"--camera_height must be positive and finite, got {args.camera_height}")
+        if args.intrinsics_json_path is None:
+            found.append(
+                "--camera_height needs --intrinsics_json_path (the scale is proportional to the "
+                "focal length)"
+            )
     if args.sequence is not None:
         if args.source_image_path is not None:
             found.append(
@@ -294,14 +312,21 @@ def predict_video_file(parser, args, nets, K, output_dir: Path) -> dict:
     if args.out:
         _make_folder(parser, "out", out.parent)
     npy_dir = out.parent / f"{out.stem}_disp" if args.save_npy else None
+    metric = args.save_npy and args.camera_height is not None
+    depth_dir = out.parent / f"{out.stem}_depth" if metric else None
+    scaler = camera_height_scaler(args, nets, K)
     try:
-        result = predict_video(nets, args.video, out, K, PREDICT_MODES[args.mode],
-                               keep_aspect=args.keep_aspect, npy_dir=npy_dir)  # fmt: skip
+        result = predict_video(
+            nets, args.video, out, K, PREDICT_MODES[args.mode], keep_aspect=args.keep_aspect,
+            npy_dir=npy_dir, depth_dir=depth_dir, depth_scale=scaler,
+        )  # fmt: skip
     except ValueError as error:
         parser.error(f"--video: {joined_lines(error)}")
-    print(out)
-    if npy_dir is not None:
-        print(npy_dir)
+    for path in (out, npy_dir, depth_dir):
+        if path is not None:
+            print(path)
+    if scaler is not None:
+        print(f"predict: {scaler.summary()}", file=sys.stderr)
     parts = ", ".join(f"{k} {v:.2f} s" for k, v in result["seconds_by_part"].items())
     print(f"predict: {result['frames']} frames in {result['seconds']:.2f} s, "
           f"{result['fps']:.2f} frames/s ({parts})", file=sys.stderr)  # fmt: skip
@@ -429,11 +454,14 @@ def predict_frames(parser, args, nets, steps: list, K) -> list[dict]:
         from tqdm import tqdm
 
         steps = tqdm(steps, desc="predict", unit="frame")
+    scaler = camera_height_scaler(args, nets, K)
     written = []
     for frame, image, source, output_dir in steps:
         outputs = predict_outputs(
             nets, image, source, K, PREDICT_MODES[args.mode], keep_aspect=args.keep_aspect
         )
+        if scaler is not None:
+            scaler(outputs)
         try:
             paths = write_outputs(outputs, output_dir, frame.stem, args.mode, args.save_depth)
         except OSError as error:
@@ -441,7 +469,18 @@ def predict_frames(parser, args, nets, steps: list, K) -> list[dict]:
         for path in paths.values():
             print(path)
         written.append(paths)
+    if scaler is not None:
+        print(f"predict: {scaler.summary()}", file=sys.stderr)
     return written
+
+
+def camera_height_scaler(args, nets, K):
+    """--camera_height's scaler (:class:`mfdgeo.tasks.prediction.CameraHeightScaler`), or None."""
+    if args.camera_height is None:
+        return None
+    from mfdgeo.tasks.prediction import CameraHeightScaler
+
+    return CameraHeightScaler(args.camera_height, K, nets.height, nets.width)
 
 
 if __name__ == "__main__":

@@ -274,3 +274,53 @@ def write_depth(depth: np.ndarray, output_dir, stem: str, name: str) -> dict:
     np.save(paths["npy"], depth.astype(np.float32))
     Image.fromarray(colorize_depth(depth, cmap="magma")).save(paths["png"])
     return paths
+
+
+class CameraHeightScaler:
+    """Metric depth for ``mfdgeo-predict --camera_height``: each frame's
+    depth scaled so that the road plane fitted to it lies ``camera_height``
+    metres below the camera (:func:`mfdgeo.tasks.metric_scale.camera_height_scale`).
+    The plane is fitted at no more than the network's resolution (the depth
+    resized nearest, the normalised intrinsics scaled to it), which holds
+    what the network saw. Through a sequence the previous frame's plane
+    stands in where a frame shows no road; before any road is seen the
+    depth stays in the network's unit. Call it with :func:`predict_outputs`'
+    dict; it returns the factor applied to ``outputs["depth"]`` (in place),
+    or None."""
+
+    def __init__(self, camera_height: float, K_normalized, height: int, width: int):
+        self.camera_height, self.K_normalized = camera_height, K_normalized
+        self.height, self.width = height, width
+        self.previous = None
+        self.scales: list[float | None] = []
+        self.fallbacks = 0  # frames scaled by the previous frame's plane
+
+    def __call__(self, outputs: dict) -> float | None:
+        from mfdgeo.tasks.metric_scale import camera_height_scale
+
+        depth = torch.from_numpy(outputs["depth"])[None, None]
+        h, w = min(self.height, depth.shape[-2]), min(self.width, depth.shape[-1])
+        depth = F.interpolate(depth, size=(h, w), mode="nearest")
+        K = network_intrinsics(self.K_normalized, h, w)
+        [(scale, plane)] = camera_height_scale(depth, K, self.camera_height, fallback=self.previous)
+        self.previous = plane
+        self.fallbacks += plane.source == "fallback" and scale is not None
+        self.scales.append(scale)
+        if scale is not None:
+            outputs["depth"] = outputs["depth"] * np.float32(scale)
+        return scale
+
+    def summary(self) -> str:
+        """One line: the scales' median, and the frames without a road."""
+        found = [s for s in self.scales if s is not None]
+        unscaled = len(self.scales) - len(found)
+        text = f"--camera_height {self.camera_height:g} m: "
+        if found:
+            text += f"scale x{float(np.median(found)):.4g} (median of {len(found)} frames)"
+        else:
+            text += "no road plane found: the depth is in the network's unit"
+        if self.fallbacks:
+            text += f"; {self.fallbacks} frames without a road took the previous frame's plane"
+        if unscaled and found:
+            text += f"; {unscaled} frames before the first road left unscaled"
+        return text

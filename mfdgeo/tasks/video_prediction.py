@@ -45,15 +45,18 @@ def predict_video(
     *,
     keep_aspect: bool = False,
     npy_dir=None,
+    depth_dir=None,
     depth_scale=None,
     progress: bool = True,
 ) -> dict:
     """Writes the depth video of ``video`` into ``out`` (an .mp4 at the
     video's frame rate) and, with ``npy_dir``, each frame's disparity as
     ``<npy_dir>/<index:06d>.npy`` (:func:`predict_outputs`' "disp", float32
-    [1, 1, h, w]). ``depth_scale(outputs)``, when given, returns a factor
-    for the depth of each frame, or None to leave it as it is (the metric
-    scale from the camera's height).
+    [1, 1, h, w]) and, with ``depth_dir``, its depth (float32 [H, W] at the
+    frame's size). ``depth_scale(outputs)``, when given, scales
+    ``outputs["depth"]`` (the metric scale from the camera's height,
+    :class:`mfdgeo.tasks.prediction.CameraHeightScaler`) and returns the
+    factor, or None where it left it as it was.
 
     Returns {"frames": n, "seconds": wall time, "fps": n / seconds,
     "seconds_by_part": {decode, predict, draw, encode}, "out": path,
@@ -61,8 +64,9 @@ def predict_video(
     ``depth_scale`` is given}. A partly written ``out`` is removed when it fails."""
     out = Path(out)
     rate = video_rate(video)
-    if npy_dir is not None:
-        Path(npy_dir).mkdir(parents=True, exist_ok=True)
+    for folder in (npy_dir, depth_dir):
+        if folder is not None:
+            Path(folder).mkdir(parents=True, exist_ok=True)
     seconds = dict.fromkeys(PARTS, 0.0)
     scales, count, previous = [], 0, None
     start = time.perf_counter()
@@ -83,8 +87,8 @@ def predict_video(
                     np.save(Path(npy_dir) / f"{count:06d}.npy", outputs["disp"])
                 if depth_scale is not None:
                     scales.append(depth_scale(outputs))
-                    if scales[-1] is not None:
-                        outputs["depth"] = outputs["depth"] * scales[-1]
+                if depth_dir is not None:
+                    np.save(Path(depth_dir) / f"{count:06d}.npy", outputs["depth"])
                 seconds["predict"] += time.perf_counter() - tick
                 tick = time.perf_counter()
                 panel = depth_panel(frame, outputs["depth"])
@@ -111,6 +115,7 @@ def predict_video(
         "seconds_by_part": seconds,
         "out": str(out),
         "npy_dir": None if npy_dir is None else str(npy_dir),
+        "depth_dir": None if depth_dir is None else str(depth_dir),
     }
     if depth_scale is not None:
         result["scales"] = scales
