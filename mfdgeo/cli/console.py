@@ -22,4 +22,4 @@ def _entry(module: str):
 
 train, evaluate, predict = _entry("train"), _entry("evaluate"), _entry("predict")
 make_masks, pipeline = _entry("make_masks"), _entry("pipeline")
-synthetic, export_gt = _entry("synthetic"), _entry("export_gt")
+synthetic, export_gt, export = _entry("synthetic"), _entry("export_gt"), _entry("export")

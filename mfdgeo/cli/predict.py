@@ -71,6 +71,15 @@ frames) each frame into the mp4 ``--out`` at the video's frame rate; with
 above, into ``<out stem>_disp/<frame:06d>.npy``. A progress bar, then the
 frames per second and where the time went (:mod:`mfdgeo.tasks.video_prediction`).
 
+``--camera_height METRES`` (with the intrinsics) makes the depth metric:
+the road plane is fitted to each predicted depth (at the network's
+resolution) and the depth scaled so that the camera stands that high above
+it (:class:`mfdgeo.tasks.prediction.CameraHeightScaler`); a frame of a
+sequence or video that shows no road takes the previous frame's plane. It
+changes the depth files (``--save_depth``; with ``--video``, ``--save_npy``
+adds ``<out stem>_depth/<frame:06d>.npy``, float32 [H, W] metres), not
+ManyDepth's sigmoid disparity; one line on stderr gives the scale.
+
 The start-up (imports and loading the model) is reported on stderr in one
 line. A bad argument or file ends the program with one line naming it and
 exit code 2. The library behind it: :mod:`mfdgeo.tasks.prediction`.
