@@ -31,6 +31,7 @@ def run(*argv) -> tuple[subprocess.CompletedProcess, float]:
         "mfdgeo.cli.evaluate",
         "mfdgeo.cli.synthetic",
         "mfdgeo.cli.predict",
+        "mfdgeo.cli.export",
         "mfdgeo.cli.console",
     ],
 )
