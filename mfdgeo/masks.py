@@ -219,6 +219,20 @@ def ground_candidates(points: torch.Tensor, lower_fraction: float = 0.35, stride
     return points[:, top::stride, left:right:stride].reshape(3, -1).T
 
 
+def fallback_planes(fallback, B: int, caller: str) -> list:
+    """A fallback plane for each of B frames: ``fallback`` None or one
+    GroundPlane for all, or B of them (None entries allowed); ValueError
+    naming ``caller`` for another number."""
+    if fallback is None or isinstance(fallback, GroundPlane):
+        return [fallback] * B
+    if len(fallback) != B:
+        raise ValueError(
+            f"{caller}: 'fallback' must be a GroundPlane or B = {B} of them (None entries "
+            f"allowed), got {len(fallback)}"
+        )
+    return list(fallback)
+
+
 def ground_mask(depth, K, planes=None, margin: float = 0.0, fallback=None):
     """M_g = [-y_g < Y < y_g]: pixels between the road and y_g above the
     camera, i.e. at heights in (margin * y_g, 2 y_g) above the road plane.
@@ -239,13 +253,7 @@ def ground_mask(depth, K, planes=None, margin: float = 0.0, fallback=None):
     points = backproject(depth, K)
     B = points.shape[0]
     if planes is None:
-        if fallback is None or isinstance(fallback, GroundPlane):
-            fallback = [fallback] * B
-        if len(fallback) != B:
-            raise ValueError(
-                f"ground_mask: 'fallback' must be a GroundPlane or B = {B} of them, "
-                f"got {len(fallback)}"
-            )
+        fallback = fallback_planes(fallback, B, "ground_mask")
         planes = [
             fit_ground_plane(ground_candidates(p), fallback=f)
             for p, f in zip(points, fallback, strict=True)

@@ -178,7 +178,7 @@ def test_the_readmes_three_commands_train_on_a_video_and_predict_it(clips, tmp_p
         expected = predict_outputs(nets, decoded[k], source, np.array(K_NORMALISED))["disp"]
         np.testing.assert_allclose(saved[k], expected, rtol=0, atol=1e-6)
     # Another source gives another disparity, by far more than the tolerance
-    # above (after 4 steps the cost volume moves it by about 5e-5).
+    # above (after a few steps the cost volume moves it by about 5e-5).
     other = predict_outputs(nets, decoded[5], decoded[5], np.array(K_NORMALISED))["disp"]
     assert np.abs(other - saved[5]).max() > 1e-5
 
@@ -306,7 +306,7 @@ def random_weights(module_tmp):
 
     torch.manual_seed(0)
     folder = module_tmp("weights") / "w"
-    options = architecture_options(height=64, width=128)
+    options = architecture_options(height=64, width=128, teacher="resnet18")
     save_weights(folder, build_networks(options), options)
     return folder
 

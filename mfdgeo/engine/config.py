@@ -257,7 +257,7 @@ RESUMABLE = frozenset(
 
 PATHS = (
     "data_path", "load_weights_folder", "mono_weights_folder", "inconsistency_masks",
-    "encoder_weights",
+    "encoder_weights", "intrinsics_json_path",
 )  # fmt: skip
 
 

@@ -22,7 +22,14 @@ import numpy as np
 import torch
 
 from mfdgeo.engine.inference import MAX_DEPTH, MIN_DEPTH, EvalSet, score
-from mfdgeo.masks import UP, GroundPlane, backproject, fit_ground_plane, ground_candidates
+from mfdgeo.masks import (
+    UP,
+    GroundPlane,
+    backproject,
+    fallback_planes,
+    fit_ground_plane,
+    ground_candidates,
+)
 from mfdgeo.metrics import evaluate_depth
 
 # The candidate pixels (ground_candidates): every other pixel of the bottom 35 % of the rows and
@@ -122,14 +129,7 @@ def camera_height_scale(
     K = _check(depth, K, camera_height)
     if isinstance(fits, bool) or not isinstance(fits, int) or fits < 1:
         raise ValueError(f"camera_height_scale: 'fits' must be an integer >= 1, got {fits!r}")
-    B = depth.shape[0]
-    if fallback is None or isinstance(fallback, GroundPlane):
-        fallback = [fallback] * B
-    if len(fallback) != B:
-        raise ValueError(
-            f"camera_height_scale: 'fallback' must be a GroundPlane or B = {B} of them (None "
-            f"entries allowed), got {len(fallback)}"
-        )
+    fallback = fallback_planes(fallback, depth.shape[0], "camera_height_scale")
     depth = depth.detach().to(torch.float64)
     # Depth that is not positive and finite would back-project onto the camera (0) or
     # nowhere: NaN points, which the fit drops.
