@@ -194,17 +194,6 @@ def test_translation_recovers_the_depth_of_a_shifted_image(backend):
     assert confidence.sum() > 0
 
 
-def test_gradient_to_poses_is_not_propagated_by_either_backend():
-    # Documented: T, K and depth_bins are constants (the T gradient comes later).
-    target, sources, K, T, bins, kwargs = make_case()
-    for backend in ("cpp", "reference"):
-        T_leaf = T.clone().requires_grad_()
-        s = sources.clone().requires_grad_()
-        cost, _ = ops.cost_volume(target, s, K, T_leaf, bins, backend=backend, **kwargs)
-        cost.sum().backward()
-        assert T_leaf.grad is None and s.grad is not None
-
-
 def test_postprocess_matches_manydepth_rules():
     cost = torch.tensor(
         [[[[0.5]], [[0.0]], [[0.2]], [[0.9]]], [[[0.0]], [[0.0]], [[0.0]], [[0.0]]]]

@@ -119,11 +119,28 @@ def cost_volume(
         averaged over the source views with a valid match (0 where none);
         count [B, D, H, W] int32: number of valid source views.
 
-    Differentiable with respect to ``target`` and ``sources``; ``K``, ``T`` and
-    ``depth_bins`` are treated as constants.
+    Differentiable with respect to ``target`` and ``sources``, and with
+    respect to ``K``, ``K_source``, ``T`` and ``depth_bins`` where they
+    require a gradient (with grad mode on): then ``"auto"`` runs the
+    ``"chunked"`` path, whose backward differentiates the geometry too (the
+    C++ kernel does not yet: ``"cpp"`` refuses such inputs). Where none of
+    them requires one, nothing about them is computed or stored. The
+    geometry's gradient is that of bilinear sampling: piecewise smooth,
+    undefined where a match lies on a pixel's edge or on the border of the
+    valid window.
     """
     args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     target, sources, K, K_source, T, depth_bins, border, rules = args
+    geometry = torch.is_grad_enabled() and any(
+        x.requires_grad for x in (K, K_source, T, depth_bins)
+    )
+    if geometry and backend == "auto":
+        backend = "chunked"  # the kernel has no gradient in the geometry yet
+    elif geometry and backend == "cpp":
+        raise ValueError(
+            "cost_volume: backend 'cpp' has no gradient with respect to K, T or depth_bins yet; "
+            "use backend 'auto' or 'chunked' (the reference, chunk by chunk), or detach them"
+        )
     if backend == "auto" and auto_means() == "auto" and cpp_unsupported_reason(target):
         backend = "chunked"  # no kernel for these tensors: the memory-lean reference
     if backend == "chunked":

@@ -6,7 +6,8 @@ The plain reference keeps every bin's warped features for its backward:
 D = 96. Bins are independent, so forward computes the volume chunk by chunk
 without saving anything but the inputs, and backward recomputes each chunk
 under autograd and back-propagates it at once: the peak is one chunk's
-graph, not the whole volume's. Values and gradients are the reference's.
+graph, not the whole volume's. Values and gradients are the reference's,
+the geometry's (K, T, the bins) included.
 """
 
 from __future__ import annotations
@@ -37,8 +38,10 @@ def _volume(target, sources, K, K_source, T, bins, border, rules, chunk_bins):
 
 
 class ChunkedCostVolume(torch.autograd.Function):
-    """(target, sources) -> (cost, count) on the validated arguments of
-    ``_checks.cost_volume_args``; K, T and the bins are constants."""
+    """(target, sources, K, K_source, T, bins) -> (cost, count) on the
+    validated arguments of ``_checks.cost_volume_args``, differentiable in
+    each of the six; the gradients of the inputs that do not require one are
+    not computed."""
 
     @staticmethod
     def forward(ctx, target, sources, K, K_source, T, bins, border, rules, chunk_bins):
@@ -52,23 +55,24 @@ class ChunkedCostVolume(torch.autograd.Function):
     @staticmethod
     @once_differentiable  # a second derivative would need the chunks' graphs kept
     def backward(ctx, grad_cost, _grad_count):
-        target, sources, K, K_source, T, bins = ctx.saved_tensors
+        saved = ctx.saved_tensors
         border, rules, chunk_bins = ctx.options
-        wants = ctx.needs_input_grad[:2]
-        pairs = list(zip((target, sources), wants, strict=True))
-        grads = [torch.zeros_like(x) if w else None for x, w in pairs]
-        inputs = [x.detach().requires_grad_(w) for x, w in pairs]
-        differentiable = [x for x, (_, w) in zip(inputs, pairs, strict=True) if w]
+        wants = ctx.needs_input_grad[:6]
+        grads = [torch.zeros_like(x) if w else None for x, w in zip(saved, wants, strict=True)]
+        inputs = [x.detach().requires_grad_(w) for x, w in zip(saved, wants, strict=True)]
+        target, sources, K, K_source, T, bins = inputs
         for lo, hi in _chunks(bins.shape[1], chunk_bins):
             with torch.enable_grad():
+                chunk = bins[:, lo:hi]  # a view: its gradient lands in bins' rows lo:hi
                 cost, _ = reference.cost_volume_validated(
-                    *inputs, K, K_source, T, bins[:, lo:hi], border, rules
+                    target, sources, K, K_source, T, chunk, border, rules
                 )
+            differentiable = [x for x, w in zip(inputs, wants, strict=True) if w]
             parts = iter(torch.autograd.grad(cost, differentiable, grad_cost[:, lo:hi]))
             for i, w in enumerate(wants):
                 if w:
                     grads[i] += next(parts)
-        return (*grads, None, None, None, None, None, None, None)
+        return (*grads, None, None, None)
 
 
 def cost_volume_chunked(target, sources, K, K_source, T, bins, border, rules, chunk_bins=None):

@@ -38,7 +38,9 @@ def cost_volume_validated(target, sources, K, K_source, T, depth_bins, border, r
     out_dtype, device = target.dtype, target.device
     dtype = torch.promote_types(out_dtype, torch.float32)
     target, sources = target.to(dtype), sources.to(dtype)
-    K, K_source, T, depth_bins = (x.detach().to(dtype) for x in (K, K_source, T, depth_bins))
+    # Differentiable in the geometry too (K, T, the bins): autograd tracks them
+    # only when one of them requires a gradient.
+    K, K_source, T, depth_bins = (x.to(dtype) for x in (K, K_source, T, depth_bins))
 
     rays = camera_rays(inverse_intrinsics("cost_volume", K), H, W)  # [B, 3, HW]
     u = torch.arange(W, device=device).repeat(H)
