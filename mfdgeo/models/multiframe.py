@@ -157,12 +157,14 @@ class MultiFrameDepthNet(nn.Module):
             match_sources = self.texture_features(sources.flatten(0, 1))[2]
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
             match_target = texture if self.cost_volume_grad else texture.detach()
+            # The geometry is constant for the volume, as in ManyDepth: the
+            # kernel runs (a geometry gradient would take the chunked path).
             cost, count = ops.cost_volume(
                 at_least_float32(match_target),
                 at_least_float32(match_sources),
-                K_quarter,
+                K_quarter.detach(),
                 T.detach(),
-                bins,
+                bins.detach(),
                 rules=self.matching,
                 backend=self.cost_volume_backend,
             )
