@@ -330,6 +330,91 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
   }
 }
 
+// The gradient of one valid sample with respect to its position (x, y):
+// d(mean_c |t - I(x, y)|)/dx and /dy, from the bilinear weights' derivatives
+// (the cell's taps; a one-pixel-wide or -tall axis has equal taps: 0).
+template <typename scalar_t>
+inline void bilinear_l1_position_grad(const scalar_t* t, const Taps<scalar_t>& taps, double fx,
+                                      double fy, int64_t C, double* d_dx, double* d_dy) {
+  const scalar_t *a = taps.pixel[0], *b = taps.pixel[1], *c = taps.pixel[2], *d = taps.pixel[3];
+  const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2], wd = taps.weight[3];
+  double sum_x = 0.0, sum_y = 0.0;
+  for (int64_t ch = 0; ch < C; ++ch) {
+    const scalar_t diff = t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]);
+    if (diff == scalar_t(0)) continue;          // d|.|/d. = 0 at 0, as autograd takes it
+    const double sign = diff > 0 ? -1.0 : 1.0;  // d|t - I|/dI
+    const double Ia = a[ch], Ib = b[ch], Ic = c[ch], Id = d[ch];
+    sum_x += sign * ((1.0 - fy) * (Ib - Ia) + fy * (Id - Ic));
+    sum_y += sign * ((1.0 - fx) * (Ic - Ia) + fx * (Id - Ib));
+  }
+  *d_dx = sum_x / static_cast<double>(C);
+  *d_dy = sum_y / static_cast<double>(C);
+}
+
+// The gradient with respect to the projection's rows 0-2 (row 3, the source
+// depth, only selects valid samples) and the bins. Each (b, d, v) row's
+// contributions go into its own slot of a buffer, summed in a fixed order
+// afterwards: deterministic for any number of threads.
+template <typename scalar_t>
+void geometry_backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* target,
+                              const scalar_t* sources, const double* projection, const double* bins,
+                              const int32_t* count, double* grad_projection, double* grad_bins) {
+  const int64_t u_begin = n.border, u_end = n.W - n.border;
+  const int64_t rows = n.B * n.D * n.H, per_row = n.S * 12;
+  std::vector<double> row_projection(rows * per_row, 0.0), row_bins(rows, 0.0);
+  at::parallel_for(0, rows, grain_for(n.W * n.C * n.S), [&](int64_t begin, int64_t end) {
+    WindowSamples samples;
+    samples.resize(n.W);
+    for (int64_t r = begin; r < end; ++r) {
+      const int64_t v = r % n.H, d = (r / n.H) % n.D, b = r / (n.H * n.D);
+      if (!target_row_inside(v, n) || u_begin >= u_end) continue;
+      const double depth = bins[b * n.D + d];
+      const scalar_t* target_row = target + (b * n.H + v) * n.W * n.C;
+      const scalar_t* grad_row = grad_cost + r * n.W;
+      const int32_t* count_row = count + r * n.W;
+      for (int64_t s = 0; s < n.S; ++s) {
+        const double* view_projection = projection + (b * n.S + s) * 16;
+        if (skipped_view(n, view_projection)) continue;
+        const scalar_t* image = sources + (b * n.S + s) * n.image_numel();
+        const RowRays rays(view_projection, static_cast<double>(v));
+        const RowProjection row(rays, depth);
+        match_row(row, n, &samples);
+        double* out = row_projection.data() + r * per_row + s * 12;
+        for (int64_t u = u_begin; u < u_end; ++u) {
+          if (!samples.valid[u] || grad_row[u] == scalar_t(0)) continue;
+          double d_dx, d_dy;
+          bilinear_l1_position_grad(target_row + u * n.C, Taps<scalar_t>(samples, u, image, n.C),
+                                    samples.fx[u], samples.fy[u], n.C, &d_dx, &d_dy);
+          const double g = static_cast<double>(grad_row[u]) /
+                           static_cast<double>(n.divisor<scalar_t>(count_row[u]));
+          const double uu = static_cast<double>(u);
+          const double px = row.offset[0] + row.slope[0] * uu;
+          const double py = row.offset[1] + row.slope[1] * uu;
+          const double inv = 1.0 / (row.offset[2] + row.slope[2] * uu + kProjectionEps);
+          // x = p_x / (p_z + eps), y = p_y / (p_z + eps).
+          const double g_px = g * d_dx * inv, g_py = g * d_dy * inv;
+          const double g_pz = -(g_px * px + g_py * py) * inv;
+          const double point[4] = {depth * uu, depth * static_cast<double>(v), depth, 1.0};
+          for (int j = 0; j < 4; ++j) {
+            out[j] += g_px * point[j];
+            out[4 + j] += g_py * point[j];
+            out[8 + j] += g_pz * point[j];
+          }
+          // p_k = depth * ray_k(u) + translation_k.
+          row_bins[r] += g_px * rays.ray(0, uu) + g_py * rays.ray(1, uu) + g_pz * rays.ray(2, uu);
+        }
+      }
+    }
+  });
+  for (int64_t r = 0; r < rows; ++r) {  // the fixed-order sums
+    const int64_t d = (r / n.H) % n.D, b = r / (n.H * n.D);
+    grad_bins[b * n.D + d] += row_bins[r];
+    for (int64_t s = 0; s < n.S; ++s)
+      for (int k = 0; k < 12; ++k)
+        grad_projection[(b * n.S + s) * 16 + k] += row_projection[r * per_row + s * 12 + k];
+  }
+}
+
 }  // namespace
 
 std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& target,
@@ -376,6 +461,31 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
   return {grad_target, grad_sources};
 }
 
+std::tuple<at::Tensor, at::Tensor> cost_volume_geometry_backward_cpu(
+    const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
+    const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
+    int64_t border, bool manydepth) {
+  const Dims n = check_inputs(target, sources, projection, depth_bins, border, manydepth);
+  check_shape(kOp, "grad_cost", grad_cost, {n.B, n.D, n.H, n.W});
+  check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
+  check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});
+  check_cpu_dtype(kOp, "count", count, at::kInt);
+  check_count_range(count, n.S);
+  at::Tensor grad_projection = at::zeros({n.B, n.S, 4, 4}, projection.options());
+  at::Tensor grad_bins = at::zeros({n.B, n.D}, depth_bins.options());
+  if (grad_cost.numel() == 0) return {grad_projection, grad_bins};
+  const at::Tensor target_c = target.contiguous(), sources_c = sources.contiguous();
+  const at::Tensor grad = grad_cost.contiguous(), counts = count.contiguous();
+  const at::Tensor proj = projection.contiguous(), bins = depth_bins.contiguous();
+  AT_DISPATCH_FLOATING_TYPES(target.scalar_type(), "cost_volume_geometry_backward", [&] {
+    geometry_backward_kernel<scalar_t>(
+        n, grad.data_ptr<scalar_t>(), target_c.data_ptr<scalar_t>(), sources_c.data_ptr<scalar_t>(),
+        proj.data_ptr<double>(), bins.data_ptr<double>(), counts.data_ptr<int32_t>(),
+        grad_projection.data_ptr<double>(), grad_bins.data_ptr<double>());
+  });
+  return {grad_projection, grad_bins};
+}
+
 // The schemas of cost_volume, written once; the arguments are specified in
 // cost_volume.h. Python registers the fake kernels and autograd
 // (mfdgeo/ops/_cost_volume.py).
@@ -387,11 +497,16 @@ TORCH_LIBRARY_FRAGMENT(mfdgeo, m) {
       "cost_volume_backward(Tensor grad_cost, Tensor target, Tensor sources, "
       "Tensor projection, Tensor depth_bins, Tensor count, int border, bool manydepth=False) "
       "-> (Tensor, Tensor)");
+  m.def(
+      "cost_volume_geometry_backward(Tensor grad_cost, Tensor target, Tensor sources, "
+      "Tensor projection, Tensor depth_bins, Tensor count, int border, bool manydepth=False) "
+      "-> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mfdgeo, CPU, m) {
   m.impl("cost_volume_forward", &cost_volume_forward_cpu);
   m.impl("cost_volume_backward", &cost_volume_backward_cpu);
+  m.impl("cost_volume_geometry_backward", &cost_volume_geometry_backward_cpu);
 }
 
 }  // namespace mfdgeo

@@ -1,8 +1,15 @@
 // cost_volume: plane-sweep L1 matching cost of target features against source
 // features warped over a set of depth hypotheses.
 //
-// Ops mfdgeo::cost_volume_forward -> (cost, count) and
-// mfdgeo::cost_volume_backward -> (grad_target, grad_sources). Schema: see the
+// Ops mfdgeo::cost_volume_forward -> (cost, count),
+// mfdgeo::cost_volume_backward -> (grad_target, grad_sources) and
+// mfdgeo::cost_volume_geometry_backward -> (grad_projection [B, S, 4, 4],
+// grad_depth_bins [B, D]), both float64: the gradient with respect to the
+// geometry, asked for only when K, T or the bins require one (row 3 of
+// grad_projection, the source depth that selects valid samples, is 0; at a
+// sample on a pixel's edge the cell the forward samples is differentiated).
+// It sums each (b, d, v) row's part in a fixed order: deterministic for any
+// number of threads. Schema: see the
 // TORCH_LIBRARY_FRAGMENT in cost_volume.cpp, beside the CPU kernels declared
 // below.
 //
@@ -67,6 +74,11 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
                                                            int64_t border, bool manydepth);
 
 std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
+    const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
+    const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
+    int64_t border, bool manydepth);
+
+std::tuple<at::Tensor, at::Tensor> cost_volume_geometry_backward_cpu(
     const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
     const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
     int64_t border, bool manydepth);

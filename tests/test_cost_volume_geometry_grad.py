@@ -1,7 +1,7 @@
 """The cost volume's gradients with respect to its geometry (K, K_source, T and
-the depth bins), asked for by ``requires_grad`` as torch asks for any: the
-reference and the chunked path in float64 against finite differences, the
-``"auto"`` backend's routing, the C++ backend's refusal, and nothing extra
+the depth bins), asked for by ``requires_grad`` as torch asks for any: every
+backend (the C++ kernel, the reference, the chunked path) in float64 against
+finite differences and against each other, determinism, and nothing extra
 when no geometry tensor requires a gradient."""
 
 import pytest
@@ -29,7 +29,10 @@ def geometry(seed: int = 0):
     return target, sources, K, T, bins
 
 
-@pytest.mark.parametrize("backend", ["reference", "chunked"])  # "auto" is "chunked" here
+BACKENDS = [pytest.param("cpp", marks=requires_cpp), "reference", "chunked"]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("rules", ["mfdgeo", "manydepth"])
 def test_gradcheck_in_every_input(backend, rules):
     inputs = [x.requires_grad_() for x in geometry()]
@@ -68,22 +71,54 @@ def test_the_chunked_gradients_are_the_references():
 
 
 @requires_cpp
-def test_auto_takes_the_chunked_path_for_geometry_gradients_and_cpp_refuses():
-    target, sources, K, T, bins = geometry(3)
-    T.requires_grad_()
-    with pytest.raises(ValueError, match="backend 'cpp' has no gradient with respect to K, T"):
-        ops.cost_volume(target, sources, K, T, bins, backend="cpp")
-    cost, count = ops.cost_volume(target, sources, K, T, bins)
-    kernel, kernel_count = ops.cost_volume(target, sources, K, T.detach(), bins, backend="cpp")
-    torch.testing.assert_close(cost, kernel, rtol=1e-12, atol=1e-12)
-    assert torch.equal(count, kernel_count)
-    (grad,) = torch.autograd.grad(cost.sum(), T)
-    (expected,) = torch.autograd.grad(
-        reference.cost_volume(target, sources, K, T, bins)[0].sum(), T
+@pytest.mark.parametrize("rules", ["mfdgeo", "manydepth"])
+def test_the_kernels_geometry_gradients_are_the_references_and_deterministic(rules):
+    """At a size where the kernel splits the rows between threads: the same
+    gradients as the reference, bit for bit from one run to the next and
+    with 1 or 2 threads."""
+    g = torch.Generator().manual_seed(5)
+    target = torch.rand(2, 4, 12, 20, generator=g, dtype=torch.float64)
+    sources = torch.rand(2, 2, 4, 12, 20, generator=g, dtype=torch.float64)
+    K = torch.tensor([[[14.0, 0.0, 9.7], [0.0, 13.0, 5.6], [0.0, 0.0, 1.0]]], dtype=torch.float64)
+    T = torch.eye(4, dtype=torch.float64).repeat(2, 2, 1, 1)
+    T[..., 0, 3] = torch.tensor([[0.2, -0.15], [0.1, 0.25]], dtype=torch.float64)
+    T[..., 2, 3] = 0.1
+    bins = torch.linspace(1.5, 9.0, 6, dtype=torch.float64)
+    inputs = [K.expand(2, 3, 3).clone(), T, bins]
+    grads = {}
+    threads = torch.get_num_threads()
+    try:
+        for name, backend, count in (("cpp1", "cpp", 1), ("cpp2", "cpp", 2), ("again", "cpp", 2),
+                                     ("reference", "reference", 1)):  # fmt: skip
+            torch.set_num_threads(count)
+            leaves = [x.clone().requires_grad_() for x in inputs]
+            cost = ops.cost_volume(target, sources, *leaves, rules=rules, backend=backend)[0]
+            grads[name] = torch.autograd.grad((cost * cost).sum(), leaves)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b, c, ref in zip(grads["cpp1"], grads["cpp2"], grads["again"], grads["reference"],
+                            strict=True):  # fmt: skip
+        assert torch.equal(a, b) and torch.equal(b, c)
+        torch.testing.assert_close(a, ref, rtol=1e-9, atol=1e-11)
+    assert all(x.abs().max() > 1e-3 for x in grads["cpp1"])
+
+
+@requires_cpp
+def test_without_a_geometry_gradient_the_kernels_own_autograd_runs(monkeypatch):
+    from mfdgeo.ops import _cost_volume
+
+    calls = []
+    real = _cost_volume.KernelCostVolume.apply
+    monkeypatch.setattr(
+        _cost_volume.KernelCostVolume, "apply", lambda *a: calls.append(1) or real(*a)
     )
-    torch.testing.assert_close(grad, expected)
-    with torch.no_grad():  # no gradient asked for: the kernel runs, T or not
-        torch.testing.assert_close(ops.cost_volume(target, sources, K, T, bins)[0], kernel)
+    target, sources, K, T, bins = geometry(3)
+    sources.requires_grad_()
+    ops.cost_volume(target, sources, K, T, bins, backend="cpp")[0].sum().backward()
+    assert not calls and sources.grad is not None
+    T.requires_grad_()
+    ops.cost_volume(target, sources, K, T, bins, backend="cpp")[0].sum().backward()
+    assert calls == [1] and T.grad is not None
 
 
 def test_nothing_about_the_geometry_is_differentiated_unless_asked(monkeypatch):

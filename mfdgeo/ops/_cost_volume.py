@@ -4,6 +4,7 @@ and ManyDepth's post-processing."""
 from __future__ import annotations
 
 import torch
+from torch.autograd.function import once_differentiable
 
 from . import _checks, _registration, reference
 from ._backend import auto_means, choose_backend, cpp_unsupported_reason
@@ -121,34 +122,29 @@ def cost_volume(
 
     Differentiable with respect to ``target`` and ``sources``, and with
     respect to ``K``, ``K_source``, ``T`` and ``depth_bins`` where they
-    require a gradient (with grad mode on): then ``"auto"`` runs the
-    ``"chunked"`` path, whose backward differentiates the geometry too (the
-    C++ kernel does not yet: ``"cpp"`` refuses such inputs). Where none of
-    them requires one, nothing about them is computed or stored. The
-    geometry's gradient is that of bilinear sampling: piecewise smooth,
-    undefined where a match lies on a pixel's edge or on the border of the
-    valid window.
+    require a gradient (with grad mode on), on every backend: the C++
+    kernel's ``cost_volume_geometry_backward`` gives the gradient with
+    respect to the folded projection and the bins, and torch carries it to
+    K and T. Where none of them requires one, nothing about them is computed
+    or stored. The geometry's gradient is that of bilinear sampling:
+    piecewise smooth, undefined where a match lies on a pixel's edge or on
+    the border of the valid window.
     """
     args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     target, sources, K, K_source, T, depth_bins, border, rules = args
-    geometry = torch.is_grad_enabled() and any(
-        x.requires_grad for x in (K, K_source, T, depth_bins)
-    )
-    if geometry and backend == "auto":
-        backend = "chunked"  # the kernel has no gradient in the geometry yet
-    elif geometry and backend == "cpp":
-        raise ValueError(
-            "cost_volume: backend 'cpp' has no gradient with respect to K, T or depth_bins yet; "
-            "use backend 'auto' or 'chunked' (the reference, chunk by chunk), or detach them"
-        )
     if backend == "auto" and auto_means() == "auto" and cpp_unsupported_reason(target):
         backend = "chunked"  # no kernel for these tensors: the memory-lean reference
     if backend == "chunked":
         return cost_volume_chunked(*args, chunk_bins=chunk_bins)
     if choose_backend(OP, backend, target) == "reference":
         return reference.cost_volume_validated(*args)
-    projection = projection_matrices(OP, K.detach(), K_source.detach(), T.detach())
-    bins = depth_bins.detach().to(torch.float64)
+    # Differentiable in K, K_source and T through torch, where they require it.
+    projection = projection_matrices(OP, K, K_source, T)
+    bins = depth_bins.to(torch.float64)
+    if torch.is_grad_enabled() and (projection.requires_grad or bins.requires_grad):
+        return KernelCostVolume.apply(
+            target, sources, projection, bins, border, rules == "manydepth"
+        )
     # Channels-last copies (free for channels_last inputs); autograd saves them
     # for the backward and permutes the channels-last gradients back.
     target_hwc = target.permute(0, 2, 3, 1).contiguous()
@@ -156,6 +152,42 @@ def cost_volume(
     return torch.ops.mfdgeo.cost_volume_forward(
         target_hwc, sources_hwc, projection, bins, border, rules == "manydepth"
     )
+
+
+class KernelCostVolume(torch.autograd.Function):
+    """The C++ kernels when the geometry requires a gradient: (target,
+    sources, projection, bins) -> (cost, count), differentiable in all four;
+    the backward runs only the kernels whose gradients are asked for
+    (``cost_volume_backward`` for the features, ``cost_volume_geometry_backward``
+    for the projection and the bins). Without a geometry gradient the op's
+    own registered autograd runs instead (``_registration``)."""
+
+    @staticmethod
+    def forward(ctx, target, sources, projection, bins, border, manydepth):
+        target_hwc = target.permute(0, 2, 3, 1).contiguous()
+        sources_hwc = sources.permute(0, 1, 3, 4, 2).contiguous()
+        cost, count = torch.ops.mfdgeo.cost_volume_forward(
+            target_hwc, sources_hwc, projection, bins, border, manydepth
+        )
+        ctx.save_for_backward(target_hwc, sources_hwc, projection, bins, count)
+        ctx.options = (border, manydepth)
+        ctx.mark_non_differentiable(count)
+        return cost, count
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_cost, _grad_count):
+        saved = (grad_cost.contiguous(), *ctx.saved_tensors, *ctx.options)
+        wants, grads = ctx.needs_input_grad, [None] * 6
+        if wants[0] or wants[1]:
+            grad_target, grad_sources = torch.ops.mfdgeo.cost_volume_backward(*saved)
+            grads[0] = grad_target.permute(0, 3, 1, 2) if wants[0] else None
+            grads[1] = grad_sources.permute(0, 1, 4, 2, 3) if wants[1] else None
+        if wants[2] or wants[3]:
+            grad_projection, grad_bins = torch.ops.mfdgeo.cost_volume_geometry_backward(*saved)
+            grads[2] = grad_projection if wants[2] else None
+            grads[3] = grad_bins if wants[3] else None
+        return tuple(grads)
 
 
 def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
