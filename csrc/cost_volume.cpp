@@ -436,16 +436,30 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_forward_cpu(const at::Tensor& tar
   return {cost, count};
 }
 
-std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
-    const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
-    const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
-    int64_t border, bool manydepth) {
+namespace {
+
+// The arguments both backward ops take: the forward's, its count and grad_cost.
+Dims check_backward_inputs(const at::Tensor& grad_cost, const at::Tensor& target,
+                           const at::Tensor& sources, const at::Tensor& projection,
+                           const at::Tensor& depth_bins, const at::Tensor& count, int64_t border,
+                           bool manydepth) {
   const Dims n = check_inputs(target, sources, projection, depth_bins, border, manydepth);
   check_shape(kOp, "grad_cost", grad_cost, {n.B, n.D, n.H, n.W});
   check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
   check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});
   check_cpu_dtype(kOp, "count", count, at::kInt);
   check_count_range(count, n.S);
+  return n;
+}
+
+}  // namespace
+
+std::tuple<at::Tensor, at::Tensor> cost_volume_backward_cpu(
+    const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
+    const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
+    int64_t border, bool manydepth) {
+  const Dims n = check_backward_inputs(grad_cost, target, sources, projection, depth_bins, count,
+                                       border, manydepth);
   at::Tensor grad_target = at::zeros({n.B, n.H, n.W, n.C}, target.options());
   at::Tensor grad_sources = at::zeros({n.B, n.S, n.H, n.W, n.C}, target.options());
   if (grad_cost.numel() == 0 || grad_sources.numel() == 0) return {grad_target, grad_sources};
@@ -465,12 +479,8 @@ std::tuple<at::Tensor, at::Tensor> cost_volume_geometry_backward_cpu(
     const at::Tensor& grad_cost, const at::Tensor& target, const at::Tensor& sources,
     const at::Tensor& projection, const at::Tensor& depth_bins, const at::Tensor& count,
     int64_t border, bool manydepth) {
-  const Dims n = check_inputs(target, sources, projection, depth_bins, border, manydepth);
-  check_shape(kOp, "grad_cost", grad_cost, {n.B, n.D, n.H, n.W});
-  check_cpu_dtype(kOp, "grad_cost", grad_cost, target.scalar_type());
-  check_shape(kOp, "count", count, {n.B, n.D, n.H, n.W});
-  check_cpu_dtype(kOp, "count", count, at::kInt);
-  check_count_range(count, n.S);
+  const Dims n = check_backward_inputs(grad_cost, target, sources, projection, depth_bins, count,
+                                       border, manydepth);
   at::Tensor grad_projection = at::zeros({n.B, n.S, 4, 4}, projection.options());
   at::Tensor grad_bins = at::zeros({n.B, n.D}, depth_bins.options());
   if (grad_cost.numel() == 0) return {grad_projection, grad_bins};
