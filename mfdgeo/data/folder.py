@@ -34,6 +34,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from mfdgeo.data.intrinsics_json import read_intrinsics
+from mfdgeo.data.kinds import TRAIN_FILES, VAL_FILES
 from mfdgeo.data.kitti import KITTIRawDataset
 from mfdgeo.data.video import VIDEO_SUFFIXES, cached_frames, is_video
 
@@ -43,7 +44,6 @@ CACHE_FOLDER = "frame_cache"
 # Folders of the root that hold no sequence: the split files, the video cache.
 NOT_SEQUENCES = ("splits", CACHE_FOLDER)
 SPLIT_RECORD = "folder_split.json"
-TRAIN_FILES, VAL_FILES = "train_files.txt", "val_files.txt"
 SIDE = "l"
 
 
@@ -102,14 +102,13 @@ def intrinsics_file(root, name: str, intrinsics_json=None) -> Path:
 
 @dataclass
 class Sequence:
-    """One sequence: its frames (after the stride), its normalised 3 x 3
-    intrinsics and the file they came from."""
+    """One sequence: its frames (after the stride) and its normalised 3 x 3
+    intrinsics."""
 
     name: str
     source: Path
     frames: list[Path]
     K: np.ndarray
-    intrinsics_file: Path
 
     def frame_path(self, index: int) -> str:
         """Frame ``index``'s file; a path that does not exist outside the
@@ -137,7 +136,7 @@ def open_sequence(root, name: str, stride: int = 1, intrinsics_json=None, progre
         K = read_intrinsics(path)
     except ValueError as error:
         raise ValueError(f"the intrinsics of '{source}': {error}") from None
-    return Sequence(name, source, frames, K.astype(np.float32), path)
+    return Sequence(name, source, frames, K.astype(np.float32))
 
 
 def usable_frames(count: int, offsets) -> range:
@@ -206,7 +205,6 @@ class FolderDataset(KITTIRawDataset):
                  **options):  # fmt: skip
         super().__init__(data_path, split, height, width, frame_idxs, intrinsics="json",
                          img_ext="", **options)  # fmt: skip
-        self.frame_stride = frame_stride
         if isinstance(split, (str, os.PathLike)):
             check_split_stride(Path(split).parent, frame_stride)
         self.sequences = {

@@ -15,6 +15,9 @@ from dataclasses import dataclass
 
 from mfdgeo.data.choices import Choice
 
+# A split folder's files (``<data_path>/splits/<split>/`` or ``splits/<split>/``).
+TRAIN_FILES, VAL_FILES = "train_files.txt", "val_files.txt"
+
 
 class DatasetKind(Choice):
     """A dataset's layout (``--dataset``, ``build_dataset``'s ``kind``)."""

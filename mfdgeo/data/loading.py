@@ -18,7 +18,7 @@ from tqdm import tqdm
 from mfdgeo.data.choices import plain
 from mfdgeo.data.cityscapes import CityscapesEvalDataset, CityscapesTripletDataset
 from mfdgeo.data.folder import FolderDataset
-from mfdgeo.data.kinds import KIND_TABLE, KINDS, KITTI_KINDS, DatasetKind
+from mfdgeo.data.kinds import KIND_TABLE, KINDS, KITTI_KINDS, TRAIN_FILES, DatasetKind
 from mfdgeo.data.kitti import (
     SIDE_TO_CAMERA,
     KITTIRawDataset,
@@ -140,7 +140,7 @@ def split_candidates(data_path, split: str) -> tuple[Path, Path]:
     return Path(data_path) / "splits" / split, SPLITS_ROOT / split
 
 
-def find_split_folder(data_path, split: str, file: str = "train_files.txt") -> Path | None:
+def find_split_folder(data_path, split: str, file: str = TRAIN_FILES) -> Path | None:
     """The first of :func:`split_candidates` that holds ``file``; None when neither does."""
     return next((f for f in split_candidates(data_path, split) if (f / file).is_file()), None)
 

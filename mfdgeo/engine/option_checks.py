@@ -16,13 +16,13 @@ import math
 import os
 from pathlib import Path
 
-from mfdgeo.data.kinds import KIND_TABLE, KITTI_KINDS
+from mfdgeo.data.kinds import KIND_TABLE, KITTI_KINDS, TRAIN_FILES, VAL_FILES, DatasetKind
 from mfdgeo.engine import choices as enums
 from mfdgeo.engine.recipes import get_recipe
 
 # The encoders' ResNet depths built here (ManyDepth's --num_layers also takes 50).
 NUM_LAYERS = (18,)
-SPLIT_FILES = ("train_files.txt", "val_files.txt")
+SPLIT_FILES = (TRAIN_FILES, VAL_FILES)
 # Every float option's bounds, (lower bound, whether the bound itself is
 # allowed); each must also be finite. (--min_depth < --max_depth besides.)
 FLOAT_BOUNDS = {
@@ -261,18 +261,18 @@ def _path_problems(opt: argparse.Namespace) -> list[str]:
         folder = getattr(opt, name)
         if folder is not None and not Path(folder).is_dir():
             found.append(f"--{name}: no such folder {folder}")
-    if opt.dataset != "folder" and opt.intrinsics_json_path is not None:
+    if opt.dataset != DatasetKind.FOLDER and opt.intrinsics_json_path is not None:
         found.append(f"--intrinsics_json_path is for --dataset folder, got --dataset {opt.dataset}")
-    if opt.frame_stride < 1 or (opt.dataset != "folder" and opt.frame_stride != 1):
+    if opt.frame_stride < 1 or (opt.dataset != DatasetKind.FOLDER and opt.frame_stride != 1):
         found.append(
             f"--frame_stride must be >= 1, and is for --dataset folder, got {opt.frame_stride} "
             f"with --dataset {opt.dataset}"
         )
-    if opt.dataset == "folder" and opt.intrinsics_json_path is not None:
+    if opt.dataset == DatasetKind.FOLDER and opt.intrinsics_json_path is not None:
         if not Path(opt.intrinsics_json_path).is_file():
             found.append(f"--intrinsics_json_path: no such file {opt.intrinsics_json_path}")
     # A folder's missing split files are written when the run starts (mfdgeo.data.folder).
-    if Path(opt.data_path).is_dir() and opt.dataset != "folder":
+    if Path(opt.data_path).is_dir() and opt.dataset != DatasetKind.FOLDER:
         from mfdgeo.data.loading import SPLITS_ROOT
 
         folder = split_folder(opt)

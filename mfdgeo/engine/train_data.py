@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from mfdgeo.data.folder import write_folder_split
-from mfdgeo.data.kinds import DatasetKind, kind_of
+from mfdgeo.data.kinds import TRAIN_FILES, VAL_FILES, DatasetKind, kind_of
 from mfdgeo.data.kitti import read_split
 from mfdgeo.data.loading import (
     build_dataset,
@@ -24,7 +24,6 @@ from mfdgeo.data.loading import (
 from mfdgeo.data.mask_store import open_for_split
 from mfdgeo.io import file_sha256
 
-TRAIN_FILES, VAL_FILES = "train_files.txt", "val_files.txt"
 PROGRAM = "python -m mfdgeo.cli.train"
 
 

@@ -157,8 +157,8 @@ class MultiFrameDepthNet(nn.Module):
             match_sources = self.texture_features(sources.flatten(0, 1))[2]
             match_sources = match_sources.reshape(B, S, *match_sources.shape[1:])
             match_target = texture if self.cost_volume_grad else texture.detach()
-            # The geometry is constant for the volume, as in ManyDepth: the
-            # kernel runs (a geometry gradient would take the chunked path).
+            # The geometry is constant for the volume, as in ManyDepth: no
+            # gradient with respect to K, T or the bins is computed.
             cost, count = ops.cost_volume(
                 at_least_float32(match_target),
                 at_least_float32(match_sources),
