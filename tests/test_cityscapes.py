@@ -33,7 +33,8 @@ def test_preprocessed_triplets_split_into_three_frames_with_their_camera(tmp_pat
     )
     split = tmp_path / "train_files.txt"
     split.write_text("aachen aachen_000000_000019\n")
-    x = CityscapesTripletDataset(tmp_path, split, img_ext=".png")[0]
+    dataset = CityscapesTripletDataset(tmp_path, split, img_ext=".png")
+    x = dataset[0]
     for i, part in zip((-1, 0, 1), parts, strict=True):
         raw = torch.from_numpy(part).permute(2, 0, 1).float() / 255
         torch.testing.assert_close(x[("color", i, 0)], resize(raw, 192, 512).clamp(0, 1))
@@ -42,6 +43,8 @@ def test_preprocessed_triplets_split_into_three_frames_with_their_camera(tmp_pat
     torch.testing.assert_close(
         K, torch.tensor([[1100 / 1024 * 512, 0, 256], [0, 1050 / 384 * 192, 95], [0, 0, 1]])
     )
+    # The intrinsics without the images: the item's own K, bit for bit.
+    assert torch.equal(dataset.pixel_intrinsics(dataset.normalized_intrinsics_at(0)), x[("K", 0)])
 
 
 def test_evaluation_frames_crop_the_ego_car_and_read_the_camera_json(tmp_path):
@@ -61,7 +64,9 @@ def test_evaluation_frames_crop_the_ego_car_and_read_the_camera_json(tmp_path):
     )
     split = tmp_path / "test_files.txt"
     split.write_text(f"{city} {name}\n")
-    x = CityscapesEvalDataset(tmp_path, split)[0]
+    dataset = CityscapesEvalDataset(tmp_path, split)
+    x = dataset[0]
+    assert torch.equal(dataset.pixel_intrinsics(dataset.normalized_intrinsics_at(0)), x[("K", 0)])
     kept = torch.from_numpy(current[:768]).permute(2, 0, 1).float() / 255
     torch.testing.assert_close(x[("color", 0, 0)], resize(kept, 192, 512).clamp(0, 1))
     assert not torch.allclose(x[("color", -1, 0)], x[("color", 0, 0)])

@@ -172,6 +172,16 @@ def drive(synthetic_data):
     return root, np.stack(gts)
 
 
+def test_the_test_sets_intrinsics_are_its_items_without_loading_them(drive, monkeypatch):
+    from mfdgeo.data import kitti
+    from mfdgeo.tasks.metric_scale import dataset_intrinsics
+
+    test_set = evaluation.load_test_set(drive[0], "synthetic", 64, 96, (0,), False, None)
+    items = torch.stack([test_set.dataset[i][("K", 0)] for i in range(len(test_set.dataset))])
+    monkeypatch.setattr(kitti, "load_image", lambda path: pytest.fail(f"loaded {path}"))
+    assert torch.equal(dataset_intrinsics(test_set.dataset), items)
+
+
 def predicted(gts: np.ndarray) -> np.ndarray:
     """Depth of unknown scale: the ground truth times SCALE, 200 m (as far
     as the data goes) in the sky."""

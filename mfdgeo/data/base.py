@@ -74,13 +74,22 @@ class FrameDataset(torch.utils.data.Dataset):
         default = torch.tensor(NO_JITTER, dtype=torch.float64)
         inputs["color_aug_params"] = default if params is None else params
         for s in range(self.num_scales):
-            w, h = self.width // 2**s, self.height // 2**s
-            K = torch.eye(4)
-            K[:3, :3] = torch.from_numpy(np.asarray(K_normalized, dtype=np.float32).copy())
-            K[0, :3] *= w
-            K[1, :3] *= h
-            if flip:
-                K = flip_intrinsics(K, w)
+            K = self.pixel_intrinsics(K_normalized, s, flip)
             inputs[("K", s)] = K
             inputs[("inv_K", s)] = torch.linalg.inv(K)
         return inputs
+
+    def pixel_intrinsics(self, K_normalized, scale: int = 0, flip: bool = False) -> torch.Tensor:
+        """The 4 x 4 K of an item at ``scale`` (its ("K", scale)): the normalised
+        3 x 3 times the scale's width and height, mirrored with a flipped image."""
+        w, h = self.width // 2**scale, self.height // 2**scale
+        K = torch.eye(4)
+        K[:3, :3] = torch.from_numpy(np.asarray(K_normalized, dtype=np.float32).copy())
+        K[0, :3] *= w
+        K[1, :3] *= h
+        return flip_intrinsics(K, w) if flip else K
+
+    def normalized_intrinsics_at(self, index: int) -> np.ndarray:
+        """Item ``index``'s normalised 3 x 3 intrinsics, without loading its
+        images (each loader says where they are)."""
+        raise NotImplementedError(type(self).__name__)

@@ -63,6 +63,9 @@ class CityscapesTripletDataset(FrameDataset):
         K[1] /= TRIPLET_FRAME_SIZE[1]
         return K
 
+    def normalized_intrinsics_at(self, index: int) -> np.ndarray:
+        return self.intrinsics(*self.entries[index])
+
     def __getitem__(self, index: int) -> dict:
         city, name = self.entries[index]
         triplet = load_image(os.path.join(self.data_path, city, f"{name}{self.img_ext}"))
@@ -112,6 +115,9 @@ class CityscapesEvalDataset(FrameDataset):
         K[0] /= RAW_SIZE[0]
         K[1] /= RAW_SIZE[1] * KEEP_ROWS
         return K
+
+    def normalized_intrinsics_at(self, index: int) -> np.ndarray:
+        return self.intrinsics(*self.entries[index])
 
     @staticmethod
     def previous_frame(name: str) -> str:

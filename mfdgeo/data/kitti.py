@@ -175,6 +175,10 @@ class KITTIRawDataset(FrameDataset):
             self._calibration_size[key] = (int(H), int(W))
         return self._calibration[key]
 
+    def normalized_intrinsics_at(self, index: int) -> np.ndarray:
+        folder, _, side = self.entries[index]
+        return self.normalized_intrinsics(folder, side)
+
     def check_image_size(
         self, folder: str, side: str, size: tuple[int, int], path
     ) -> tuple[int, int] | None:

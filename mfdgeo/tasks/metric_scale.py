@@ -164,9 +164,11 @@ def _median_plane(candidates: torch.Tensor, fallback, fits: int) -> GroundPlane:
 
 def dataset_intrinsics(dataset) -> torch.Tensor:
     """("K", 0) of every item of an evaluation dataset, [N, 4, 4] at its
-    resolution (the networks'). Items are loaded for it: the datasets keep
-    their calibration in different places, their items all carry K."""
-    return torch.stack([dataset[i][("K", 0)] for i in range(len(dataset))])
+    resolution (the networks'), as its items carry it, without loading their
+    images (:meth:`mfdgeo.data.base.FrameDataset.pixel_intrinsics`)."""
+    return torch.stack(
+        [dataset.pixel_intrinsics(dataset.normalized_intrinsics_at(i)) for i in range(len(dataset))]
+    )
 
 
 def score_camera_height(
