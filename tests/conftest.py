@@ -3,6 +3,13 @@ import os
 import shutil
 from pathlib import Path
 
+# The Triton kernels run on CPU tensors in Triton's interpreter, which must be
+# on before Triton is first imported (tests/test_triton_*.py), unless they are
+# tested on a GPU (MFDGEO_TRITON_DEVICE=cuda: benchmarks/gpu_check.sh). The
+# ahead-of-time compile runs in a subprocess without it (test_triton_aot.py).
+if os.environ.get("MFDGEO_TRITON_DEVICE", "cpu") == "cpu":
+    os.environ.setdefault("TRITON_INTERPRET", "1")
+
 import pytest
 import torch
 from hypothesis import HealthCheck, settings

@@ -4,6 +4,7 @@ marker and the backend parameter list, the small networks' architecture
 options, and the benchmark scripts run from the tests."""
 
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,23 @@ ROOT = Path(__file__).resolve().parents[1]
 # Skipped (with its reason shown) where the C++ extension is not available;
 # conftest.py checks it once, so that collection does not load the extension.
 requires_cpp = pytest.mark.requires_cpp
+
+# Where tests/test_triton_*.py run the Triton kernels: CPU tensors in Triton's
+# interpreter (the suite), or a GPU (benchmarks/gpu_check.sh sets "cuda").
+TRITON_DEVICE = os.environ.get("MFDGEO_TRITON_DEVICE", "cpu")
+
+
+def on_triton_device(value):
+    """``value`` (a tensor, or a list, tuple or dict of them) moved to
+    TRITON_DEVICE, differentiably; anything else as it is."""
+    if isinstance(value, torch.Tensor):
+        return value.to(TRITON_DEVICE)
+    if isinstance(value, (list, tuple)):
+        return type(value)(on_triton_device(v) for v in value)
+    if isinstance(value, dict):
+        return {k: on_triton_device(v) for k, v in value.items()}
+    return value
+
 
 # Parametrise a test over both backends; the cpp case needs the extension.
 BACKENDS = [pytest.param("cpp", marks=requires_cpp), "reference"]

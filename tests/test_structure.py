@@ -104,7 +104,7 @@ def test_every_command_line_runs_as_a_module():
     missing)."""
     helpers = {"mfdgeo.cli", "mfdgeo.cli.console", "mfdgeo.cli.openmp", "mfdgeo.cli.runner"}
     command_lines = [n for n in MODULES if n.startswith("mfdgeo.cli") and n not in helpers]
-    assert len(command_lines) == 9, command_lines
+    assert len(command_lines) == 10, command_lines
     for name in command_lines:
         tree = ast.parse(MODULES[name].read_text())
         guards = [

@@ -44,7 +44,7 @@ def _backward_fake(grad_warped, source, depth, projection, padding):
     )
 
 
-_registration.declare(
+KERNEL = _registration.declare(
     _registration.KernelOp(
         OP,
         tensor_inputs=3,
@@ -70,7 +70,7 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
         K_source: source intrinsics like ``K``; default ``K``.
         padding: ``"border"`` (Monodepth2's default) or ``"zeros"``, as
             ``grid_sample``'s ``padding_mode``.
-        backend: ``"auto"``, ``"cpp"`` or ``"reference"``.
+        backend: ``"auto"``, ``"cpp"``, ``"triton"`` or ``"reference"``.
 
     Returns:
         warped [B, C, H, W]: ``source`` sampled bilinearly at the projection of
@@ -82,10 +82,13 @@ def backproject_warp(source, depth, K, T, *, K_source=None, padding="border", ba
     """
     args = _checks.backproject_warp_args(source, depth, K, T, K_source, padding)
     source, depth, K, K_source, T, padding = args
-    if choose_backend(OP, backend, source) == "reference":
+    chosen = choose_backend(OP, backend, source)
+    if chosen == "reference":
         return reference.backproject_warp_validated(*args)
     projection = projection_matrices(OP, K, K_source[:, None], T[:, None])[:, 0].contiguous()
-    warped, valid = torch.ops.mfdgeo.backproject_warp_forward(
-        source.contiguous(), depth[:, 0].contiguous(), projection, padding
-    )
+    inputs = (source.contiguous(), depth[:, 0].contiguous(), projection, padding)
+    if chosen == "triton":
+        warped, valid = _registration.triton_function(KERNEL).apply(*inputs)
+    else:
+        warped, valid = torch.ops.mfdgeo.backproject_warp_forward(*inputs)
     return warped, valid[:, None]

@@ -38,7 +38,7 @@ def _backward_fake(grad_error, target, reconstructed, alpha):
 
 
 # Two tensor inputs, both with gradients (KernelOp's fields in order).
-_registration.declare(_registration.KernelOp(OP, 2, (0, 1), _forward_fake, _backward_fake))
+KERNEL = _registration.declare(_registration.KernelOp(OP, 2, (0, 1), _forward_fake, _backward_fake))
 
 
 def photometric_error(target, reconstructed, alpha=0.85, *, backend="auto"):
@@ -48,12 +48,15 @@ def photometric_error(target, reconstructed, alpha=0.85, *, backend="auto"):
     Args:
         target, reconstructed: [B, C, H, W] images, C >= 1, H >= 2 and W >= 2.
         alpha: weight of the SSIM term, in [0, 1].
-        backend: ``"auto"``, ``"cpp"`` or ``"reference"``.
+        backend: ``"auto"``, ``"cpp"``, ``"triton"`` or ``"reference"``.
 
     Returns:
         [B, 1, H, W]. Differentiable with respect to both images.
     """
     args = _checks.photometric_error_args(target, reconstructed, alpha)
-    if choose_backend(OP, backend, args[0]) == "reference":
+    chosen = choose_backend(OP, backend, args[0])
+    if chosen == "reference":
         return reference.photometric_error_validated(*args)
+    if chosen == "triton":
+        return _registration.triton_function(KERNEL).apply(*args)
     return torch.ops.mfdgeo.photometric_error_forward(*args)

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch.autograd.function import once_differentiable
 
 
 @dataclass(frozen=True)
@@ -70,14 +71,10 @@ def _register(op: KernelOp) -> None:
         results = backward_op(
             *(grads[i] for i in op.grad_outputs), *ctx.saved_tensors, *ctx.scalars
         )
-        results = results if isinstance(results, tuple) else (results,)
-        masked = [None] * len(ctx.needs_input_grad)
-        for index, grad in zip(op.grad_inputs, results, strict=True):
-            if ctx.needs_input_grad[index]:
-                masked[index] = grad
-        return tuple(masked)
+        return _masked(op, ctx.needs_input_grad, results)
 
     torch.library.register_autograd(forward, gradient, setup_context=setup_context)
+    _register_cuda_kernels(op)
 
     def no_second_order(ctx, *grads):
         raise NotImplementedError(
@@ -89,6 +86,70 @@ def _register(op: KernelOp) -> None:
     torch.library.register_autograd(
         backward, no_second_order, setup_context=lambda ctx, inputs, output: None
     )
+
+
+def _masked(op: KernelOp, needs_input_grad, results) -> tuple:
+    """The backward's gradients in the forward's argument slots, None where
+    no gradient is asked for."""
+    results = results if isinstance(results, tuple) else (results,)
+    masked = [None] * len(needs_input_grad)
+    for index, grad in zip(op.grad_inputs, results, strict=True):
+        if needs_input_grad[index]:
+            masked[index] = grad
+    return tuple(masked)
+
+
+def _register_cuda_kernels(op: KernelOp) -> None:
+    """The Triton kernels as the CUDA implementation of the op's C++ schemas,
+    where a GPU and Triton are present (the C++ kernels are CPU-only)."""
+    from . import _triton
+
+    if not (torch.cuda.is_available() and _triton.installed()):
+        return
+    for name, kernel in _triton.op_module(op.name).CUDA_KERNELS.items():
+        torch.library.register_kernel(f"mfdgeo::{name}", "cuda", kernel)
+
+
+def python_function(op: KernelOp, forward: Callable, backward: Callable):
+    """An autograd.Function with the op's registered autograd rule around
+    ``forward`` / ``backward``, implementations with the signatures of the C++
+    ops (the Triton kernels): inputs and saved outputs kept for the backward,
+    integer and bool outputs non-differentiable, gradients masked by
+    ``needs_input_grad``; first order only, as the C++ ops."""
+
+    class Function(torch.autograd.Function):
+        @staticmethod
+        def forward(ctx, *inputs):
+            output = forward(*inputs)
+            outputs = output if isinstance(output, tuple) else (output,)
+            saved = [outputs[i] for i in op.saved_outputs]
+            ctx.save_for_backward(*inputs[: op.tensor_inputs], *saved)
+            ctx.scalars = inputs[op.tensor_inputs :]
+            ctx.mark_non_differentiable(*(o for o in outputs if not o.is_floating_point()))
+            return output
+
+        @staticmethod
+        @once_differentiable
+        def backward(ctx, *grads):
+            grad_outputs = (grads[i].contiguous() for i in op.grad_outputs)
+            results = backward(*grad_outputs, *ctx.saved_tensors, *ctx.scalars)
+            return _masked(op, ctx.needs_input_grad, results)
+
+    Function.__name__ = Function.__qualname__ = f"{op.name}_function"
+    return Function
+
+
+_triton_functions: dict = {}
+
+
+def triton_function(op: KernelOp):
+    """The autograd.Function of ``op`` on its Triton launchers."""
+    if op.name not in _triton_functions:
+        from . import _triton
+
+        module = _triton.op_module(op.name)
+        _triton_functions[op.name] = python_function(op, module.forward, module.backward)
+    return _triton_functions[op.name]
 
 
 # --- checks shared by the fakes: the kernels' checks, without values ------

@@ -35,7 +35,7 @@ def _backward_fake(grad_loss, x, y):
 
 
 # Two tensor inputs, both with gradients (KernelOp's fields in order).
-_registration.declare(_registration.KernelOp(OP, 2, (0, 1), _forward_fake, _backward_fake))
+KERNEL = _registration.declare(_registration.KernelOp(OP, 2, (0, 1), _forward_fake, _backward_fake))
 
 
 def ssim(x, y, *, backend="auto"):
@@ -43,13 +43,16 @@ def ssim(x, y, *, backend="auto"):
 
     Args:
         x, y: [B, C, H, W] images, H >= 2 and W >= 2.
-        backend: ``"auto"``, ``"cpp"`` or ``"reference"``.
+        backend: ``"auto"``, ``"cpp"``, ``"triton"`` or ``"reference"``.
 
     Returns:
         [B, C, H, W]: 0 where the 3x3 neighbourhoods (reflection-padded)
         agree, up to 1. Differentiable with respect to both inputs.
     """
     x, y = _checks.image_pair(OP, "x", x, "y", y)
-    if choose_backend(OP, backend, x) == "reference":
+    chosen = choose_backend(OP, backend, x)
+    if chosen == "reference":
         return reference.ssim_validated(x, y)
+    if chosen == "triton":
+        return _registration.triton_function(KERNEL).apply(x, y)
     return torch.ops.mfdgeo.ssim_forward(x, y)

@@ -1,0 +1,94 @@
+"""Every Triton kernel compiled ahead of time for sm_80 and sm_90 with no GPU
+(mfdgeo.cli.compile_triton), so that a kernel only Triton's interpreter accepts
+fails here; and a kernel of that kind, to show that the compile catches it."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from mfdgeo.ops._triton import OP_MODULES
+
+CAPABILITIES = (80, 90)
+
+
+def compile_env():
+    env = dict(os.environ)
+    env.pop("TRITON_INTERPRET", None)  # interpreted kernels cannot be compiled
+    return env
+
+
+def run_python(*args, code=None):
+    argv = [sys.executable, *(["-c", code] if code else []), *args]
+    return subprocess.run(argv, capture_output=True, text=True, env=compile_env(), timeout=600)
+
+
+@pytest.mark.parametrize("op", OP_MODULES)
+def test_every_kernel_compiles_for_sm80_and_sm90(op):
+    listing = run_python(
+        code=f"from mfdgeo.ops._triton import op_module; "
+        f"print('\\n'.join(k.name for k in op_module({op!r}).AOT_KERNELS))"
+    )
+    assert listing.returncode == 0, listing.stderr
+    names = listing.stdout.split()
+    assert names, f"{op} lists no kernels to compile"
+    result = run_python("-m", "mfdgeo.cli.compile_triton", "--op", op)
+    assert result.returncode == 0, result.stdout + result.stderr
+    compiled = [line.split()[1:3] for line in result.stdout.splitlines() if line.startswith("ok")]
+    expected = [[name, f"sm_{cc}:"] for name in names for cc in CAPABILITIES]
+    assert compiled == expected, result.stdout
+
+
+BROKEN = textwrap.dedent(
+    """
+    import os, sys, torch, triton, triton.language as tl
+    from mfdgeo.ops._triton.aot import AotKernel, compile_kernel
+
+    @triton.jit
+    def grows(x, n):  # the loop turns a scalar into a block: the compiler refuses it
+        total = 0.0
+        for i in range(n):
+            total += tl.load(x + i * 16 + tl.arange(0, 16))
+        tl.store(x + tl.arange(0, 16), total)
+
+    if os.environ.get("TRITON_INTERPRET") == "1":
+        x = torch.ones(32)
+        grows[(1,)](x, 2)
+        print("interpreted", x.sum().item())
+    else:
+        try:
+            compile_kernel(AotKernel("grows", grows, {"x": "*fp32", "n": "i32"}), 90)
+        except Exception as error:
+            print("rejected", type(error).__name__)
+            sys.exit(0)
+        print("compiled")
+    """
+)
+
+
+def test_the_compile_rejects_a_kernel_only_the_interpreter_runs(tmp_path):
+    script = tmp_path / "grows.py"  # Triton reads a kernel's source from its file
+    script.write_text(BROKEN)
+    interpreted = subprocess.run(
+        [sys.executable, str(script)],
+        capture_output=True,
+        text=True,
+        env={**compile_env(), "TRITON_INTERPRET": "1"},
+        timeout=300,
+    )
+    assert interpreted.stdout.split() == ["interpreted", "48.0"], interpreted.stderr
+    compiled = run_python(str(script))
+    assert compiled.stdout.split()[:1] == ["rejected"], compiled.stdout + compiled.stderr
+
+
+def test_the_compile_refuses_to_run_under_the_interpreter():
+    result = subprocess.run(
+        [sys.executable, "-m", "mfdgeo.cli.compile_triton", "--op", "cost_volume"],
+        capture_output=True,
+        text=True,
+        env={**compile_env(), "TRITON_INTERPRET": "1"},
+        timeout=300,
+    )
+    assert result.returncode == 2 and "unset TRITON_INTERPRET" in result.stderr
