@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch.autograd.function import once_differentiable
 
-from . import _checks, _registration, reference
+from . import _checks, _registration, _triton, reference
 from ._backend import auto_means, choose_backend, cpp_unsupported_reason
 from ._checks import COST_VOLUME_RULES as RULES
 from ._cost_volume_chunked import cost_volume_chunked
@@ -108,7 +108,9 @@ def cost_volume(
             ``sum / (count + 1e-7)``, and a view whose ``T`` is all zeros (no
             lookup frame) is skipped, so its bins are all missing.
         backend: ``"auto"`` (C++ when built and the inputs are CPU
-            float32/float64, else ``"chunked"``), ``"cpp"``, ``"reference"``
+            float32/float64, Triton for CUDA tensors where Triton is
+            installed, else ``"chunked"``), ``"cpp"``, ``"triton"`` (on CPU
+            tensors in Triton's interpreter, TRITON_INTERPRET=1), ``"reference"``
             (plain torch, every bin at once: it keeps all warped features for
             backward) or ``"chunked"`` (the reference over ``chunk_bins`` bins
             at a time, recomputed in backward: same values and gradients,
@@ -123,27 +125,33 @@ def cost_volume(
     Differentiable with respect to ``target`` and ``sources``, and with
     respect to ``K``, ``K_source``, ``T`` and ``depth_bins`` where they
     require a gradient (with grad mode on), on every backend: the C++
-    kernel's ``cost_volume_geometry_backward`` gives the gradient with
-    respect to the folded projection and the bins, and torch carries it to
-    K and T. Where none of them requires one, nothing about them is computed
-    or stored. The geometry's gradient is that of bilinear sampling:
-    piecewise smooth, undefined where a match lies on a pixel's edge or on
-    the border of the valid window.
+    kernel's ``cost_volume_geometry_backward`` (and the Triton kernel's
+    backward) gives the gradient with respect to the folded projection and
+    the bins, and torch carries it to K and T. Where none of them requires
+    one, nothing about them is computed or stored. The geometry's gradient
+    is that of bilinear sampling: piecewise smooth, undefined where a match
+    lies on a pixel's edge or on the border of the valid window.
     """
     args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     target, sources, K, K_source, T, depth_bins, border, rules = args
     if backend == "auto" and auto_means() == "auto" and cpp_unsupported_reason(target):
-        backend = "chunked"  # no kernel for these tensors: the memory-lean reference
+        # No C++ kernel for these tensors: Triton's on CUDA, else the memory-lean reference.
+        backend = "triton" if _triton.usable_for(target) else "chunked"
     if backend == "chunked":
         return cost_volume_chunked(*args, chunk_bins=chunk_bins)
-    if choose_backend(OP, backend, target) == "reference":
+    chosen = choose_backend(OP, backend, target)
+    if chosen == "reference":
         return reference.cost_volume_validated(*args)
     # Differentiable in K, K_source and T through torch, where they require it.
     projection = projection_matrices(OP, K, K_source, T)
     bins = depth_bins.to(torch.float64)
+    manydepth = rules == "manydepth"
+    if chosen == "triton":
+        kernels = _triton.op_module(OP)
+        return KernelCostVolume.apply(kernels, target, sources, projection, bins, border, manydepth)
     if torch.is_grad_enabled() and (projection.requires_grad or bins.requires_grad):
         return KernelCostVolume.apply(
-            target, sources, projection, bins, border, rules == "manydepth"
+            CPP_KERNELS, target, sources, projection, bins, border, manydepth
         )
     # Channels-last copies (free for channels_last inputs); autograd saves them
     # for the backward and permutes the channels-last gradients back.
@@ -154,23 +162,42 @@ def cost_volume(
     )
 
 
-class KernelCostVolume(torch.autograd.Function):
-    """The C++ kernels when the geometry requires a gradient: (target,
-    sources, projection, bins) -> (cost, count), differentiable in all four;
-    the backward runs only the kernels whose gradients are asked for
-    (``cost_volume_backward`` for the features, ``cost_volume_geometry_backward``
-    for the projection and the bins). Without a geometry gradient the op's
-    own registered autograd runs instead (``_registration``)."""
+class _CppKernels:
+    """The C++ ops under the names of the Triton module's launchers."""
 
     @staticmethod
-    def forward(ctx, target, sources, projection, bins, border, manydepth):
+    def forward(*args):
+        return torch.ops.mfdgeo.cost_volume_forward(*args)
+
+    @staticmethod
+    def gradients(*args, features, geometry):
+        grads = [None] * 4
+        if features:
+            grads[:2] = torch.ops.mfdgeo.cost_volume_backward(*args)
+        if geometry:
+            grads[2:] = torch.ops.mfdgeo.cost_volume_geometry_backward(*args)
+        return tuple(grads)
+
+
+CPP_KERNELS = _CppKernels()
+
+
+class KernelCostVolume(torch.autograd.Function):
+    """(target, sources, projection, bins) -> (cost, count) on ``kernels``
+    (the C++ ops, used when the geometry requires a gradient, or the Triton
+    module), differentiable in all four; the backward computes only the
+    gradients asked for (the features', the geometry's or both, one pass on
+    Triton). Without a geometry gradient the C++ op's own registered autograd
+    runs instead (``_registration``)."""
+
+    @staticmethod
+    def forward(ctx, kernels, target, sources, projection, bins, border, manydepth):
+        # Channels-last copies (free for channels_last inputs), kept for the backward.
         target_hwc = target.permute(0, 2, 3, 1).contiguous()
         sources_hwc = sources.permute(0, 1, 3, 4, 2).contiguous()
-        cost, count = torch.ops.mfdgeo.cost_volume_forward(
-            target_hwc, sources_hwc, projection, bins, border, manydepth
-        )
+        cost, count = kernels.forward(target_hwc, sources_hwc, projection, bins, border, manydepth)
         ctx.save_for_backward(target_hwc, sources_hwc, projection, bins, count)
-        ctx.options = (border, manydepth)
+        ctx.kernels, ctx.options = kernels, (border, manydepth)
         ctx.mark_non_differentiable(count)
         return cost, count
 
@@ -178,16 +205,16 @@ class KernelCostVolume(torch.autograd.Function):
     @once_differentiable
     def backward(ctx, grad_cost, _grad_count):
         saved = (grad_cost.contiguous(), *ctx.saved_tensors, *ctx.options)
-        wants, grads = ctx.needs_input_grad, [None] * 6
-        if wants[0] or wants[1]:
-            grad_target, grad_sources = torch.ops.mfdgeo.cost_volume_backward(*saved)
-            grads[0] = grad_target.permute(0, 3, 1, 2) if wants[0] else None
-            grads[1] = grad_sources.permute(0, 1, 4, 2, 3) if wants[1] else None
-        if wants[2] or wants[3]:
-            grad_projection, grad_bins = torch.ops.mfdgeo.cost_volume_geometry_backward(*saved)
-            grads[2] = grad_projection if wants[2] else None
-            grads[3] = grad_bins if wants[3] else None
-        return tuple(grads)
+        wants = ctx.needs_input_grad[1:5]
+        grads = ctx.kernels.gradients(
+            *saved, features=wants[0] or wants[1], geometry=wants[2] or wants[3]
+        )
+        grads = [grad if want else None for grad, want in zip(grads, wants, strict=True)]
+        if grads[0] is not None:
+            grads[0] = grads[0].permute(0, 3, 1, 2)
+        if grads[1] is not None:
+            grads[1] = grads[1].permute(0, 1, 4, 2, 3)
+        return (None, *grads, None, None)
 
 
 def postprocess_cost_volume(cost, count, depth_bins, *, rules="mfdgeo"):
