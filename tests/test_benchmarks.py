@@ -261,3 +261,23 @@ def test_predict_video_benchmark_splits_the_time_into_its_parts():
     assert set(parts) == {"decode", "predict", "draw", "encode"} and parts["predict"] > 0
     assert sum(parts.values()) <= record["seconds"] + 0.02  # printed to 0.01 s
     assert record["frames_per_s"] == pytest.approx(3 / record["seconds"], rel=0.05)
+
+
+def test_gpu_benchmark_runs_every_op_on_triton_and_torch(tmp_path):
+    """benchmarks/gpu.py's op half, at tiny sizes on the CPU in Triton's
+    interpreter (the GPU check runs it at full size on CUDA)."""
+    out = tmp_path / "gpu.json"
+    stdout = run_benchmark(
+        "gpu", "--tiny", "--device", "cpu", "--parts", "ops", "--repeats", "1", "--warmup", "0",
+        "--json", str(out),
+    )  # fmt: skip
+    rows = json.loads(out.read_text())
+    configs = {(r["name"], r["config"]) for r in rows}
+    assert configs == {
+        ("cost_volume", "triton"), ("cost_volume", "chunked"), ("cost_volume", "manydepth"),
+        ("backproject_warp", "triton"), ("backproject_warp", "torch"),
+        ("ssim", "triton"), ("ssim", "torch"),
+        ("photometric_error", "triton"), ("photometric_error", "torch"),
+    }  # fmt: skip
+    assert all(r["forward_ms"] > 0 and r["backward_ms"] > 0 for r in rows)
+    assert "| cost_volume (op) | chunked |" in stdout and "Triton's speed-up" in stdout
