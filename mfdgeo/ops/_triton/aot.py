@@ -21,12 +21,14 @@ CAPABILITIES = (80, 90)  # A100, H100
 @dataclass(frozen=True)
 class AotKernel:
     """One specialisation of a kernel: its argument types (Triton's
-    signature strings, "*fp32", "i32", "fp64", ...) and constexpr values."""
+    signature strings, "*fp32", "i32", "fp64", ...), constexpr values and the
+    compile options its launches use (e.g. enable_fp_fusion=False)."""
 
     name: str
     fn: object  # the @triton.jit function
     signature: dict
     constexprs: dict = field(default_factory=dict)
+    options: dict = field(default_factory=dict)
 
 
 def kernels(ops=None) -> list[AotKernel]:
@@ -43,7 +45,8 @@ def compile_kernel(kernel: AotKernel, capability: int):
     signature = dict(kernel.signature)
     signature.update({name: "constexpr" for name in kernel.constexprs})
     source = ASTSource(fn=kernel.fn, signature=signature, constexprs=dict(kernel.constexprs))
-    return triton_compile(source, target=GPUTarget("cuda", capability, 32))
+    target = GPUTarget("cuda", capability, 32)
+    return triton_compile(source, target=target, options=dict(kernel.options) or None)
 
 
 def main(argv=None) -> int:
