@@ -187,7 +187,7 @@ def test_bad_inputs_name_the_argument():
         kernels.forward(target_hwc, sources_hwc, projection, bins.float(), 1)
     with pytest.raises(ValueError, match="'border'"):
         kernels.forward(target_hwc, sources_hwc, projection, bins, -1)
-    with pytest.raises(ValueError, match="Triton kernels take .*got torch.int32"):
+    with pytest.raises(ValueError, match="'target' must have dtype .*bfloat16.*got torch.int32"):
         kernels.forward(target_hwc.int(), sources_hwc.int(), projection, bins, 1)
 
 

@@ -12,11 +12,12 @@ OP = "backproject_warp"
 
 
 # The op takes source [B, C, H, W] and depth [B, H, W] (csrc/backproject_warp.h).
-def _check_fake(source, depth, projection, padding):
+def check_fake(source, depth, projection, padding, dtypes=_checks.KERNEL_DTYPES):
+    """The C++ op's checks, for its fakes and the Triton launchers (with their ``dtypes``)."""
     _registration.check_same_device(OP, source=source, depth=depth, projection=projection)
     _registration.check_shape(OP, "source", source, (None, None, None, None))
     B, _, H, W = source.shape
-    _registration.check_dtype(OP, "source", source, _checks.KERNEL_DTYPES)
+    _registration.check_dtype(OP, "source", source, dtypes)
     _registration.check_shape(OP, "depth", depth, (B, H, W))
     _registration.check_dtype(OP, "depth", depth, (source.dtype,))
     _registration.check_shape(OP, "projection", projection, (B, 4, 4))
@@ -28,13 +29,13 @@ def _check_fake(source, depth, projection, padding):
 
 
 def _forward_fake(source, depth, projection, padding):
-    _check_fake(source, depth, projection, padding)
+    check_fake(source, depth, projection, padding)
     valid = torch.empty(depth.shape, dtype=torch.bool, device=depth.device)
     return torch.empty_like(source, memory_format=torch.contiguous_format), valid
 
 
 def _backward_fake(grad_warped, source, depth, projection, padding):
-    _check_fake(source, depth, projection, padding)
+    check_fake(source, depth, projection, padding)
     _registration.check_same_device(OP, source=source, grad_warped=grad_warped)
     _registration.check_shape(OP, "grad_warped", grad_warped, tuple(source.shape))
     _registration.check_dtype(OP, "grad_warped", grad_warped, (source.dtype,))

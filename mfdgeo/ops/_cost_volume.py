@@ -17,13 +17,15 @@ OP = "cost_volume"
 
 # The op takes channels-last features: target [B, H, W, C], sources
 # [B, S, H, W, C] (csrc/cost_volume.h).
-def _check_fake(target, sources, projection, depth_bins):
+def check_fake(target, sources, projection, depth_bins, dtypes=_checks.KERNEL_DTYPES):
+    """The C++ ops' checks, for their fakes and the Triton launchers (with
+    their ``dtypes``); returns B, H, W, D."""
     _registration.check_same_device(
         OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins
     )
     _registration.check_shape(OP, "target", target, (None, None, None, None))
     B, H, W, C = target.shape
-    _registration.check_dtype(OP, "target", target, _checks.KERNEL_DTYPES)
+    _registration.check_dtype(OP, "target", target, dtypes)
     _registration.check_shape(OP, "sources", sources, (B, None, H, W, C))
     _registration.check_dtype(OP, "sources", sources, (target.dtype,))
     _registration.check_shape(OP, "projection", projection, (B, sources.shape[1], 4, 4))
@@ -34,7 +36,7 @@ def _check_fake(target, sources, projection, depth_bins):
     return B, H, W, depth_bins.shape[1]
 
 
-def _check_border_fake(border):
+def check_border_fake(border):
     torch._check_value(
         0 <= border <= _checks.MAX_BORDER,
         lambda: f"{OP}: argument 'border' must be in [0, {_checks.MAX_BORDER}], got {border}",
@@ -42,8 +44,8 @@ def _check_border_fake(border):
 
 
 def _forward_fake(target, sources, projection, depth_bins, border, manydepth=False):
-    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
-    _check_border_fake(border)
+    B, H, W, D = check_fake(target, sources, projection, depth_bins)
+    check_border_fake(border)
     cost = target.new_empty((B, D, H, W))
     return cost, torch.empty((B, D, H, W), dtype=torch.int32, device=target.device)
 
@@ -51,8 +53,8 @@ def _forward_fake(target, sources, projection, depth_bins, border, manydepth=Fal
 def _backward_fake(
     grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
 ):
-    B, H, W, D = _check_fake(target, sources, projection, depth_bins)
-    _check_border_fake(border)
+    B, H, W, D = check_fake(target, sources, projection, depth_bins)
+    check_border_fake(border)
     _registration.check_same_device(OP, target=target, grad_cost=grad_cost, count=count)
     _registration.check_shape(OP, "grad_cost", grad_cost, (B, D, H, W))
     _registration.check_dtype(OP, "grad_cost", grad_cost, (target.dtype,))

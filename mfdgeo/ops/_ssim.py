@@ -10,11 +10,12 @@ from ._backend import choose_backend
 OP = "ssim"
 
 
-def check_fake_pair(op, x_name, x, y_name, y):
-    """The kernels' check_image_pair, for the fakes of ssim and photometric_error."""
+def check_fake_pair(op, x_name, x, y_name, y, dtypes=_checks.KERNEL_DTYPES):
+    """The kernels' check_image_pair, for the fakes of ssim and
+    photometric_error and the Triton launchers (with their ``dtypes``)."""
     _registration.check_same_device(op, **{x_name: x, y_name: y})
     _registration.check_shape(op, x_name, x, (None, None, None, None))
-    _registration.check_dtype(op, x_name, x, _checks.KERNEL_DTYPES)
+    _registration.check_dtype(op, x_name, x, dtypes)
     _registration.check_shape(op, y_name, y, tuple(x.shape))
     _registration.check_dtype(op, y_name, y, (x.dtype,))
     torch._check_value(

@@ -63,4 +63,3 @@ def usable_for(tensor: torch.Tensor) -> bool:
 def op_module(op: str):
     """The Triton module of ``op`` (imports Triton on the first call)."""
     return importlib.import_module(f"{__name__}.{op}")
-

@@ -31,7 +31,8 @@ import torch
 import triton
 import triton.language as tl
 
-from .. import _checks, _registration
+from .. import _registration
+from .._backproject_warp import check_fake
 from . import TRITON_DTYPES, aot, common
 
 OP = "backproject_warp"
@@ -279,19 +280,8 @@ def _backward_kernel(
 
 
 def _check(source, depth, projection, padding) -> None:
-    """The checks of the C++ op (and of _backproject_warp._check_fake), with
-    the Triton dtypes."""
-    _registration.check_shape(OP, "source", source, (None, None, None, None))
-    B, _, H, W = source.shape
-    _registration.check_dtype(OP, "source", source, TRITON_DTYPES)
-    _registration.check_shape(OP, "depth", depth, (B, H, W))
-    _registration.check_dtype(OP, "depth", depth, (source.dtype,))
-    _registration.check_shape(OP, "projection", projection, (B, 4, 4))
-    _registration.check_dtype(OP, "projection", projection, (torch.float64,))
-    torch._check_value(
-        padding in _checks.PADDINGS,
-        lambda: f"{OP}: argument 'padding' must be one of {_checks.PADDINGS}, got {padding!r}",
-    )
+    """The checks of the C++ op, with the Triton dtypes, on a device it runs on."""
+    check_fake(source, depth, projection, padding, TRITON_DTYPES)
     common.check_device(OP, source=source, depth=depth, projection=projection)
 
 

@@ -26,6 +26,7 @@ import triton
 import triton.language as tl
 
 from .. import _cost_volume as spec
+from . import TRITON_DTYPES
 from .aot import AotKernel
 from .common import (
     accumulation_dtype,
@@ -320,29 +321,14 @@ def _backward_kernel(
 def _dims(target, sources, projection, depth_bins, border, manydepth):
     """The fakes' checks (with the Triton dtypes), then the window of the
     matching rules: ManyDepth's reaches one pixel further."""
+    B, H, W, D = spec.check_fake(target, sources, projection, depth_bins, TRITON_DTYPES)
+    spec.check_border_fake(border)
     check_device(OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins)
-    if target.dim() != 4:
-        raise ValueError(
-            f"{OP}: argument 'target' must have shape [B, H, W, C], got {list(target.shape)}"
-        )
-    B, H, W, C = target.shape
-    expected = {
-        "sources": (sources, (B, None, H, W, C)),
-        "projection": (projection, (B, sources.shape[1] if sources.dim() == 5 else None, 4, 4)),
-        "depth_bins": (depth_bins, (B, None)),
-    }
-    for name, (tensor, shape) in expected.items():
-        spec._registration.check_shape(OP, name, tensor, shape)
-    spec._registration.check_dtype(OP, "sources", sources, (target.dtype,))
-    spec._registration.check_dtype(OP, "projection", projection, (torch.float64,))
-    spec._registration.check_dtype(OP, "depth_bins", depth_bins, (torch.float64,))
-    if C < 1:
-        raise ValueError(f"{OP}: argument 'target' must have at least one channel")
-    spec._check_border_fake(border)
+    C = target.shape[3]
     reach = 0 if manydepth else 1
     x_hi = float(min(W - reach - border, W - 1))
     y_hi = float(min(H - reach - border, H - 1))
-    return B, sources.shape[1], C, H, W, depth_bins.shape[1], x_hi, y_hi
+    return B, sources.shape[1], C, H, W, D, x_hi, y_hi
 
 
 def _window(border, C, H, W, x_hi, y_hi):

@@ -41,7 +41,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .. import _registration
+from .._ssim import check_fake_pair
 from . import TRITON_DTYPES, aot
 from .common import accumulation_dtype, block_size, check_device, tl_dtype
 
@@ -329,15 +329,7 @@ def grid(planes: int, H: int, W: int, blocks: tuple[int, int]) -> tuple[int, int
 
 def check_pair(op: str, x_name: str, x, y_name: str, y) -> None:
     """csrc/checks.h check_image_pair for the Triton kernels' dtypes."""
-    _registration.check_same_device(op, **{x_name: x, y_name: y})
-    _registration.check_shape(op, x_name, x, (None, None, None, None))
-    _registration.check_dtype(op, x_name, x, TRITON_DTYPES)
-    _registration.check_shape(op, y_name, y, tuple(x.shape))
-    _registration.check_dtype(op, y_name, y, (x.dtype,))
-    if x.shape[2] < 2 or x.shape[3] < 2:
-        raise ValueError(
-            f"{op}: argument '{x_name}' must have H >= 2 and W >= 2, got {list(x.shape)}"
-        )
+    check_fake_pair(op, x_name, x, y_name, y, TRITON_DTYPES)
     check_device(op, **{x_name: x, y_name: y})
 
 
