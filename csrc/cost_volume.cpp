@@ -332,23 +332,42 @@ void backward_kernel(const Dims& n, const scalar_t* grad_cost, const scalar_t* t
 
 // The gradient of one valid sample with respect to its position (x, y):
 // d(mean_c |t - I(x, y)|)/dx and /dy, from the bilinear weights' derivatives
-// (the cell's taps; a one-pixel-wide or -tall axis has equal taps: 0).
+// (the cell's taps; a one-pixel-wide or -tall axis has equal taps: 0). The
+// channel sums are kept in lanes and reduced as a tree (bilinear_l1's
+// scheme), in the features' dtype, as the features' own gradient is.
 template <typename scalar_t>
 inline void bilinear_l1_position_grad(const scalar_t* t, const Taps<scalar_t>& taps, double fx,
                                       double fy, int64_t C, double* d_dx, double* d_dy) {
+  constexpr int kLanes = 64 / sizeof(scalar_t);  // one 512-bit vector
   const scalar_t *a = taps.pixel[0], *b = taps.pixel[1], *c = taps.pixel[2], *d = taps.pixel[3];
   const scalar_t wa = taps.weight[0], wb = taps.weight[1], wc = taps.weight[2], wd = taps.weight[3];
-  double sum_x = 0.0, sum_y = 0.0;
-  for (int64_t ch = 0; ch < C; ++ch) {
-    const scalar_t diff = t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]);
-    if (diff == scalar_t(0)) continue;          // d|.|/d. = 0 at 0, as autograd takes it
-    const double sign = diff > 0 ? -1.0 : 1.0;  // d|t - I|/dI
-    const double Ia = a[ch], Ib = b[ch], Ic = c[ch], Id = d[ch];
-    sum_x += sign * ((1.0 - fy) * (Ib - Ia) + fy * (Id - Ic));
-    sum_y += sign * ((1.0 - fx) * (Ic - Ia) + fx * (Id - Ib));
+  const scalar_t gx = static_cast<scalar_t>(fx), gy = static_cast<scalar_t>(fy);
+  const scalar_t hx = static_cast<scalar_t>(1.0 - fx), hy = static_cast<scalar_t>(1.0 - fy);
+  // d|t - I|/dI: -1 where t > I, 1 where t < I, 0 at 0 (as autograd takes it).
+  const auto sign = [](scalar_t diff) {
+    return diff > 0 ? scalar_t(-1) : (diff < 0 ? scalar_t(1) : scalar_t(0));
+  };
+  scalar_t lanes_x[kLanes] = {}, lanes_y[kLanes] = {};
+  int64_t ch = 0;
+  for (; ch + kLanes <= C; ch += kLanes) {
+#pragma omp simd
+    for (int l = 0; l < kLanes; ++l) {
+      const int64_t i = ch + l;
+      const scalar_t s = sign(t[i] - bilinear_blend(wa, a[i], wb, b[i], wc, c[i], wd, d[i]));
+      lanes_x[l] += s * (hy * (b[i] - a[i]) + gy * (d[i] - c[i]));
+      lanes_y[l] += s * (hx * (c[i] - a[i]) + gx * (d[i] - b[i]));
+    }
   }
-  *d_dx = sum_x / static_cast<double>(C);
-  *d_dy = sum_y / static_cast<double>(C);
+  scalar_t tail_x = 0, tail_y = 0;
+  for (; ch < C; ++ch) {
+    const scalar_t s = sign(t[ch] - bilinear_blend(wa, a[ch], wb, b[ch], wc, c[ch], wd, d[ch]));
+    tail_x += s * (hy * (b[ch] - a[ch]) + gy * (d[ch] - c[ch]));
+    tail_y += s * (hx * (c[ch] - a[ch]) + gx * (d[ch] - b[ch]));
+  }
+  *d_dx = static_cast<double>(reduce_lanes<scalar_t, kLanes>(lanes_x) + tail_x) /
+          static_cast<double>(C);
+  *d_dy = static_cast<double>(reduce_lanes<scalar_t, kLanes>(lanes_y) + tail_y) /
+          static_cast<double>(C);
 }
 
 // The gradient with respect to the projection's rows 0-2 (row 3, the source
