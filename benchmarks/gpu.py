@@ -39,7 +39,7 @@ STEP_CONFIGS = ("triton", "chunked", "manydepth-style")
 
 def sizes(tiny: bool) -> dict:
     if tiny:
-        return {"B": 1, "H": 32, "W": 48, "C": 4, "D": 4, "step": (64, 32, 1, 4)}
+        return {"B": 1, "H": 32, "W": 48, "C": 4, "D": 4, "step": (96, 64, 1, 4)}
     return {"B": 12, "H": 192, "W": 640, "C": 64, "D": 96, "step": (640, 192, 12, 96)}
 
 

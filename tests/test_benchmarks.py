@@ -263,15 +263,23 @@ def test_predict_video_benchmark_splits_the_time_into_its_parts():
     assert record["frames_per_s"] == pytest.approx(3 / record["seconds"], rel=0.05)
 
 
-def test_gpu_benchmark_runs_every_op_on_triton_and_torch(tmp_path):
-    """benchmarks/gpu.py's op half, at tiny sizes on the CPU in Triton's
-    interpreter (the GPU check runs it at full size on CUDA)."""
+def test_gpu_benchmark_runs_every_op_and_step_configuration(tmp_path):
+    """benchmarks/gpu.py at tiny sizes on the CPU (the GPU check runs it at
+    full size on CUDA): the ops on Triton in its interpreter and in torch, and
+    the training steps' configurations (on CPU tensors "triton" is the C++
+    kernels' step: only the code paths are checked here, not the GPU's)."""
     out = tmp_path / "gpu.json"
     stdout = run_benchmark(
-        "gpu", "--tiny", "--device", "cpu", "--parts", "ops", "--repeats", "1", "--warmup", "0",
-        "--json", str(out),
+        "gpu", "--tiny", "--device", "cpu", "--repeats", "1", "--step_repeats", "1",
+        "--warmup", "0", "--json", str(out),
     )  # fmt: skip
     rows = json.loads(out.read_text())
+    steps = {(r["name"], r["config"]) for r in rows if r["part"] == "step"}
+    assert steps == {
+        (r, c) for r in ("manydepth", "final") for c in ("triton", "chunked", "manydepth-style")
+    }
+    assert all(r["step_ms"] > 0 for r in rows if r["part"] == "step")
+    rows = [r for r in rows if r["part"] == "op"]
     configs = {(r["name"], r["config"]) for r in rows}
     assert configs == {
         ("cost_volume", "triton"), ("cost_volume", "chunked"), ("cost_volume", "manydepth"),

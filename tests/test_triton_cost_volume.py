@@ -199,3 +199,26 @@ def test_without_the_interpreter_cpu_tensors_are_refused(monkeypatch):
         ops.cost_volume(target, sources, K, T, bins, **kwargs, backend="triton")
     # "auto" never picks Triton for CPU tensors.
     assert not _triton.usable_for(target)
+
+
+def test_the_kernels_register_as_the_cuda_implementation_of_the_cpp_schemas(monkeypatch):
+    """Where a GPU is present, each C++ schema's CUDA kernel is the Triton
+    launcher of the same name (checked here with the registration recorded)."""
+    from mfdgeo.ops import _registration
+
+    registered = {}
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(
+        torch.library,
+        "register_kernel",
+        lambda name, device, fn: registered.update({name: (device, fn)}),
+    )
+    for op in _registration.DECLARED:
+        _registration._register_cuda_kernels(op)
+    expected = {}
+    for op in _registration.DECLARED:
+        module = _triton.op_module(op.name)
+        for name in (f"{op.name}_forward", f"{op.name}_backward"):
+            expected[f"mfdgeo::{name}"] = ("cuda", getattr(module, name.rsplit("_", 1)[1]))
+    expected["mfdgeo::cost_volume_geometry_backward"] = ("cuda", kernels.geometry_backward)
+    assert registered == expected
