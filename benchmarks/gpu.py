@@ -238,7 +238,7 @@ def bench_step(recipe: str, config: str, args, device) -> dict:
 
 def bench_steps(args, device) -> list[dict]:
     rows = []
-    for recipe in RECIPES:
+    for recipe in args.recipes.split(","):
         for config in STEP_CONFIGS:
             record = bench_step(recipe, config, args, device)
             rows.append({"part": "step", "name": recipe, "config": config, **record})
@@ -283,6 +283,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=10, help="timed op runs (median)")
     p.add_argument("--step_repeats", type=int, default=5, help="timed training steps (median)")
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--recipes", default=",".join(RECIPES), help="the steps' recipes")
     p.add_argument("--tiny", action="store_true", help="tiny sizes: a smoke run")
     p.add_argument("--json", help="also write the rows to this file")
     return p

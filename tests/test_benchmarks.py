@@ -271,7 +271,7 @@ def test_gpu_benchmark_runs_every_op_and_step_configuration(tmp_path):
     out = tmp_path / "gpu.json"
     stdout = run_benchmark(
         "gpu", "--tiny", "--device", "cpu", "--repeats", "1", "--step_repeats", "1",
-        "--warmup", "0", "--json", str(out),
+        "--warmup", "0", "--recipes", "final", "--json", str(out),
     )  # fmt: skip
     rows = json.loads(out.read_text())
     steps = {(r["name"], r["config"]) for r in rows if r["part"] == "step"}

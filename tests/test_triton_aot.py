@@ -7,9 +7,7 @@ import subprocess
 import sys
 import textwrap
 
-import pytest
-
-from mfdgeo.ops._triton import OP_MODULES
+from mfdgeo.ops._triton import OP_MODULES, aot
 
 CAPABILITIES = (80, 90)
 
@@ -20,21 +18,19 @@ def compile_env():
     return env
 
 
-def run_python(*args, code=None):
+def run_python(*args, code=None, cache=None):
     argv = [sys.executable, *(["-c", code] if code else []), *args]
-    return subprocess.run(argv, capture_output=True, text=True, env=compile_env(), timeout=600)
+    env = compile_env() if cache is None else {**compile_env(), "TRITON_CACHE_DIR": str(cache)}
+    return subprocess.run(argv, capture_output=True, text=True, env=env, timeout=600)
 
 
-@pytest.mark.parametrize("op", OP_MODULES)
-def test_every_kernel_compiles_for_sm80_and_sm90(op):
-    listing = run_python(
-        code=f"from mfdgeo.ops._triton import op_module; "
-        f"print('\\n'.join(k.name for k in op_module({op!r}).AOT_KERNELS))"
-    )
-    assert listing.returncode == 0, listing.stderr
-    names = listing.stdout.split()
-    assert names, f"{op} lists no kernels to compile"
-    result = run_python("-m", "mfdgeo.cli.compile_triton", "--op", op)
+def test_every_kernel_compiles_for_sm80_and_sm90(tmp_path):
+    """Every specialisation of every op's kernels, in one process (the import
+    of torch and Triton once), with an empty cache so that nothing is taken
+    from an earlier compile."""
+    names = [k.name for k in aot.kernels()]
+    assert all(aot.kernels([op]) for op in OP_MODULES), "an op lists no kernel to compile"
+    result = run_python("-m", "mfdgeo.cli.compile_triton", cache=tmp_path / "cache")
     assert result.returncode == 0, result.stdout + result.stderr
     compiled = [line.split()[1:3] for line in result.stdout.splitlines() if line.startswith("ok")]
     expected = [[name, f"sm_{cc}:"] for name in names for cc in CAPABILITIES]

@@ -32,6 +32,7 @@ class AotKernel:
 
 
 def kernels(ops=None) -> list[AotKernel]:
+    """The specialisations of the kernels of ``ops`` (default: every op)."""
     from . import OP_MODULES, op_module
 
     return [k for op in ops or OP_MODULES for k in op_module(op).AOT_KERNELS]
