@@ -239,7 +239,7 @@ def bench_step(recipe: str, config: str, args, device) -> dict:
 def bench_steps(args, device) -> list[dict]:
     rows = []
     for recipe in args.recipes.split(","):
-        for config in STEP_CONFIGS:
+        for config in args.step_configs.split(","):
             record = bench_step(recipe, config, args, device)
             rows.append({"part": "step", "name": recipe, "config": config, **record})
             print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
@@ -253,7 +253,7 @@ def format_table(rows: list[dict]) -> str:
     for row in rows:
         by_name.setdefault((row["part"], row["name"]), {})[row["config"]] = row
     for (part, name), configs in by_name.items():
-        triton = configs["triton"]
+        triton = configs.get("triton", next(iter(configs.values())))
         key = "total_ms" if part == "op" else "step_ms"
         for config, row in configs.items():
             speedup = row[key] / triton[key]
@@ -284,6 +284,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--step_repeats", type=int, default=5, help="timed training steps (median)")
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--recipes", default=",".join(RECIPES), help="the steps' recipes")
+    p.add_argument(
+        "--step_configs", default=",".join(STEP_CONFIGS), help="the steps' configurations"
+    )
     p.add_argument("--tiny", action="store_true", help="tiny sizes: a smoke run")
     p.add_argument("--json", help="also write the rows to this file")
     return p

@@ -266,18 +266,17 @@ def test_predict_video_benchmark_splits_the_time_into_its_parts():
 def test_gpu_benchmark_runs_every_op_and_step_configuration(tmp_path):
     """benchmarks/gpu.py at tiny sizes on the CPU (the GPU check runs it at
     full size on CUDA): the ops on Triton in its interpreter and in torch, and
-    the training steps' configurations (on CPU tensors "triton" is the C++
-    kernels' step: only the code paths are checked here, not the GPU's)."""
+    the training steps' configurations that differ from the trainer's defaults
+    (on CPU tensors the "triton" step would be the C++ kernels' one)."""
     out = tmp_path / "gpu.json"
     stdout = run_benchmark(
         "gpu", "--tiny", "--device", "cpu", "--repeats", "1", "--step_repeats", "1",
-        "--warmup", "0", "--recipes", "final", "--json", str(out),
+        "--warmup", "0", "--recipes", "final", "--step_configs", "chunked,manydepth-style",
+        "--json", str(out),
     )  # fmt: skip
     rows = json.loads(out.read_text())
     steps = {(r["name"], r["config"]) for r in rows if r["part"] == "step"}
-    assert steps == {
-        (r, c) for r in ("manydepth", "final") for c in ("triton", "chunked", "manydepth-style")
-    }
+    assert steps == {("final", "chunked"), ("final", "manydepth-style")}
     assert all(r["step_ms"] > 0 for r in rows if r["part"] == "step")
     rows = [r for r in rows if r["part"] == "op"]
     configs = {(r["name"], r["config"]) for r in rows}

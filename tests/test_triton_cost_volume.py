@@ -4,6 +4,9 @@
 both matching rules, sizes that are not multiples of the blocks, strided
 inputs, bfloat16, the deterministic scatter, input checks."""
 
+import subprocess
+import sys
+
 import pytest
 import torch
 from helpers import (
@@ -201,24 +204,26 @@ def test_without_the_interpreter_cpu_tensors_are_refused(monkeypatch):
     assert not _triton.usable_for(target)
 
 
-def test_the_kernels_register_as_the_cuda_implementation_of_the_cpp_schemas(monkeypatch):
-    """Where a GPU is present, each C++ schema's CUDA kernel is the Triton
-    launcher of the same name (checked here with the registration recorded)."""
-    from mfdgeo.ops import _registration
-
-    registered = {}
-    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
-    monkeypatch.setattr(
-        torch.library,
-        "register_kernel",
-        lambda name, device, fn: registered.update({name: (device, fn)}),
-    )
-    for op in _registration.DECLARED:
-        _registration._register_cuda_kernels(op)
-    expected = {}
-    for op in _registration.DECLARED:
-        module = _triton.op_module(op.name)
-        for name in (f"{op.name}_forward", f"{op.name}_backward"):
-            expected[f"mfdgeo::{name}"] = ("cuda", getattr(module, name.rsplit("_", 1)[1]))
-    expected["mfdgeo::cost_volume_geometry_backward"] = ("cuda", kernels.geometry_backward)
-    assert registered == expected
+@requires_cpp
+def test_the_kernels_register_as_the_cuda_implementation_of_the_cpp_schemas():
+    """Where a GPU is present, loading the extension gives each C++ schema a
+    CUDA kernel: the Triton launcher of its name (a fresh interpreter told
+    that CUDA is available; a CPU build registers CUDA kernels as well)."""
+    code = """if True:
+        import torch
+        torch.cuda.is_available = lambda: True
+        import mfdgeo.ops as ops
+        from mfdgeo.ops import _registration, _triton
+        assert ops.backend_info().backend == "cpp"
+        for op in _registration.DECLARED:
+            for name, launcher in _triton.op_module(op.name).CUDA_KERNELS.items():
+                assert torch._C._dispatch_has_kernel_for_dispatch_key(f"mfdgeo::{name}", "CUDA")
+                print(name, launcher.__name__)
+    """
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    names = dict(line.split() for line in done.stdout.splitlines())
+    expected = {
+        f"{op}_{kind}": kind for op in _triton.OP_MODULES for kind in ("forward", "backward")
+    }
+    assert names == {**expected, "cost_volume_geometry_backward": "geometry_backward"}

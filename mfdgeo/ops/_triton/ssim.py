@@ -384,46 +384,46 @@ def _aot_kernels() -> list[aot.AotKernel]:
     kernels = []
     for name, dtype, acc in (("fp32", "*fp32", tl.float32), ("bf16", "*bf16", tl.float32)):
         acc_ptr = "*fp32"
-        for blocks in ((8, 64), (2, 16)):  # a full-size image's tile; a tiny image's
-            constexprs = {"ACC": acc, "BLOCK_H": blocks[0], "BLOCK_W": blocks[1]}
-            tag = f"{name}_{blocks[0]}x{blocks[1]}"
-            kernels += [
-                aot.AotKernel(
-                    f"ssim_forward_{tag}",
-                    ssim_forward_kernel,
-                    {"x_ptr": dtype, "y_ptr": dtype, "loss_ptr": dtype, "H": "i32", "W": "i32"},
-                    constexprs,
-                ),
-                aot.AotKernel(
-                    f"ssim_coefficients_{tag}",
-                    ssim_coefficients_kernel,
-                    {
-                        "grad_ptr": dtype,
-                        "x_ptr": dtype,
-                        "y_ptr": dtype,
-                        "maps_ptr": acc_ptr,
-                        "map_stride": "i32",
-                        "H": "i32",
-                        "W": "i32",
-                    },
-                    constexprs,
-                ),
-                aot.AotKernel(
-                    f"ssim_gradient_{tag}",
-                    ssim_gradient_kernel,
-                    {
-                        "x_ptr": dtype,
-                        "y_ptr": dtype,
-                        "maps_ptr": acc_ptr,
-                        "grad_x_ptr": dtype,
-                        "grad_y_ptr": dtype,
-                        "map_stride": "i32",
-                        "H": "i32",
-                        "W": "i32",
-                    },
-                    constexprs,
-                ),
-            ]
+        blocks = (8, 64)  # a full-size image's tile (a tiny one's is the same code)
+        constexprs = {"ACC": acc, "BLOCK_H": blocks[0], "BLOCK_W": blocks[1]}
+        tag = f"{name}_{blocks[0]}x{blocks[1]}"
+        kernels += [
+            aot.AotKernel(
+                f"ssim_forward_{tag}",
+                ssim_forward_kernel,
+                {"x_ptr": dtype, "y_ptr": dtype, "loss_ptr": dtype, "H": "i32", "W": "i32"},
+                constexprs,
+            ),
+            aot.AotKernel(
+                f"ssim_coefficients_{tag}",
+                ssim_coefficients_kernel,
+                {
+                    "grad_ptr": dtype,
+                    "x_ptr": dtype,
+                    "y_ptr": dtype,
+                    "maps_ptr": acc_ptr,
+                    "map_stride": "i32",
+                    "H": "i32",
+                    "W": "i32",
+                },
+                constexprs,
+            ),
+            aot.AotKernel(
+                f"ssim_gradient_{tag}",
+                ssim_gradient_kernel,
+                {
+                    "x_ptr": dtype,
+                    "y_ptr": dtype,
+                    "maps_ptr": acc_ptr,
+                    "grad_x_ptr": dtype,
+                    "grad_y_ptr": dtype,
+                    "map_stride": "i32",
+                    "H": "i32",
+                    "W": "i32",
+                },
+                constexprs,
+            ),
+        ]
     constexprs = {"ACC": tl.float64, "BLOCK_H": 8, "BLOCK_W": 64}
     kernels.append(
         aot.AotKernel(
