@@ -16,16 +16,8 @@ import torch
 from helpers import IMAGE_SHAPES, TRITON_DEVICE, images, on_triton_device, requires_cpp
 
 import mfdgeo.ops as ops
-from mfdgeo.ops import _triton
-
-pytest.importorskip("triton")
-if _triton.unsupported_reason(torch.empty(0, device=TRITON_DEVICE)) is not None:
-    pytest.skip(
-        _triton.unsupported_reason(torch.empty(0, device=TRITON_DEVICE)), allow_module_level=True
-    )
-
-from mfdgeo.ops._triton import photometric_error as pe_kernels  # noqa: E402
-from mfdgeo.ops._triton import ssim as ssim_kernels  # noqa: E402
+from mfdgeo.ops._triton import photometric_error as pe_kernels
+from mfdgeo.ops._triton import ssim as ssim_kernels
 
 # [B, C, H, W]: the reflection's edge cases, an odd size, one of 2 x 2 tiles
 # (ssim.tiles(9, 70) is 8 x 64) and an empty batch.
