@@ -39,7 +39,6 @@ from .common import (
 )
 
 OP = "cost_volume"
-PROJECTION_EPS = 1e-7  # csrc/projection.h's kProjectionEps
 
 
 @triton.jit
@@ -63,7 +62,7 @@ def _match(projection, depth, u, v, lo, x_hi, y_hi, x_max, y_max, W, MANYDEPTH: 
     py = (depth * ray_offset1 + tl.load(projection + 7)) + (depth * slope1) * uu
     pz = (depth * ray_offset2 + tl.load(projection + 11)) + (depth * slope2) * uu
     z = (depth * ray_offset3 + tl.load(projection + 15)) + (depth * slope3) * uu
-    inv = 1.0 / (pz + 1e-7)
+    inv = 1.0 / (pz + 1e-7)  # csrc/projection.h's kProjectionEps
     x = px * inv
     y = py * inv
     # NaN compares false, so NaN positions are invalid.
@@ -83,6 +82,38 @@ def _match(projection, depth, u, v, lo, x_hi, y_hi, x_max, y_max, W, MANYDEPTH: 
     rays1 = ray_offset1 + slope1 * uu
     rays2 = ray_offset2 + slope2 * uu
     return valid, y0 * W + x0, fx, fy, px, py, inv, rays0, rays1, rays2
+
+
+@triton.jit
+def _weights(fx, fy, ACC: tl.constexpr):
+    """The bilinear weights of taps (x0, y0), (x1, y0), (x0, y1), (x1, y1), as
+    [BLOCK_U, 1] columns in the accumulation dtype (the C++ kernel's scalar_t)."""
+    wa = ((1.0 - fx) * (1.0 - fy)).to(ACC)[:, None]
+    wb = (fx * (1.0 - fy)).to(ACC)[:, None]
+    wc = ((1.0 - fx) * fy).to(ACC)[:, None]
+    wd = (fx * fy).to(ACC)[:, None]
+    return wa, wb, wc, wd
+
+
+@triton.jit
+def _load_taps(tap, mask, step_x, step_y, ACC: tl.constexpr):
+    """The four taps of a [BLOCK_U, BLOCK_C] tile of samples (``tap``: the
+    cells' corners), in the accumulation dtype."""
+    a = tl.load(tap, mask=mask, other=0.0).to(ACC)
+    b = tl.load(tap + step_x, mask=mask, other=0.0).to(ACC)
+    c = tl.load(tap + step_y, mask=mask, other=0.0).to(ACC)
+    d = tl.load(tap + step_x + step_y, mask=mask, other=0.0).to(ACC)
+    return a, b, c, d
+
+
+@triton.jit
+def _divisor(n, MANYDEPTH: tl.constexpr, ACC: tl.constexpr):
+    """cost = sum / divisor(count): ManyDepth's count + 1e-7, else max(count, 1)."""
+    if MANYDEPTH:
+        divisor = n.to(ACC) + 1e-7
+    else:
+        divisor = tl.maximum(n, 1).to(ACC)
+    return divisor
 
 
 @triton.jit
@@ -129,10 +160,7 @@ def _forward_kernel(
             projection + view * 16, depth, u, v, x_lo, x_hi, y_hi, x_max, y_max, W, MANYDEPTH
         )
         valid = valid & inside
-        wa = ((1.0 - fx) * (1.0 - fy)).to(ACC)[:, None]
-        wb = (fx * (1.0 - fy)).to(ACC)[:, None]
-        wc = ((1.0 - fx) * fy).to(ACC)[:, None]
-        wd = (fx * fy).to(ACC)[:, None]
+        wa, wb, wc, wd = _weights(fx, fy, ACC)
         image = sources + view * H * W * C
         error = tl.zeros([BLOCK_U], dtype=ACC)
         for c0 in range(0, C, BLOCK_C):
@@ -140,10 +168,7 @@ def _forward_kernel(
             mask = valid[:, None] & (c < C)[None, :]
             t = tl.load(target + target_pixel[:, None] + c[None, :], mask=mask, other=0.0)
             tap = image + corner[:, None] * C + c[None, :]
-            a = tl.load(tap, mask=mask, other=0.0).to(ACC)
-            bb = tl.load(tap + step_x, mask=mask, other=0.0).to(ACC)
-            cc = tl.load(tap + step_y, mask=mask, other=0.0).to(ACC)
-            dd = tl.load(tap + step_x + step_y, mask=mask, other=0.0).to(ACC)
+            a, bb, cc, dd = _load_taps(tap, mask, step_x, step_y, ACC)
             blend = wa * a + wb * bb + wc * cc + wd * dd
             error += tl.sum(tl.abs(t.to(ACC) - blend), axis=1)
         error = error / C
@@ -151,12 +176,9 @@ def _forward_kernel(
             valid = valid & (error > 0.0)
         total += tl.where(valid, error, 0.0)
         counted += valid.to(tl.int32)
-    if MANYDEPTH:
-        divisor = counted.to(ACC) + 1e-7
-    else:
-        divisor = tl.maximum(counted, 1).to(ACC)
     out = row * W + u
-    tl.store(cost + out, (total / divisor).to(cost.dtype.element_ty), mask=in_columns)
+    cost_value = total / _divisor(counted, MANYDEPTH, ACC)
+    tl.store(cost + out, cost_value.to(cost.dtype.element_ty), mask=in_columns)
     tl.store(count + out, counted, mask=in_columns)
 
 
@@ -262,11 +284,7 @@ def _backward_kernel(
         for d in range(D):
             out = ((b * D + d) * H + v) * W + u
             g = tl.load(grad_cost + out, mask=inside, other=0.0).to(ACC)
-            n = tl.load(count + out, mask=inside, other=0)
-            if MANYDEPTH:
-                g = g / (n.to(ACC) + 1e-7)
-            else:
-                g = g / tl.maximum(n, 1).to(ACC)
+            g = g / _divisor(tl.load(count + out, mask=inside, other=0), MANYDEPTH, ACC)
             depth = tl.load(bins + b * D + d)
             for s in range(S):
                 view = b * S + s
@@ -285,16 +303,11 @@ def _backward_kernel(
                 )
                 valid = valid & inside & (g != 0.0)
                 mask = valid[:, None] & (c < C)[None, :]
-                wa = ((1.0 - fx) * (1.0 - fy)).to(ACC)[:, None]
-                wb = (fx * (1.0 - fy)).to(ACC)[:, None]
-                wc = ((1.0 - fx) * fy).to(ACC)[:, None]
-                wd = (fx * fy).to(ACC)[:, None]
+                wa, wb, wc, wd = _weights(fx, fy, ACC)
                 tap = corner[:, None] * C + c[None, :]
-                image = sources + view * H * W * C
-                a = tl.load(image + tap, mask=mask, other=0.0).to(ACC)
-                bb = tl.load(image + tap + step_x, mask=mask, other=0.0).to(ACC)
-                cc = tl.load(image + tap + step_y, mask=mask, other=0.0).to(ACC)
-                dd = tl.load(image + tap + step_x + step_y, mask=mask, other=0.0).to(ACC)
+                a, bb, cc, dd = _load_taps(
+                    sources + view * H * W * C + tap, mask, step_x, step_y, ACC
+                )
                 diff = t - (wa * a + wb * bb + wc * cc + wd * dd)
                 sign = tl.where(diff > 0.0, 1.0, tl.where(diff < 0.0, -1.0, 0.0)).to(ACC)
                 if FEATURES:
