@@ -136,9 +136,11 @@ def cost_volume(
     """
     args = _checks.cost_volume_args(target, sources, K, T, depth_bins, K_source, border, rules)
     target, sources, K, K_source, T, depth_bins, border, rules = args
-    if backend == "auto" and auto_means() == "auto" and cpp_unsupported_reason(target):
-        # No C++ kernel for these tensors: Triton's on CUDA, else the memory-lean reference.
-        backend = "triton" if _triton.usable_for(target) else "chunked"
+    # No kernel for these tensors (choose_backend takes Triton's where it can
+    # run): the memory-lean reference.
+    auto = backend == "auto" and auto_means() == "auto"
+    if auto and cpp_unsupported_reason(target) and not _triton.usable_for(target):
+        backend = "chunked"
     if backend == "chunked":
         return cost_volume_chunked(*args, chunk_bins=chunk_bins)
     chosen = choose_backend(OP, backend, target)

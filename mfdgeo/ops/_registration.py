@@ -62,16 +62,10 @@ def _register(op: KernelOp) -> None:
     backward_op = getattr(torch.ops.mfdgeo, f"{op.name}_backward")
 
     def setup_context(ctx, inputs, output):
-        outputs = output if isinstance(output, tuple) else (output,)
-        saved = [outputs[i] for i in op.saved_outputs]
-        ctx.save_for_backward(*inputs[: op.tensor_inputs], *saved)
-        ctx.scalars = inputs[op.tensor_inputs :]
+        _save_for_backward(op, ctx, inputs, output)
 
     def gradient(ctx, *grads):
-        results = backward_op(
-            *(grads[i] for i in op.grad_outputs), *ctx.saved_tensors, *ctx.scalars
-        )
-        return _masked(op, ctx.needs_input_grad, results)
+        return _gradients(op, backward_op, ctx, grads)
 
     torch.library.register_autograd(forward, gradient, setup_context=setup_context)
     _register_cuda_kernels(op)
@@ -88,13 +82,23 @@ def _register(op: KernelOp) -> None:
     )
 
 
-def _masked(op: KernelOp, needs_input_grad, results) -> tuple:
-    """The backward's gradients in the forward's argument slots, None where
-    no gradient is asked for."""
+def _save_for_backward(op: KernelOp, ctx, inputs, output) -> None:
+    """What the backward takes after the gradients: the forward's tensor
+    inputs and saved outputs, then its non-tensor arguments."""
+    outputs = output if isinstance(output, tuple) else (output,)
+    ctx.save_for_backward(*inputs[: op.tensor_inputs], *(outputs[i] for i in op.saved_outputs))
+    ctx.scalars = inputs[op.tensor_inputs :]
+
+
+def _gradients(op: KernelOp, backward: Callable, ctx, grads) -> tuple:
+    """``backward`` on the saved arguments; its gradients in the forward's
+    argument slots, None where no gradient is asked for."""
+    grad_outputs = (grads[i].contiguous() for i in op.grad_outputs)
+    results = backward(*grad_outputs, *ctx.saved_tensors, *ctx.scalars)
     results = results if isinstance(results, tuple) else (results,)
-    masked = [None] * len(needs_input_grad)
+    masked = [None] * len(ctx.needs_input_grad)
     for index, grad in zip(op.grad_inputs, results, strict=True):
-        if needs_input_grad[index]:
+        if ctx.needs_input_grad[index]:
             masked[index] = grad
     return tuple(masked)
 
@@ -121,19 +125,15 @@ def python_function(op: KernelOp, forward: Callable, backward: Callable):
         @staticmethod
         def forward(ctx, *inputs):
             output = forward(*inputs)
+            _save_for_backward(op, ctx, inputs, output)
             outputs = output if isinstance(output, tuple) else (output,)
-            saved = [outputs[i] for i in op.saved_outputs]
-            ctx.save_for_backward(*inputs[: op.tensor_inputs], *saved)
-            ctx.scalars = inputs[op.tensor_inputs :]
             ctx.mark_non_differentiable(*(o for o in outputs if not o.is_floating_point()))
             return output
 
         @staticmethod
         @once_differentiable
         def backward(ctx, *grads):
-            grad_outputs = (grads[i].contiguous() for i in op.grad_outputs)
-            results = backward(*grad_outputs, *ctx.saved_tensors, *ctx.scalars)
-            return _masked(op, ctx.needs_input_grad, results)
+            return _gradients(op, backward, ctx, grads)
 
     Function.__name__ = Function.__qualname__ = f"{op.name}_function"
     return Function
