@@ -25,11 +25,15 @@ def run_python(*args, code=None, cache=None):
 
 
 def test_every_kernel_compiles_for_sm80_and_sm90(tmp_path):
-    """Every specialisation of every op's kernels, in one process (the import
-    of torch and Triton once), with an empty cache so that nothing is taken
-    from an earlier compile."""
-    names = [k.name for k in aot.kernels()]
+    """Every specialisation of every op's kernels and each kernel with its
+    integer arguments 1 (as Triton specialises them at run time), in one
+    process (the import of torch and Triton once), with an empty cache so that
+    nothing is taken from an earlier compile."""
+    names = [k.name for k in aot.checks()]
     assert all(aot.kernels([op]) for op in OP_MODULES), "an op lists no kernel to compile"
+    assert sum(name.endswith("[integers=1]") for name in names) == len(
+        {k.fn for k in aot.kernels()}
+    ), "every kernel is also compiled with its integer arguments 1"
     result = run_python("-m", "mfdgeo.cli.compile_triton", cache=tmp_path / "cache")
     assert result.returncode == 0, result.stdout + result.stderr
     compiled = [line.split()[1:3] for line in result.stdout.splitlines() if line.startswith("ok")]

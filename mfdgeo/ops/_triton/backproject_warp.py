@@ -46,7 +46,8 @@ def _project(projection_ptr, depth_ptr, b, n, mask, H, W):
     backproject_warp.cpp: (d, u, v, x, y, 1 / (p_z + eps), the rays
     d p_k / d depth, valid)."""
     P = projection_ptr + b * 16
-    plane = H.to(tl.int64) * W
+    # tl.cast, not .to(): Triton passes an integer argument of 1 as a constant.
+    plane = tl.cast(H, tl.int64) * W
     d = tl.load(depth_ptr + b * plane + n, mask=mask, other=0.0).to(tl.float64)
     u = (n % W).to(tl.float64)
     v = (n // W).to(tl.float64)
@@ -59,8 +60,8 @@ def _project(projection_ptr, depth_ptr, b, n, mask, H, W):
     x = (d * r0 + tl.load(P + 3)) * inv
     y = (d * r1 + tl.load(P + 7)) * inv
     z = d * r3 + tl.load(P + 15)
-    x_max = (W - 1).to(tl.float64)
-    y_max = (H - 1).to(tl.float64)
+    x_max = tl.cast(W - 1, tl.float64)
+    y_max = tl.cast(H - 1, tl.float64)
     valid = (z > 0.0) & (x >= 0.0) & (x <= x_max) & (y >= 0.0) & (y <= y_max)
     return d, u, v, x, y, inv, r0, r1, r2, valid
 
@@ -72,8 +73,8 @@ def _taps(x, y, H, W, BORDER: tl.constexpr):
     whether each is inside the image (and x, y defined), their weights and
     the weights' derivatives with respect to x and y. A tap outside has
     weight and derivatives 0 and the offset of the nearest image pixel."""
-    x_max = (W - 1).to(tl.float64)
-    y_max = (H - 1).to(tl.float64)
+    x_max = tl.cast(W - 1, tl.float64)
+    y_max = tl.cast(H - 1, tl.float64)
     defined = (x == x) & (y == y)
     # Zeros padding: points beyond one pixel outside read nothing; bounding
     # them keeps the int conversion defined. Border clamps into the image.
@@ -154,7 +155,7 @@ def _forward_kernel(
 ):
     block = tl.program_id(0).to(tl.int64)
     b = tl.program_id(1).to(tl.int64)
-    plane = H.to(tl.int64) * W
+    plane = tl.cast(H, tl.int64) * W
     n = block * BLOCK + tl.arange(0, BLOCK)
     mask = n < plane
     _d, _u, _v, x, y, _inv, _r0, _r1, _r2, valid = _project(
@@ -201,7 +202,7 @@ def _backward_kernel(
 ):
     block = tl.program_id(0).to(tl.int64)
     b = tl.program_id(1).to(tl.int64)
-    plane = H.to(tl.int64) * W
+    plane = tl.cast(H, tl.int64) * W
     n = block * BLOCK + tl.arange(0, BLOCK)
     mask = n < plane
     depth, u, v, x, y, inv_pz, r0, r1, r2, _valid = _project(

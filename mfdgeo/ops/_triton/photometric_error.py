@@ -104,7 +104,7 @@ def photometric_coefficients_kernel(
         target_ptr + base,
         reconstructed_ptr + base,
         maps_ptr + base,
-        map_stride.to(tl.int64),
+        tl.cast(map_stride, tl.int64),
         g,
         rows,
         cols,
@@ -145,7 +145,7 @@ def photometric_gradient_kernel(
     # d|d|/dd = sign(d), 0 at 0 (csrc/photometric_error.cpp)
     l1 = tl.where(diff > 0, w_l1 * g, tl.where(diff < 0, -w_l1 * g, 0.0))
     grad_t, grad_r = gather_gradients(
-        t_ptr, r_ptr, maps_ptr + base, map_stride.to(tl.int64), rows, cols, H, W, mask, ACC
+        t_ptr, r_ptr, maps_ptr + base, tl.cast(map_stride, tl.int64), rows, cols, H, W, mask, ACC
     )
     out = grad_target_ptr + base + offsets
     tl.store(out, (l1 + grad_t).to(grad_target_ptr.dtype.element_ty), mask=mask)

@@ -284,7 +284,8 @@ def ssim_coefficients_kernel(
     _, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
     offsets = base + rows.to(tl.int64) * W + cols
     g = tl.load(grad_ptr + offsets, mask=mask, other=0.0).to(ACC)
-    map_stride = map_stride.to(tl.int64)  # planes * H * W, the maps' stride
+    # tl.cast, not .to(): Triton passes an integer argument of 1 as a constant.
+    map_stride = tl.cast(map_stride, tl.int64)  # planes * H * W, the maps' stride
     store_coefficients(
         x_ptr + base, y_ptr + base, maps_ptr + base, map_stride, g, rows, cols, H, W, mask, ACC
     )
@@ -305,7 +306,7 @@ def ssim_gradient_kernel(
     BLOCK_W: tl.constexpr,
 ):
     _, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
-    map_stride = map_stride.to(tl.int64)  # planes * H * W, the maps' stride
+    map_stride = tl.cast(map_stride, tl.int64)  # planes * H * W, the maps' stride
     grad_x, grad_y = gather_gradients(
         x_ptr + base, y_ptr + base, maps_ptr + base, map_stride, rows, cols, H, W, mask, ACC
     )
