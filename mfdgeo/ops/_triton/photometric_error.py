@@ -81,6 +81,14 @@ def photometric_forward_kernel(
 
 
 @triton.jit
+def _grad_error(grad_ptr, plane, C, H, W, offsets, mask, ACC: tl.constexpr):
+    """grad_error [B, 1, H, W] at the pixels of plane (b, c): the incoming
+    gradient of every channel of item b (the SSIM term's weighted by alpha / C
+    by the caller)."""
+    return tl.load(grad_ptr + (plane // C) * H * W + offsets, mask=mask, other=0.0).to(ACC)
+
+
+@triton.jit
 def photometric_coefficients_kernel(
     grad_ptr,
     target_ptr,
@@ -97,9 +105,7 @@ def photometric_coefficients_kernel(
 ):
     plane, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
     offsets = rows.to(tl.int64) * W + cols
-    grad_base = (plane // C) * H * W  # grad_error [B, 1, H, W]: every channel's gradient
-    g = tl.load(grad_ptr + grad_base + offsets, mask=mask, other=0.0).to(ACC)
-    g = tl.load(weights_ptr) * g  # the SSIM term's weight alpha / C
+    g = tl.load(weights_ptr) * _grad_error(grad_ptr, plane, C, H, W, offsets, mask, ACC)
     store_coefficients(
         target_ptr + base,
         reconstructed_ptr + base,
@@ -134,8 +140,7 @@ def photometric_gradient_kernel(
 ):
     plane, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
     offsets = rows.to(tl.int64) * W + cols
-    grad_base = (plane // C) * H * W
-    g = tl.load(grad_ptr + grad_base + offsets, mask=mask, other=0.0).to(ACC)
+    g = _grad_error(grad_ptr, plane, C, H, W, offsets, mask, ACC)
     w_l1 = tl.load(weights_ptr + 1)
     t_ptr = target_ptr + base
     r_ptr = reconstructed_ptr + base
