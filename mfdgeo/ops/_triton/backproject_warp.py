@@ -41,6 +41,17 @@ NUM_WARPS = 4
 
 
 @triton.jit
+def _block_pixels(H, W, BLOCK: tl.constexpr):
+    """Program (block, b)'s batch item b, the plane size H * W and its target
+    pixels n (flattened) with their in-image mask."""
+    block = tl.program_id(0).to(tl.int64)
+    b = tl.program_id(1).to(tl.int64)
+    plane = tl.cast(H, tl.int64) * W
+    n = block * BLOCK + tl.arange(0, BLOCK)
+    return block, b, plane, n, n < plane
+
+
+@triton.jit
 def _project(projection_ptr, depth_ptr, b, n, mask, H, W):
     """Target pixels n of batch item b at their depths, projected as in
     backproject_warp.cpp: (d, u, v, x, y, 1 / (p_z + eps), the rays
@@ -67,12 +78,13 @@ def _project(projection_ptr, depth_ptr, b, n, mask, H, W):
 
 
 @triton.jit
-def _taps(x, y, H, W, BORDER: tl.constexpr):
+def _taps(x, y, H, W, BORDER: tl.constexpr, ACC: tl.constexpr):
     """The four bilinear taps (x0,y0), (x1,y0), (x0,y1), (x1,y1) at x, y:
     sample_row_padded's rules. Returns their pixel offsets in the plane,
-    whether each is inside the image (and x, y defined), their weights and
-    the weights' derivatives with respect to x and y. A tap outside has
-    weight and derivatives 0 and the offset of the nearest image pixel."""
+    whether each is inside the image (and x, y defined), their weights (in
+    ACC, as the C++ kernel's scalar_t) and the weights' derivatives with
+    respect to x and y. A tap outside has weight and derivatives 0 and the
+    offset of the nearest image pixel."""
     x_max = tl.cast(W - 1, tl.float64)
     y_max = tl.cast(H - 1, tl.float64)
     defined = (x == x) & (y == y)
@@ -121,10 +133,10 @@ def _taps(x, y, H, W, BORDER: tl.constexpr):
     xb = tl.minimum(tl.maximum(x0 + 1, 0), W - 1).to(tl.int64)
     ya = tl.minimum(tl.maximum(y0, 0), H - 1).to(tl.int64) * W
     yb = tl.minimum(tl.maximum(y0 + 1, 0), H - 1).to(tl.int64) * W
-    w0 = tl.where(in0, wx0 * wy0, 0.0)
-    w1 = tl.where(in1, wx1 * wy0, 0.0)
-    w2 = tl.where(in2, wx0 * wy1, 0.0)
-    w3 = tl.where(in3, wx1 * wy1, 0.0)
+    w0 = tl.where(in0, wx0 * wy0, 0.0).to(ACC)
+    w1 = tl.where(in1, wx1 * wy0, 0.0).to(ACC)
+    w2 = tl.where(in2, wx0 * wy1, 0.0).to(ACC)
+    w3 = tl.where(in3, wx1 * wy1, 0.0).to(ACC)
     dx0 = tl.where(in0, -wy0 * gx, 0.0)
     dx1 = tl.where(in1, wy0 * gx, 0.0)
     dx2 = tl.where(in2, -wy1 * gx, 0.0)
@@ -153,24 +165,15 @@ def _forward_kernel(
     ACC: tl.constexpr,
     BLOCK: tl.constexpr,
 ):
-    block = tl.program_id(0).to(tl.int64)
-    b = tl.program_id(1).to(tl.int64)
-    plane = tl.cast(H, tl.int64) * W
-    n = block * BLOCK + tl.arange(0, BLOCK)
-    mask = n < plane
+    block, b, plane, n, mask = _block_pixels(H, W, BLOCK)
     _d, _u, _v, x, y, _inv, _r0, _r1, _r2, valid = _project(
         projection_ptr, depth_ptr, b, n, mask, H, W
     )
     (
         o0, o1, o2, o3, _in0, _in1, _in2, _in3,
         w0, w1, w2, w3, _dx0, _dx1, _dx2, _dx3, _dy0, _dy1, _dy2, _dy3,
-    ) = _taps(x, y, H, W, BORDER)  # fmt: skip
+    ) = _taps(x, y, H, W, BORDER, ACC)  # fmt: skip
     tl.store(valid_ptr + b * plane + n, valid.to(tl.int8), mask=mask)
-    # The weights in the accumulation dtype, as the C++ kernel's scalar_t.
-    w0 = w0.to(ACC)
-    w1 = w1.to(ACC)
-    w2 = w2.to(ACC)
-    w3 = w3.to(ACC)
     for c in range(0, C):
         base = (b * C + c) * plane
         image = source_ptr + base
@@ -200,23 +203,15 @@ def _backward_kernel(
     ACC: tl.constexpr,
     BLOCK: tl.constexpr,
 ):
-    block = tl.program_id(0).to(tl.int64)
-    b = tl.program_id(1).to(tl.int64)
-    plane = tl.cast(H, tl.int64) * W
-    n = block * BLOCK + tl.arange(0, BLOCK)
-    mask = n < plane
+    block, b, plane, n, mask = _block_pixels(H, W, BLOCK)
     depth, u, v, x, y, inv_pz, r0, r1, r2, _valid = _project(
         projection_ptr, depth_ptr, b, n, mask, H, W
     )
     (
         o0, o1, o2, o3, in0, in1, in2, in3,
         w0, w1, w2, w3, dx0, dx1, dx2, dx3, dy0, dy1, dy2, dy3,
-    ) = _taps(x, y, H, W, BORDER)  # fmt: skip
+    ) = _taps(x, y, H, W, BORDER, ACC)  # fmt: skip
     scale = tl.load(scale_ptr)
-    w0 = w0.to(ACC)
-    w1 = w1.to(ACC)
-    w2 = w2.to(ACC)
-    w3 = w3.to(ACC)
     # Pass 1, over the channels: scatter into the source taps and sum
     # grad * source per tap (dot_k), which gives d loss / d (x, y).
     dot0 = tl.zeros([BLOCK], ACC)
