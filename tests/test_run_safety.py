@@ -26,7 +26,7 @@ from PIL import Image
 
 from mfdgeo import io
 from mfdgeo.cli.train import main
-from mfdgeo.engine import checkpoint
+from mfdgeo.engine import checkpoint, guard
 from mfdgeo.engine.config import parse_config
 from mfdgeo.engine.run_log import read_metrics
 from mfdgeo.engine.trainer import Trainer
@@ -322,3 +322,19 @@ def test_a_lock_is_released_when_its_holder_returns(tmp_path):
     with io.FolderLock(tmp_path, "run folder"):
         pass
     assert (tmp_path / ".lock").read_text() == ""
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+@pytest.mark.parametrize("bad", [None, math.nan, math.inf, -math.inf])
+def test_the_guards_finiteness_check_is_exact_for_every_dtype(dtype, bad):
+    # The guard's check sums each tensor in float64 first; it must agree with
+    # an element-by-element check, also where a sum overflows (float64
+    # values near their limit) and where a sum in the tensor's own dtype would.
+    generator = torch.Generator().manual_seed(0)
+    tensors = [torch.randn(n, generator=generator).to(dtype) for n in (1, 7, 300, 4096)]
+    top = torch.finfo(dtype).max
+    tensors.append(torch.full((3,), top, dtype=dtype))  # its own-dtype sum is inf
+    if bad is not None:
+        tensors[2].view(-1)[123] = bad
+    assert guard._all_finite(tensors) == (bad is None)
+    assert guard._all_finite([]) is True

@@ -229,9 +229,10 @@ class Trainer:
             return guard.non_finite(step, f"the loss is {loss}", terms, snapshot)
         self.backward(result.loss)
         self.optimizer_step(result.outputs, result.teacher_trains)
-        # Checked after every update only when it can be undone (0.45 s a step
-        # for the final recipe's 38 M parameters at 192 x 64, 1 thread); without
-        # --non_finite skip, the next step's loss and inputs and every save catch it.
+        # Checked after every update only when it can be undone (a pass over the
+        # final recipe's 38 M parameters and their Adam states: about 0.06 s a
+        # step on 1 thread); without --non_finite skip, the next step's loss and
+        # inputs and every save catch it.
         if snapshot is not None and not guard.all_ranks(guard.finite()):
             what = f"{self.first_non_finite()} is not finite after the update"
             return guard.non_finite(step, what, terms, snapshot)
