@@ -39,9 +39,11 @@ class NonFiniteGuard:
         return (self.nets.bins.min_depth_bin, self.nets.bins.max_depth_bin)
 
     def _state_tensors(self) -> list:
-        tensors = [t for net in self.nets.modules().values() for t in net.state_dict().values()]
+        """The floating tensors :meth:`first_non_finite` searches."""
+        nets = self.nets.modules().values()
+        tensors = [t for net in nets for t in [*net.parameters(), *net.buffers()]]
         tensors += [v for state in self.optimizer.state.values() for v in state.values()]
-        return _floating(tensors)
+        return [t for t in tensors if torch.is_tensor(t) and t.is_floating_point() and t.numel()]
 
     def finite(self) -> bool:
         """Every parameter, buffer and optimiser state finite (one
@@ -51,12 +53,9 @@ class NonFiniteGuard:
     def first_non_finite(self) -> str | None:
         """The first parameter, buffer, optimiser state or depth-range bound
         that is not finite, by name; None when all are."""
-        # The tensors the search below reads, checked at once first: the
-        # search's one synchronisation per tensor (thousands) is for a failure.
-        nets = self.nets.modules().values()
-        tensors = [t for net in nets for t in [*net.parameters(), *net.buffers()]]
-        tensors += [v for state in self.optimizer.state.values() for v in state.values()]
-        if _all_finite(_floating(tensors)) and all(map(math.isfinite, self._bounds())):
+        # Checked at once first: the search's one synchronisation per tensor
+        # (thousands) is for a failure.
+        if self.finite():
             return None
         names = {}
         for net_name, net in self.nets.modules().items():
@@ -115,10 +114,6 @@ class NonFiniteGuard:
         self.skipped_steps += 1
         self.optimizer.zero_grad(set_to_none=True)
         return {**terms, "skipped_steps": self.skipped_steps}
-
-
-def _floating(tensors) -> list:
-    return [t for t in tensors if torch.is_tensor(t) and t.is_floating_point() and t.numel()]
 
 
 def _all_finite(tensors: list) -> bool:
