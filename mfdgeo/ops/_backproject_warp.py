@@ -34,11 +34,18 @@ def _forward_fake(source, depth, projection, padding):
     return torch.empty_like(source, memory_format=torch.contiguous_format), valid
 
 
-def _backward_fake(grad_warped, source, depth, projection, padding):
-    check_fake(source, depth, projection, padding)
+def check_backward_fake(
+    grad_warped, source, depth, projection, padding, dtypes=_checks.KERNEL_DTYPES
+):
+    """The C++ backward op's checks, for its fake and the Triton launcher."""
+    check_fake(source, depth, projection, padding, dtypes)
     _registration.check_same_device(OP, source=source, grad_warped=grad_warped)
     _registration.check_shape(OP, "grad_warped", grad_warped, tuple(source.shape))
     _registration.check_dtype(OP, "grad_warped", grad_warped, (source.dtype,))
+
+
+def _backward_fake(grad_warped, source, depth, projection, padding):
+    check_backward_fake(grad_warped, source, depth, projection, padding)
     return tuple(
         torch.empty_like(t, memory_format=torch.contiguous_format)
         for t in (source, depth, projection)

@@ -50,16 +50,25 @@ def _forward_fake(target, sources, projection, depth_bins, border, manydepth=Fal
     return cost, torch.empty((B, D, H, W), dtype=torch.int32, device=target.device)
 
 
-def _backward_fake(
-    grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
+def check_backward_fake(
+    grad_cost, target, sources, projection, depth_bins, count, border, dtypes=_checks.KERNEL_DTYPES
 ):
-    B, H, W, D = check_fake(target, sources, projection, depth_bins)
+    """The C++ backward ops' checks, for their fakes and the Triton launchers
+    (with their ``dtypes``); returns B, H, W, D."""
+    B, H, W, D = check_fake(target, sources, projection, depth_bins, dtypes)
     check_border_fake(border)
     _registration.check_same_device(OP, target=target, grad_cost=grad_cost, count=count)
     _registration.check_shape(OP, "grad_cost", grad_cost, (B, D, H, W))
     _registration.check_dtype(OP, "grad_cost", grad_cost, (target.dtype,))
     _registration.check_shape(OP, "count", count, (B, D, H, W))
     _registration.check_dtype(OP, "count", count, (torch.int32,))
+    return B, H, W, D
+
+
+def _backward_fake(
+    grad_cost, target, sources, projection, depth_bins, count, border, manydepth=False
+):
+    check_backward_fake(grad_cost, target, sources, projection, depth_bins, count, border)
     return torch.empty_like(target), torch.empty_like(sources)
 
 

@@ -27,13 +27,18 @@ def _forward_fake(target, reconstructed, alpha):
     return target.new_empty((B, 1, H, W))
 
 
-def _backward_fake(grad_error, target, reconstructed, alpha):
-    check_fake_pair(OP, "target", target, "reconstructed", reconstructed)
+def check_backward_fake(grad_error, target, reconstructed, alpha, dtypes=_checks.KERNEL_DTYPES):
+    """The C++ backward op's checks, for its fake and the Triton launcher."""
+    check_fake_pair(OP, "target", target, "reconstructed", reconstructed, dtypes)
     _check_alpha_fake(alpha)
     B, _, H, W = target.shape
     _registration.check_same_device(OP, target=target, grad_error=grad_error)
     _registration.check_shape(OP, "grad_error", grad_error, (B, 1, H, W))
     _registration.check_dtype(OP, "grad_error", grad_error, (target.dtype,))
+
+
+def _backward_fake(grad_error, target, reconstructed, alpha):
+    check_backward_fake(grad_error, target, reconstructed, alpha)
     return tuple(torch.empty_like(target, memory_format=torch.contiguous_format) for _ in range(2))
 
 

@@ -31,8 +31,7 @@ import torch
 import triton
 import triton.language as tl
 
-from .. import _registration
-from .._backproject_warp import check_fake
+from .._backproject_warp import check_backward_fake, check_fake
 from . import TRITON_DTYPES, aot, common
 
 OP = "backproject_warp"
@@ -320,11 +319,11 @@ def forward(source, depth, projection, padding):
 def backward(grad_warped, source, depth, projection, padding):
     """backproject_warp_backward: (grad_source, grad_depth, grad_projection
     [B, 4, 4] float64, row 3 zero)."""
-    _check(source, depth, projection, padding)
+    check_backward_fake(grad_warped, source, depth, projection, padding, TRITON_DTYPES)
+    common.check_device(
+        OP, source=source, depth=depth, projection=projection, grad_warped=grad_warped
+    )
     B, C, H, W = source.shape
-    _registration.check_shape(OP, "grad_warped", grad_warped, tuple(source.shape))
-    _registration.check_dtype(OP, "grad_warped", grad_warped, (source.dtype,))
-    common.check_device(OP, source=source, grad_warped=grad_warped)
     grad_depth = torch.empty((B, H, W), dtype=source.dtype, device=source.device)
     grad_projection = torch.zeros((B, 4, 4), dtype=torch.float64, device=source.device)
     if grad_depth.numel() == 0:

@@ -331,13 +331,11 @@ def _backward_kernel(
             tl.store(store, grad_t.to(grad_target.dtype.element_ty), mask=tile)
 
 
-def _dims(target, sources, projection, depth_bins, border, manydepth):
-    """The fakes' checks (with the Triton dtypes), then the window of the
-    matching rules: ManyDepth's reaches one pixel further."""
-    B, H, W, D = spec.check_fake(target, sources, projection, depth_bins, TRITON_DTYPES)
-    spec.check_border_fake(border)
-    check_device(OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins)
-    C = target.shape[3]
+def _dims(target, sources, depth_bins, border, manydepth):
+    """The sizes, then the window of the matching rules: ManyDepth's reaches
+    one pixel further."""
+    B, H, W, C = target.shape
+    D = depth_bins.shape[1]
     reach = 0 if manydepth else 1
     x_hi = float(min(W - reach - border, W - 1))
     y_hi = float(min(H - reach - border, H - 1))
@@ -359,7 +357,10 @@ def _blocks(W, C, border):
 
 def forward(target, sources, projection, depth_bins, border, manydepth=False):
     """(cost [B, D, H, W], count int32) of csrc/cost_volume.h."""
-    B, S, C, H, W, D, x_hi, y_hi = _dims(target, sources, projection, depth_bins, border, manydepth)
+    spec.check_fake(target, sources, projection, depth_bins, TRITON_DTYPES)
+    spec.check_border_fake(border)
+    check_device(OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins)
+    B, S, C, H, W, D, x_hi, y_hi = _dims(target, sources, depth_bins, border, manydepth)
     cost = target.new_zeros((B, D, H, W))
     count = torch.zeros((B, D, H, W), dtype=torch.int32, device=target.device)
     columns = W - 2 * border
@@ -403,12 +404,14 @@ def gradients(
     """(grad_target, grad_sources, grad_projection, grad_bins), each None
     unless asked for (``features``: the first two, ``geometry``: the last two),
     from one pass over the volume."""
-    B, S, C, H, W, D, x_hi, y_hi = _dims(target, sources, projection, depth_bins, border, manydepth)
-    spec._registration.check_shape(OP, "grad_cost", grad_cost, (B, D, H, W))
-    spec._registration.check_dtype(OP, "grad_cost", grad_cost, (target.dtype,))
-    spec._registration.check_shape(OP, "count", count, (B, D, H, W))
-    spec._registration.check_dtype(OP, "count", count, (torch.int32,))
-    check_device(OP, target=target, grad_cost=grad_cost, count=count)
+    spec.check_backward_fake(
+        grad_cost, target, sources, projection, depth_bins, count, border, TRITON_DTYPES
+    )
+    check_device(
+        OP, target=target, sources=sources, projection=projection, depth_bins=depth_bins,
+        grad_cost=grad_cost, count=count,
+    )  # fmt: skip
+    B, S, C, H, W, D, x_hi, y_hi = _dims(target, sources, depth_bins, border, manydepth)
     device = target.device
     grad_target = torch.zeros_like(target, memory_format=torch.contiguous_format)
     accumulated = torch.zeros(sources.shape, dtype=torch.int64, device=device)

@@ -30,10 +30,9 @@ import torch
 import triton
 import triton.language as tl
 
-from .. import _registration
-from .._photometric_error import _check_alpha_fake
-from . import aot
-from .common import accumulation_dtype, tl_dtype
+from .._photometric_error import _check_alpha_fake, check_backward_fake
+from . import TRITON_DTYPES, aot
+from .common import accumulation_dtype, check_device, tl_dtype
 from .ssim import (
     LAUNCH_OPTIONS,
     MAPS,
@@ -210,11 +209,9 @@ def forward(target: torch.Tensor, reconstructed: torch.Tensor, alpha: float) -> 
 
 
 def backward(grad_error, target, reconstructed, alpha):
-    _check(target, reconstructed, alpha)
+    check_backward_fake(grad_error, target, reconstructed, alpha, TRITON_DTYPES)
+    check_device(OP, target=target, reconstructed=reconstructed, grad_error=grad_error)
     B, C, H, W = target.shape
-    _registration.check_same_device(OP, target=target, grad_error=grad_error)
-    _registration.check_shape(OP, "grad_error", grad_error, (B, 1, H, W))
-    _registration.check_dtype(OP, "grad_error", grad_error, (target.dtype,))
     grad_target = torch.zeros(target.shape, dtype=target.dtype, device=target.device)
     grad_reconstructed = torch.zeros(target.shape, dtype=target.dtype, device=target.device)
     if grad_target.numel() == 0:
