@@ -291,23 +291,6 @@ def _aot_kernels() -> list[aot.AotKernel]:
                 constexprs,
             ),
         ]
-    # C == 1 is specialised to a constant at launch: the single-channel loop
-    constexprs = {"ACC": tl.float32, "BLOCK_H": 2, "BLOCK_W": 16, "C": 1}
-    kernels.append(
-        aot.AotKernel(
-            "photometric_forward_fp32_one_channel",
-            photometric_forward_kernel,
-            {
-                "target_ptr": "*fp32",
-                "reconstructed_ptr": "*fp32",
-                "weights_ptr": "*fp32",
-                "error_ptr": "*fp32",
-                "H": "i32",
-                "W": "i32",
-            },
-            constexprs,
-        )
-    )
     return kernels
 
 
