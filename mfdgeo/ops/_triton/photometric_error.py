@@ -62,10 +62,9 @@ def photometric_forward_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    b, rows, cols, mask, error_base = tile(H, W, BLOCK_H, BLOCK_W)
+    b, rows, cols, mask, error_base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
     w_ssim = tl.load(weights_ptr)
     w_l1 = tl.load(weights_ptr + 1)
-    offsets = rows.to(tl.int64) * W + cols
     error = tl.zeros([BLOCK_H, BLOCK_W], ACC)
     for c in range(C):
         base = (b * C + c) * H * W
@@ -102,8 +101,7 @@ def photometric_coefficients_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    plane, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
-    offsets = rows.to(tl.int64) * W + cols
+    plane, rows, cols, mask, base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
     g = tl.load(weights_ptr) * _grad_error(grad_ptr, plane, C, H, W, offsets, mask, ACC)
     store_coefficients(
         target_ptr + base,
@@ -137,8 +135,7 @@ def photometric_gradient_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    plane, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
-    offsets = rows.to(tl.int64) * W + cols
+    plane, rows, cols, mask, base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
     g = _grad_error(grad_ptr, plane, C, H, W, offsets, mask, ACC)
     w_l1 = tl.load(weights_ptr + 1)
     t_ptr = target_ptr + base

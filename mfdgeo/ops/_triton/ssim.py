@@ -238,13 +238,14 @@ def gather_gradients(x_ptr, y_ptr, maps_ptr, map_stride, rows, cols, H, W, mask,
 
 @triton.jit
 def tile(H, W, BLOCK_H: tl.constexpr, BLOCK_W: tl.constexpr):
-    """This program's tile: rows [BLOCK_H, 1], cols [1, BLOCK_W], mask, and
-    the int64 offset of its plane (grid axis 0) in a [planes, H, W] tensor."""
+    """This program's tile: rows [BLOCK_H, 1], cols [1, BLOCK_W], mask, the
+    int64 offset of its plane (grid axis 0) in a [planes, H, W] tensor and
+    the tile's int64 offsets within a plane."""
     plane = tl.program_id(0).to(tl.int64)
     rows = tl.program_id(1) * BLOCK_H + tl.arange(0, BLOCK_H)[:, None]
     cols = tl.program_id(2) * BLOCK_W + tl.arange(0, BLOCK_W)[None, :]
     mask = (rows < H) & (cols < W)
-    return plane, rows, cols, mask, plane * H * W
+    return plane, rows, cols, mask, plane * H * W, rows.to(tl.int64) * W + cols
 
 
 # --- kernels -----------------------------------------------------------------------
@@ -261,11 +262,10 @@ def ssim_forward_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    _, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
+    _, rows, cols, mask, base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
     mx, my, exx, eyy, exy = window_moments(x_ptr + base, y_ptr + base, rows, cols, H, W, mask, ACC)
     loss, _, _, _, _, _, _, _ = pixel_ssim(mx, my, exx, eyy, exy)
-    offsets = base + rows.to(tl.int64) * W + cols
-    tl.store(loss_ptr + offsets, loss.to(loss_ptr.dtype.element_ty), mask=mask)
+    tl.store(loss_ptr + base + offsets, loss.to(loss_ptr.dtype.element_ty), mask=mask)
 
 
 @triton.jit
@@ -281,9 +281,8 @@ def ssim_coefficients_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    _, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
-    offsets = base + rows.to(tl.int64) * W + cols
-    g = tl.load(grad_ptr + offsets, mask=mask, other=0.0).to(ACC)
+    _, rows, cols, mask, base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
+    g = tl.load(grad_ptr + base + offsets, mask=mask, other=0.0).to(ACC)
     # tl.cast, not .to(): Triton passes an integer argument of 1 as a constant.
     map_stride = tl.cast(map_stride, tl.int64)  # planes * H * W, the maps' stride
     store_coefficients(
@@ -305,14 +304,14 @@ def ssim_gradient_kernel(
     BLOCK_H: tl.constexpr,
     BLOCK_W: tl.constexpr,
 ):
-    _, rows, cols, mask, base = tile(H, W, BLOCK_H, BLOCK_W)
+    _, rows, cols, mask, base, offsets = tile(H, W, BLOCK_H, BLOCK_W)
     map_stride = tl.cast(map_stride, tl.int64)  # planes * H * W, the maps' stride
     grad_x, grad_y = gather_gradients(
         x_ptr + base, y_ptr + base, maps_ptr + base, map_stride, rows, cols, H, W, mask, ACC
     )
-    offsets = base + rows.to(tl.int64) * W + cols
-    tl.store(grad_x_ptr + offsets, grad_x.to(grad_x_ptr.dtype.element_ty), mask=mask)
-    tl.store(grad_y_ptr + offsets, grad_y.to(grad_y_ptr.dtype.element_ty), mask=mask)
+    out = base + offsets
+    tl.store(grad_x_ptr + out, grad_x.to(grad_x_ptr.dtype.element_ty), mask=mask)
+    tl.store(grad_y_ptr + out, grad_y.to(grad_y_ptr.dtype.element_ty), mask=mask)
 
 
 # --- launchers ---------------------------------------------------------------------
