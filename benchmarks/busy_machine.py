@@ -33,16 +33,14 @@ HOG = "while True: pass"
 def worker(args) -> dict:
     import torch
 
-    from benchmarks.step_inputs import synthetic_batch, trainer_options
+    from benchmarks.step_inputs import step_trainer, synthetic_batch
     from benchmarks.train_step import one_step
-    from mfdgeo.engine.trainer import Trainer
 
     width, height, batch = (int(x) for x in args.config.split("x"))
-    torch.manual_seed(0)
     torch.set_num_threads(args.worker_threads)
-    opt = trainer_options(args.recipe, width, height, batch, args.bins, [])
-    opt.threads = args.worker_threads
-    trainer = Trainer(opt, load_data=False)
+    trainer = step_trainer(
+        args.recipe, width, height, batch, args.bins, threads=args.worker_threads
+    )
     inputs = synthetic_batch(trainer.opt)
     for _ in range(args.warmup):
         one_step(trainer, inputs)

@@ -203,25 +203,26 @@ def step_config(config: str):
 
 
 def bench_step(recipe: str, config: str, args, device) -> dict:
-    from benchmarks.step_inputs import synthetic_batch, trainer_options
-    from mfdgeo.engine.trainer import Trainer
+    from benchmarks.step_inputs import step_trainer, synthetic_batch
+    from benchmarks.train_step import one_step
 
     width, height, batch, bins = sizes(args.tiny)["step"]
-    extra = ["--device", device.type]
-    if config == "manydepth-style":
-        extra += ["--adam", "loop", "--precision", "float32"]
-    torch.manual_seed(0)
-    opt = trainer_options(recipe, width, height, batch, bins, extra)
-    trainer = Trainer(opt, load_data=False)
-    trainer.training_step.reuse_loss_poses = config != "manydepth-style"
-    batch_inputs = synthetic_batch(opt)
+    manydepth_style = config == "manydepth-style"
+    trainer = step_trainer(
+        recipe,
+        width,
+        height,
+        batch,
+        bins,
+        ["--device", device.type],
+        manydepth_style=manydepth_style,
+    )
+    batch_inputs = synthetic_batch(trainer.opt)
     record: dict = {}
     times = []
 
     def step():
-        result = trainer.compute_loss(batch_inputs)
-        trainer.backward(result.loss)
-        trainer.optimizer_step(result.outputs, result.teacher_trains)
+        one_step(trainer, batch_inputs)
 
     with step_config(config):
         for i in range(args.warmup + args.step_repeats):

@@ -12,6 +12,10 @@ import torch.nn.functional as F
 
 from mfdgeo.engine.config import TrainConfig
 
+# ManyDepth's formulation has none of the speed options: torch's per-tensor
+# Adam, float32 (with use_backend("reference"): every op in torch).
+MANYDEPTH_STYLE = ("--adam", "loop", "--precision", "float32")
+
 
 def trainer_options(
     recipe: str, width: int, height: int, batch: int, bins: int, extra=()
@@ -38,6 +42,32 @@ def trainer_options(
         options["no_inconsistency_mask"] = True
     config = TrainConfig.for_recipe(recipe_name, check=False, **options)
     return config.as_namespace()
+
+
+def step_trainer(
+    recipe: str,
+    width: int,
+    height: int,
+    batch: int,
+    bins: int,
+    extra=(),
+    *,
+    manydepth_style: bool = False,
+    threads: int | None = None,
+):
+    """A ``Trainer(load_data=False)`` of :func:`trainer_options`, seeded.
+    ``manydepth_style``: the options of MANYDEPTH_STYLE, and the pose net run
+    a second time for the cost volume's poses, as ManyDepth does."""
+    from mfdgeo.engine.trainer import Trainer
+
+    torch.manual_seed(0)
+    style = MANYDEPTH_STYLE if manydepth_style else ()
+    opt = trainer_options(recipe, width, height, batch, bins, [*style, *extra])
+    if threads is not None:
+        opt.threads = threads
+    trainer = Trainer(opt, load_data=False)
+    trainer.training_step.reuse_loss_poses = not manydepth_style
+    return trainer
 
 
 def given_options(argv) -> dict:

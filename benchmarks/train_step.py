@@ -52,7 +52,7 @@ from benchmarks._harness import (
     machine_description,
     peak_growth_mb,
 )
-from benchmarks.step_inputs import synthetic_batch, trainer_options
+from benchmarks.step_inputs import step_trainer, synthetic_batch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,19 +65,12 @@ SCOPE = "part: "  # record_function names of the profiled parts
 
 
 def make_trainer(args):
-    from mfdgeo.engine.trainer import Trainer
-
-    torch.manual_seed(0)
-    if args.worker_mode == "mfdgeo":
-        extra = shlex.split(mfdgeo_options(args.mfdgeo_args))
-    else:  # none of the speed options: torch's per-tensor Adam, float32, NCHW
-        extra = ["--adam", "loop", "--precision", "float32", *shlex.split(args.manydepth_args)]
-    opt = trainer_options(args.recipe, args.width, args.height, args.batch, args.bins, extra)
-    opt.threads = args.threads
-    trainer = Trainer(opt, load_data=False)
-    # ManyDepth runs the pose net a second time for the cost volume's poses.
-    trainer.training_step.reuse_loss_poses = args.worker_mode == "mfdgeo"
-    return trainer
+    manydepth_style = args.worker_mode != "mfdgeo"
+    given = args.manydepth_args if manydepth_style else mfdgeo_options(args.mfdgeo_args)
+    size = (args.recipe, args.width, args.height, args.batch, args.bins)
+    return step_trainer(
+        *size, shlex.split(given), manydepth_style=manydepth_style, threads=args.threads
+    )
 
 
 def mfdgeo_options(given: str) -> str:
